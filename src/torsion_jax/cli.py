@@ -1,0 +1,181 @@
+"""The `torsion-jax` command line (CONTRACT §3). Thin: parse, call the library, print.
+
+Exit status: 0 done; 2 bad input or usage (one sentence on stderr, no traceback); 1 internal failure.
+Set `TORSION_JAX_DEBUG=1` to see the traceback of an internal failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import traceback
+from pathlib import Path
+
+from .errors import InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's own convention, kept short)
+        self.exit(2, f"{self.prog}: {message}\n")
+
+
+def _design_arg(p, optional=False):
+    if optional:
+        p.add_argument("--design", help="design TOML file or bundled name (rdu1); wins over the sidecar's 'design'")
+    else:
+        p.add_argument("design", help="design TOML file or bundled name (rdu1)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="torsion-jax", description="Structural dynamics of e-bike drive units.")
+    sub = ap.add_subparsers(dest="command", parser_class=_Parser, required=True)
+
+    p = sub.add_parser("modes", help="undamped and damped modes, modal energy, eigenfrequency sensitivities")
+    _design_arg(p)
+    p.add_argument("--json", action="store_true", help="print the torsion-jax/modes/1 object on stdout")
+
+    p = sub.add_parser("simulate", help="transient run at an operating point, written as a measurement")
+    _design_arg(p)
+    p.add_argument("--torque", type=float, required=True, help="mean motor torque [N m]")
+    p.add_argument("--rpm", type=str, required=True, help="rotor speed [rpm]; START:END for a ramp-up")
+    p.add_argument("--duration", type=float, required=True, help="record length [s]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the motor torque noise")
+    p.add_argument("--sample-rate", type=float, default=20480.0, help="output sample rate [Hz]")
+    p.add_argument("--format", choices=("csv", "uff58"), default="csv", help="data file format")
+    p.add_argument("--out", required=True, help="sidecar path RUN.json (data file written beside it)")
+
+    p = sub.add_parser("spectrum", help="PSDs, peak tables, simulated vs measured (Table 7)")
+    p.add_argument("measurements", nargs="+", help="measurement sidecars MEAS.json")
+    _design_arg(p, optional=True)
+    p.add_argument("--out", required=True, help="output folder")
+
+    p = sub.add_parser("fit", help="fit parameters to measured spectra")
+    _design_arg(p, optional=True)
+    p.add_argument("measurements", nargs="+", help="measurement sidecars MEAS.json")
+    p.add_argument("--params", nargs="+", default=None, help="parameter names or patterns (stiffness.*)")
+    p.add_argument("--out", required=True, help="output folder")
+
+    p = sub.add_parser("diagnose", help="what the model gets wrong, the causes, the extended model, the gain")
+    _design_arg(p, optional=True)
+    p.add_argument("measurements", nargs="+", help="measurement sidecars MEAS.json")
+    p.add_argument("--out", required=True, help="output folder")
+
+    p = sub.add_parser("ladder", help="the model ladder of the paper's Table 6 (variants A–G)")
+    _design_arg(p)
+    p.add_argument("measurement", help="measurement sidecar MEAS.json")
+    p.add_argument("--out", required=True, help="output folder")
+
+    p = sub.add_parser("sweep", help="batched design sweep: modes, sensitivities, resonance margins")
+    _design_arg(p)
+    p.add_argument("--param", action="append", required=True, help="NAME=LO:HI, repeatable")
+    p.add_argument("--samples", type=int, required=True, help="number of designs")
+    p.add_argument("--method", choices=("lhs", "random", "grid"), default="lhs")
+    p.add_argument("--rpm", default=None, help="speed range RPM_LO:RPM_HI for the resonance margins")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--chunk", type=int, default=8192, help="designs per batch")
+    p.add_argument("--out", required=True, help="output folder")
+    return ap
+
+
+# --- commands --------------------------------------------------------------------------------------------------------
+
+
+def _cmd_modes(args) -> int:
+    from .design import load_design
+    from .modal import modal_summary
+    from .outputs import to_json
+
+    model = load_design(args.design)
+    s = modal_summary(model)
+    if args.json:
+        obj = {"schema": "torsion-jax/modes/1", "design": s["design"], "rigid_body_modes": s["rigid_body_modes"]}
+        obj["modes"] = [
+            {k: m[k] for k in ("frequency_hz", "damping_ratio", "dominant_element", "energy_fraction", "sensitivity")}
+            | {"damped_frequency_hz": m["damped_frequency_hz"]}
+            for m in s["modes"]
+        ]
+        if s["degenerate_pairs"]:
+            obj["degenerate_pairs"] = s["degenerate_pairs"]
+        print(to_json(obj))
+        return 0
+    print(f"{s['design']}: {len(s['modes'])} elastic modes, {s['rigid_body_modes']} rigid-body mode(s)")
+    print(f"{'mode':>4} {'f [Hz]':>10} {'zeta':>7}  {'dominant element':<20} {'share':>6}  largest sensitivities d ln f / d ln p")
+    for i, m in enumerate(s["modes"], 1):
+        dom = m["dominant_element"]
+        top = sorted(m["sensitivity"].items(), key=lambda kv: -abs(kv[1]))[:3]
+        tops = ", ".join(f"{k} {v:+.3f}" for k, v in top)
+        print(f"{i:>4} {m['frequency_hz']:>10.2f} {m['damping_ratio']:>7.4f}  {dom:<20} {m['energy_fraction'][dom]:>6.1%}  {tops}")
+    return 0
+
+
+def _cmd_simulate(args) -> int:
+    from .simulate import run_simulate
+
+    print(run_simulate(args))
+    return 0
+
+
+def _cmd_spectrum(args) -> int:
+    from .spectra import run_spectrum
+
+    print(run_spectrum(args))
+    return 0
+
+
+def _cmd_fit(args) -> int:
+    from .fit import run_fit
+
+    print(run_fit(args))
+    return 0
+
+
+def _cmd_diagnose(args) -> int:
+    from .diagnose import run_diagnose
+
+    print(run_diagnose(args))
+    return 0
+
+
+def _cmd_ladder(args) -> int:
+    from .ladder import run_ladder
+
+    print(run_ladder(args))
+    return 0
+
+
+def _cmd_sweep(args) -> int:
+    from .sweep import run_sweep
+
+    print(run_sweep(args))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handler = globals()[f"_cmd_{args.command}"]
+    try:
+        return int(handler(args) or 0)
+    except InputError as exc:
+        print(f"torsion-jax {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"torsion-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # internal failure: short message, traceback only on request
+        if os.environ.get("TORSION_JAX_DEBUG"):
+            traceback.print_exc()
+        print(
+            f"torsion-jax {args.command}: internal error: {type(exc).__name__}: {exc} "
+            "(set TORSION_JAX_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def _entry() -> None:  # pragma: no cover
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,382 @@
+"""The 8-DOF torsional oscillator of the paper (§3.1, Eqs. 1–6) as an equinox pytree.
+
+DOFs, in this order (angles counted positive in each part's own drive direction, "unfolded" coordinates):
+`rotor, pinion1, wheel1, pinion2, wheel2, driveshaft, chainring, sprocket` (φ1…φ8).
+The state of a transient is `y = (φ, ω)`, φ and ω each of shape (8,) [rad, rad/s].
+
+Every element acts between two neighbouring DOFs with a deflection that is linear in φ,
+`δ_e = g_eᵀ φ`, where `g_e` is the element's coupling vector:
+
+| element | between | g_e |
+| --- | --- | --- |
+| rotorshaft | 1–2 | e1 − e2 |
+| mesh1 | 2–3 | r2 e2 − r3 e3 |
+| intermediate_shaft | 3–4 | e3 − e4 |
+| mesh2 | 4–5 | r4 e4 − r5 e5 |
+| freewheel | 5–6 | e5 − e6 |
+| driveshaft | 6–7 | e6 − e7 |
+| chain | 7–8 | r7 e7 − r8 e8 |
+
+With G the (7, 8) matrix of the rows g_e: `C = Gᵀ diag(c) G`, `D = Gᵀ diag(d) G`, `M = diag(J)`. This is the element
+rule of PHYSICS.md §1; it replaces the printed Eqs. 4–5, whose typos it corrects by construction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+DOFS: tuple[str, ...] = (
+    "rotor",
+    "pinion1",
+    "wheel1",
+    "pinion2",
+    "wheel2",
+    "driveshaft",
+    "chainring",
+    "sprocket",
+)
+ELEMENTS: tuple[str, ...] = (
+    "rotorshaft",
+    "mesh1",
+    "intermediate_shaft",
+    "mesh2",
+    "freewheel",
+    "driveshaft",
+    "chain",
+)
+# (driving DOF, driven DOF, radius key of the driving DOF or None, radius key of the driven DOF or None)
+ELEMENT_TOPOLOGY: tuple[tuple[int, int, str | None, str | None], ...] = (
+    (0, 1, None, None),
+    (1, 2, "pinion1", "wheel1"),
+    (2, 3, None, None),
+    (3, 4, "pinion2", "wheel2"),
+    (4, 5, None, None),
+    (5, 6, None, None),
+    (6, 7, "chainring", "sprocket"),
+)
+LINE_OF_ACTION: frozenset[str] = frozenset({"mesh1", "mesh2", "chain"})
+RADII: tuple[str, ...] = ("pinion1", "wheel1", "pinion2", "wheel2", "chainring", "sprocket")
+
+_f64 = dict(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+
+
+class Inertia(eqx.Module):
+    """Mass moments of inertia of the 8 DOFs [kg m²]."""
+
+    rotor: Float[Array, ""] = eqx.field(**_f64)
+    pinion1: Float[Array, ""] = eqx.field(**_f64)
+    wheel1: Float[Array, ""] = eqx.field(**_f64)
+    pinion2: Float[Array, ""] = eqx.field(**_f64)
+    wheel2: Float[Array, ""] = eqx.field(**_f64)
+    driveshaft: Float[Array, ""] = eqx.field(**_f64)
+    chainring: Float[Array, ""] = eqx.field(**_f64)
+    sprocket: Float[Array, ""] = eqx.field(**_f64)
+
+
+class Radius(eqx.Module):
+    """Pitch radii of the gears and chain wheels [m]."""
+
+    pinion1: Float[Array, ""] = eqx.field(**_f64)
+    wheel1: Float[Array, ""] = eqx.field(**_f64)
+    pinion2: Float[Array, ""] = eqx.field(**_f64)
+    wheel2: Float[Array, ""] = eqx.field(**_f64)
+    chainring: Float[Array, ""] = eqx.field(**_f64)
+    sprocket: Float[Array, ""] = eqx.field(**_f64)
+
+
+class Teeth(eqx.Module):
+    """Tooth numbers (topology: static integers)."""
+
+    pinion1: int = eqx.field(static=True)
+    wheel1: int = eqx.field(static=True)
+    pinion2: int = eqx.field(static=True)
+    wheel2: int = eqx.field(static=True)
+    chainring: int = eqx.field(static=True)
+    sprocket: int = eqx.field(static=True)
+
+
+class Stiffness(eqx.Module):
+    """Element stiffnesses: shafts and freewheel [N m/rad]; mesh1, mesh2, chain along the line of action [N/m]."""
+
+    rotorshaft: Float[Array, ""] = eqx.field(**_f64)
+    mesh1: Float[Array, ""] = eqx.field(**_f64)
+    intermediate_shaft: Float[Array, ""] = eqx.field(**_f64)
+    mesh2: Float[Array, ""] = eqx.field(**_f64)
+    freewheel: Float[Array, ""] = eqx.field(**_f64)
+    driveshaft: Float[Array, ""] = eqx.field(**_f64)
+    chain: Float[Array, ""] = eqx.field(**_f64)
+
+
+class Damping(eqx.Module):
+    """Element dampings: shafts and freewheel [N m s/rad]; mesh1, mesh2, chain [N s/m]."""
+
+    rotorshaft: Float[Array, ""] = eqx.field(**_f64)
+    mesh1: Float[Array, ""] = eqx.field(**_f64)
+    intermediate_shaft: Float[Array, ""] = eqx.field(**_f64)
+    mesh2: Float[Array, ""] = eqx.field(**_f64)
+    freewheel: Float[Array, ""] = eqx.field(**_f64)
+    driveshaft: Float[Array, ""] = eqx.field(**_f64)
+    chain: Float[Array, ""] = eqx.field(**_f64)
+
+
+class Motor(eqx.Module):
+    """Electric machine topology."""
+
+    pole_pairs: int = eqx.field(static=True)
+    slots: int = eqx.field(static=True)
+
+
+class Excitation(eqx.Module):
+    """Known excitations from component measurements (design file section `[excitation]`).
+
+    **Arguments:**
+    - `motor_torque_noise_Nm`: RMS of the broadband motor torque noise [N m], flat up to `noise_bandwidth_hz`.
+    - `noise_bandwidth_hz`: bandwidth of that noise [Hz].
+    - `rotor_order1_torque_rel`: first rotor order torque amplitude relative to the mean motor torque [-].
+    - `transmission_error_mesh1_m`, `transmission_error_mesh2_m`: static transmission error amplitude per mesh
+      harmonic [m], shape (H,).
+    - `chain_polygon_m`: polygon effect amplitude at the chainring tooth order [m].
+    """
+
+    motor_torque_noise_Nm: Float[Array, ""] = eqx.field(**_f64)
+    noise_bandwidth_hz: Float[Array, ""] = eqx.field(**_f64)
+    rotor_order1_torque_rel: Float[Array, ""] = eqx.field(**_f64)
+    transmission_error_mesh1_m: Float[Array, " H1"] = eqx.field(**_f64)
+    transmission_error_mesh2_m: Float[Array, " H2"] = eqx.field(**_f64)
+    chain_polygon_m: Float[Array, ""] = eqx.field(**_f64)
+
+
+class TestBench(eqx.Module):
+    """Test-bench arrangement (static): `load` kind and whether the engine freewheel is locked against overrun."""
+
+    __test__ = False  # not a pytest test class
+
+    load: str = eqx.field(static=True, default="viscous")
+    freewheel_locked: bool = eqx.field(static=True, default=True)
+
+
+class DriveUnit(eqx.Module):
+    """The 8-DOF torsional drive unit: parameters as float64 arrays, topology static.
+
+    Optional extensions (`backlash`, `mesh_variation`, `freewheel_law`, `torque_ripple`) are `None` when the design
+    file has no section for them; the transient simulator then uses the linear element. They never enter the linear
+    matrices M, D, C, which describe the design model linearised at zero load.
+    """
+
+    name: str = eqx.field(static=True)
+    inertia: Inertia
+    radius: Radius
+    teeth: Teeth
+    stiffness: Stiffness
+    damping: Damping
+    motor: Motor
+    excitation: Excitation
+    test_bench: TestBench = TestBench()
+    backlash: Any = None
+    mesh_variation: Any = None
+    freewheel_law: Any = None
+    torque_ripple: Any = None
+    description: str = eqx.field(static=True, default="")
+
+    @property
+    def n_dof(self) -> int:
+        return len(DOFS)
+
+
+# --- parameter access by `section.key` -------------------------------------------------------------------------------
+
+PARAM_SECTIONS: tuple[str, ...] = ("inertia", "radius", "stiffness", "damping", "excitation")
+
+
+def _fields(obj) -> list[str]:
+    return [f.name for f in dataclasses.fields(obj)]
+
+
+def param_names(model, sections: tuple[str, ...] = ("inertia", "stiffness", "damping")) -> list[str]:
+    """The `section.key` names of the scalar parameters of `model` in the given sections, in file order.
+
+    Extension sections (e.g. `backlash`, `bearings`) are included when named in `sections` and present on the model.
+    """
+    names = []
+    for sec in sections:
+        obj = getattr(model, sec, None)
+        if obj is None or not dataclasses.is_dataclass(obj):
+            continue
+        for f in dataclasses.fields(obj):
+            if f.metadata.get("static", False):
+                continue
+            v = getattr(obj, f.name)
+            if hasattr(v, "shape") and v.shape == ():
+                names.append(f"{sec}.{f.name}")
+    return names
+
+
+def _split(name: str) -> tuple[str, str]:
+    if name.count(".") != 1:
+        raise ValueError(f"parameter name {name!r} is not of the form section.key")
+    sec, key = name.split(".")
+    return sec, key
+
+
+def get_param(model, name: str) -> Float[Array, ""]:
+    """Value of the parameter `section.key` of `model`."""
+    sec, key = _split(name)
+    obj = getattr(model, sec, None)
+    if obj is None or not hasattr(obj, key):
+        raise ValueError(f"model has no parameter {name!r}")
+    return getattr(obj, key)
+
+
+def set_params(model, values: dict[str, Any]):
+    """A copy of `model` with the parameters `{section.key: value}` replaced (via `eqx.tree_at`)."""
+    for name, value in values.items():
+        sec, key = _split(name)
+        obj = getattr(model, sec, None)
+        if obj is None or not hasattr(obj, key):
+            raise ValueError(f"model has no parameter {name!r}")
+        model = eqx.tree_at(
+            lambda m, s=sec, k=key: getattr(getattr(m, s), k), model, jnp.asarray(value, dtype=jnp.float64)
+        )
+    return model
+
+
+# --- assembly --------------------------------------------------------------------------------------------------------
+
+
+def inertia_vector(model: DriveUnit) -> Float[Array, " 8"]:
+    """The diagonal of M [kg m²], in DOF order."""
+    return jnp.stack([getattr(model.inertia, d) for d in DOFS])
+
+
+def stiffness_vector(model: DriveUnit) -> Float[Array, " 7"]:
+    """Element stiffnesses in element order [N m/rad or N/m]."""
+    return jnp.stack([getattr(model.stiffness, e) for e in ELEMENTS])
+
+
+def damping_vector(model: DriveUnit) -> Float[Array, " 7"]:
+    """Element dampings in element order [N m s/rad or N s/m]."""
+    return jnp.stack([getattr(model.damping, e) for e in ELEMENTS])
+
+
+def coupling_matrix(model: DriveUnit) -> Float[Array, "7 8"]:
+    """G: row e is the coupling vector g_e of element e, so that δ = G φ [rad or m]."""
+    rows = []
+    for a, b, ra, rb in ELEMENT_TOPOLOGY:
+        ca = 1.0 if ra is None else getattr(model.radius, ra)
+        cb = 1.0 if rb is None else getattr(model.radius, rb)
+        row = jnp.zeros(len(DOFS)).at[a].set(ca).at[b].set(-cb)
+        rows.append(row)
+    return jnp.stack(rows)
+
+
+def mass_matrix(model: DriveUnit) -> Float[Array, "8 8"]:
+    """M = diag(J1…J8) [kg m²] (Eq. 3)."""
+    return jnp.diag(inertia_vector(model))
+
+
+def stiffness_matrix(model: DriveUnit) -> Float[Array, "8 8"]:
+    """C = Gᵀ diag(c) G [N m/rad] (Eq. 5, corrected)."""
+    G = coupling_matrix(model)
+    return G.T @ (stiffness_vector(model)[:, None] * G)
+
+
+def damping_matrix(model: DriveUnit, load_damping: Float[Array, ""] | float = 0.0) -> Float[Array, "8 8"]:
+    """D = Gᵀ diag(d) G [N m s/rad] (Eq. 4, corrected), plus an optional viscous load `b` on the sprocket.
+
+    **Arguments:**
+    - `load_damping`: the bench load coefficient b [N m s/rad] acting as T_out = −b ω8.
+    """
+    G = coupling_matrix(model)
+    D = G.T @ (damping_vector(model)[:, None] * G)
+    return D.at[7, 7].add(load_damping)
+
+
+def gear_ratio(model: DriveUnit) -> Float[Array, ""]:
+    """Overall ratio G = (r3/r2)(r5/r4)(r8/r7): rotor speed over sprocket speed."""
+    r = model.radius
+    return (r.wheel1 / r.pinion1) * (r.wheel2 / r.pinion2) * (r.sprocket / r.chainring)
+
+
+def rigid_mode(model: DriveUnit) -> Float[Array, " 8"]:
+    """The rigid-body motion u (G u = 0) with u_rotor = 1: each DOF's speed per unit rotor speed."""
+    r = model.radius
+    s1 = r.pinion1 / r.wheel1
+    s2 = s1 * r.pinion2 / r.wheel2
+    s3 = s2 * r.chainring / r.sprocket
+    one = jnp.ones(())
+    return jnp.stack([one, one, s1, s1, s2, s2, s2, s3])
+
+
+def load_damping(model: DriveUnit, motor_torque: float, rotor_speed: float) -> Float[Array, ""]:
+    """Bench load coefficient b [N m s/rad] that holds the operating point: b = T_in G / ω8, ω8 = ω1 / G.
+
+    **Arguments:**
+    - `motor_torque`: mean motor torque T_in [N m].
+    - `rotor_speed`: mean rotor speed ω1 [rad/s].
+    """
+    ratio = gear_ratio(model)
+    return motor_torque * ratio**2 / rotor_speed
+
+
+def force_vector(motor_torque, load_torque) -> Float[Array, " 8"]:
+    """f = [T_in, 0, 0, 0, 0, 0, 0, T_out] [N m] (Eq. 6 with eight entries)."""
+    f = jnp.zeros(len(DOFS))
+    return f.at[0].set(motor_torque).at[7].set(load_torque)
+
+
+def static_element_loads(model: DriveUnit, motor_torque) -> Float[Array, " 7"]:
+    """Mean element loads transmitted at steady state under motor torque T_in: torque [N m] in shafts and the
+    freewheel, force [N] along the line of action in meshes and chain."""
+    r = model.radius
+    t1 = motor_torque
+    f1 = t1 / r.pinion1
+    t2 = f1 * r.wheel1
+    f2 = t2 / r.pinion2
+    t3 = f2 * r.wheel2
+    fc = t3 / r.chainring
+    return jnp.stack([t1, f1, t2, f2, t3, t3, fc])
+
+
+# --- the model protocol ----------------------------------------------------------------------------------------------
+# Every model (the 8-DOF DriveUnit and the extended eMBD model) offers these functions, so modes, sensitivities,
+# frequency responses, fits and sweeps work on either. `model_matrices` is the entry point used by the analyses.
+
+
+def element_names(model) -> tuple[str, ...]:
+    """Names of the elements whose strain energy `element_energies` reports."""
+    if hasattr(model, "element_names"):
+        return model.element_names()
+    return ELEMENTS
+
+
+def model_matrices(model):
+    """(M, C, D) of the model at zero load [SI], the load damping excluded."""
+    if hasattr(model, "matrices"):
+        return model.matrices()
+    return mass_matrix(model), stiffness_matrix(model), damping_matrix(model)
+
+
+def element_energies(model, v):
+    """Strain energy 2·U_e = k_e (g_eᵀ v)² of each element for mode shapes `v` of shape (N, m) → (E, m)."""
+    if hasattr(model, "element_energies"):
+        return model.element_energies(v)
+    G = coupling_matrix(model)
+    return stiffness_vector(model)[:, None] * (G @ v) ** 2
+
+
+def n_rigid_modes(model) -> int:
+    """Number of rigid-body modes (static: 1 for the free torsional chain)."""
+    if hasattr(model, "n_rigid"):
+        return model.n_rigid
+    return 1
+
+
+def dof_names(model) -> tuple[str, ...]:
+    if hasattr(model, "dof_names"):
+        return model.dof_names()
+    return DOFS
