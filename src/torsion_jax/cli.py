@@ -151,10 +151,36 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def expand_measurement_args(items: list[str]) -> list[str]:
+    """MEAS arguments: a sidecar path, a folder (all its `*.json` sidecars, sorted), or a bundled name such as
+    `rdu1/campaign` or `rdu1/campaign/rated.json` (the example data shipped inside the package)."""
+    from .design import bundled_path
+
+    out: list[str] = []
+    for item in items:
+        p = Path(item)
+        if not p.exists():
+            b = bundled_path(item)
+            if b.exists():
+                p = b
+        if p.is_dir():
+            found = sorted(str(f) for f in p.glob("*.json"))
+            if not found:
+                raise InputError(f"{p}: folder holds no measurement sidecar (*.json); expected MEAS.json files.")
+            out += found
+        else:
+            out.append(str(p))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handler = globals()[f"_cmd_{args.command}"]
     try:
+        if hasattr(args, "measurements"):
+            args.measurements = expand_measurement_args(args.measurements)
+        if hasattr(args, "measurement"):
+            (args.measurement,) = expand_measurement_args([args.measurement])[:1]
         return int(handler(args) or 0)
     except InputError as exc:
         print(f"torsion-jax {args.command}: {exc}", file=sys.stderr)
