@@ -482,18 +482,22 @@ def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
     """Time stamps strictly increasing, on a uniform grid at the sidecar's sample rate."""
     if not np.all(np.isfinite(t)):
         i = int(np.flatnonzero(~np.isfinite(t))[0])
-        raise InputError(f"{dp}: {where} has the non-finite value {t[i]!r} at sample {i}; expected finite times [s].")
+        raise InputError(
+            f"{dp}: {where} has the non-finite value {float(t[i])!r} at sample {i}; expected finite times [s]."
+        )
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
         i = int(bad[0]) + 1
         raise InputError(
-            f"{dp}: {where} is not increasing at sample {i} ({t[i - 1]!r} then {t[i]!r}); expected strictly increasing times [s]."
+            f"{dp}: {where} is not increasing at sample {i} ({float(t[i - 1])!r} then {float(t[i])!r}); expected strictly increasing times [s]."
         )
     n = t.size
     idx = np.arange(n, dtype=float)
-    # least-squares time step: robust to rounded time stamps, exact for a uniform grid
-    step = float(np.polyfit(idx, t, 1)[0])
+    # time step as the median of (t[i+k] - t[i]) / k over half-record spans k = n // 2: rounded time stamps enter
+    # divided by k, and a single bad stamp moves only two of the n - k estimates (that one is caught below)
+    k = n // 2
+    step = float(np.median((t[k:] - t[: n - k]) / k))
     if abs(step * fs - 1.0) > SAMPLE_RATE_RTOL:
         raise InputError(
             f"{dp}: {where} has a time step of {step:.9g} s ({1.0 / step:.9g} Hz); expected 1/sample_rate_hz = "
@@ -504,7 +508,7 @@ def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
     worst = int(np.argmax(np.abs(resid)))
     if abs(resid[worst]) > TIME_JITTER_FRACTION / fs:
         raise InputError(
-            f"{dp}: {where} is irregular at sample {worst} (t = {t[worst]!r} s is {resid[worst] * fs:+.3g} sample "
+            f"{dp}: {where} is irregular at sample {worst} (t = {float(t[worst])!r} s is {resid[worst] * fs:+.3g} sample "
             f"periods off the uniform grid); expected evenly spaced times at {fs:g} Hz."
         )
 
@@ -517,7 +521,7 @@ def _check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: 
         if not finite.all():
             i = int(np.flatnonzero(~finite)[0])
             raise InputError(
-                f"{dp}: channel '{ch.name}' has the non-finite sample {x[i]!r} at sample {i} (t = {i / fs:.6g} s); "
+                f"{dp}: channel '{ch.name}' has the non-finite sample {float(x[i])!r} at sample {i} (t = {i / fs:.6g} s); "
                 "expected finite values."
             )
         big = np.abs(x) > PLAUSIBLE_ABS_MAX
