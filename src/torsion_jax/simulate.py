@@ -1,0 +1,667 @@
+"""Transient simulation of the drive unit with diffrax: vector field, equilibrium start, steady runs and ramp-ups.
+
+State: `y = concatenate([q, qd])`, shape (2N,): angles φ [rad] (and, for an extended model, lateral displacements [m])
+and their rates. The equations of motion are
+
+    M q̈ = internal_forces(model, t, q, q̇, ctx) + T_m(t, φ_rotor) e_rotor + T_load(t, φ8, ω8) e_sprocket
+
+with the element chain of PHYSICS.md §1 (shafts, meshes with transmission error, freewheel, chain with polygon
+effect; nonlinear laws of `model.elements` where their design sections are present), the motor torque
+`excitation.motor_torque` and the bench load:
+
+- steady run: the viscous load T_load = −b ω8, b = `drive_unit.load_damping(T_in, ω1)` (CONTRACT §1);
+- ramp-up: the load machine is speed controlled. It follows the reference ω8,ref(t) = ω1,ref(t)/G, rising linearly
+  from the start to the end speed over the record, with T_load = −b(t) ω8 + J_eq α_ref − k_d (ω8 − ω8,ref) −
+  k_p (φ8 − φ8,ref): a viscous part b(t) = T_in G/ω8,ref(t) that absorbs the mean motor torque, the acceleration
+  feed-forward of the rigid drive train (J_eq its inertia reflected to the sprocket) and a PD position/speed loop of
+  bandwidth `RAMP_CONTROLLER_HZ` (critically damped). The rigid motion then follows the ramp exactly at constant T_in.
+
+Start: the static equilibrium under the mean motor torque (`static_equilibrium`, nonlinear laws included) and rigid
+rotation at the start speed. What is left to settle is the response to the excitations switched on at t = 0; it decays
+with the slowest damped mode, so `settle_s="auto"` simulates 3 time constants 1/(ζω) of the slowest mode (the rigid
+mode under the load included) before the record starts, and discards them.
+
+Integration: diffrax, one jitted entry point `solve` (compiled once per model structure, parameter values are traced);
+explicit adaptive Dopri8 or Tsit5 with a PID controller by default, implicit Kvaerno5 for stiff cases; output at the
+sample rate through `SaveAt(ts=…, fn=…)` so only the requested channels are stored. Failures come back as a result code
+with advice (`TransientSolution.ok`, `.message`), and `simulate` raises `SimulationError` rather than return NaNs.
+
+Reference: the paper's §3.1 and §4.2 (dynamic-transient simulation); diffrax (Kidger, 2021).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import InputError
+from .model import elements, excitation
+from .model.drive_unit import (
+    DOFS,
+    DriveUnit,
+    gear_ratio,
+    load_damping,
+    model_matrices,
+    rigid_mode as _rigid_mode_8,
+    static_element_loads,
+)
+
+RPM = 2.0 * math.pi / 60.0
+RAMP_CONTROLLER_HZ = 2.0
+DEFAULT_CHANNELS: tuple[tuple[str, str], ...] = (("rotor_speed", "rotor"), ("driveshaft_speed", "driveshaft"))
+SOLVERS = ("auto", "dopri8", "tsit5", "dopri5", "kvaerno5")
+
+
+class SimulationError(RuntimeError):
+    """The solver did not finish (too many steps, step size collapse, non-finite state); the message gives advice."""
+
+
+# --- context -------------------------------------------------------------------------------------------------------
+
+
+class TransientContext(eqx.Module):
+    """Everything the vector field needs besides the model (built by `make_context`).
+
+    Public fields (an extended model's `internal_forces` may read them): `motor_torque` T_in [N m], `load_damping`
+    b [N m s/rad], `rotor_speed0`, `rotor_speed1` [rad/s] (equal for a steady run), `duration` [s] of the record,
+    static `motor_dof`, `load_dof`, and `inv_mass` ((N,) diagonal or (N, N)). The others are internal.
+    """
+
+    motor_torque: jax.Array
+    load_damping: jax.Array
+    rotor_speed0: jax.Array
+    rotor_speed1: jax.Array
+    duration: jax.Array
+    t_start: jax.Array  # the record (and a ramp) starts after the settling time [s]
+    inv_mass: jax.Array
+    noise: jax.Array | None
+    noise_dt: float = eqx.field(static=True)
+    ratio: jax.Array = 1.0  # G, rotor over sprocket speed
+    load_inertia: jax.Array = 0.0  # J_eq reflected to the sprocket [kg m²]
+    load_angle0: jax.Array = 0.0  # φ8 at t = 0 [rad]
+    ctrl_kp: jax.Array = 0.0  # [N m/rad]
+    ctrl_kd: jax.Array = 0.0  # [N m s/rad]
+    motor_dof: int = eqx.field(static=True, default=0)
+    load_dof: int = eqx.field(static=True, default=7)
+    ramp: bool = eqx.field(static=True, default=False)
+
+
+def output_dof_index(model, name: str) -> int:
+    """Index in q of the DOF `name` (static int)."""
+    if isinstance(model, DriveUnit):
+        if name not in DOFS:
+            raise ValueError(f"unknown DOF {name!r}; expected one of {', '.join(DOFS)}")
+        return DOFS.index(name)
+    return int(model.output_dof_index(name))
+
+
+def rigid_mode(model):
+    """Speed of each DOF per unit rotor speed, shape (N,)."""
+    if isinstance(model, DriveUnit):
+        return _rigid_mode_8(model)
+    return jnp.asarray(model.rigid_mode())
+
+
+def _mass_is_diagonal(model) -> bool:
+    if isinstance(model, DriveUnit):
+        return True
+    f = getattr(model, "mass_is_diagonal", None)
+    return bool(f()) if callable(f) else False
+
+
+def _inv_mass(model):
+    M = model_matrices(model)[0]
+    if _mass_is_diagonal(model):
+        return 1.0 / jnp.diagonal(M)
+    return jnp.linalg.inv(M)
+
+
+def _reflected_inertia(model):
+    """Inertia of the rigid drive train reflected to the sprocket: Σ J_i u_i² / u_8² [kg m²]."""
+    M = model_matrices(model)[0]
+    u = rigid_mode(model)
+    i8 = output_dof_index(model, "sprocket")
+    return (u @ M @ u) / u[i8] ** 2
+
+
+def make_context(
+    model,
+    motor_torque_Nm,
+    rotor_speed_rpm,
+    duration_s: float,
+    *,
+    settle_s: float = 0.0,
+    seed: int | jax.Array = 0,
+    noise: bool = True,
+) -> TransientContext:
+    """Build the `TransientContext` of a run.
+
+    **Arguments:**
+    - `motor_torque_Nm`: mean motor torque T_in [N m]; `rotor_speed_rpm`: steady speed, or `(start, end)` of a ramp.
+    - `duration_s`: record length [s] (static: sets the length of the noise grid); `settle_s`: settling time before
+      the record [s]; `seed`: seed (or a `jax.random` key) of the motor torque noise; `noise`: include it.
+    """
+    ramp = isinstance(rotor_speed_rpm, (tuple, list))
+    if ramp:
+        w0, w1 = (jnp.asarray(v, dtype=jnp.float64) * RPM for v in rotor_speed_rpm)
+    else:
+        w0 = w1 = jnp.asarray(rotor_speed_rpm, dtype=jnp.float64) * RPM
+    tin = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+    b = load_damping(model, tin, w0)
+    dt = excitation.noise_grid_step(model)
+    coeffs = None
+    if noise:
+        key = jax.random.PRNGKey(seed) if isinstance(seed, (int, np.integer)) else seed
+        coeffs = excitation.noise_coefficients(
+            model.excitation.motor_torque_noise_Nm,
+            model.excitation.noise_bandwidth_hz,
+            float(settle_s) + float(duration_s) + 4 * dt,
+            dt,
+            key,
+        )
+    i8 = output_dof_index(model, "sprocket")
+    jeq = _reflected_inertia(model)
+    wc = 2.0 * math.pi * RAMP_CONTROLLER_HZ
+    return TransientContext(
+        motor_torque=tin,
+        load_damping=b,
+        rotor_speed0=w0,
+        rotor_speed1=w1,
+        duration=jnp.asarray(duration_s, dtype=jnp.float64),
+        t_start=jnp.asarray(settle_s, dtype=jnp.float64),
+        inv_mass=_inv_mass(model),
+        noise=coeffs,
+        noise_dt=dt,
+        ratio=gear_ratio(model) if isinstance(model, DriveUnit) else 1.0 / rigid_mode(model)[i8],
+        load_inertia=jeq,
+        load_angle0=jnp.zeros(()),
+        ctrl_kp=jeq * wc**2,
+        ctrl_kd=2.0 * jeq * wc,
+        motor_dof=output_dof_index(model, "rotor"),
+        load_dof=i8,
+        ramp=ramp,
+    )
+
+
+# --- forces --------------------------------------------------------------------------------------------------------
+
+
+def _drive_unit_forces(model: DriveUnit, t, q, qd):
+    """The 8-DOF element chain: generalised forces on the DOFs [N m] (M q̈ = this + external torques)."""
+    r = model.radius
+    T_rs = elements.shaft_torque(model, "rotorshaft", q[0] - q[1], qd[0] - qd[1])
+    e1, de1 = excitation.transmission_error_and_rate(model, "mesh1", q[1], qd[1])
+    d1 = r.pinion1 * q[1] - r.wheel1 * q[2] - e1
+    dd1 = r.pinion1 * qd[1] - r.wheel1 * qd[2] - de1
+    F1 = elements.mesh_force(model, "mesh1", d1, dd1, q[1])
+    T_is = elements.shaft_torque(model, "intermediate_shaft", q[2] - q[3], qd[2] - qd[3])
+    e2, de2 = excitation.transmission_error_and_rate(model, "mesh2", q[3], qd[3])
+    d2 = r.pinion2 * q[3] - r.wheel2 * q[4] - e2
+    dd2 = r.pinion2 * qd[3] - r.wheel2 * qd[4] - de2
+    F2 = elements.mesh_force(model, "mesh2", d2, dd2, q[3])
+    T_fw = elements.shaft_torque(model, "freewheel", q[4] - q[5], qd[4] - qd[5])
+    T_ds = elements.shaft_torque(model, "driveshaft", q[5] - q[6], qd[5] - qd[6])
+    ec, dec = excitation.transmission_error_and_rate(model, "chain", q[6], qd[6])
+    dc = r.chainring * q[6] - r.sprocket * q[7] - ec
+    ddc = r.chainring * qd[6] - r.sprocket * qd[7] - dec
+    Fc = elements.mesh_force(model, "chain", dc, ddc, q[6])
+    return jnp.stack(
+        [
+            -T_rs,
+            T_rs - r.pinion1 * F1,
+            r.wheel1 * F1 - T_is,
+            T_is - r.pinion2 * F2,
+            r.wheel2 * F2 - T_fw,
+            T_fw - T_ds,
+            T_ds - r.chainring * Fc,
+            r.sprocket * Fc,
+        ]
+    )
+
+
+def internal_forces(model, t, q, qd, ctx):
+    """Generalised forces of all elements [N m or N], shape (N,): `M q̈ = internal_forces + external`.
+
+    A `DriveUnit` uses the built-in element chain; any other model supplies `model.internal_forces(t, q, qd, ctx)`.
+    """
+    if isinstance(model, DriveUnit):
+        return _drive_unit_forces(model, t, q, qd)
+    return model.internal_forces(t, q, qd, ctx)
+
+
+def reference_speed(t, ctx):
+    """Rotor speed reference ω1,ref(t) [rad/s] and its rate [rad/s²]: constant, or the linear ramp of the record."""
+    if not ctx.ramp:
+        return ctx.rotor_speed0, jnp.zeros(())
+    s = (t - ctx.t_start) / ctx.duration
+    inside = (s > 0) & (s < 1)
+    w = ctx.rotor_speed0 + (ctx.rotor_speed1 - ctx.rotor_speed0) * jnp.clip(s, 0.0, 1.0)
+    a = jnp.where(inside, (ctx.rotor_speed1 - ctx.rotor_speed0) / ctx.duration, 0.0)
+    return w, a
+
+
+def reference_load_angle(t, ctx):
+    """φ8,ref(t) = φ8(0) + ∫ ω1,ref/G dt [rad]."""
+    w0, w1 = ctx.rotor_speed0, ctx.rotor_speed1
+    tr = jnp.clip(t - ctx.t_start, 0.0, ctx.duration)
+    before = jnp.minimum(t, ctx.t_start)
+    after = jnp.maximum(t - ctx.t_start - ctx.duration, 0.0)
+    integral = w0 * before + w0 * tr + 0.5 * (w1 - w0) * tr**2 / ctx.duration + w1 * after
+    return ctx.load_angle0 + integral / ctx.ratio
+
+
+def load_torque(t, angle, speed, ctx):
+    """Bench load torque on the sprocket [N m]: −b ω8 (steady) or the speed-controlled ramp (module docstring)."""
+    if not ctx.ramp:
+        return -ctx.load_damping * speed
+    w1ref, a1ref = reference_speed(t, ctx)
+    w8ref = w1ref / ctx.ratio
+    b = ctx.motor_torque * ctx.ratio / w8ref
+    return (
+        -b * speed
+        + ctx.load_inertia * a1ref / ctx.ratio
+        - ctx.ctrl_kd * (speed - w8ref)
+        - ctx.ctrl_kp * (angle - reference_load_angle(t, ctx))
+    )
+
+
+def vector_field(t, y, args):
+    """dy/dt of y = (q, q̇) for `diffrax.ODETerm`; `args = (model, ctx)`."""
+    model, ctx = args
+    n = y.shape[0] // 2
+    q, qd = y[:n], y[n:]
+    f = internal_forces(model, t, q, qd, ctx)
+    im, il = ctx.motor_dof, ctx.load_dof
+    f = f.at[im].add(excitation.motor_torque(model, t, q[im], ctx))
+    f = f.at[il].add(load_torque(t, q[il], qd[il], ctx))
+    qdd = ctx.inv_mass * f if ctx.inv_mass.ndim == 1 else ctx.inv_mass @ f
+    return jnp.concatenate([qd, qdd])
+
+
+# --- starting state ------------------------------------------------------------------------------------------------
+
+
+def _invert_shaft(model, element, torque):
+    k = getattr(model.stiffness, element)
+    if element == "freewheel" and (model.freewheel_law is not None or not model.test_bench.freewheel_locked):
+        return elements.invert_monotone(lambda x: elements.freewheel_torque(model, x), torque, jnp.abs(torque) / k + 1e-9)
+    return torque / k
+
+
+def _invert_mesh(model, mesh, force, pinion_angle):
+    c = elements.mesh_stiffness(model, mesh, pinion_angle)
+    bl = model.backlash
+    b = None if (bl is None or mesh == "chain") else getattr(bl, mesh)
+    if b is None:
+        return force / c
+    fun = lambda d: elements.mesh_force(model, mesh, d, jnp.zeros_like(d), pinion_angle)  # noqa: E731
+    return elements.invert_monotone(fun, force, jnp.abs(force) / c + 2.0 * b)
+
+
+@eqx.filter_jit
+def _static_equilibrium_drive_unit(model: DriveUnit, motor_torque):
+    r = model.radius
+    t1, f1, t2, f2, t3, _, fc = static_element_loads(model, motor_torque)
+    q1 = jnp.zeros(())
+    q2 = q1 - _invert_shaft(model, "rotorshaft", t1)
+    d1 = _invert_mesh(model, "mesh1", f1, q2)
+    q3 = (r.pinion1 * q2 - excitation.transmission_error(model, "mesh1", q2) - d1) / r.wheel1
+    q4 = q3 - _invert_shaft(model, "intermediate_shaft", t2)
+    d2 = _invert_mesh(model, "mesh2", f2, q4)
+    q5 = (r.pinion2 * q4 - excitation.transmission_error(model, "mesh2", q4) - d2) / r.wheel2
+    q6 = q5 - _invert_shaft(model, "freewheel", t3)
+    q7 = q6 - _invert_shaft(model, "driveshaft", t3)
+    dc = _invert_mesh(model, "chain", fc, q7)
+    q8 = (r.chainring * q7 - excitation.transmission_error(model, "chain", q7) - dc) / r.sprocket
+    return jnp.stack([q1, q2, q3, q4, q5, q6, q7, q8])
+
+
+def _static_equilibrium_newton(model, motor_torque, iters: int = 40):
+    """Damped Newton solve of internal_forces(q) + f_static = 0 with q[rotor] = 0 (generic models)."""
+    n = len(rigid_mode(model))
+    ctx = make_context(model, motor_torque, 1000.0, 1.0, noise=False)
+    im, il = ctx.motor_dof, ctx.load_dof
+    G = ctx.ratio
+    fs = jnp.zeros(n).at[im].add(motor_torque).at[il].add(-motor_torque * G)
+    zero = jnp.zeros(n)
+
+    def residual(q):
+        res = internal_forces(model, 0.0, q, zero, ctx) + fs
+        return res.at[im].set(q[im])
+
+    def step(_, q):
+        J = jax.jacfwd(residual)(q)
+        return q - jnp.linalg.solve(J, residual(q))
+
+    return jax.lax.fori_loop(0, iters, step, zero)
+
+
+def static_equilibrium(model, motor_torque_Nm):
+    """Static equilibrium q0 under the mean motor torque T_in, nonlinear elements included, q0[rotor] = 0 [rad, m].
+
+    For a `DriveUnit` every element's load follows from the torque balance (`static_element_loads`), so each law is
+    inverted on its own along the chain (exact for linear elements, bisection + Newton for nonlinear laws). The
+    angles include the transmission error at the starting position. Other models: `model.static_equilibrium` if
+    present, else a Newton solve.
+    """
+    tin = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+    if isinstance(model, DriveUnit):
+        return _static_equilibrium_drive_unit(model, tin)
+    if hasattr(model, "static_equilibrium"):
+        return model.static_equilibrium(tin)
+    return _static_equilibrium_newton(model, tin)
+
+
+def initial_state(model, motor_torque_Nm, rotor_speed_rpm):
+    """y0 = (static equilibrium, rigid rotation at the (start) speed)."""
+    w0 = rotor_speed_rpm[0] if isinstance(rotor_speed_rpm, (tuple, list)) else rotor_speed_rpm
+    q0 = static_equilibrium(model, motor_torque_Nm)
+    return jnp.concatenate([q0, jnp.asarray(w0, dtype=jnp.float64) * RPM * rigid_mode(model)])
+
+
+# --- solve ---------------------------------------------------------------------------------------------------------
+
+
+class TransientSolution(eqx.Module):
+    """Output of `solve`: `ts` (n,) [s], `ys` (n, k) the saved state components, `result` (diffrax RESULTS),
+    `num_steps`, `num_rejected`."""
+
+    ts: jax.Array
+    ys: jax.Array
+    result: Any
+    num_steps: jax.Array
+    num_rejected: jax.Array
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.result == diffrax.RESULTS.successful) and bool(jnp.all(jnp.isfinite(self.ys)))
+
+    @property
+    def message(self) -> str:
+        if self.ok:
+            return "successful"
+        if self.result == diffrax.RESULTS.max_steps_reached:
+            return (
+                f"the solver reached max_steps after {int(self.num_steps)} steps; increase max_steps, loosen rtol, "
+                "or use the implicit solver (solver='kvaerno5') if the model is stiff"
+            )
+        if self.result != diffrax.RESULTS.successful:
+            return (
+                f"the solver failed ({diffrax.RESULTS[self.result]}); use the implicit solver (solver='kvaerno5'), "
+                "a larger regularisation width of the nonlinear elements, or increase max_steps"
+            )
+        return (
+            "the state became non-finite; check the design values, use the implicit solver (solver='kvaerno5') "
+            "or tighten rtol"
+        )
+
+
+def _make_solver(name: str):
+    name = {"auto": "dopri8"}.get(name, name)
+    return {
+        "dopri8": diffrax.Dopri8,
+        "tsit5": diffrax.Tsit5,
+        "dopri5": diffrax.Dopri5,
+        "kvaerno5": diffrax.Kvaerno5,
+    }[name]()
+
+
+@eqx.filter_jit
+def solve(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000):
+    """Integrate from t = 0 to ts[-1] and return the state components `save_index` at the times `ts`.
+
+    The one solve entry point: compiled once per model structure, solver, `max_steps` and array shapes; parameter
+    values, operating point, seed and tolerances are traced (no retrace).
+
+    **Arguments:**
+    - `model`: a `DriveUnit` (or a model with the extended-model hook); `ctx`: from `make_context`.
+    - `y0`: (2N,) initial state; `ts`: (n,) output times [s], increasing, ts[0] ≥ 0.
+    - `save_index`: (k,) integer indices into y to store (lean output).
+    - `solver`: "auto" (= "dopri8"), "tsit5", "dopri5" or "kvaerno5" (implicit); `rtol`, `atol`: PID tolerances;
+      `max_steps`: step budget.
+
+    **Returns:** `TransientSolution`.
+    """
+    term = diffrax.ODETerm(vector_field)
+    idx = jnp.asarray(save_index)
+    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, args: y[idx])
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.0, icoeff=1.0)
+    sol = diffrax.diffeqsolve(
+        term,
+        _make_solver(solver),
+        t0=0.0,
+        t1=ts[-1],
+        dt0=None,
+        y0=y0,
+        args=(model, ctx),
+        saveat=saveat,
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+    )
+    return TransientSolution(
+        ts=sol.ts,
+        ys=sol.ys,
+        result=sol.result,
+        num_steps=sol.stats["num_steps"],
+        num_rejected=sol.stats["num_rejected_steps"],
+    )
+
+
+# --- the user-facing runs --------------------------------------------------------------------------------------------
+
+
+def auto_settle_time(model, motor_torque_Nm, rotor_speed_rpm) -> float:
+    """3 time constants 1/(ζω) of the slowest-decaying mode under the bench load (rigid mode J_eq/b included) [s]."""
+    from .modal import damped_modes
+
+    w0 = rotor_speed_rpm[0] if isinstance(rotor_speed_rpm, (tuple, list)) else rotor_speed_rpm
+    b = float(load_damping(model, float(motor_torque_Nm), float(w0) * RPM))
+    taus = [float(_reflected_inertia(model)) / b] if b > 0 else [0.0]
+    try:
+        f, z = damped_modes(model, b)
+        for fi, zi in zip(np.asarray(f), np.asarray(z)):
+            if zi > 0 and fi > 0:
+                taus.append(1.0 / (zi * 2 * math.pi * fi))
+    except Exception:  # pragma: no cover - modal analysis of an exotic model
+        pass
+    return float(min(max(3.0 * max(taus), 0.02), 2.0))
+
+
+def _check_op(motor_torque_Nm, rotor_speed_rpm, duration_s, sample_rate_hz):
+    if not (isinstance(motor_torque_Nm, (int, float)) and math.isfinite(motor_torque_Nm) and motor_torque_Nm > 0):
+        raise InputError(f"motor torque {motor_torque_Nm!r} N m; expected a positive finite torque (the bench load holds the operating point).")
+    speeds = rotor_speed_rpm if isinstance(rotor_speed_rpm, (tuple, list)) else (rotor_speed_rpm,)
+    for s in speeds:
+        if not (isinstance(s, (int, float)) and math.isfinite(s) and s > 0):
+            raise InputError(f"rotor speed {rotor_speed_rpm!r} rpm; expected positive finite speed(s).")
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise InputError(f"duration {duration_s!r} s; expected a positive finite record length.")
+    if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
+        raise InputError(f"sample rate {sample_rate_hz!r} Hz; expected a positive finite rate.")
+    if duration_s * sample_rate_hz < 16:
+        raise InputError(
+            f"duration {duration_s!r} s at {sample_rate_hz!r} Hz gives {int(duration_s * sample_rate_hz)} samples; expected at least 16."
+        )
+
+
+def _parse_channels(model, channels):
+    out = []
+    for ch in channels:
+        name, dof = ch[0], ch[1]
+        quantity = ch[2] if len(ch) > 2 else "angular_velocity"
+        if quantity not in ("angular_velocity", "angle"):
+            raise ValueError(f"channel {name!r}: quantity {quantity!r}; expected 'angular_velocity' or 'angle'")
+        out.append((name, dof, quantity, output_dof_index(model, dof)))
+    return out
+
+
+def simulate(
+    model,
+    motor_torque_Nm: float,
+    rotor_speed_rpm: float | tuple[float, float],
+    duration_s: float,
+    *,
+    sample_rate_hz: float = 20480.0,
+    seed: int = 0,
+    channels: Sequence[tuple] = DEFAULT_CHANNELS,
+    solver: str = "auto",
+    rtol: float = 1e-7,
+    atol: float | None = None,
+    max_steps: int | None = None,
+    settle_s: float | str = "auto",
+    noise: bool = True,
+    name: str = "simulated",
+    unit_under_test: str | None = None,
+):
+    """Transient run at an operating point, returned as a `measurement.Measurement`.
+
+    **Arguments:**
+    - `model`: the design model; `motor_torque_Nm`: mean motor torque [N m] (> 0);
+    - `rotor_speed_rpm`: steady rotor speed [rpm], or `(start, end)` of a linear ramp-up over the record;
+    - `duration_s`: record length [s]; `sample_rate_hz`: output rate [Hz]; `seed`: motor-noise seed;
+    - `channels`: `(name, dof)` or `(name, dof, quantity)` with quantity `angular_velocity` (default) or `angle`;
+    - `solver`, `rtol`, `atol` (default rtol·1e-2 rad/s-scaled), `max_steps` (default 400 per ms of simulated time);
+    - `settle_s`: settling time simulated before the record and discarded [s], `"auto"` (`auto_settle_time`) or 0;
+    - `noise`: include the broadband motor torque noise.
+
+    **Returns:** a `Measurement` with `data` (n, channels) [rad/s or rad], `provenance` holding seed, solver, steps.
+
+    **Raises:** `InputError` for a bad operating point; `SimulationError` (with advice) if the solver fails.
+    """
+    from .measurement import Channel, Measurement
+
+    ramp = isinstance(rotor_speed_rpm, (tuple, list))
+    if ramp:
+        rotor_speed_rpm = (float(rotor_speed_rpm[0]), float(rotor_speed_rpm[1]))
+    _check_op(motor_torque_Nm, rotor_speed_rpm, float(duration_s), float(sample_rate_hz))
+    if solver not in SOLVERS:
+        raise InputError(f"solver {solver!r}; expected one of {', '.join(SOLVERS)}.")
+    chans = _parse_channels(model, channels)
+    settle = auto_settle_time(model, motor_torque_Nm, rotor_speed_rpm) if settle_s == "auto" else float(settle_s)
+    fs = float(sample_rate_hz)
+    n = int(round(float(duration_s) * fs))
+    n_dof = len(rigid_mode(model))
+    ts = settle + jnp.arange(n, dtype=jnp.float64) / fs
+    ctx = make_context(model, motor_torque_Nm, rotor_speed_rpm, n / fs, settle_s=settle, seed=seed, noise=noise)
+    y0 = initial_state(model, motor_torque_Nm, rotor_speed_rpm)
+    save = tuple(i + (n_dof if qty == "angular_velocity" else 0) for _, _, qty, i in chans)
+    if atol is None:
+        atol = rtol * 1e-2
+    if max_steps is None:
+        max_steps = int(max(10_000, 400_000 * (settle + n / fs)))
+    sol = solve(
+        model, ctx, y0, ts, save, solver=solver, rtol=jnp.asarray(rtol, dtype=jnp.float64),
+        atol=jnp.asarray(atol, dtype=jnp.float64), max_steps=max_steps,
+    )
+    if not sol.ok:
+        raise SimulationError(f"transient at {motor_torque_Nm} N m, {rotor_speed_rpm} rpm: {sol.message}.")
+    data = np.asarray(sol.ys, dtype=np.float64)
+    unit = {"angular_velocity": "rad/s", "angle": "rad"}
+    out_channels = tuple(
+        Channel(name=nm, dof=dof, quantity=qty, unit=unit[qty], sensor=f"simulated ({qty} of {dof})")
+        for nm, dof, qty, _ in chans
+    )
+    return Measurement(
+        name=name,
+        unit_under_test=unit_under_test or f"{getattr(model, 'name', 'model')} (simulated)",
+        arrangement="test_bench",
+        run="ramp" if ramp else "steady",
+        motor_torque_Nm=float(motor_torque_Nm),
+        rotor_speed_rpm=rotor_speed_rpm if ramp else float(rotor_speed_rpm),
+        sample_rate_hz=fs,
+        channels=out_channels,
+        data=data,
+        notes=f"torsion-jax transient simulation, seed {seed}, settling {settle:.3f} s discarded",
+        provenance=dict(
+            simulator="torsion-jax", seed=int(seed), solver=solver, rtol=float(rtol), atol=float(atol),
+            settle_s=settle, num_steps=int(sol.num_steps), num_rejected=int(sol.num_rejected),
+        ),
+    )
+
+
+def simulate_like(model, meas, *, seed: int = 0, duration_s: float | None = None, **kwargs):
+    """A simulated run at the operating point, channels and sample rate of the measurement `meas`."""
+    rpm = tuple(meas.rotor_speed_rpm) if meas.run == "ramp" else float(meas.rotor_speed_rpm)
+    chans = tuple((c.name, c.dof, c.quantity) for c in meas.channels)
+    return simulate(
+        model,
+        float(meas.motor_torque_Nm),
+        rpm,
+        float(meas.duration_s if duration_s is None else duration_s),
+        sample_rate_hz=float(meas.sample_rate_hz),
+        seed=seed,
+        channels=chans,
+        name=f"{meas.name}_simulated",
+        **kwargs,
+    )
+
+
+def _parse_rpm_arg(text: str):
+    parts = str(text).split(":")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise InputError(f"--rpm {text!r}; expected a rotor speed RPM or a ramp START:END in rpm (positive numbers).") from None
+    if len(vals) not in (1, 2) or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise InputError(f"--rpm {text!r}; expected a rotor speed RPM or a ramp START:END in rpm (positive numbers).")
+    if len(vals) == 2 and vals[1] == vals[0]:
+        raise InputError(f"--rpm {text!r}; expected a ramp with different start and end speeds (or one speed).")
+    return vals[0] if len(vals) == 1 else (vals[0], vals[1])
+
+
+def run_simulate(args) -> str:
+    """`torsion-jax simulate DESIGN --torque NM --rpm RPM[:END] --duration S [--seed N] [--sample-rate HZ]
+    [--format csv|uff58] --out RUN.json`: validates, simulates, writes the run atomically, returns a summary."""
+    from pathlib import Path
+
+    from .design import load_design
+    from .measurement import write_measurement
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise InputError(f"--out {args.out!r}; expected a sidecar path ending in .json.")
+    if out.exists() and out.is_dir():
+        raise InputError(f"--out {args.out!r} is a directory; expected a sidecar path RUN.json.")
+    torque = float(args.torque)
+    if not (math.isfinite(torque) and torque > 0):
+        raise InputError(f"--torque {args.torque!r}; expected a positive motor torque in N m.")
+    rpm = _parse_rpm_arg(args.rpm)
+    dur = float(args.duration)
+    if not (math.isfinite(dur) and 0 < dur <= 600):
+        raise InputError(f"--duration {args.duration!r}; expected a record length in seconds, 0 < S ≤ 600.")
+    fs = float(getattr(args, "sample_rate", 20480.0))
+    if not (math.isfinite(fs) and 0 < fs <= 1e6):
+        raise InputError(f"--sample-rate {fs!r}; expected a positive rate in Hz up to 1e6.")
+    seed = int(getattr(args, "seed", 0))
+    if seed < 0:
+        raise InputError(f"--seed {seed!r}; expected a non-negative integer.")
+    fmt = getattr(args, "format", "csv") or "csv"
+    if fmt not in ("csv", "uff58"):
+        raise InputError(f"--format {fmt!r}; expected csv or uff58.")
+    model = load_design(args.design)
+    bw = float(model.excitation.noise_bandwidth_hz)
+    meas = simulate(model, torque, rpm, dur, sample_rate_hz=fs, seed=seed, name=out.stem)
+    from .design import resolve_design_path
+
+    meas.design = resolve_design_path(args.design).resolve()
+    path = write_measurement(meas, out, data_format=fmt)
+    rms = np.sqrt(np.mean((meas.data - meas.data.mean(axis=0)) ** 2, axis=0))
+    lines = [
+        f"simulated {meas.unit_under_test}: {torque:g} N m, "
+        + (f"ramp {rpm[0]:g} -> {rpm[1]:g} rpm" if isinstance(rpm, tuple) else f"{rpm:g} rpm")
+        + f", {dur:g} s at {fs:g} Hz (seed {seed}, {meas.provenance['num_steps']} solver steps, "
+        f"{meas.provenance['settle_s']:.3f} s settling discarded)",
+    ]
+    if fs < 2 * bw:
+        lines.append(f"note: the sample rate {fs:g} Hz is below twice the noise bandwidth {bw:g} Hz (no anti-alias filter is applied).")
+    for c, m, s in zip(meas.channels, meas.data.mean(axis=0), rms):
+        lines.append(f"  {c.name:<20} mean {m:10.4f} {c.unit}  rms fluctuation {s:.4g} {c.unit}")
+    lines.append(f"wrote {path}")
+    return "\n".join(lines)
