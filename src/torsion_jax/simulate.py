@@ -412,8 +412,7 @@ def _make_solver(name: str):
     }[name]()
 
 
-@eqx.filter_jit
-def solve(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000):
+def _solve_impl(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000):
     """Integrate from t = 0 to ts[-1] and return the state components `save_index` at the times `ts`.
 
     The one solve entry point: compiled once per model structure, solver, `max_steps` and array shapes; parameter
@@ -452,6 +451,11 @@ def solve(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, at
         num_steps=sol.stats["num_steps"],
         num_rejected=sol.stats["num_rejected_steps"],
     )
+
+
+# counts its traces (`eqx.debug.get_num_traces(_solve_traced)`), so tests can assert "compiled once"
+_solve_traced = eqx.debug.assert_max_traces(_solve_impl, max_traces=None)
+solve = eqx.filter_jit(_solve_traced)
 
 
 # --- the user-facing runs --------------------------------------------------------------------------------------------

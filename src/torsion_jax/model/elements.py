@@ -392,8 +392,9 @@ def ripple_torque(model, rotor_angle):
     rotor_angle = jnp.asarray(rotor_angle, dtype=jnp.float64)
     if tr is None:
         return jnp.zeros_like(rotor_angle)
-    arg = jnp.multiply.outer(rotor_angle, tr.orders) + tr.phase_rad
-    return jnp.sum(tr.amplitude_Nm * jnp.sin(arg), axis=-1)
+    shape = (1,) * rotor_angle.ndim + (-1,)  # explicit ranks (no implicit rank promotion)
+    arg = rotor_angle[..., None] * tr.orders.reshape(shape) + tr.phase_rad.reshape(shape)
+    return jnp.sum(tr.amplitude_Nm.reshape(shape) * jnp.sin(arg), axis=-1)
 
 
 # --- static inversion ---------------------------------------------------------------------------------------------------
