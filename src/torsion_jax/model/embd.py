@@ -1,0 +1,841 @@
+"""The lumped eMBD extension (paper §2.8 steps c–f, §3.3; PHYSICS.md §3): gear-centre lateral DOFs on radial bearings,
+bearing seats on ground, on a stiff test-rig plate or on a flexible housing (Craig–Bampton bodies).
+
+**Coordinates.** The full coordinate vector is
+
+    z = [φ (8 torsional DOFs, in `DOFS` order) | u (gear-centre lateral DOFs) | q_s (structure: seat and mount
+         DOFs, then fixed-interface modal amplitudes)]
+
+The gear centres are `pinion1, wheel1` (stage `mesh1`) and `pinion2, wheel2` (stage `mesh2`). With
+`bearings.directions = 1` each centre moves along its stage's line of action n (one DOF `<gear>_loa` [m]); with
+`directions = 2` in both in-plane directions of the housing frame (`<gear>_x`, `<gear>_y` [m]).
+
+**Mesh.** δ = hᵀz − e(φ_p), h = g + [n on the pinion's lateral DOFs, −n on the wheel's]: in PHYSICS.md §3's form
+h = [n_x, n_y, r_p, −n_x, −n_y, −r_g] for q = [x_p, y_p, θ_p, x_g, y_g, θ_g]. The mesh stiffness matrix is c h hᵀ.
+
+**Bearings.** Each gear centre sits on its shaft's bearings, lumped into one radial spring–damper k_b, d_b between
+the centre and its seat: F = k_b (u_gear − u_seat) + d_b (u̇_gear − u̇_seat) (linear law); optionally a radial
+clearance (dead zone, smoothed) and stiffening with load (Hertzian contact, dF/dδ = k_b (1 + F/F_ref)^n, n = 1/3 for
+ball bearings). Rigid bearings (`"rigid"`) tie the centre to its seat exactly (a constraint, not a large spring):
+with rigid bearings on ground the model *is* the 8-DOF oscillator.
+
+**Structure.** The seats (`bearings.seats`) are the ground, the test-rig plate or the housing, each a Craig–Bampton
+body (`model/bodies.py`, `craig_bampton.py`) held by mounting springs to the ground; structural damping is
+stiffness-proportional with ratio ζ at the body's first mode (paper Table 4: 2 %).
+
+**Rigid torsional elements** (`rigid_elements`, used by the model ladder): an element made rigid ties its two DOFs
+(φ_b = φ_a); tied DOFs are merged into one coordinate named `"a+b"`.
+
+The model holds the torsional `DriveUnit` (`drive`) and exposes its sections under the same names (`inertia`,
+`stiffness`, …), so `get_param(model, "stiffness.mesh1")`, `set_params` and every analysis work unchanged; its own
+parameters live under `bearings.*`, `housing.*`, `test_rig.*`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..errors import InputError
+from .drive_unit import (
+    DOFS,
+    ELEMENT_TOPOLOGY,
+    ELEMENTS,
+    coupling_matrix,
+    gear_ratio,
+    rigid_mode,
+    static_element_loads,
+    stiffness_vector,
+    damping_vector,
+)
+
+_f64 = dict(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
+
+STAGES: tuple[str, ...] = ("mesh1", "mesh2")
+STAGE_GEARS: dict[str, tuple[str, str]] = {"mesh1": ("pinion1", "wheel1"), "mesh2": ("pinion2", "wheel2")}
+GEARS: tuple[str, ...] = ("pinion1", "wheel1", "pinion2", "wheel2")
+GEAR_STAGE: dict[str, str] = {"pinion1": "mesh1", "wheel1": "mesh1", "pinion2": "mesh2", "wheel2": "mesh2"}
+GEAR_SEAT: dict[str, str] = {
+    "pinion1": "rotor_shaft",
+    "wheel1": "intermediate_shaft",
+    "pinion2": "intermediate_shaft",
+    "wheel2": "output_shaft",
+}
+SEAT_KINDS: tuple[str, ...] = ("ground", "test_rig", "housing")
+BODY_KINDS: tuple[str, ...] = ("test_rig", "housing")
+RIGIDABLE: tuple[str, ...] = ("rotorshaft", "intermediate_shaft", "freewheel", "driveshaft")
+
+# Package defaults for a design without a [bearings] section (used by the model ladder, flagged in its output):
+# a ball bearing's radial stiffness is 1e7–1e8 N/m (PHYSICS.md §3); the geometric middle is taken. The lateral mass of
+# a gear centre defaults to that of a solid disc of the gear's inertia and pitch radius, m = 2 J / r².
+DEFAULT_BEARING_STIFFNESS = 3.0e7
+DEFAULT_BEARING_DAMPING_RATIO = 0.02
+DEFAULT_PRESSURE_ANGLE_DEG = 20.0
+DEFAULT_CENTRE_ANGLES_DEG = (0.0, 60.0)
+DEFAULT_REFERENCE_LOAD = 100.0
+DEFAULT_CLEARANCE_SMOOTHING_REL = 0.02
+
+
+# --- parameter sections ---------------------------------------------------------------------------------------------
+
+
+class Bearings(eqx.Module):
+    """Radial bearings of the gear centres (design section `[bearings]`).
+
+    **Parameters** (arrays, names `bearings.<key>`): `<gear>_stiffness` k_b [N/m] (all bearings of that gear's shaft
+    seen at the gear centre, in parallel), `<gear>_damping` d_b [N s/m], `<gear>_mass` lateral mass of the gear centre
+    [kg], for `<gear>` in pinion1, wheel1, pinion2, wheel2; `clearance` radial clearance c [m];
+    `stiffening_exponent` n [-] and `reference_load` F_ref [N] of the law dF/dδ = k_b (1 + F/F_ref)^n.
+
+    **Topology** (static): `directions` (1: along the line of action, 2: both in-plane directions), `seats`
+    (`ground`, `test_rig`, `housing`), `rigid` (gears whose bearings are rigid), `pressure_angle_deg`,
+    `centre_angle_deg` (direction pinion → wheel centre of each stage in the housing plane [deg]), `has_clearance`,
+    `stiffening`, `defaults` (True when these are the package defaults, not the design's).
+    """
+
+    pinion1_stiffness: Float[Array, ""] = eqx.field(**_f64)
+    wheel1_stiffness: Float[Array, ""] = eqx.field(**_f64)
+    pinion2_stiffness: Float[Array, ""] = eqx.field(**_f64)
+    wheel2_stiffness: Float[Array, ""] = eqx.field(**_f64)
+    pinion1_damping: Float[Array, ""] = eqx.field(**_f64)
+    wheel1_damping: Float[Array, ""] = eqx.field(**_f64)
+    pinion2_damping: Float[Array, ""] = eqx.field(**_f64)
+    wheel2_damping: Float[Array, ""] = eqx.field(**_f64)
+    pinion1_mass: Float[Array, ""] = eqx.field(**_f64)
+    wheel1_mass: Float[Array, ""] = eqx.field(**_f64)
+    pinion2_mass: Float[Array, ""] = eqx.field(**_f64)
+    wheel2_mass: Float[Array, ""] = eqx.field(**_f64)
+    clearance: Float[Array, ""] = eqx.field(**_f64)
+    stiffening_exponent: Float[Array, ""] = eqx.field(**_f64)
+    reference_load: Float[Array, ""] = eqx.field(**_f64)
+    directions: int = eqx.field(static=True, default=1)
+    seats: str = eqx.field(static=True, default="ground")
+    rigid: tuple[str, ...] = eqx.field(static=True, default=())
+    pressure_angle_deg: float = eqx.field(static=True, default=DEFAULT_PRESSURE_ANGLE_DEG)
+    centre_angle_deg: tuple[float, float] = eqx.field(static=True, default=DEFAULT_CENTRE_ANGLES_DEG)
+    has_clearance: bool = eqx.field(static=True, default=False)
+    stiffening: bool = eqx.field(static=True, default=False)
+    defaults: bool = eqx.field(static=True, default=False)
+
+
+class Structure(eqx.Module):
+    """A flexible structure carrying the bearing seats (design section `[housing]` or `[test_rig]`), reduced by
+    Craig–Bampton at the reference material values.
+
+    **Parameters** (names `<kind>.<key>`): `youngs_modulus` E [Pa], `density` ρ [kg/m³], `mount_stiffness` k_m [N/m]
+    (each mounting point to ground, both directions), `damping_ratio` ζ [-] (stiffness-proportional, at the first
+    mode). Reduced matrices scale exactly with them: K = (E/E₀) K₀ (+ mounts), M = (ρ/ρ₀) M₀, because a uniform change of
+    E or ρ leaves the constraint and fixed-interface mode shapes unchanged.
+
+    **Fields:** `mass0`, `stiffness0` reduced at E₀, ρ₀; static `kind`, `interface_names`, `seat_names`,
+    `n_mounts`, `omega_ref` (first mode of the mounted body at the reference values [rad/s]), `e0`, `rho0`,
+    `mount_ref`, `modal_frequency_hz` (kept fixed-interface modes, for reports), `defaults`.
+    """
+
+    youngs_modulus: Float[Array, ""] = eqx.field(**_f64)
+    density: Float[Array, ""] = eqx.field(**_f64)
+    mount_stiffness: Float[Array, ""] = eqx.field(**_f64)
+    damping_ratio: Float[Array, ""] = eqx.field(**_f64)
+    mass0: Float[Array, "r r"] = eqx.field(**_f64)
+    stiffness0: Float[Array, "r r"] = eqx.field(**_f64)
+    kind: str = eqx.field(static=True)
+    interface_names: tuple[str, ...] = eqx.field(static=True)
+    seat_names: tuple[str, ...] = eqx.field(static=True)
+    n_mounts: int = eqx.field(static=True)
+    omega_ref: float = eqx.field(static=True)
+    e0: float = eqx.field(static=True)
+    rho0: float = eqx.field(static=True)
+    mount_ref: float = eqx.field(static=True)
+    modal_frequency_hz: tuple[float, ...] = eqx.field(static=True, default=())
+    defaults: bool = eqx.field(static=True, default=False)
+
+    @property
+    def n_coords(self) -> int:
+        return self.mass0.shape[0]
+
+    def dof_names(self) -> tuple[str, ...]:
+        nm = self.n_coords - len(self.interface_names)
+        return tuple(f"{self.kind}_{n}" for n in self.interface_names) + tuple(
+            f"{self.kind}_mode{j + 1}" for j in range(nm)
+        )
+
+    def seat_index(self, seat: str) -> tuple[int, int]:
+        i = self.interface_names.index(f"seat_{seat}_x")
+        return i, i + 1
+
+    def mount_indices(self) -> np.ndarray:
+        return np.array([j for j, n in enumerate(self.interface_names) if n.startswith("mount")], dtype=int)
+
+    def matrices(self):
+        """(M, K_elastic, K_mounts, D) of the reduced body [SI]."""
+        M = (self.density / self.rho0) * self.mass0
+        Ke = (self.youngs_modulus / self.e0) * self.stiffness0
+        sel = np.zeros(self.n_coords)
+        sel[self.mount_indices()] = 1.0
+        Km = self.mount_stiffness * jnp.diag(jnp.asarray(sel))
+        beta = 2.0 * self.damping_ratio / self.omega_ref
+        return M, Ke, Km, beta * Ke
+
+
+# Shipped body parameters (see model/bodies.py for the FE models). Defaults of the [housing] / [test_rig] keys.
+BODY_DEFAULTS: dict[str, dict[str, float]] = {
+    "housing": dict(
+        youngs_modulus=70e9, density=2700.0, mount_stiffness=5e7, damping_ratio=0.02, wall_thickness=6e-3,
+        depth=40e-3, rib_thickness=10e-3, margin=40e-3, seat_mass=0.05,
+    ),
+    "test_rig": dict(
+        youngs_modulus=210e9, density=7850.0, mount_stiffness=1e10, damping_ratio=0.02, plate_thickness=25e-3,
+        margin=40e-3, seat_mass=0.2,
+    ),
+}
+BODY_PARAMS = ("youngs_modulus", "density", "mount_stiffness", "damping_ratio")
+
+
+def build_structure(kind: str, seats: dict[str, np.ndarray], params: dict[str, Any], analysis_band_hz: float,
+                    defaults: bool = False) -> Structure:
+    """FE model of `kind` (housing | test_rig) around the seats, reduced by Craig–Bampton so that its eigenfrequencies
+    below twice `analysis_band_hz` match the full FE model (certified by `craig_bampton.choose_n_modes`)."""
+    from ..craig_bampton import choose_n_modes, craig_bampton, reduced_frequencies_hz
+    from .bodies import BODY_BUILDERS
+
+    p = dict(BODY_DEFAULTS[kind])
+    p.update(params)
+    geo = {k: v for k, v in p.items() if k not in ("mount_stiffness", "damping_ratio")}
+    fe = BODY_BUILDERS[kind](seats, **geo)
+    K = fe.stiffness.copy()
+    mounts = np.array(fe.interface[-2 * fe.n_mounts:])
+    K[mounts, mounts] += p["mount_stiffness"]
+    n_modes = choose_n_modes(fe.mass, K, fe.interface, 2.0 * analysis_band_hz)
+    body = craig_bampton(fe.mass, fe.stiffness, tuple(fe.interface), n_modes)
+    # First mode of the mounted body (reference for the stiffness-proportional damping).
+    Km = np.zeros(body.mass.shape[0])
+    Km[len(fe.interface) - 2 * fe.n_mounts: len(fe.interface)] = p["mount_stiffness"]
+    from ..craig_bampton import CraigBamptonBody
+
+    mounted = CraigBamptonBody(body.mass, body.stiffness + jnp.diag(jnp.asarray(Km)), body.transform,
+                               body.modal_frequency_hz, body.boundary)
+    f1 = float(reduced_frequencies_hz(mounted)[0])
+    return Structure(
+        youngs_modulus=p["youngs_modulus"], density=p["density"], mount_stiffness=p["mount_stiffness"],
+        damping_ratio=p["damping_ratio"], mass0=body.mass, stiffness0=body.stiffness, kind=kind,
+        interface_names=fe.interface_names, seat_names=fe.seat_names, n_mounts=fe.n_mounts,
+        omega_ref=2.0 * math.pi * f1, e0=fe.youngs_modulus, rho0=fe.density, mount_ref=float(p["mount_stiffness"]),
+        modal_frequency_hz=tuple(float(x) for x in np.asarray(body.modal_frequency_hz)), defaults=defaults,
+    )
+
+
+# --- geometry -------------------------------------------------------------------------------------------------------
+
+
+def line_of_action(bearings: Bearings) -> dict[str, np.ndarray]:
+    """Line-of-action unit vector n of each stage in the housing plane (static).
+
+    With e the unit vector pinion → wheel centre (`centre_angle_deg`) and t = e rotated by +90°,
+    n = cos α t + sin α e (α the pressure angle): the sign of α chooses the loaded flank.
+    """
+    alpha = math.radians(bearings.pressure_angle_deg)
+    n = {}
+    for stage, g in zip(STAGES, bearings.centre_angle_deg):
+        e = np.array([math.cos(math.radians(g)), math.sin(math.radians(g))])
+        t = np.array([-e[1], e[0]])
+        n[stage] = math.cos(alpha) * t + math.sin(alpha) * e
+    return n
+
+
+def stage_geometry(drive, bearings: Bearings) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Shaft centres [m] (centre distance of a stage r_p + r_g, design radii; evaluated eagerly, for building the
+    structures) and the line-of-action vectors (`line_of_action`)."""
+    from .bodies import shaft_centres
+
+    r = drive.radius
+    a1 = float(r.pinion1) + float(r.wheel1)
+    a2 = float(r.pinion2) + float(r.wheel2)
+    g1, g2 = bearings.centre_angle_deg
+    return shaft_centres(a1, a2, g1, g2), line_of_action(bearings)
+
+
+# --- the laws -------------------------------------------------------------------------------------------------------
+
+
+def _stiffening_ratio(x, a, p):
+    """R(x) = ((1 + a x)^p − 1) / (a p x), R(0) = 1, for x ≥ 0 (safe at 0 for values and gradients)."""
+    small = a * x < 1e-8
+    xs = jnp.where(small, 1.0, x)
+    r = jnp.expm1(p * jnp.log1p(a * xs)) / (a * p * xs)
+    return jnp.where(small, 1.0 + 0.5 * (p - 1.0) * a * x, r)
+
+
+def bearing_force(bearings: Bearings, gear: str, delta, delta_dot):
+    """Radial bearing force of `gear` [N] for the relative displacement δ = u_gear − u_seat [m] (shape (d,), d the
+    number of directions) and its rate.
+
+    Linear: F = k δ + d δ̇. With a clearance c (`has_clearance`): the spring acts on the smoothed radial overlap
+    g = ½[(ρ − c) + √((ρ − c)² + ε²)], ε = 0.02 c, ρ = |δ|, along δ/ρ. With stiffening (`stiffening`):
+    F_el = F_ref [(1 + (1 − n) k g / F_ref)^{1/(1−n)} − 1], so that dF/dg = k (1 + F/F_ref)^n.
+    """
+    k = getattr(bearings, f"{gear}_stiffness")
+    d = getattr(bearings, f"{gear}_damping")
+    damp = d * delta_dot
+    if not bearings.has_clearance and not bearings.stiffening:
+        return k * delta + damp
+    n = bearings.stiffening_exponent
+    a = (1.0 - n) * k / bearings.reference_load
+    p = 1.0 / (1.0 - n)
+    if not bearings.has_clearance:
+        rho = jnp.sqrt(jnp.sum(delta**2))
+        ratio = _stiffening_ratio(rho, a, p) if bearings.stiffening else 1.0
+        return k * ratio * delta + damp
+    c = bearings.clearance
+    eps = DEFAULT_CLEARANCE_SMOOTHING_REL * c
+    rho = jnp.sqrt(jnp.sum(delta**2) + (1e-3 * eps) ** 2)
+    g = 0.5 * ((rho - c) + jnp.sqrt((rho - c) ** 2 + eps**2))
+    ratio = _stiffening_ratio(g, a, p) if bearings.stiffening else 1.0
+    contact = g / jnp.maximum(rho, 1e-30)
+    return k * ratio * contact * delta + contact * damp
+
+
+def bearing_tangent(bearings: Bearings, gear: str, load):
+    """Tangent radial stiffness k_b (1 + F/F_ref)^n [N/m] of `gear`'s bearings under the static load F [N]
+    (the clearance is closed under load)."""
+    k = getattr(bearings, f"{gear}_stiffness")
+    if not bearings.stiffening:
+        return k
+    return k * (1.0 + jnp.abs(load) / bearings.reference_load) ** bearings.stiffening_exponent
+
+
+# --- the extended model ---------------------------------------------------------------------------------------------
+
+
+class _Layout:
+    """Static bookkeeping of the full coordinates, the constraints and the reduced coordinates (NumPy)."""
+
+    def __init__(self, m: "ExtendedDriveUnit"):
+        b = m.bearings
+        self.names: list[str] = list(DOFS)
+        self.lat: dict[str, list[int]] = {}
+        self.dirs = 0 if b is None else b.directions
+        if b is not None:
+            for g in GEARS:
+                idx = []
+                for d in (("loa",) if b.directions == 1 else ("x", "y")):
+                    idx.append(len(self.names))
+                    self.names.append(f"{g}_{d}")
+                self.lat[g] = idx
+        self.structure = m.structure
+        self.s0 = len(self.names)
+        if self.structure is not None:
+            self.names += list(self.structure.dof_names())
+        nf = len(self.names)
+        self.n_full = nf
+        # Constraints: slave coordinates expressed in the others. Torsional ties by union-find over rigid elements.
+        parent = list(range(8))
+
+        def find(i):
+            while parent[i] != i:
+                i = parent[i]
+            return i
+
+        for e in m.rigid_elements:
+            a, bb, _, _ = ELEMENT_TOPOLOGY[ELEMENTS.index(e)]
+            ra, rb = find(a), find(bb)
+            parent[max(ra, rb)] = min(ra, rb)
+        groups: dict[int, list[int]] = {}
+        for i in range(8):
+            groups.setdefault(find(i), []).append(i)
+        T_rows: dict[int, dict[int, float]] = {}  # full index -> {master full index: coef}
+        for root, mem in groups.items():
+            for i in mem:
+                T_rows[i] = {root: 1.0}
+        rigid = () if b is None else b.rigid
+        self.n_vec = {}
+        if b is not None:
+            nvec = line_of_action(b)
+            self.n_vec = nvec
+            for g in GEARS:
+                if g in rigid:
+                    # u_gear = u_seat (projected on n in the 1-direction model); 0 on ground.
+                    for k, i in enumerate(self.lat[g]):
+                        row = {}
+                        if self.structure is not None:
+                            ix, iy = self.structure.seat_index(GEAR_SEAT[g])
+                            if self.dirs == 1:
+                                n = nvec[GEAR_STAGE[g]]
+                                row = {self.s0 + ix: float(n[0]), self.s0 + iy: float(n[1])}
+                            else:
+                                row = {self.s0 + (ix if k == 0 else iy): 1.0}
+                        T_rows[i] = row
+                else:
+                    for i in self.lat[g]:
+                        T_rows[i] = {i: 1.0}
+        for i in range(self.s0, nf):
+            T_rows[i] = {i: 1.0}
+        masters = [i for i in range(nf) if T_rows[i] == {i: 1.0}]
+        col = {j: c for c, j in enumerate(masters)}
+        T = np.zeros((nf, len(masters)))
+        for i, row in T_rows.items():
+            for j, v in row.items():
+                T[i, col[j]] += v
+        self.T = T
+        self.masters = masters
+        names = []
+        for j in masters:
+            if j < 8:
+                names.append("+".join(DOFS[i] for i in groups[j]))
+            else:
+                names.append(self.names[j])
+        self.reduced_names = tuple(names)
+        self.dof_group = {DOFS[i]: col[find(i)] for i in range(8)}
+
+
+class ExtendedDriveUnit(eqx.Module):
+    """The torsional drive unit with gear-centre lateral DOFs, bearings and a flexible seat structure.
+
+    **Fields:**
+    - `drive`: the torsional `DriveUnit` (its sections are exposed as attributes of this model).
+    - `bearings`: `Bearings` or None (no lateral DOFs).
+    - `housing`, `test_rig`: `Structure` or None; the one named by `bearings.seats` carries the seats.
+    - `rigid_elements`: torsional elements treated as rigid (static; the model ladder's variants A, B).
+
+    Implements the model protocol (`matrices`, `element_energies`, `element_names`, `dof_names`, `n_rigid`) and the
+    transient hook of docs/ARCHITECTURE.md (`internal_forces`, `output_dof_index`, `mass_is_diagonal`,
+    `rigid_mode`, `static_equilibrium`).
+    """
+
+    drive: Any
+    bearings: Bearings | None = None
+    housing: Structure | None = None
+    test_rig: Structure | None = None
+    rigid_elements: tuple[str, ...] = eqx.field(static=True, default=())
+
+    # -- the torsional sections, under their own names -------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.drive.name
+
+    @property
+    def description(self) -> str:
+        return self.drive.description
+
+    inertia = property(lambda self: self.drive.inertia)
+    radius = property(lambda self: self.drive.radius)
+    teeth = property(lambda self: self.drive.teeth)
+    stiffness = property(lambda self: self.drive.stiffness)
+    damping = property(lambda self: self.drive.damping)
+    motor = property(lambda self: self.drive.motor)
+    excitation = property(lambda self: self.drive.excitation)
+    test_bench = property(lambda self: self.drive.test_bench)
+    backlash = property(lambda self: self.drive.backlash)
+    mesh_variation = property(lambda self: self.drive.mesh_variation)
+    freewheel_law = property(lambda self: self.drive.freewheel_law)
+    torque_ripple = property(lambda self: self.drive.torque_ripple)
+
+    def __check_init__(self):
+        for e in self.rigid_elements:
+            if e not in RIGIDABLE:
+                raise ValueError(f"rigid element {e!r} must be one of {RIGIDABLE}")
+        if self.bearings is not None and self.bearings.seats != "ground":
+            if getattr(self, self.bearings.seats) is None:
+                raise ValueError(f"bearings.seats = {self.bearings.seats!r} but the model has no such structure")
+
+    @property
+    def structure(self) -> Structure | None:
+        """The structure carrying the seats (None: ground)."""
+        if self.bearings is None or self.bearings.seats == "ground":
+            return None
+        return getattr(self, self.bearings.seats)
+
+    @property
+    def n_rigid(self) -> int:
+        return 1
+
+    def _layout(self) -> _Layout:
+        return _Layout(self)
+
+    # -- assembly in full coordinates -------------------------------------------------------------------------------
+    def _element_rows(self, L: _Layout):
+        """H (7, N_full): δ_e = H_e z for the torsional elements (meshes with their lateral terms)."""
+        G = coupling_matrix(self.drive)
+        H = jnp.zeros((len(ELEMENTS), L.n_full)).at[:, :8].set(G)
+        if self.bearings is not None:
+            for stage in STAGES:
+                e = ELEMENTS.index(stage)
+                pin, whl = STAGE_GEARS[stage]
+                n = L.n_vec[stage]
+                coefs = (1.0,) if L.dirs == 1 else (float(n[0]), float(n[1]))
+                for k, c in enumerate(coefs):
+                    H = H.at[e, L.lat[pin][k]].add(c).at[e, L.lat[whl][k]].add(-c)
+        return H
+
+    def _bearing_rows(self, L: _Layout):
+        """[(gear, B (d, N_full))]: relative displacement u_gear − u_seat of each flexible bearing."""
+        out = []
+        if self.bearings is None:
+            return out
+        for g in GEARS:
+            if g in self.bearings.rigid:
+                continue
+            B = np.zeros((len(L.lat[g]), L.n_full))
+            for k, i in enumerate(L.lat[g]):
+                B[k, i] = 1.0
+                if L.structure is not None:
+                    ix, iy = L.structure.seat_index(GEAR_SEAT[g])
+                    if L.dirs == 1:
+                        n = L.n_vec[GEAR_STAGE[g]]
+                        B[k, L.s0 + ix] -= n[0]
+                        B[k, L.s0 + iy] -= n[1]
+                    else:
+                        B[k, L.s0 + (ix if k == 0 else iy)] -= 1.0
+            out.append((g, jnp.asarray(B)))
+        return out
+
+    def _full_matrices(self, L: _Layout, bearing_k=None):
+        H = self._element_rows(L)
+        n = L.n_full
+        m_diag = jnp.zeros(n).at[:8].set(jnp.stack([getattr(self.drive.inertia, d) for d in DOFS]))
+        if self.bearings is not None:
+            for g in GEARS:
+                m_diag = m_diag.at[jnp.asarray(L.lat[g])].set(getattr(self.bearings, f"{g}_mass"))
+        M = jnp.diag(m_diag)
+        C = H.T @ (stiffness_vector(self.drive)[:, None] * H)
+        D = H.T @ (damping_vector(self.drive)[:, None] * H)
+        for g, B in self._bearing_rows(L):
+            k = getattr(self.bearings, f"{g}_stiffness") if bearing_k is None else bearing_k[g]
+            C = C + k * (B.T @ B)
+            D = D + getattr(self.bearings, f"{g}_damping") * (B.T @ B)
+        s = L.structure
+        if s is not None:
+            Ms, Ke, Km, Ds = s.matrices()
+            sl = slice(L.s0, n)
+            M = M.at[sl, sl].add(Ms)
+            C = C.at[sl, sl].add(Ke + Km)
+            D = D.at[sl, sl].add(Ds)
+        return M, C, D, H
+
+    def matrices(self, bearing_k=None):
+        """(M, C, D) in the reduced coordinates [SI] at zero load (load damping excluded).
+
+        **Arguments:** `bearing_k`: optional {gear: k [N/m]} replacing the bearing stiffnesses (tangent at a load).
+        """
+        L = self._layout()
+        M, C, D, _ = self._full_matrices(L, bearing_k)
+        T = jnp.asarray(L.T)
+        sym = lambda A: 0.5 * (A + A.T)  # noqa: E731
+        return sym(T.T @ M @ T), sym(T.T @ C @ T), sym(T.T @ D @ T)
+
+    def coupling_matrix(self):
+        """H T (7, N): the deflection of each torsional element, δ_e = (H T)_e q, in reduced coordinates (for tonal
+        forcing: a transmission error e of element e acts as the force c_e e (H T)_eᵀ)."""
+        L = self._layout()
+        return self._element_rows(L) @ jnp.asarray(L.T)
+
+    def transform(self):
+        """T (N_full, N): full coordinates z = T q (static, NumPy)."""
+        return self._layout().T
+
+    def full_dof_names(self) -> tuple[str, ...]:
+        return tuple(self._layout().names)
+
+    # -- the model protocol -----------------------------------------------------------------------------------------
+    def dof_names(self) -> tuple[str, ...]:
+        return self._layout().reduced_names
+
+    def element_names(self) -> tuple[str, ...]:
+        names = list(ELEMENTS)
+        if self.bearings is not None:
+            names += [f"bearing_{g}" for g in GEARS]
+        s = self.structure
+        if s is not None:
+            names += [s.kind, f"{s.kind}_mounts"]
+        return tuple(names)
+
+    def element_energies(self, V):
+        """Twice the strain energy of each element in the shapes V (N, m) → (E, m); their sum is vᵀ C v."""
+        L = self._layout()
+        Z = jnp.asarray(L.T) @ V
+        H = self._element_rows(L)
+        rows = [stiffness_vector(self.drive)[:, None] * (H @ Z) ** 2]
+        if self.bearings is not None:
+            rb = dict(self._bearing_rows(L))
+            for g in GEARS:
+                if g in rb:
+                    k = getattr(self.bearings, f"{g}_stiffness")
+                    rows.append((k * jnp.sum((rb[g] @ Z) ** 2, axis=0))[None, :])
+                else:
+                    rows.append(jnp.zeros((1, Z.shape[1])))
+        s = L.structure
+        if s is not None:
+            _, Ke, Km, _ = s.matrices()
+            Zs = Z[L.s0:]
+            rows.append(jnp.einsum("im,ij,jm->m", Zs, Ke, Zs)[None, :])
+            rows.append(jnp.einsum("im,ij,jm->m", Zs, Km, Zs)[None, :])
+        return jnp.concatenate(rows, axis=0)
+
+    # -- the transient hook -----------------------------------------------------------------------------------------
+    def output_dof_index(self, name: str) -> int:
+        """Index of a DOF in the reduced coordinates (a torsional DOF merged by rigid elements maps to its group)."""
+        L = self._layout()
+        if name in L.dof_group:
+            return int(L.dof_group[name])
+        if name in L.reduced_names:
+            return L.reduced_names.index(name)
+        raise ValueError(f"model has no DOF {name!r}; DOFs: {', '.join(L.reduced_names)}")
+
+    def mass_is_diagonal(self) -> bool:
+        return self.structure is None
+
+    def rigid_mode(self):
+        """Rigid rotation (N,): each coordinate's rate per unit rotor speed (lateral and structure DOFs 0)."""
+        L = self._layout()
+        u = rigid_mode(self.drive)
+        out = jnp.zeros(len(L.masters))
+        for c, j in enumerate(L.masters):
+            if j < 8:
+                out = out.at[c].set(u[j])
+        return out
+
+    def internal_forces(self, t, q, qd, ctx=None):
+        """Generalised internal forces (N,) in reduced coordinates: −(element restoring forces), with the element laws
+        of `model/elements.py` on the extended deflections δ = hᵀz − e(φ_p) and the bearing law `bearing_force`."""
+        from . import elements, excitation
+
+        L = self._layout()
+        T = jnp.asarray(L.T)
+        z = T @ q
+        zd = T @ qd
+        H = self._element_rows(L)
+        dl = H @ z
+        dld = H @ zd
+        f = jnp.zeros(L.n_full)
+        drv = self.drive
+        for k, e in enumerate(ELEMENTS):
+            if e in self.rigid_elements:
+                continue
+            if e in ("mesh1", "mesh2", "chain"):
+                pin = DOFS.index(elements.PINION[e])
+                ee, ed = excitation.transmission_error_and_rate(drv, e, z[pin], zd[pin])
+                F = elements.mesh_force(drv, e, dl[k] - ee, dld[k] - ed, z[pin])
+            else:
+                F = elements.shaft_torque(drv, e, dl[k], dld[k])
+            f = f - H[k] * F
+        for g, B in self._bearing_rows(L):
+            F = bearing_force(self.bearings, g, B @ z, B @ zd)
+            f = f - B.T @ F
+        s = L.structure
+        if s is not None:
+            _, Ke, Km, Ds = s.matrices()
+            zs, zsd = z[L.s0:], zd[L.s0:]
+            f = f.at[L.s0:].add(-(Ke + Km) @ zs - Ds @ zsd)
+        return T.T @ f
+
+    def static_bearing_loads(self, motor_torque) -> dict[str, Float[Array, ""]]:
+        """Static radial load of each gear centre's bearings under the mean motor torque [N]: the mesh force of its
+        stage (the line-of-action force F = T / r_p)."""
+        loads = static_element_loads(self.drive, motor_torque)
+        return {g: jnp.abs(loads[ELEMENTS.index(GEAR_STAGE[g])]) for g in GEARS}
+
+    def at_load(self, motor_torque) -> "ExtendedDriveUnit":
+        """The model with its bearing stiffnesses replaced by their tangents at the static load of `motor_torque`
+        [N m] (`bearing_tangent`); unchanged for linear bearings."""
+        if self.bearings is None or not self.bearings.stiffening:
+            return self
+        loads = self.static_bearing_loads(motor_torque)
+        b = self.bearings
+        for g in GEARS:
+            b = eqx.tree_at(lambda x, g=g: getattr(x, f"{g}_stiffness"), b, bearing_tangent(b, g, loads[g]))
+        b = dataclasses.replace(b, stiffening=False, has_clearance=False)
+        return dataclasses.replace(self, bearings=b)
+
+    def static_equilibrium(self, motor_torque_Nm):
+        """Static deflection q0 (N,) under the mean motor torque with q[rotor] = 0 (Newton on `internal_forces`)."""
+        N = len(self.dof_names())
+        i_m = self.output_dof_index("rotor")
+        i_l = self.output_dof_index("sprocket")
+        fs = jnp.zeros(N).at[i_m].add(motor_torque_Nm).at[i_l].add(-motor_torque_Nm * gear_ratio(self.drive))
+        keep = np.array([i for i in range(N) if i != i_m])
+        zero = jnp.zeros(N)
+
+        def res(x):
+            q = jnp.zeros(N).at[keep].set(x)
+            return (self.internal_forces(0.0, q, zero) + fs)[keep]
+
+        x = jnp.zeros(N - 1)
+        for _ in range(30):
+            J = jax.jacfwd(res)(x)
+            r = res(x)
+            x = x - jnp.linalg.solve(J, r)
+        return jnp.zeros(N).at[keep].set(x)
+
+
+# --- design data ----------------------------------------------------------------------------------------------------
+
+BEARING_KEYS = tuple(f"{g}_{p}" for p in ("stiffness", "damping", "mass") for g in GEARS) + (
+    "directions", "seats", "pressure_angle_deg", "mesh1_centre_angle_deg", "mesh2_centre_angle_deg", "clearance",
+    "stiffening_exponent", "reference_load",
+)
+BODY_KEYS = {
+    "housing": ("youngs_modulus", "density", "mount_stiffness", "damping_ratio", "wall_thickness", "depth",
+                "rib_thickness", "margin", "seat_mass", "analysis_band_hz"),
+    "test_rig": ("youngs_modulus", "density", "mount_stiffness", "damping_ratio", "plate_thickness", "margin",
+                 "seat_mass", "analysis_band_hz"),
+}
+BODY_POSITIVE = {"youngs_modulus", "density", "mount_stiffness", "wall_thickness", "depth", "rib_thickness",
+                 "plate_thickness", "margin", "analysis_band_hz"}
+
+
+def default_bearing_values(drive) -> dict[str, float]:
+    """Package defaults of the bearing parameters for `drive` (see the constants above)."""
+    out = {}
+    for g in GEARS:
+        m = 2.0 * float(getattr(drive.inertia, g)) / float(getattr(drive.radius, g)) ** 2
+        k = DEFAULT_BEARING_STIFFNESS
+        out[f"{g}_mass"] = m
+        out[f"{g}_stiffness"] = k
+        out[f"{g}_damping"] = 2.0 * DEFAULT_BEARING_DAMPING_RATIO * math.sqrt(k * m)
+    return out
+
+
+def make_bearings(drive, values: dict[str, Any] | None = None, **static) -> Bearings:
+    """`Bearings` for `drive` from {key: value} (missing keys: package defaults; `"rigid"` stiffness allowed)."""
+    vals = default_bearing_values(drive)
+    vals.update(dict(clearance=0.0, stiffening_exponent=0.0, reference_load=DEFAULT_REFERENCE_LOAD))
+    rigid = list(static.pop("rigid", ()))
+    for k, v in (values or {}).items():
+        if isinstance(v, str) and v == "rigid":
+            rigid.append(k.removesuffix("_stiffness"))
+            vals[k] = math.inf
+        else:
+            vals[k] = v
+    for g in rigid:  # a rigid bearing's stiffness is never used; keep it finite for the pytree
+        vals[f"{g}_stiffness"] = 0.0 if not math.isfinite(float(vals[f"{g}_stiffness"])) else vals[f"{g}_stiffness"]
+    fields = {f.name for f in dataclasses.fields(Bearings) if not f.metadata.get("static", False)}
+    arrays = {k: v for k, v in vals.items() if k in fields}
+    st = dict(has_clearance=float(vals["clearance"]) > 0, stiffening=float(vals["stiffening_exponent"]) > 0)
+    st.update(static)
+    return Bearings(**arrays, rigid=tuple(sorted(set(rigid))), **st)
+
+
+def _sections(ctx) -> dict:
+    return ctx.__dict__.setdefault("_embd_sections", {})
+
+
+def _parse_bearings(table: dict, ctx, model):
+    ctx.check_keys(table, "bearings", (), BEARING_KEYS)
+    out: dict[str, Any] = {}
+    for g in GEARS:
+        for p in ("stiffness", "damping", "mass"):
+            key = f"{g}_{p}"
+            if key not in table:
+                continue
+            v = table[key]
+            if p == "stiffness" and isinstance(v, str):
+                if v != "rigid":
+                    raise ctx.fail(f"bearings.{key}", v, 'a positive number [N/m], a list of them, or "rigid"')
+                out[key] = "rigid"
+                continue
+            if p == "stiffness" and isinstance(v, list):
+                ks = ctx.number_list(table, "bearings", key)
+                if any(k <= 0 for k in ks):
+                    raise ctx.fail(f"bearings.{key}", v, "a list of positive bearing stiffnesses [N/m]")
+                out[key] = float(sum(ks))  # the bearings of one shaft act in parallel at the gear centre
+                continue
+            out[key] = ctx.number(table, "bearings", key, positive=(p != "damping"), nonneg=(p == "damping"))
+    static: dict[str, Any] = {}
+    if "directions" in table:
+        d = ctx.integer(table, "bearings", "directions")
+        if d not in (1, 2):
+            raise ctx.fail("bearings.directions", d, "1 (along the line of action) or 2 (both in-plane directions)")
+        static["directions"] = d
+    if "seats" in table:
+        s = table["seats"]
+        if s not in SEAT_KINDS:
+            raise ctx.fail("bearings.seats", s, "one of " + ", ".join(f'"{k}"' for k in SEAT_KINDS))
+        static["seats"] = s
+    if "pressure_angle_deg" in table:
+        a = ctx.number(table, "bearings", "pressure_angle_deg")
+        if not -45.0 <= a <= 45.0:
+            raise ctx.fail("bearings.pressure_angle_deg", a, "a pressure angle between -45 and 45 degrees")
+        static["pressure_angle_deg"] = a
+    angles = list(DEFAULT_CENTRE_ANGLES_DEG)
+    for j, st in enumerate(STAGES):
+        key = f"{st}_centre_angle_deg"
+        if key in table:
+            angles[j] = ctx.number(table, "bearings", key)
+    static["centre_angle_deg"] = tuple(angles)
+    if "clearance" in table:
+        out["clearance"] = ctx.number(table, "bearings", "clearance", nonneg=True)
+    if "stiffening_exponent" in table:
+        n = ctx.number(table, "bearings", "stiffening_exponent", nonneg=True)
+        if n >= 1.0:
+            raise ctx.fail("bearings.stiffening_exponent", n, "a number in [0, 1) (1/3 for ball bearings)")
+        out["stiffening_exponent"] = n
+    if "reference_load" in table:
+        out["reference_load"] = ctx.number(table, "bearings", "reference_load", positive=True)
+    _sections(ctx)["bearings"] = (out, static)
+    return "__embd__", _builder(ctx)
+
+
+def _parse_body(kind: str):
+    def parse(table: dict, ctx, model):
+        ctx.check_keys(table, kind, (), BODY_KEYS[kind])
+        vals = {}
+        for k in table:
+            v = ctx.number(table, kind, k, positive=k in BODY_POSITIVE, nonneg=True)
+            if k == "damping_ratio" and v >= 1.0:
+                raise ctx.fail(f"{kind}.damping_ratio", v, "a damping ratio in [0, 1)")
+            vals[k] = v
+        _sections(ctx)[kind] = vals
+        return "__embd__", _builder(ctx)
+
+    return parse
+
+
+def _builder(ctx):
+    def build(drive):
+        secs = _sections(ctx)
+        if "bearings" not in secs:
+            present = ", ".join(f"[{k}]" for k in secs)
+            raise InputError(f"{ctx.path}: section {present} needs a [bearings] section (the gear centres and their "
+                             "bearing seats); expected [bearings] with the bearing stiffnesses.")
+        values, static = secs["bearings"]
+        if "seats" not in static:
+            static = dict(static, seats="housing" if "housing" in secs else
+                          ("test_rig" if "test_rig" in secs else "ground"))
+        if static["seats"] != "ground" and static["seats"] not in secs:
+            raise InputError(f"{ctx.path}: key 'bearings.seats' has value {static['seats']!r} but the file has no "
+                             f"[{static['seats']}] section; expected a [{static['seats']}] section or seats = \"ground\".")
+        return build_extended(drive, values, static, {k: v for k, v in secs.items() if k in BODY_KINDS})
+
+    return build
+
+
+def build_extended(drive, bearing_values: dict | None = None, bearing_static: dict | None = None,
+                   bodies: dict[str, dict] | None = None) -> ExtendedDriveUnit:
+    """Build an `ExtendedDriveUnit` from plain values (what the design parser read; missing values: defaults).
+
+    **Arguments:** `drive` the torsional DriveUnit; `bearing_values` {`bearings` key: value}; `bearing_static`
+    {directions, seats, pressure_angle_deg, centre_angle_deg}; `bodies` {kind: {key: value}} of the structures to
+    build (housing, test_rig).
+    """
+    bearings = make_bearings(drive, bearing_values, **(bearing_static or {}))
+    centres, _ = stage_geometry(drive, bearings)
+    structs = {}
+    for kind, vals in (bodies or {}).items():
+        vals = dict(vals)
+        band = vals.pop("analysis_band_hz", float(drive.excitation.noise_bandwidth_hz))
+        structs[kind] = build_structure(kind, centres, vals, band)
+    return ExtendedDriveUnit(drive=drive, bearings=bearings, housing=structs.get("housing"),
+                             test_rig=structs.get("test_rig"))
+
+
+SECTION_PARSERS = {
+    "bearings": _parse_bearings,
+    "housing": _parse_body("housing"),
+    "test_rig": _parse_body("test_rig"),
+}
