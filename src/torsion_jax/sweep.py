@@ -571,27 +571,32 @@ def _mass(model):
 # --- response levels at operating points ------------------------------------------------------------------------------
 
 _RESPONSE_DOFS = ("rotor", "driveshaft")
-_RESPONSE_BAND_HZ = (1.0, 5000.0)
-_RESPONSE_NF = 1024
+_RESPONSE_DF_HZ = 2.0
+_RESPONSE_FMAX_HZ = 5000.0
+
+
+def response_grid_hz() -> np.ndarray:
+    """The uniform frequency grid [Hz] of the response levels: 2 Hz … 5 kHz in 2 Hz steps."""
+    return np.arange(_RESPONSE_DF_HZ, _RESPONSE_FMAX_HZ + 0.5 * _RESPONSE_DF_HZ, _RESPONSE_DF_HZ)
 
 
 def _response_levels(model, names, values, operating_points):
     """RMS speed fluctuation [dB re 1 rad/s] of rotor and driveshaft at each operating point, shape (B, n_op, 2).
 
-    Integrates the one-sided response PSD of `freqresp.response_psd` (linearised model, broadband motor noise plus
-    the tonal order lines) over 1 Hz … 5 kHz on a log-spaced grid (trapezoid rule).
+    The one-sided response PSD of `freqresp.response_psd` (linearised model; broadband motor noise plus the tonal
+    order lines, each tone as power/Δf in its bin) summed over the uniform grid `response_grid_hz()`:
+    mean square = Σ S(f_k) Δf, level = 10 log10(mean square / (1 rad/s)²).
     """
     from . import freqresp
 
-    f = jnp.asarray(np.geomspace(*_RESPONSE_BAND_HZ, _RESPONSE_NF))
+    f = response_grid_hz()
 
     def one(row):
         mdl = set_params(model, dict(zip(names, row)))
         lv = []
         for tq, rpm in operating_points:
             S = freqresp.response_psd(mdl, tq, rpm, f, dofs=_RESPONSE_DOFS)
-            ms = jnp.trapezoid(S, f, axis=0)
-            lv.append(10.0 * jnp.log10(ms))
+            lv.append(10.0 * jnp.log10(jnp.sum(S, axis=0) * _RESPONSE_DF_HZ))
         return jnp.stack(lv)
 
     return jax.vmap(one)(values)
@@ -1020,3 +1025,79 @@ def run_sweep(args) -> str:
         f"  wrote {Path(args.out) / str(s['table'])} and {Path(args.out) / 'summary.json'}",
     ]
     return "\n".join(lines)
+
+
+# --- design changes that buy margin -------------------------------------------------------------------------------------
+
+MARGIN_CAP_PCT = 10.0
+
+
+def margin_score(mode_margin_pct, cap_pct: float = MARGIN_CAP_PCT):
+    """J = Σ_i min(margin_i, cap) [%]: the margin summed over the modes, each capped at `cap_pct` (a mode that far
+    from every order line is taken as safe, so J rewards margin only where it is lacking)."""
+    return jnp.sum(jnp.minimum(mode_margin_pct, cap_pct), axis=-1)
+
+
+def margin_improvements(model, rpm: tuple[float, float] | None = None, *, names: Sequence[str] | None = None,
+                        factors: Sequence[float] = (0.8, 0.9, 1.1, 1.25), cap_pct: float = MARGIN_CAP_PCT,
+                        top: int = 5) -> tuple[dict, list[dict]]:
+    """The single-parameter design changes that buy the most resonance margin.
+
+    Method: every parameter p of `names` (default the inertias and stiffnesses) is scaled by every factor a of
+    `factors`. The first-order prediction uses the normalised sensitivities, f_i' = f_i a^(∂ln f_i/∂ln p) (exact
+    for a power law), the exact value re-solves the modes of the changed design (batched). Each change is scored by
+    the capped margin sum J (`margin_score`; ties broken by the margin summed with twice the cap), and the best
+    factor of each parameter is kept; the `top` parameters
+    with the largest exact gain ΔJ are returned, together with their effect on `min_margin_pct` and the number
+    of crossings.
+
+    **Returns:** `(baseline, changes)`: baseline `{"score_pct", "min_margin_pct", "n_crossings", "mode_margin_pct"}`
+    and a list of dicts `{"parameter", "factor", "change", "score_pct", "gain_pct", "predicted_gain_pct",
+    "min_margin_pct", "predicted_min_margin_pct", "n_crossings", "mode_margin_pct"}`, best first.
+    """
+    from .modal import modes, sensitivity_closed_form
+
+    rpm = parse_rpm(None, model) if rpm is None else rpm
+    names = list(param_names(model, ("inertia", "stiffness")) if names is None else names)
+    m0 = modes(model)
+    f0 = np.asarray(m0.frequency_hz)
+    S = np.asarray(sensitivity_closed_form(model, names, m0))
+    orders = np.array([o.order for o in excitation_orders(model)])
+    lo, hi = rpm[0] / 60.0, rpm[1] / 60.0
+    _, mm0, _, min0, nc0 = (np.asarray(x) for x in resonance_margins(f0[None], orders, lo, hi))
+    J0 = float(margin_score(mm0)[0]) if cap_pct == MARGIN_CAP_PCT else float(np.minimum(mm0, cap_pct).sum())
+    base = {"score_pct": J0, "min_margin_pct": float(min0[0]), "n_crossings": int(nc0[0]),
+            "mode_margin_pct": mm0[0].tolist()}
+    p0 = np.array([float(get_param(model, n)) for n in names])
+    rows, meta = [], []
+    for j, n in enumerate(names):
+        for a in factors:
+            v = p0.copy()
+            v[j] *= a
+            rows.append(v)
+            meta.append((j, n, a))
+    ev = DesignEvaluator(model, SweepConfig(tuple(names), (float(rpm[0]), float(rpm[1])), sensitivities=False,
+                                            track=False))
+    cols = ev(np.array(rows))
+    m = ev.n_modes
+    mm = np.stack([cols[f"margin{i + 1}_pct"] for i in range(m)], axis=1)
+    J = np.minimum(mm, cap_pct).sum(axis=1)
+    fpred = np.stack([f0 * a ** S[:, j] for j, _, a in meta])
+    _, mmp, _, minp, _ = (np.asarray(x) for x in resonance_margins(fpred, orders, lo, hi))
+    Jp = np.minimum(mmp, cap_pct).sum(axis=1)
+    tie = np.minimum(mm, 2 * cap_pct).sum(axis=1)  # tie-break: margin beyond the cap, up to twice the cap
+    best: dict[str, int] = {}
+    for k, (j, n, a) in enumerate(meta):
+        if n not in best or (J[k], tie[k]) > (J[best[n]], tie[best[n]]):
+            best[n] = k
+    ranked = sorted(best.values(), key=lambda k: (-J[k], -tie[k]))[:top]
+    out = []
+    for k in ranked:
+        j, n, a = meta[k]
+        out.append({
+            "parameter": n, "factor": a, "change": f"{n} x{a:g} ({100 * (a - 1):+.0f} %)",
+            "score_pct": float(J[k]), "gain_pct": float(J[k] - J0), "predicted_gain_pct": float(Jp[k] - J0),
+            "min_margin_pct": float(cols["min_margin_pct"][k]), "predicted_min_margin_pct": float(minp[k]),
+            "n_crossings": int(cols["n_crossings"][k]), "mode_margin_pct": mm[k].tolist(),
+        })
+    return base, out
