@@ -202,7 +202,7 @@ def build_structure(kind: str, seats: dict[str, np.ndarray], params: dict[str, A
                     defaults: bool = False) -> Structure:
     """FE model of `kind` (housing | test_rig) around the seats, reduced by Craig–Bampton so that its eigenfrequencies
     below twice `analysis_band_hz` match the full FE model (certified by `craig_bampton.choose_n_modes`)."""
-    from ..craig_bampton import choose_n_modes, craig_bampton, reduced_frequencies_hz
+    from ..craig_bampton import choose_n_modes, craig_bampton
     from .bodies import BODY_BUILDERS
 
     p = dict(BODY_DEFAULTS[kind])
@@ -214,14 +214,14 @@ def build_structure(kind: str, seats: dict[str, np.ndarray], params: dict[str, A
     K[mounts, mounts] += p["mount_stiffness"]
     n_modes = choose_n_modes(fe.mass, K, fe.interface, 2.0 * analysis_band_hz)
     body = craig_bampton(fe.mass, fe.stiffness, tuple(fe.interface), n_modes)
-    # First mode of the mounted body (reference for the stiffness-proportional damping).
-    Km = np.zeros(body.mass.shape[0])
-    Km[len(fe.interface) - 2 * fe.n_mounts: len(fe.interface)] = p["mount_stiffness"]
-    from ..craig_bampton import CraigBamptonBody
+    # First mode of the mounted body (reference of the stiffness-proportional damping), eagerly in SciPy.
+    import scipy.linalg
 
-    mounted = CraigBamptonBody(body.mass, body.stiffness + jnp.diag(jnp.asarray(Km)), body.transform,
-                               body.modal_frequency_hz, body.boundary)
-    f1 = float(reduced_frequencies_hz(mounted)[0])
+    Mr, Kr = np.asarray(body.mass), np.asarray(body.stiffness).copy()
+    nb = len(fe.interface)
+    j = np.arange(nb - 2 * fe.n_mounts, nb)
+    Kr[j, j] += p["mount_stiffness"]
+    f1 = float(np.sqrt(max(scipy.linalg.eigh(Kr, Mr, eigvals_only=True, subset_by_index=[0, 0])[0], 0.0)) / (2 * math.pi))
     return Structure(
         youngs_modulus=p["youngs_modulus"], density=p["density"], mount_stiffness=p["mount_stiffness"],
         damping_ratio=p["damping_ratio"], mass0=body.mass, stiffness0=body.stiffness, kind=kind,
@@ -495,7 +495,7 @@ class ExtendedDriveUnit(eqx.Module):
             out.append((g, jnp.asarray(B)))
         return out
 
-    def _full_matrices(self, L: _Layout, bearing_k=None):
+    def _full_matrices(self, L: _Layout, bearing_k=None, element_k=None, element_d=None):
         H = self._element_rows(L)
         n = L.n_full
         m_diag = jnp.zeros(n).at[:8].set(jnp.stack([getattr(self.drive.inertia, d) for d in DOFS]))
@@ -503,8 +503,10 @@ class ExtendedDriveUnit(eqx.Module):
             for g in GEARS:
                 m_diag = m_diag.at[jnp.asarray(L.lat[g])].set(getattr(self.bearings, f"{g}_mass"))
         M = jnp.diag(m_diag)
-        C = H.T @ (stiffness_vector(self.drive)[:, None] * H)
-        D = H.T @ (damping_vector(self.drive)[:, None] * H)
+        ke = stiffness_vector(self.drive) if element_k is None else element_k
+        de = damping_vector(self.drive) if element_d is None else element_d
+        C = H.T @ (ke[:, None] * H)
+        D = H.T @ (de[:, None] * H)
         for g, B in self._bearing_rows(L):
             k = getattr(self.bearings, f"{g}_stiffness") if bearing_k is None else bearing_k[g]
             C = C + k * (B.T @ B)
@@ -518,16 +520,37 @@ class ExtendedDriveUnit(eqx.Module):
             D = D.at[sl, sl].add(Ds)
         return M, C, D, H
 
-    def matrices(self, bearing_k=None):
+    def matrices(self, bearing_k=None, element_k=None, element_d=None):
         """(M, C, D) in the reduced coordinates [SI] at zero load (load damping excluded).
 
-        **Arguments:** `bearing_k`: optional {gear: k [N/m]} replacing the bearing stiffnesses (tangent at a load).
+        **Arguments (optional):** `bearing_k` {gear: k [N/m]} replacing the bearing stiffnesses; `element_k`,
+        `element_d` (7,) replacing the torsional element stiffnesses/dampings (tangents at a load).
         """
         L = self._layout()
-        M, C, D, _ = self._full_matrices(L, bearing_k)
+        M, C, D, _ = self._full_matrices(L, bearing_k, element_k, element_d)
         T = jnp.asarray(L.T)
         sym = lambda A: 0.5 * (A + A.T)  # noqa: E731
         return sym(T.T @ M @ T), sym(T.T @ C @ T), sym(T.T @ D @ T)
+
+    def linearized(self, motor_torque_Nm):
+        """Tangent (M, C_t, D_t) at the static load of `motor_torque_Nm` [N m]: the torsional element tangents of the
+        nonlinear sections (`freqresp.element_tangents` on the torsional model, whose static element loads are the
+        same) and the bearing tangents `bearing_tangent` at the static bearing loads. Load damping excluded."""
+        ek = ed = None
+        drv = self.drive
+        if any(getattr(drv, f, None) is not None for f in ("backlash", "mesh_variation", "freewheel_law")):
+            from ..freqresp import element_tangents
+
+            ek, ed = element_tangents(drv, motor_torque_Nm)
+        bk = None
+        if self.bearings is not None and self.bearings.stiffening:
+            loads = self.static_bearing_loads(motor_torque_Nm)
+            bk = {g: bearing_tangent(self.bearings, g, loads[g]) for g in GEARS}
+        return self.matrices(bk, ek, ed)
+
+    def coupling_vector(self, element: str):
+        """Row of `coupling_matrix` for a torsional element: δ_e = g_eᵀ q in reduced coordinates (N,)."""
+        return self.coupling_matrix()[ELEMENTS.index(element)]
 
     def coupling_matrix(self):
         """H T (7, N): the deflection of each torsional element, δ_e = (H T)_e q, in reduced coordinates (for tonal
