@@ -1,0 +1,211 @@
+"""Benchmark: batched design sweep vs a SciPy loop, NumPy's batched eigh and OpenTorsion, in one process.
+
+Work per design: the 7 elastic eigenfrequencies, the full normalised sensitivity Jacobian ∂ln f/∂ln p (7 × 15, the
+8 inertias and 7 stiffnesses) and the resonance margins to every excitation order over the speed range
+(`min_margin_pct` and per-mode margins). Designs: the RDU-1 design with all 15 inertias and stiffnesses drawn
+uniformly within ±25 % (`torsion_jax.sweep.sample_designs`, method random).
+
+- batched: `torsion_jax.sweep.DesignEvaluator` (jit + vmap, `batched.batched_modes` for the 8-DOF chain), chunks
+  of `--chunk` designs, results copied back to host memory, over all `--designs` designs;
+- SciPy loop: per design `scipy.linalg.eigh(C, M)`, closed-form sensitivities, NumPy margins, over `--subset`
+  designs, extrapolated per design;
+- NumPy batched: `numpy.linalg.eigh` of the stacked reduced matrices M^-1/2 C M^-1/2, over all designs;
+- OpenTorsion: `opentorsion.Assembly.modal_analysis()` (eigenfrequencies only — it has no sensitivities) of the
+  chain referred to the rotor shaft (exact congruence: J_j u_j², k_e (r_a u_a)², u the rigid-body speed ratios),
+  over the subset.
+
+Prints throughput [designs/s] of each, the agreement of the results, peak memory, and last `ratio: N` = batched
+throughput / SciPy-loop throughput.
+
+    python studies/bench_sweep.py [--designs 100000] [--subset 2000] [--chunk 8192]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+import tracemalloc
+
+import numpy as np
+import scipy.linalg
+
+import torsion_jax as tj
+from torsion_jax import sweep as sw
+
+NAMES = tuple(tj.param_names(tj.load_design("rdu1"), ("inertia", "stiffness")))
+
+
+def _radii(model):
+    return np.array([float(tj.get_param(model, f"radius.{k}")) for k in
+                     ("pinion1", "wheel1", "pinion2", "wheel2", "chainring", "sprocket")])
+
+
+def _coupling(r):
+    G = np.zeros((7, 8))
+    ga = [1, r[0], 1, r[2], 1, 1, r[4]]
+    gb = [1, r[1], 1, r[3], 1, 1, r[5]]
+    for e in range(7):
+        G[e, e], G[e, e + 1] = ga[e], -gb[e]
+    return G
+
+
+def scipy_loop(values, r, orders, lo, hi):
+    G = _coupling(r)
+    n = values.shape[0]
+    freq = np.empty((n, 7))
+    sens = np.empty((n, 7, 15))
+    mmin = np.empty(n)
+    for b in range(n):
+        J, k = values[b, :8], values[b, 8:]
+        M = np.diag(J)
+        C = G.T @ (k[:, None] * G)
+        lam, V = scipy.linalg.eigh(C, M)  # M-normalised vectors
+        lam, V = lam[1:], V[:, 1:]
+        freq[b] = np.sqrt(lam) / (2 * np.pi)
+        gv = G @ V
+        sens[b, :, 8:] = (k[:, None] * gv**2 / (2 * lam[None, :])).T
+        sens[b, :, :8] = (-0.5 * J[:, None] * V**2).T
+        f = freq[b][:, None]
+        d = np.maximum(np.maximum(orders[None] * lo - f, f - orders[None] * hi), 0.0)
+        mmin[b] = (100 * d / f).min()
+    return freq, sens, mmin
+
+
+def numpy_batched(values, r, orders, lo, hi, chunk):
+    G = _coupling(r)
+    out_f, out_s, out_m = [], [], []
+    for s in range(0, values.shape[0], chunk):
+        v = values[s:s + chunk]
+        J, k = v[:, :8], v[:, 8:]
+        Gs = G[None] / np.sqrt(J)[:, None, :]
+        A = np.einsum("ei,be,ej->bij", G, k, G) / np.sqrt(J[:, :, None] * J[:, None, :])
+        lam, Y = np.linalg.eigh(A)
+        lam, Y = lam[:, 1:], Y[:, :, 1:]
+        V = Y / np.sqrt(J)[:, :, None]
+        gv = np.einsum("ei,bim->bem", G, V)
+        s_k = k[:, None, :] * np.swapaxes(gv, 1, 2) ** 2 / (2 * lam[:, :, None])
+        s_j = -0.5 * J[:, None, :] * np.swapaxes(V, 1, 2) ** 2
+        f = np.sqrt(lam) / (2 * np.pi)
+        d = np.maximum(np.maximum(orders * lo - f[..., None], f[..., None] - orders * hi), 0.0)
+        out_f.append(f)
+        out_s.append(np.concatenate([s_j, s_k], axis=-1))
+        out_m.append((100 * d / f[..., None]).min(axis=(1, 2)))
+        del Gs
+    return np.concatenate(out_f), np.concatenate(out_s), np.concatenate(out_m)
+
+
+def opentorsion_loop(values, r):
+    import opentorsion as ot
+
+    u = np.array([1.0, 1.0, r[0] / r[1], r[0] / r[1], r[0] / r[1] * r[2] / r[3], r[0] / r[1] * r[2] / r[3],
+                  r[0] / r[1] * r[2] / r[3], r[0] / r[1] * r[2] / r[3] * r[4] / r[5]])
+    ga = np.array([1, r[0], 1, r[2], 1, 1, r[4]])
+    out = np.empty((values.shape[0], 7))
+    for b in range(values.shape[0]):
+        J, k = values[b, :8], values[b, 8:]
+        Jeq = J * u**2
+        keq = k * (ga * u[:-1]) ** 2
+        shafts = [ot.Shaft(e, e + 1, None, None, k=keq[e], I=0.0) for e in range(7)]
+        disks = [ot.Disk(j, Jeq[j]) for j in range(8)]
+        asm = ot.Assembly(shafts, disk_elements=disks)
+        wn, _, _ = asm.modal_analysis()
+        w = np.sort(np.abs(np.asarray(wn)))
+        # each undamped frequency appears as a ± pair in the state-space form; keep one of each, drop the rigid mode
+        w = w[::2] if len(w) == 16 else w
+        out[b] = np.sort(w)[-7:] / (2 * np.pi)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="batched design sweep benchmark")
+    ap.add_argument("--designs", type=int, default=100_000)
+    ap.add_argument("--subset", type=int, default=2_000)
+    ap.add_argument("--chunk", type=int, default=8192)
+    ap.add_argument("--repeats", type=int, default=3, help="timed repetitions of the batched run (best kept)")
+    a = ap.parse_args(argv)
+    tracemalloc.start()
+    model = tj.load_design("rdu1")
+    rpm = sw.parse_rpm(None, model)
+    lo, hi = rpm[0] / 60.0, rpm[1] / 60.0
+    orders = np.array([o.order for o in sw.excitation_orders(model)])
+    r = _radii(model)
+    nominal = np.array([float(tj.get_param(model, n)) for n in NAMES])
+    ranges = [sw.ParamRange(n, 0.75 * v, 1.25 * v) for n, v in zip(NAMES, nominal)]
+    values = sw.sample_designs(ranges, a.designs, "random", seed=0)
+    sub = values[: a.subset]
+    print(f"designs: {a.designs}, subset for the loops: {a.subset}, {len(orders)} orders, rotor "
+          f"{rpm[0]:.0f}-{rpm[1]:.0f} rpm, chunk {a.chunk}")
+
+    # --- batched (jit + vmap) -------------------------------------------------------------------------------------
+    import jax
+    import jax.numpy as jnp
+
+    ev = sw.DesignEvaluator(model, sw.SweepConfig(NAMES, rpm, sensitivities=True, track=False))
+
+    def run_batched():
+        fs, ss, ms = [], [], []
+        for s in range(0, a.designs, a.chunk):
+            v = values[s:s + a.chunk]
+            if v.shape[0] < a.chunk:  # pad the last chunk: one compiled shape
+                v = np.concatenate([v, np.repeat(v[-1:], a.chunk - v.shape[0], axis=0)])
+            out = jax.device_get(ev.raw(jnp.asarray(v)))
+            n = min(a.chunk, a.designs - s)
+            fs.append(out["freq"][:n])
+            ss.append(out["sens"][:n])
+            ms.append(out["min_margin"][:n])
+        return np.concatenate(fs), np.concatenate(ss), np.concatenate(ms)
+
+    t = time.perf_counter()
+    jax.block_until_ready(ev.raw(jnp.asarray(values[: a.chunk])))
+    t_compile = time.perf_counter() - t
+    best = np.inf
+    for _ in range(a.repeats):
+        t = time.perf_counter()
+        fb, sb, mb = run_batched()
+        best = min(best, time.perf_counter() - t)
+    thr_b = a.designs / best
+    print(f"batched jit+vmap        : {thr_b:12,.0f} designs/s  ({best:.3f} s for {a.designs}, compile "
+          f"{t_compile:.2f} s)")
+
+    # --- SciPy loop -------------------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    fs_, ss_, ms_ = scipy_loop(sub, r, orders, lo, hi)
+    dt = time.perf_counter() - t
+    thr_s = a.subset / dt
+    print(f"SciPy loop (eigh(C, M)) : {thr_s:12,.0f} designs/s  ({dt:.3f} s for {a.subset}, extrapolated)")
+
+    # --- NumPy batched eigh -------------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    fn_, sn_, mn_ = numpy_batched(values, r, orders, lo, hi, a.chunk)
+    dt = time.perf_counter() - t
+    thr_n = a.designs / dt
+    print(f"NumPy batched eigh      : {thr_n:12,.0f} designs/s  ({dt:.3f} s for {a.designs})")
+
+    # --- OpenTorsion --------------------------------------------------------------------------------------------------
+    n_ot = a.subset
+    t = time.perf_counter()
+    fo_ = opentorsion_loop(sub[:n_ot], r)
+    dt = time.perf_counter() - t
+    thr_o = n_ot / dt
+    print(f"OpenTorsion modal (f only): {thr_o:10,.0f} designs/s  ({dt:.3f} s for {n_ot})")
+
+    # --- agreement ----------------------------------------------------------------------------------------------------
+    rel = lambda x, y: float(np.max(np.abs(x - y) / np.abs(y)))  # noqa: E731
+    print(f"max rel. deviation of f, batched vs SciPy     : {rel(fb[:a.subset], fs_):.2e}")
+    print(f"max abs. deviation of sens, batched vs SciPy  : {float(np.max(np.abs(sb[:a.subset] - ss_))):.2e}")
+    print(f"max abs. deviation of min_margin_pct vs SciPy : {float(np.max(np.abs(mb[:a.subset] - ms_))):.2e}")
+    print(f"max rel. deviation of f, NumPy vs batched     : {rel(fn_, fb):.2e}")
+    print(f"max rel. deviation of f, OpenTorsion vs SciPy : {rel(fo_, fs_[:n_ot]):.2e}")
+    _, peak_py = tracemalloc.get_traced_memory()
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f"peak memory: {rss:.0f} MiB resident (whole process, JAX runtime included), {peak_py / 2**20:.0f} MiB "
+          f"Python heap (tracemalloc); target < 2048 MiB")
+    print(f"ratios: batched/SciPy {thr_b / thr_s:.1f}, batched/NumPy {thr_b / thr_n:.1f}, "
+          f"batched/OpenTorsion {thr_b / thr_o:.0f}; target 500,000 designs/s: "
+          f"{'met' if thr_b >= 5e5 else 'NOT met'}")
+    print(f"ratio: {thr_b / thr_s:.1f}")
+
+
+if __name__ == "__main__":
+    main()
