@@ -202,6 +202,7 @@ def _twisted_vectors(a, b, x, lo, hi):
     factorisation; returns unit vectors w (n, m, B) and the Rayleigh-quotient-corrected eigenvalues (m, B)."""
     n = a.shape[0]
     tiny = jnp.finfo(x.dtype).tiny
+    a, b = a[:, None, :], b[:, None, :]  # (row, 1, B): broadcast over the mode axis
     b2 = b * b
 
     def safe(d):
@@ -240,11 +241,11 @@ def _batched_fast_soa(inertia, radius, stiffness):
     ab = jnp.abs(beta)
     zero = jnp.zeros_like(ab[:1])
     scale = jnp.max(alpha + jnp.concatenate([zero, ab]) + jnp.concatenate([ab, zero]), axis=0)
-    a = alpha / scale
-    b = beta / scale
+    a = alpha / scale[None]
+    b = beta / scale[None]
     x, lo, hi, converged = _eigenvalues_soa(a, b * b)
     w, x = _twisted_vectors(a, b, x, lo, hi)  # w: (e, m, B)
-    lam = x * scale
+    lam = x * scale[None]
     omega = jnp.sqrt(lam)
     s = sk[:, None, :] * w
     zrow = jnp.zeros_like(s[:1])
