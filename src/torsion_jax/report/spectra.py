@@ -1,0 +1,133 @@
+"""PNG figures of the spectrum command: PSD overlays, Campbell diagrams, order spectra (matplotlib, Agg).
+
+Imported lazily by `spectra.run_spectrum`; nothing else in the library imports matplotlib.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _db(P):
+    return 10.0 * np.log10(np.maximum(np.asarray(P, dtype=float), 1e-300))
+
+
+def _annotate(ax, peaks, designations, color, n_max=14):
+    """Label the most prominent designated peaks (unknowns only if room is left)."""
+    order = sorted(
+        range(len(peaks)), key=lambda i: (designations[i] == "unknown", -peaks[i].prominence_db)
+    )[:n_max]
+    for i in order:
+        p = peaks[i]
+        ax.plot([p.frequency_hz], [p.level_db], "v", color=color, ms=4)
+        ax.annotate(
+            designations[i],
+            (p.frequency_hz, p.level_db),
+            xytext=(0, 6),
+            textcoords="offset points",
+            fontsize=6,
+            rotation=90,
+            ha="center",
+            va="bottom",
+            color=color,
+        )
+
+
+def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", log_frequency: bool = True) -> Path:
+    """Measured (and simulated) PSD of one channel in dB, peaks annotated with their designations.
+
+    **Arguments:** `measured`, `simulated`: objects with `f`, `P`, `peaks`, `designations`, `quantity` (the
+    `spectra.ChannelSpectrum` of a run); `log_frequency`: log or linear frequency axis.
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, 5), dpi=110)
+    try:
+        sl = slice(1, None)  # DC left off (log axis)
+        ax.plot(measured.f[sl], _db(measured.P)[sl], lw=0.8, color="C0", label="measured")
+        _annotate(ax, measured.peaks, measured.designations, "C0")
+        if simulated is not None:
+            ax.plot(simulated.f[sl], _db(simulated.P)[sl], lw=0.8, color="C3", alpha=0.85, label="simulated")
+            _annotate(ax, simulated.peaks, simulated.designations, "C3", n_max=8)
+        if log_frequency:
+            ax.set_xscale("log")
+        unit = "(rad/s)²/Hz" if measured.quantity == "angular_velocity" else "rad²/Hz"
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_ylabel(f"PSD [dB re 1 {unit}]")
+        ax.set_title(title)
+        ax.grid(True, which="both", lw=0.3, alpha=0.6)
+        ax.legend(loc="upper right", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(path)
+    finally:
+        plt.close(fig)
+    return Path(path)
+
+
+def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None = None, n_orders: int = 12) -> Path:
+    """Campbell diagram of a ramp: spectrogram in dB over rotor speed and frequency, order lines (f = k·n/60) and
+    mode lines (horizontal)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 6), dpi=110)
+    try:
+        f = cb.frequency_hz
+        fmax = fmax_hz or f[-1]
+        keep = (f > 0) & (f <= fmax)
+        L = _db(cb.psd[:, keep])
+        lo = np.percentile(L, 5)
+        mesh = ax.pcolormesh(cb.rotor_speed_rpm, f[keep], L.T, shading="nearest", cmap="viridis", vmin=lo)
+        fig.colorbar(mesh, ax=ax, label="PSD [dB]")
+        rpm = np.array([cb.rotor_speed_rpm.min(), cb.rotor_speed_rpm.max()])
+        for name, order in sorted(cb.order_lines, key=lambda x: x[1])[-n_orders:]:
+            fo = order * rpm / 60.0
+            ax.plot(rpm, fo, "w--", lw=0.7)
+            if fo[-1] <= fmax:
+                ax.text(rpm[-1], fo[-1], f" {name}", color="w", fontsize=6, va="center")
+        for name, fm in cb.mode_lines:
+            if fm <= fmax:
+                ax.axhline(fm, color="r", lw=0.7, ls=":")
+                ax.text(rpm[0], fm, f"{name} ", color="r", fontsize=6, ha="right", va="center")
+        ax.set_ylim(f[keep][0], fmax)
+        ax.set_xlabel("rotor speed [rpm]")
+        ax.set_ylabel("frequency [Hz]")
+        ax.set_title(title or f"Campbell diagram: {cb.channel}")
+        fig.tight_layout()
+        fig.savefig(path)
+    finally:
+        plt.close(fig)
+    return Path(path)
+
+
+def order_spectrum_png(path: str | Path, orders, P, lines=(), *, title: str = "", max_order: float | None = None) -> Path:
+    """Order spectrum in dB (computed order tracking), with the model's excitation orders marked."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, 4.5), dpi=110)
+    try:
+        orders = np.asarray(orders)
+        top = max_order or min(orders[-1], 4.0 * max([o for _, o in lines], default=orders[-1] / 4))
+        keep = (orders > 0) & (orders <= top)
+        ax.plot(orders[keep], _db(P)[keep], lw=0.8)
+        for name, o in lines:
+            if o <= top:
+                ax.axvline(o, color="0.5", lw=0.5, ls=":")
+                ax.text(o, ax.get_ylim()[1], name, rotation=90, fontsize=6, va="top", ha="right", color="0.3")
+        ax.set_xscale("log")
+        ax.set_xlabel("order [-] (per rotor revolution)")
+        ax.set_ylabel("order PSD [dB re 1 unit²/order]")
+        ax.set_title(title)
+        ax.grid(True, which="both", lw=0.3, alpha=0.6)
+        fig.tight_layout()
+        fig.savefig(path)
+    finally:
+        plt.close(fig)
+    return Path(path)
