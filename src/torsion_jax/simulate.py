@@ -180,7 +180,8 @@ def make_context(
         noise_dt=dt,
         ratio=gear_ratio(model) if isinstance(model, DriveUnit) else 1.0 / rigid_mode(model)[i8],
         load_inertia=jeq,
-        load_angle0=jnp.zeros(()),
+        # the ramp's position loop starts from the sprocket angle of the static equilibrium (the start state)
+        load_angle0=static_equilibrium(model, tin)[i8] if ramp else jnp.zeros(()),
         ctrl_kp=jeq * wc**2,
         ctrl_kd=2.0 * jeq * wc,
         motor_dof=output_dof_index(model, "rotor"),
@@ -358,11 +359,32 @@ def static_equilibrium(model, motor_torque_Nm):
     return _static_equilibrium_newton(model, tin)
 
 
+@eqx.filter_jit
+def _rigid_rotation_drive_unit(model: DriveUnit, q0, w1):
+    """Speeds with every element rate zero, δ̇ = 0, the transmission-error rate included: ω2 = ω1,
+    ω3 = (r2 ω2 − ė1)/r3, ω4 = ω3, ω5 = (r4 ω4 − ė2)/r5, ω6 = ω7 = ω5, ω8 = (r7 ω7 − ėc)/r8."""
+    r = model.radius
+    w2 = w1
+    w3 = (r.pinion1 * w2 - excitation.transmission_error_rate(model, "mesh1", q0[1], w2)) / r.wheel1
+    w4 = w3
+    w5 = (r.pinion2 * w4 - excitation.transmission_error_rate(model, "mesh2", q0[3], w4)) / r.wheel2
+    w6 = w7 = w5
+    w8 = (r.chainring * w7 - excitation.transmission_error_rate(model, "chain", q0[6], w7)) / r.sprocket
+    return jnp.stack([w1, w2, w3, w4, w5, w6, w7, w8])
+
+
 def initial_state(model, motor_torque_Nm, rotor_speed_rpm):
-    """y0 = (static equilibrium, rigid rotation at the (start) speed)."""
+    """y0 = (static equilibrium, rigid rotation at the (start) speed).
+
+    For a `DriveUnit` the rotation is kinematically consistent with the transmission error at the start position
+    (every element rate δ̇ = 0), so no element starts with a spurious damping force; other models: ω1 · rigid_mode.
+    """
     w0 = rotor_speed_rpm[0] if isinstance(rotor_speed_rpm, (tuple, list)) else rotor_speed_rpm
     q0 = static_equilibrium(model, motor_torque_Nm)
-    return jnp.concatenate([q0, jnp.asarray(w0, dtype=jnp.float64) * RPM * rigid_mode(model)])
+    w1 = jnp.asarray(w0, dtype=jnp.float64) * RPM
+    if isinstance(model, DriveUnit):
+        return jnp.concatenate([q0, _rigid_rotation_drive_unit(model, q0, w1)])
+    return jnp.concatenate([q0, w1 * rigid_mode(model)])
 
 
 # --- solve ---------------------------------------------------------------------------------------------------------

@@ -138,7 +138,7 @@ class MeshVariation(eqx.Module):
         """`"rectangle"`, `"fourier"` or `None` for `mesh` (static: decided by which fields are present)."""
         if getattr(self, f"{mesh}_depth") is not None:
             return "rectangle"
-        if getattr(self, f"{mesh}_fourier_cos") is not None:
+        if getattr(self, f"{mesh}_fourier_cos") is not None or getattr(self, f"{mesh}_fourier_sin") is not None:
             return "fourier"
         return None
 
@@ -178,7 +178,10 @@ def mesh_stiffness_factor(model, mesh: str, pinion_angle):
         duty = getattr(mv, f"{mesh}_contact_ratio") - 1.0
         w = smoothed_rectangle(theta / (2.0 * math.pi), duty, mv.smoothing)
         return 1.0 + getattr(mv, f"{mesh}_depth") * (w - duty)
-    return 1.0 + _cos_sin_series(theta, getattr(mv, f"{mesh}_fourier_cos"), getattr(mv, f"{mesh}_fourier_sin"))
+    a, b = getattr(mv, f"{mesh}_fourier_cos"), getattr(mv, f"{mesh}_fourier_sin")
+    a = jnp.zeros_like(b) if a is None else a
+    b = jnp.zeros_like(a) if b is None else b
+    return 1.0 + _cos_sin_series(theta, a, b)
 
 
 def mesh_stiffness_factor_sharp(model, mesh: str, pinion_angle):
