@@ -1,0 +1,211 @@
+"""The model ladder of the paper's Table 6 (§2.8 steps a–f, §5.1, Figures 23–24): one effect added at a time.
+
+| variant | gears | shafts | bearings | freewheel | torque | structure |
+| --- | --- | --- | --- | --- | --- | --- |
+| A | flexible teeth | rigid | revolute joints | none (rigid) | constant | — |
+| B | flexible teeth | rigid | revolute joints | torsional rigidity | constant | — |
+| C | flexible teeth | flexible | joints (rigid) | torsional rigidity | constant | — (the 8-DOF model) |
+| D | flexible teeth | flexible | flexible (gear-centre lateral DOFs, seats on ground) | rigidity | constant | — |
+| E | as D | | | | + EMAG torque ripple | — |
+| F | as E | | | | | + test-rig structure (Craig–Bampton) |
+| G | as E | | | | | + housing (Craig–Bampton), replacing the test rig |
+
+"Constant torque" means no electromagnetic torque ripple; the broadband motor-torque noise and the known order
+excitations of `[excitation]` act in every variant (they are what makes a spectrum). The chain stays flexible
+throughout (it is a line-of-action contact like the teeth). Nonlinear sections of the design (backlash, mesh
+variation, freewheel law) are kept in every variant where their element is flexible.
+
+Where the design lacks what a step adds — `[bearings]`, `[test_rig]`, `[housing]`, `[torque_ripple]` — the
+step uses the package defaults (`model/embd.py`: catalogue-range bearing stiffness, disc-equivalent lateral masses,
+the shipped bodies) or, for a missing torque-ripple table, adds nothing; the variant's description says so. Nothing
+is fitted to a measurement.
+
+`run_ladder(args)`: each variant's spectrum at the measurement's operating point by the frequency-domain fast path
+(`freqresp` — the exact steady-state PSD of the linearised model; no transient), its misfit against the measurement
+(`fit.misfit_db`, RMS of the log-PSD difference over the band [dB]) and its modes; `DIR/ladder.json` (CONTRACT §3,
+schema `torsion-jax/ladder/1`), `DIR/ladder.png` (every step against the measurement, like Figure 23),
+`DIR/ladder_last.png` (the last step against the measurement, like Figure 24) and a Table 7 for the last step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+VARIANTS: dict[str, str] = {
+    "A": "flexible teeth, rigid shafts, revolute joints, no freewheel, constant torque",
+    "B": "flexible teeth, rigid shafts, revolute joints, freewheel torsional rigidity, constant torque",
+    "C": "flexible teeth, flexible shafts, rigid bearing joints, freewheel rigidity, constant torque (8-DOF model)",
+    "D": "flexible teeth, flexible shafts, flexible bearings, freewheel rigidity, constant torque",
+    "E": "flexible teeth, flexible shafts, flexible bearings, freewheel rigidity, EMAG torque",
+    "F": "as E, with the flexible test-rig structure carrying the bearing seats",
+    "G": "as E, with the flexible housing structure carrying the bearing seats",
+}
+RIGID_SHAFTS = ("rotorshaft", "intermediate_shaft", "driveshaft")
+
+
+def _drive_of(model):
+    from .model.embd import ExtendedDriveUnit
+
+    return model.drive if isinstance(model, ExtendedDriveUnit) else model
+
+
+def _without_ripple(drive):
+    import equinox as eqx
+
+    if drive.torque_ripple is None:
+        return drive
+    return eqx.tree_at(lambda m: m.torque_ripple, drive, None, is_leaf=lambda x: x is None)
+
+
+def ladder_model(model, name: str, *, analysis_band_hz: float | None = None):
+    """The ladder variant `name` (A–G) of `model` (a `DriveUnit` or an `ExtendedDriveUnit`).
+
+    **Returns:** `(variant_model, notes)` where `notes` lists what came from package defaults (empty when everything
+    came from the design).
+    """
+    from .model.embd import (
+        BODY_KINDS,
+        ExtendedDriveUnit,
+        build_structure,
+        make_bearings,
+        stage_geometry,
+    )
+
+    if name not in VARIANTS:
+        raise ValueError(f"ladder variant {name!r}; expected one of {', '.join(VARIANTS)}")
+    drive = _drive_of(model)
+    ext = model if isinstance(model, ExtendedDriveUnit) else None
+    notes: list[str] = []
+    if name in "ABCD":
+        drv = _without_ripple(drive)
+    else:
+        drv = drive
+        if drive.torque_ripple is None:
+            notes.append("no [torque_ripple] in the design: no EMAG ripple added")
+    if name == "A":
+        return ExtendedDriveUnit(drive=drv, rigid_elements=RIGID_SHAFTS + ("freewheel",)), notes
+    if name == "B":
+        return ExtendedDriveUnit(drive=drv, rigid_elements=RIGID_SHAFTS), notes
+    if name == "C":
+        return drv, notes
+    if ext is not None and ext.bearings is not None:
+        bearings = ext.bearings
+    else:
+        bearings = make_bearings(drive, defaults=True)
+        notes.append("no [bearings] in the design: package-default bearings")
+    seats = {"D": "ground", "E": "ground", "F": "test_rig", "G": "housing"}[name]
+    bearings = dataclasses.replace(bearings, seats=seats)
+    bodies = {}
+    if seats in BODY_KINDS:
+        body = getattr(ext, seats, None) if ext is not None else None
+        if body is None:
+            centres, _ = stage_geometry(drive, bearings)
+            band = float(drive.excitation.noise_bandwidth_hz) if analysis_band_hz is None else analysis_band_hz
+            body = build_structure(seats, centres, {}, band, defaults=True)
+            notes.append(f"no [{seats}] in the design: the package's {seats.replace('_', ' ')} body")
+        bodies[seats] = body
+    return ExtendedDriveUnit(drive=drv, bearings=bearings, **bodies), notes
+
+
+def _variant_modes(model) -> list[float]:
+    from .modal import frequencies_hz
+
+    return [float(f) for f in np.asarray(frequencies_hz(model))]
+
+
+def ladder(model, measurement, *, variants: str = "ABCDEFG", band_hz: float | None = None):
+    """Every variant's misfit, modes and spectrum against one steady measurement (frequency-domain fast path).
+
+    **Returns:** dict with `variants` (list of {name, description, misfit_db, modes_hz, notes, psd}), `freqs_hz`,
+    `measured_psd` (band bins, channels), `channels`, `runs` (the prepared measured spectra, fit.RunSpectra).
+    """
+    from . import fit
+
+    if measurement.run != "steady":
+        raise InputError(
+            f"{measurement.path or measurement.name}: key 'run' has value {measurement.run!r}; expected 'steady' "
+            "(the ladder compares steady-state spectra at one operating point)."
+        )
+    opts = fit.FitOptions() if band_hz is None else fit.FitOptions(bands=((1.0, float(band_hz)),))
+    base_runs, _ = fit.prepare_runs(ladder_model(model, "C")[0], [measurement], opts)
+    out = []
+    for name in variants:
+        vm, notes = ladder_model(model, name)
+        try:
+            runs, _ = fit.prepare_runs(vm, [measurement], opts)
+        except InputError:
+            runs = base_runs  # variants with merged DOFs read the same measured spectra (prepared on the 8-DOF model)
+        mis = fit.misfit_db(vm, runs, options=opts)
+        psd = np.asarray(fit._model_psd(vm, runs[0], opts.include_tones, None))
+        out.append(dict(name=name, description=VARIANTS[name] + ("" if not notes else " (" + "; ".join(notes) + ")"),
+                        misfit_db=float(mis), modes_hz=_variant_modes(vm), notes=notes, psd=psd, model=vm,
+                        freqs_hz=np.asarray(runs[0].freqs_hz)))
+    run = base_runs[0]
+    return dict(variants=out, freqs_hz=np.asarray(run.freqs_hz), measured_psd=np.asarray(run.psd),
+                channels=run.channels, runs=base_runs)
+
+
+def table7_last(result, measurement, *, min_prominence_db: float = 6.0) -> list[dict]:
+    """Table 7 of the last step: measured and simulated peaks (per channel) paired by designation, with deviation %."""
+    from . import spectra
+
+    last = result["variants"][-1]
+    model = last["model"]
+    f = result["freqs_hz"]
+    rpm = float(measurement.mean_rotor_speed_rpm)
+    modes = last["modes_hz"]
+    rows = []
+    for c, ch in enumerate(result["channels"]):
+        pm = spectra.find_peaks(f, result["measured_psd"][:, c], min_prominence_db=min_prominence_db)
+        ps = spectra.find_peaks(f, last["psd"][:, c], min_prominence_db=min_prominence_db)
+        df = float(result["runs"][0].df_hz)
+        des = lambda p: (p.frequency_hz, p.level_db,  # noqa: E731
+                         spectra.designate(p.frequency_hz, model, rpm, modes_hz=modes, df_hz=df))
+        for r in spectra.table7([des(p) for p in pm], [des(p) for p in ps]):
+            rows.append(dict(channel=ch, **r))
+    return rows
+
+
+def run_ladder(args) -> str:
+    """`torsion-jax ladder DESIGN MEAS.json --out DIR` (CONTRACT §3)."""
+    from .design import load_design
+    from .measurement import read_measurement
+    from .model.drive_unit import DOFS
+    from .outputs import atomic_dir, to_json
+
+    model = load_design(args.design)
+    meas = read_measurement(args.measurement, dofs=DOFS)
+    band = getattr(args, "band_hz", None)
+    res = ladder(model, meas, band_hz=band)
+    rows = table7_last(res, meas)
+    obj = {
+        "schema": "torsion-jax/ladder/1",
+        "measurement": meas.name,
+        "design": model.name,
+        "operating_point": {"motor_torque_Nm": float(meas.motor_torque_Nm),
+                            "rotor_speed_rpm": float(meas.mean_rotor_speed_rpm)},
+        "method": "frequency-domain steady-state PSD of each linearised variant (freqresp); misfit as fit.misfit_db",
+        "variants": [{k: v[k] for k in ("name", "description", "misfit_db", "modes_hz")} for v in res["variants"]],
+        "table7": {"variant": res["variants"][-1]["name"], "rows": rows},
+    }
+    out = Path(args.out)
+    from .report.ladder import ladder_last_png, ladder_png
+
+    with atomic_dir(out) as tmp:
+        (tmp / "ladder.json").write_text(to_json(obj))
+        ladder_png(tmp / "ladder.png", res, title=f"{model.name}: model ladder vs {meas.name}")
+        ladder_last_png(tmp / "ladder_last.png", res, title=f"{model.name}: variant G vs {meas.name}")
+    lines = [f"{model.name} ladder at {meas.motor_torque_Nm:g} N m, {meas.mean_rotor_speed_rpm:.0f} rpm vs {meas.name}:"]
+    for v in res["variants"]:
+        lines.append(f"  {v['name']}  misfit {v['misfit_db']:6.2f} dB  {len(v['modes_hz']):3d} modes  {v['description']}")
+    lines.append(f"Table 7 ({res['variants'][-1]['name']}): {len(rows)} paired peaks")
+    for r in rows[:20]:
+        lines.append(f"  {r['channel']:<18} {r['designation']:<32} {r['measured_hz']:9.1f} {r['simulated_hz']:9.1f} "
+                     f"{r['deviation_pct']:+7.2f} %")
+    lines.append(f"wrote {out / 'ladder.json'}, {out / 'ladder.png'}, {out / 'ladder_last.png'}")
+    return "\n".join(lines)
