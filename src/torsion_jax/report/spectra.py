@@ -85,7 +85,14 @@ def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None
         keep = (f > 0) & (f <= fmax)
         L = _db(cb.psd[:, keep])
         lo = np.percentile(L, 5)
-        mesh = ax.pcolormesh(cb.rotor_speed_rpm, f[keep], L.T, shading="nearest", cmap="viridis", vmin=lo)
+        # slices in order of their (measured) speed, which vibration can make locally non-monotone in time
+        o = np.argsort(cb.rotor_speed_rpm, kind="stable")
+        x = cb.rotor_speed_rpm[o]
+        mid = 0.5 * (x[1:] + x[:-1])
+        xe = np.concatenate([[x[0] - (mid[0] - x[0]) if x.size > 1 else x[0] - 1], mid, [x[-1] + (x[-1] - mid[-1]) if x.size > 1 else x[-1] + 1]])
+        fk = f[keep]
+        fe = np.concatenate([[fk[0] - 0.5 * (fk[1] - fk[0])], 0.5 * (fk[1:] + fk[:-1]), [fk[-1] + 0.5 * (fk[-1] - fk[-2])]])
+        mesh = ax.pcolormesh(xe, fe, L[o].T, shading="flat", cmap="viridis", vmin=lo)
         fig.colorbar(mesh, ax=ax, label="PSD [dB]")
         rpm = np.array([cb.rotor_speed_rpm.min(), cb.rotor_speed_rpm.max()])
         for name, order in sorted(cb.order_lines, key=lambda x: x[1])[-n_orders:]:
