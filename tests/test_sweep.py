@@ -282,3 +282,50 @@ def test_csv_fallback_without_pyarrow(tmp_path, rdu1, monkeypatch):
     mem, _ = sw.sweep(rdu1, r, 12, method="random", seed=1, rpm=RPM, chunk=12)
     np.testing.assert_allclose(df["f3_hz"].to_numpy(), mem["f3_hz"], rtol=1e-15)
     assert df["critical_order"].tolist() == list(mem["critical_order"])
+
+
+def test_extended_model_sweep_equals_single_design(rdu1):
+    """The generic path on the eMBD model (lateral bearing DOFs): a swept design equals `frequencies_hz`."""
+    embd = pytest.importorskip("torsion_jax.model.embd")
+    x = embd.build_extended(rdu1)
+    r = sw.parse_param_ranges(["stiffness.mesh1=6e6:1e7", "bearings.pinion1_stiffness=1e7:1e8:log"], x)
+    table, s = sw.sweep(x, r, 6, method="random", seed=2, rpm=RPM, chunk=6, track=False)
+    n_modes = len(s["nominal_frequencies_hz"])
+    assert n_modes > 7  # the lateral DOFs add modes
+    for i in (0, 5):
+        mdl = tj.set_params(x, {n.name: table[n.name][i] for n in r})
+        f = np.asarray(tj.frequencies_hz(mdl))
+        np.testing.assert_allclose([table[f"f{k + 1}_hz"][i] for k in range(n_modes)], f, rtol=1e-10)
+        best, _ = _margin_loop(f, excitation_orders(x), RPM)
+        assert table["min_margin_pct"][i] == pytest.approx(best, rel=1e-10, abs=1e-10)
+
+
+def test_margin_improvements_are_exact_and_ranked(rdu1):
+    base, changes = sw.margin_improvements(rdu1, RPM, top=5)
+    assert len(changes) == 5 and len({c["parameter"] for c in changes}) == 5
+    scores = [c["score_pct"] for c in changes]
+    assert scores == sorted(scores, reverse=True)
+    orders = excitation_orders(rdu1)
+    for c in changes:
+        p = float(tj.get_param(rdu1, c["parameter"]))
+        f = np.asarray(tj.frequencies_hz(tj.set_params(rdu1, {c["parameter"]: p * c["factor"]})))
+        best, per_mode = _margin_loop(f, orders, RPM)
+        np.testing.assert_allclose(c["mode_margin_pct"], per_mode, rtol=1e-10, atol=1e-10)
+        assert c["score_pct"] == pytest.approx(np.minimum(per_mode, sw.MARGIN_CAP_PCT).sum(), rel=1e-12)
+        assert c["gain_pct"] == pytest.approx(c["score_pct"] - base["score_pct"], rel=1e-12, abs=1e-12)
+    _, per0 = _margin_loop(np.asarray(tj.frequencies_hz(rdu1)), orders, RPM)
+    assert base["score_pct"] == pytest.approx(np.minimum(per0, sw.MARGIN_CAP_PCT).sum(), rel=1e-12)
+
+
+def test_response_levels_equal_single_design_psd(rdu1):
+    freqresp = pytest.importorskip("torsion_jax.freqresp")
+    r = sw.parse_param_ranges(["stiffness.chain=6e5:1.4e6"], rdu1)
+    table, _ = sw.sweep(rdu1, r, 2, method="random", seed=0, rpm=RPM, chunk=2, operating_points=[(4.0, 1680.0)],
+                        sensitivities=False, track=False)
+    f = sw.response_grid_hz()
+    for i in range(2):
+        mdl = tj.set_params(rdu1, {"stiffness.chain": table["stiffness.chain"][i]})
+        S = np.asarray(freqresp.response_psd(mdl, 4.0, 1680.0, f, dofs=("rotor", "driveshaft")))
+        lv = 10 * np.log10(S.sum(axis=0) * (f[1] - f[0]))
+        np.testing.assert_allclose([table["op1_rotor_rms_db"][i], table["op1_driveshaft_rms_db"][i]], lv,
+                                   rtol=1e-10, atol=1e-10)
