@@ -73,6 +73,8 @@ def test_spectrum_on_the_campaign(spectrum_run, short_campaign):
         assert r["deviation_pct"] == pytest.approx(100 * (r["simulated_hz"] / r["measured_hz"] - 1), abs=1e-9)
         if r["designation"] in ("rotor order 1", "mesh1 x1", "mesh1 x2", "mesh2 x1"):
             assert abs(r["deviation_pct"]) < 1.0 + 100 * 1.5 * df / r["measured_hz"]
+    for u in obj["unmatched"]:
+        assert u["side"] in ("measured", "simulated") and u["measurement"] == "rated"
     assert obj["runs"][0]["simulated"]["source"] in (
         "simulate.simulate_like",
         "freqresp.response_psd (linear model, frequency domain)",

@@ -180,8 +180,11 @@ def test_table7_pairs_by_designation_then_frequency():
     assert r["measured_hz"] == 640.5 and r["simulated_hz"] == 608.7 and r["paired_by"] == "frequency"
     assert r["deviation_pct"] == pytest.approx(100 * (608.7 - 640.5) / 640.5, rel=1e-12)
     assert rows[0]["deviation_pct"] == pytest.approx(100 * (27.9 - 28.0) / 28.0, rel=1e-12)
-    text = sp.format_table7(rows, "rated")
-    assert "mode 2" in text and "-4.96" in text
+    m_only, s_only = sp.unpaired(meas, sim, rows)
+    assert [p["frequency_hz"] for p in m_only] == [4000.0]
+    assert [p["designation"] for p in s_only] == ["mode 3"]
+    text = sp.format_table7(rows, "rated", m_only, s_only)
+    assert "mode 2" in text and "-4.96" in text and "simulated only: mode 3 1452.2 Hz" in text
 
 
 # --- order tracking and Campbell ---------------------------------------------------------------------------------------

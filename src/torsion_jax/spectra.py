@@ -568,7 +568,24 @@ def table7(measured_peaks, simulated_peaks, *, max_shift_rel: float = 0.25) -> l
     return sorted(rows, key=lambda r: r["measured_hz"])
 
 
-def format_table7(rows: list[dict], title: str = "") -> str:
+def unpaired(measured_peaks, simulated_peaks, rows: list[dict]) -> tuple[list[dict], list[dict]]:
+    """The peaks that `table7` left unpaired: (measured only, simulated only), as `{frequency_hz, level_db,
+    designation}`. Measured-only designated lines are what the model does not excite (e.g. torque-ripple orders)."""
+    used_m = {r["measured_hz"] for r in rows}
+    used_s = {r["simulated_hz"] for r in rows}
+
+    def rest(peaks, used):
+        out = []
+        for p in peaks:
+            f, lvl, des = _pk(p)
+            if f not in used:
+                out.append(dict(frequency_hz=f, level_db=lvl, designation=des))
+        return out
+
+    return rest(measured_peaks, used_m), rest(simulated_peaks, used_s)
+
+
+def format_table7(rows: list[dict], title: str = "", measured_only=(), simulated_only=()) -> str:
     """Plain-text Table 7: designation, measured Hz, simulated Hz, deviation %."""
     out = [title] if title else []
     out.append(f"{'designation':<44} {'measured [Hz]':>14} {'simulated [Hz]':>15} {'deviation [%]':>14}")
@@ -578,6 +595,13 @@ def format_table7(rows: list[dict], title: str = "") -> str:
         )
     if not rows:
         out.append("(no peaks paired)")
+    for label, peaks in (("measured only", measured_only), ("simulated only", simulated_only)):
+        named = [p for p in peaks if p["designation"] != "unknown"]
+        n_unknown = len(peaks) - len(named)
+        if peaks:
+            items = ", ".join(f"{p['designation']} {p['frequency_hz']:.1f} Hz" for p in named)
+            extra = f"{n_unknown} unknown" if n_unknown else ""
+            out.append(f"{label}: " + "; ".join(x for x in (items, extra) if x))
     return "\n".join(out)
 
 
@@ -868,7 +892,7 @@ def run_spectrum(args) -> str:
         specs.append(nper)
 
     sim_duration = getattr(args, "sim_duration", None)
-    runs, comparison, table_texts, figures = [], [], [], []
+    runs, comparison, unmatched, table_texts, figures = [], [], [], [], []
     modes_hz = zeta = None
     if model is not None:
         from .modal import damped_modes, frequencies_hz
@@ -919,10 +943,15 @@ def run_spectrum(args) -> str:
                 run["simulated"]["channels"] = [dict(name=c.name, peaks=_peaks_json(c)) for c in sim_chans]
                 if m.run != "ramp":
                     for c, s in zip(chans, sim_chans, strict=True):
-                        rows = table7(_peaks_json(c), _peaks_json(s))
+                        pm, ps = _peaks_json(c), _peaks_json(s)
+                        rows = table7(pm, ps)
+                        m_only, s_only = unpaired(pm, ps, rows)
                         for r in rows:
                             comparison.append(dict(measurement=m.name, channel=c.name) | r)
-                        table_texts.append(format_table7(rows, f"{m.name} / {c.name} (rotor {rpm:.1f} rpm)"))
+                        for side, peaks in (("measured", m_only), ("simulated", s_only)):
+                            unmatched.extend(dict(measurement=m.name, channel=c.name, side=side) | p for p in peaks)
+                        title = f"{m.name} / {c.name} (rotor {rpm:.1f} rpm)"
+                        table_texts.append(format_table7(rows, title, m_only, s_only))
         figures.append((m, chans, sim_chans))
         runs.append(run)
 
@@ -930,6 +959,7 @@ def run_spectrum(args) -> str:
     if model is not None:
         obj["design"] = model.name
         obj["comparison"] = comparison
+        obj["unmatched"] = unmatched
     with atomic_dir(args.out) as tmp:
         from .outputs import write_text_atomic
 
