@@ -171,7 +171,7 @@ def test_resolve_design_for(written, tmp_path, rdu1):
         resolve_design_for([other], None)
 
 
-# --- every bad sidecar -------------------------------------------------------------------------------------------------
+# --- every bad sidecar ------------------------------------------------------------------------------------------------
 
 
 def _mutate(obj, path, value=KeyError):
@@ -268,7 +268,7 @@ def test_record_too_short_for_caller(written):
         read_measurement(path, min_duration_s=2.0)
 
 
-# --- every bad CSV data file ----------------------------------------------------------------------------------------------
+# --- every bad CSV data file ------------------------------------------------------------------------------------------
 
 
 def _csv_rows(p: Path):
@@ -348,7 +348,7 @@ def test_truncated_csv_and_missing_data(written, tmp_path):
         read_measurement(p)
 
 
-# --- bad UFF files ----------------------------------------------------------------------------------------------------------
+# --- bad UFF files ----------------------------------------------------------------------------------------------------
 
 
 def test_bad_uff(written, tmp_path):
@@ -373,7 +373,7 @@ def test_bad_uff(written, tmp_path):
         read_measurement(p)
 
 
-# --- property-based corruption ---------------------------------------------------------------------------------------------
+# --- property-based corruption ----------------------------------------------------------------------------------------
 
 _HSET = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -511,7 +511,7 @@ def test_corrupt_uff_never_silently_wrong(written, key, data):
                     if a <= pos < b:
                         keep[(pos - a) // 8, ch] = False
             else:
-                for ch, (a, b) in enumerate(_uff_data_regions(raw, 0)):
+                for ch, (a, _) in enumerate(_uff_data_regions(raw, 0)):
                     end = raw.find(b"    -1", a)
                     if a <= pos < end:  # 4 values of 20 characters per line
                         line = raw[a:pos].count(b"\n")

@@ -21,7 +21,7 @@ def noise():
     return np.random.default_rng(0).standard_normal((2, 6000))
 
 
-# --- Welch and the STFT against scipy ----------------------------------------------------------------------------------
+# --- Welch and the STFT against scipy ---------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("nperseg, noverlap", [(1024, None), (1000, 300), (777, 0), (256, 255)])
@@ -127,7 +127,7 @@ def test_false_alarm_threshold_grows_with_scatter():
     assert few > many > 0
 
 
-# --- designations -------------------------------------------------------------------------------------------------------
+# --- designations -----------------------------------------------------------------------------------------------------
 
 
 def test_designate_orders_modes_sidebands(rdu1):
@@ -187,7 +187,7 @@ def test_table7_pairs_by_designation_then_frequency():
     assert "mode 2" in text and "-4.96" in text and "simulated only: mode 3 1452.2 Hz" in text
 
 
-# --- order tracking and Campbell ---------------------------------------------------------------------------------------
+# --- order tracking and Campbell --------------------------------------------------------------------------------------
 
 
 def _ramp_signal(k_order=13.0, fs=4096.0, dur=4.0, rpm0=600.0, rpm1=1800.0):

@@ -202,7 +202,8 @@ def _check_keys(path: Path, obj: Any, where: str, required: Sequence[str], optio
     for k in obj:
         if k not in required and k not in optional:
             raise InputError(
-                f"{path}: unknown key '{_join(where, k)}'; expected one of: {', '.join(list(required) + list(optional))}."
+                f"{path}: unknown key '{_join(where, k)}'; expected one of: "
+                f"{', '.join(list(required) + list(optional))}."
             )
     for k in required:
         if k not in obj:
@@ -272,7 +273,8 @@ def _load_sidecar(path: Path) -> dict:
     except ValueError as exc:
         if isinstance(exc, json.JSONDecodeError):
             raise InputError(
-                f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno}); expected a {FORMAT} sidecar."
+                f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno}); expected a {FORMAT} "
+                "sidecar."
             ) from None
         raise InputError(
             f"{path}: holds the non-finite constant {exc.args[0]}; expected finite JSON numbers."
@@ -284,7 +286,7 @@ def _load_sidecar(path: Path) -> dict:
     return obj
 
 
-# --- reading ------------------------------------------------------------------------------------------------------------
+# --- reading ----------------------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -490,7 +492,8 @@ def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
     if bad.size:
         i = int(bad[0]) + 1
         raise InputError(
-            f"{dp}: {where} is not increasing at sample {i} ({float(t[i - 1])!r} then {float(t[i])!r}); expected strictly increasing times [s]."
+            f"{dp}: {where} is not increasing at sample {i} ({float(t[i - 1])!r} then {float(t[i])!r}); expected "
+            "strictly increasing times [s]."
         )
     n = t.size
     idx = np.arange(n, dtype=float)
@@ -508,7 +511,8 @@ def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
     worst = int(np.argmax(np.abs(resid)))
     if abs(resid[worst]) > TIME_JITTER_FRACTION / fs:
         raise InputError(
-            f"{dp}: {where} is irregular at sample {worst} (t = {float(t[worst])!r} s is {resid[worst] * fs:+.3g} sample "
+            f"{dp}: {where} is irregular at sample {worst} (t = {float(t[worst])!r} s is {resid[worst] * fs:+.3g} "
+            "sample "
             f"periods off the uniform grid); expected evenly spaced times at {fs:g} Hz."
         )
 
@@ -521,7 +525,8 @@ def _check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: 
         if not finite.all():
             i = int(np.flatnonzero(~finite)[0])
             raise InputError(
-                f"{dp}: channel '{ch.name}' has the non-finite sample {float(x[i])!r} at sample {i} (t = {i / fs:.6g} s); "
+                f"{dp}: channel '{ch.name}' has the non-finite sample {float(x[i])!r} at sample {i} (t = {i / fs:.6g} "
+                "s); "
                 "expected finite values."
             )
         big = np.abs(x) > PLAUSIBLE_ABS_MAX
@@ -529,7 +534,8 @@ def _check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: 
             i = int(np.flatnonzero(big)[0])
             raise InputError(
                 f"{dp}: channel '{ch.name}' has the value {x[i]:.6g} {ch.unit} at sample {i}; expected a physically "
-                f"plausible {ch.quantity} within ±{PLAUSIBLE_ABS_MAX:g} {ch.unit} (corrupted file or wrong byte order?)."
+                f"plausible {ch.quantity} within ±{PLAUSIBLE_ABS_MAX:g} {ch.unit} (corrupted file or wrong byte "
+                "order?)."
             )
         lo, hi = float(x.min()), float(x.max())
         if hi == lo:
@@ -544,7 +550,7 @@ def _check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: 
                 )
 
 
-# --- CSV ----------------------------------------------------------------------------------------------------------------
+# --- CSV --------------------------------------------------------------------------------------------------------------
 
 
 def _read_csv(dp: Path, sc: _Sidecar) -> np.ndarray:
@@ -596,9 +602,10 @@ def _csv_locate_error(dp: Path, body: list[str], expected: list[str]) -> None:
         cells = line.split(",")
         if len(cells) != ncol:
             raise InputError(
-                f"{dp}: line {row} has {len(cells)} fields ({line[:60]!r}); expected {ncol} (time_s and one per channel)."
+                f"{dp}: line {row} has {len(cells)} fields ({line[:60]!r}); expected {ncol} (time_s and one per "
+                "channel)."
             )
-        for name, cell in zip(expected, cells):
+        for name, cell in zip(expected, cells, strict=True):
             try:
                 float(cell)
             except ValueError:
@@ -607,7 +614,7 @@ def _csv_locate_error(dp: Path, body: list[str], expected: list[str]) -> None:
                 ) from None
 
 
-# --- UFF58 --------------------------------------------------------------------------------------------------------------
+# --- UFF58 ------------------------------------------------------------------------------------------------------------
 
 
 def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
@@ -632,7 +639,7 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
             f"{sc.data_path.name}'s sidecar; the file may be truncated)."
         )
     cols = []
-    for j, (ds, ch) in enumerate(zip(sets, sc.channels)):
+    for j, (ds, ch) in enumerate(zip(sets, sc.channels, strict=True)):
         where = f"dataset {j + 1}"
         if types[j] != 58 or ds.get("type") != 58:
             raise InputError(f"{dp}: {where} is of type {types[j]}; expected dataset 58 for channel '{ch.name}'.")
@@ -648,7 +655,8 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
             )
         if ds.get("abscissa_spec_data_type") not in (0, 17):
             raise InputError(
-                f"{dp}: {where} ('{ch.name}') has abscissa data type {ds.get('abscissa_spec_data_type')!r}; expected 17 (time)."
+                f"{dp}: {where} ('{ch.name}') has abscissa data type {ds.get('abscissa_spec_data_type')!r}; expected "
+                "17 (time)."
             )
         odt = ds.get("ord_data_type")
         if odt not in (2, 4):
@@ -680,7 +688,8 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
             inc = float(ds.get("abscissa_inc", float("nan")))
             if not math.isfinite(inc) or inc <= 0 or abs(inc * sc.fs - 1.0) > SAMPLE_RATE_RTOL:
                 raise InputError(
-                    f"{dp}: {where} ('{ch.name}') has abscissa increment {inc!r} s ({(1 / inc) if inc else float('inf'):.6g} Hz); "
+                    f"{dp}: {where} ('{ch.name}') has abscissa increment {inc!r} s "
+                    f"({(1 / inc) if inc else float('inf'):.6g} Hz); "
                     f"expected 1/sample_rate_hz = {1.0 / sc.fs:.6g} s ({sc.fs:g} Hz, from the sidecar)."
                 )
         elif spacing == 0:
@@ -698,7 +707,7 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
     return np.ascontiguousarray(np.stack(cols, axis=1))
 
 
-# --- writing ------------------------------------------------------------------------------------------------------------
+# --- writing ----------------------------------------------------------------------------------------------------------
 
 
 def _validate_for_write(meas: Measurement) -> None:
@@ -854,7 +863,7 @@ def _write_csv(dest: Path, meas: Measurement) -> None:
         np.savetxt(fh, table, delimiter=",", fmt="%.17g", header=header, comments="")
 
 
-# --- designs for measurements ---------------------------------------------------------------------------------------------
+# --- designs for measurements -----------------------------------------------------------------------------------------
 
 
 def resolve_design_for(measurements: Sequence[Measurement], design_arg: str | Path | None):

@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -199,7 +199,7 @@ def spectrogram(x, fs: float, nperseg: int, noverlap: int | None = None, window=
     return np.fft.rfftfreq(nperseg, 1.0 / float(fs)), t, jnp.swapaxes(S, -1, -2)
 
 
-# --- peaks --------------------------------------------------------------------------------------------------------------
+# --- peaks ------------------------------------------------------------------------------------------------------------
 
 
 class Peak(NamedTuple):
@@ -352,9 +352,7 @@ def pick_peaks(
     th_t = false_alarm_prominence_db(n_samples, nperseg, noverlap, wlen_bins=TONAL_WLEN_BINS, smooth_bins=1)
     th_b = false_alarm_prominence_db(n_samples, nperseg, noverlap, wlen_bins=None, smooth_bins=BROAD_SMOOTH_BINS)
     tonal = find_peaks(f, P, min_prominence_db=th_t, wlen_bins=TONAL_WLEN_BINS, fmin=fmin, fmax=fmax)
-    broad = find_peaks(
-        f, P, min_prominence_db=th_b, smooth_bins=BROAD_SMOOTH_BINS, fmin=fmin, fmax=fmax, kind="broad"
-    )
+    broad = find_peaks(f, P, min_prominence_db=th_b, smooth_bins=BROAD_SMOOTH_BINS, fmin=fmin, fmax=fmax, kind="broad")
     t_idx = np.array([p.index for p in tonal])
     broad = [b for b in broad if not (t_idx.size and np.min(np.abs(t_idx - b.index)) <= BROAD_SMOOTH_BINS)]
     allp = tonal + broad
@@ -363,7 +361,7 @@ def pick_peaks(
     return sorted(allp, key=lambda p: p.frequency_hz)
 
 
-# --- designations -------------------------------------------------------------------------------------------------------
+# --- designations -----------------------------------------------------------------------------------------------------
 
 
 class Line(NamedTuple):
@@ -498,7 +496,7 @@ def designate(
     return designate_with(float(frequency_hz), lines)
 
 
-# --- Table 7 --------------------------------------------------------------------------------------------------------------
+# --- Table 7 ----------------------------------------------------------------------------------------------------------
 
 
 def _pk(p) -> tuple[float, float, str]:
@@ -605,7 +603,7 @@ def format_table7(rows: list[dict], title: str = "", measured_only=(), simulated
     return "\n".join(out)
 
 
-# --- order tracking -----------------------------------------------------------------------------------------------------
+# --- order tracking ---------------------------------------------------------------------------------------------------
 
 
 def _cubic_interp(x, u):
@@ -666,7 +664,8 @@ def order_spectrum(
     speed = np.asarray(speed_rad_s, dtype=np.float64)
     if speed.min() <= 0:
         raise InputError(
-            f"{where}: the reference speed reaches {speed.min():.4g} rad/s; expected a positive speed for order tracking."
+            f"{where}: the reference speed reaches {speed.min():.4g} rad/s; expected a positive speed for order "
+            "tracking."
         )
     if samples_per_rev is None:
         samples_per_rev = 1 << math.ceil(math.log2(fs / (speed.min() / TWO_PI)))
@@ -675,11 +674,13 @@ def order_spectrum(
         revs_per_segment = 1 << int(math.floor(math.log2(max(1.0, 2 * revs / (min_segments + 1)))))
     nper = int(revs_per_segment * samples_per_rev)
     if nper > xr.shape[0]:
-        raise InputError(f"{where}: {revs:.3g} revolutions are too few for order segments of {revs_per_segment} revolutions.")
+        raise InputError(
+            f"{where}: {revs:.3g} revolutions are too few for order segments of {revs_per_segment} revolutions."
+        )
     return welch(xr, float(samples_per_rev), nper)
 
 
-# --- Campbell -------------------------------------------------------------------------------------------------------------
+# --- Campbell ---------------------------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -771,7 +772,7 @@ def campbell(meas, channel: str, model=None, *, nperseg: int | None = None, mode
     return Campbell(np.asarray(f), np.asarray(t), rpm, np.asarray(S).T, order_lines, mode_lines, channel)
 
 
-# --- the spectrum command ---------------------------------------------------------------------------------------------------
+# --- the spectrum command ---------------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -877,7 +878,9 @@ def run_spectrum(args) -> str:
     names = [m.name for m in meas_list]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
-        raise InputError(f"{paths[names.index(dup)]}: two measurements are named {dup!r}; expected distinct sidecar names.")
+        raise InputError(
+            f"{paths[names.index(dup)]}: two measurements are named {dup!r}; expected distinct sidecar names."
+        )
     if model is None and any(m.design is not None for m in meas_list):
         model = resolve_design_for(meas_list, None)
         from .model.drive_unit import dof_names
@@ -885,7 +888,9 @@ def run_spectrum(args) -> str:
         for m in meas_list:
             bad = [c for c in m.channels if c.dof not in dof_names(model)]
             if bad:
-                raise InputError(f"{m.path}: channel '{bad[0].name}' names dof {bad[0].dof!r}; expected one of the model's DOFs.")
+                raise InputError(
+                    f"{m.path}: channel '{bad[0].name}' names dof {bad[0].dof!r}; expected one of the model's DOFs."
+                )
     specs = []
     for m in meas_list:
         nper = default_nperseg(m.sample_rate_hz, m.duration_s, where=str(m.path))
@@ -929,7 +934,9 @@ def run_spectrum(args) -> str:
             if sim is not None:
                 snper = min(nper, default_nperseg(sim.sample_rate_hz, sim.duration_s, where="simulated run"))
                 sim_chans = _spectrum_of(sim, snper, sim_lines)
-                run["simulated"] = dict(source="simulate.simulate_like", seed=0, duration_s=sim.duration_s, nperseg=snper)
+                run["simulated"] = dict(
+                    source="simulate.simulate_like", seed=0, duration_s=sim.duration_s, nperseg=snper
+                )
             else:
                 Pf = _frequency_domain_side(model, m, chans[0].f, df)
                 if Pf is not None:
@@ -1004,6 +1011,8 @@ def _write_figures(tmp: Path, figures, model, modes_hz) -> list[str]:
                     from .model.orders import excitation_orders
 
                     lines = [(ol.name, ol.order) for ol in excitation_orders(model)]
-                rep.order_spectrum_png(tmp / fn, np.asarray(o), np.asarray(Po), lines, title=f"{m.name}: {c.name} ({src})")
+                rep.order_spectrum_png(
+                    tmp / fn, np.asarray(o), np.asarray(Po), lines, title=f"{m.name}: {c.name} ({src})"
+                )
                 names.append(fn)
     return names

@@ -25,9 +25,7 @@ def _db(P):
 
 def _annotate(ax, peaks, designations, color, n_max=14):
     """Label the most prominent designated peaks (unknowns only if room is left)."""
-    order = sorted(
-        range(len(peaks)), key=lambda i: (designations[i] == "unknown", -peaks[i].prominence_db)
-    )[:n_max]
+    order = sorted(range(len(peaks)), key=lambda i: (designations[i] == "unknown", -peaks[i].prominence_db))[:n_max]
     for i in order:
         p = peaks[i]
         ax.plot([p.frequency_hz], [p.level_db], "v", color=color, ms=4)
@@ -89,9 +87,17 @@ def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None
         o = np.argsort(cb.rotor_speed_rpm, kind="stable")
         x = cb.rotor_speed_rpm[o]
         mid = 0.5 * (x[1:] + x[:-1])
-        xe = np.concatenate([[x[0] - (mid[0] - x[0]) if x.size > 1 else x[0] - 1], mid, [x[-1] + (x[-1] - mid[-1]) if x.size > 1 else x[-1] + 1]])
+        xe = np.concatenate(
+            [
+                [x[0] - (mid[0] - x[0]) if x.size > 1 else x[0] - 1],
+                mid,
+                [x[-1] + (x[-1] - mid[-1]) if x.size > 1 else x[-1] + 1],
+            ]
+        )
         fk = f[keep]
-        fe = np.concatenate([[fk[0] - 0.5 * (fk[1] - fk[0])], 0.5 * (fk[1:] + fk[:-1]), [fk[-1] + 0.5 * (fk[-1] - fk[-2])]])
+        fe = np.concatenate(
+            [[fk[0] - 0.5 * (fk[1] - fk[0])], 0.5 * (fk[1:] + fk[:-1]), [fk[-1] + 0.5 * (fk[-1] - fk[-2])]]
+        )
         mesh = ax.pcolormesh(xe, fe, L[o].T, shading="flat", cmap="viridis", vmin=lo)
         fig.colorbar(mesh, ax=ax, label="PSD [dB]")
         rpm = np.array([cb.rotor_speed_rpm.min(), cb.rotor_speed_rpm.max()])
@@ -115,7 +121,9 @@ def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None
     return Path(path)
 
 
-def order_spectrum_png(path: str | Path, orders, P, lines=(), *, title: str = "", max_order: float | None = None) -> Path:
+def order_spectrum_png(
+    path: str | Path, orders, P, lines=(), *, title: str = "", max_order: float | None = None
+) -> Path:
     """Order spectrum in dB (computed order tracking), with the model's excitation orders marked."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, 4.5), dpi=110)
