@@ -88,10 +88,12 @@ def test_frequency_gradient_against_finite_differences(rdu1):
     g = tol.frequency_gradient(rdu1, names)
     for j, n in enumerate(names):
         p = float(tj.get_param(rdu1, n))
-        h = 1e-5 * p
+        # h = 1e-3 p: truncation error ~ (h/p)² = 1e-6 relative; a smaller h drowns the low modes in the eigh
+        # round-off (~ eps · λ_max, i.e. 1e-10 Hz on the 20 Hz mode)
+        h = 1e-3 * p
         fp = np.asarray(tj.frequencies_hz(tj.set_params(rdu1, {n: p + h})))
         fm = np.asarray(tj.frequencies_hz(tj.set_params(rdu1, {n: p - h})))
-        np.testing.assert_allclose(g[:, j], (fp - fm) / (2 * h), rtol=1e-6, atol=1e-9 * np.abs(g[:, j]).max())
+        np.testing.assert_allclose(g[:, j], (fp - fm) / (2 * h), rtol=1e-5, atol=1e-9 * np.abs(g[:, j]).max())
 
 
 def test_probability_near_order_against_independent_count(rdu1, study):
