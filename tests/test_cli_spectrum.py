@@ -86,6 +86,8 @@ def test_spectrum_pngs(spectrum_run):
     obj = json.loads((out / "spectrum.json").read_text())
     pngs = obj["figures"]
     assert "psd_rated_rotor_speed.png" in pngs and "campbell_ramp_up_driveshaft_speed.png" in pngs
+    if obj["runs"][1]["simulated"]["source"] == "simulate.simulate_like":
+        assert "campbell_ramp_up_driveshaft_speed_simulated.png" in pngs
     assert any(p.startswith("orders_ramp_up") for p in pngs)
     for p in pngs:
         data = (out / p).read_bytes()

@@ -928,7 +928,7 @@ def run_spectrum(args) -> str:
             df_hz=df,
             channels=[dict(name=c.name, peaks=_peaks_json(c)) for c in chans],
         )
-        sim_chans = None
+        sim_chans = sim = None
         if model is not None:
             sim = _simulate_side(model, m, sim_duration)
             if sim is not None:
@@ -959,7 +959,7 @@ def run_spectrum(args) -> str:
                             unmatched.extend(dict(measurement=m.name, channel=c.name, side=side) | p for p in peaks)
                         title = f"{m.name} / {c.name} (rotor {rpm:.1f} rpm)"
                         table_texts.append(format_table7(rows, title, m_only, s_only))
-        figures.append((m, chans, sim_chans))
+        figures.append((m, chans, sim_chans, sim))
         runs.append(run)
 
     obj: dict[str, Any] = {"schema": "torsion-jax/spectrum/1", "runs": runs}
@@ -983,7 +983,7 @@ def _write_figures(tmp: Path, figures, model, modes_hz) -> list[str]:
     from .report import spectra as rep
 
     names = []
-    for m, chans, sim_chans in figures:
+    for m, chans, sim_chans, sim in figures:
         for j, c in enumerate(chans):
             s = sim_chans[j] if sim_chans is not None else None
             fn = f"psd_{m.name}_{c.name}.png"
@@ -993,8 +993,13 @@ def _write_figures(tmp: Path, figures, model, modes_hz) -> list[str]:
             for c in m.channels:
                 cb = campbell(m, c.name, model, modes_hz=modes_hz)
                 fn = f"campbell_{m.name}_{c.name}.png"
-                rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name}")
+                rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (measured)")
                 names.append(fn)
+                if sim is not None and c.name in sim.channel_names:
+                    cb = campbell(sim, c.name, model, modes_hz=modes_hz)
+                    fn = f"campbell_{m.name}_{c.name}_simulated.png"
+                    rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (simulated)")
+                    names.append(fn)
         speed, src = reference_speed_rad_s(m, model)
         if speed.min() > 0:
             for j, c in enumerate(m.channels):

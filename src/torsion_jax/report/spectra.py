@@ -79,7 +79,10 @@ def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None
     fig, ax = plt.subplots(figsize=(9, 6), dpi=110)
     try:
         f = cb.frequency_hz
-        fmax = fmax_hz or f[-1]
+        shown = sorted(cb.order_lines, key=lambda x: x[1])[-n_orders:]
+        if fmax_hz is None and shown:  # up to a little above the highest order line at top speed
+            fmax_hz = 1.3 * max(o for _, o in shown) * float(np.max(cb.rotor_speed_rpm)) / 60.0
+        fmax = min(fmax_hz or f[-1], f[-1])
         keep = (f > 0) & (f <= fmax)
         L = _db(cb.psd[:, keep])
         lo = np.percentile(L, 5)
@@ -101,14 +104,14 @@ def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None
         mesh = ax.pcolormesh(xe, fe, L[o].T, shading="flat", cmap="viridis", vmin=lo)
         fig.colorbar(mesh, ax=ax, label="PSD [dB]")
         rpm = np.array([cb.rotor_speed_rpm.min(), cb.rotor_speed_rpm.max()])
-        for name, order in sorted(cb.order_lines, key=lambda x: x[1])[-n_orders:]:
+        for name, order in shown:
             fo = order * rpm / 60.0
-            ax.plot(rpm, fo, "w--", lw=0.7)
+            ax.plot(rpm, fo, "w--", lw=0.5, alpha=0.45)
             if fo[-1] <= fmax:
                 ax.text(rpm[-1], fo[-1], f" {name}", color="w", fontsize=6, va="center")
         for name, fm in cb.mode_lines:
             if fm <= fmax:
-                ax.axhline(fm, color="r", lw=0.7, ls=":")
+                ax.axhline(fm, color="r", lw=0.6, ls=":", alpha=0.7)
                 ax.text(rpm[0], fm, f"{name} ", color="r", fontsize=6, ha="right", va="center")
         ax.set_ylim(f[keep][0], fmax)
         ax.set_xlabel("rotor speed [rpm]")
