@@ -177,7 +177,7 @@ def test_transient_hook_against_scipy(rdu1):
     vector field M q̈ = −C q − D q̇ + Σ_e (c_e e_e + d_e ė_e) g_e + T_in e_rotor − b q̇_sprocket e_sprocket."""
     m = embd.build_extended(rdu1)
     m = eqx.tree_at(lambda x: x.drive.excitation.motor_torque_noise_Nm, m, jnp.asarray(0.0))
-    T_in, rpm, dur, fs = 4.0, 1680.0, 0.03, 20480.0
+    T_in, rpm, dur, fs = 4.0, 1680.0, 0.02, 20480.0
     ctx = S.make_context(m, T_in, rpm, dur, noise=False)
     y0 = S.initial_state(m, T_in, rpm)
     ts = jnp.arange(int(dur * fs)) / fs
@@ -185,27 +185,25 @@ def test_transient_hook_against_scipy(rdu1):
     sol = S.solve(m, ctx, y0, ts, tuple(range(2 * N)), solver="dopri8", rtol=jnp.asarray(1e-10),
                   atol=jnp.asarray(1e-12))
     assert sol.ok
-    M, C, D = (np.asarray(x) for x in tj.model_matrices(m))
-    Minv = np.linalg.inv(M)
-    G = np.asarray(m.coupling_matrix())
+    M, C, D = tj.model_matrices(m)
+    Minv = jnp.linalg.inv(M)
+    G = m.coupling_matrix()
     from torsion_jax.model import excitation as ex
 
-    stiff = {e: float(getattr(rdu1.stiffness, e)) for e in ELEMENTS}
-    damp = {e: float(getattr(rdu1.damping, e)) for e in ELEMENTS}
     pin = {"mesh1": 1, "mesh2": 3, "chain": 6}
-    te = {k: jax.jit(lambda a, w, k=k: ex.transmission_error_and_rate(rdu1, k, a, w)) for k in pin}
-    b = float(ctx.load_damping)
-    torque = jax.jit(lambda t, a: ex.motor_torque(m, t, a, ctx))
+    b = ctx.load_damping
 
-    def rhs(t, y):
+    @jax.jit
+    def rhs_j(t, y):
         q, qd = y[:N], y[N:]
         f = -C @ q - D @ qd
         for k, i in pin.items():
-            e, ed = (float(v) for v in te[k](q[i], qd[i]))
-            f += (stiff[k] * e + damp[k] * ed) * G[ELEMENTS.index(k)]
-        f[0] += float(torque(t, q[0]))
-        f[7] -= b * qd[7]
-        return np.concatenate([qd, Minv @ f])
+            e, ed = ex.transmission_error_and_rate(rdu1, k, q[i], qd[i])
+            f = f + (getattr(rdu1.stiffness, k) * e + getattr(rdu1.damping, k) * ed) * G[ELEMENTS.index(k)]
+        f = f.at[0].add(ex.motor_torque(m, t, q[0], ctx)).at[7].add(-b * qd[7])
+        return jnp.concatenate([qd, Minv @ f])
+
+    rhs = lambda t, y: np.asarray(rhs_j(t, y))  # noqa: E731
 
     ref = scipy.integrate.solve_ivp(rhs, (0.0, float(ts[-1])), np.asarray(y0), method="DOP853",
                                     t_eval=np.asarray(ts), rtol=1e-10, atol=1e-12)

@@ -675,25 +675,30 @@ class ExtendedDriveUnit(eqx.Module):
         b = dataclasses.replace(b, stiffening=False, has_clearance=False)
         return dataclasses.replace(self, bearings=b)
 
-    def static_equilibrium(self, motor_torque_Nm):
-        """Static deflection q0 (N,) under the mean motor torque with q[rotor] = 0 (Newton on `internal_forces`)."""
-        N = len(self.dof_names())
-        i_m = self.output_dof_index("rotor")
-        i_l = self.output_dof_index("sprocket")
-        fs = jnp.zeros(N).at[i_m].add(motor_torque_Nm).at[i_l].add(-motor_torque_Nm * gear_ratio(self.drive))
-        keep = np.array([i for i in range(N) if i != i_m])
-        zero = jnp.zeros(N)
+    def static_equilibrium(self, motor_torque_Nm, iters: int = 25):
+        """Static deflection q0 (N,) under the mean motor torque with q[rotor] = 0: Newton on `internal_forces`
+        (exact in one step for linear laws; the iterations serve clearance and stiffening)."""
+        return _static_equilibrium(self, jnp.asarray(motor_torque_Nm, dtype=jnp.float64), iters)
 
-        def res(x):
-            q = jnp.zeros(N).at[keep].set(x)
-            return (self.internal_forces(0.0, q, zero) + fs)[keep]
 
-        x = jnp.zeros(N - 1)
-        for _ in range(30):
-            J = jax.jacfwd(res)(x)
-            r = res(x)
-            x = x - jnp.linalg.solve(J, r)
-        return jnp.zeros(N).at[keep].set(x)
+@eqx.filter_jit
+def _static_equilibrium(model: ExtendedDriveUnit, motor_torque, iters: int):
+    N = len(model.dof_names())
+    i_m = model.output_dof_index("rotor")
+    i_l = model.output_dof_index("sprocket")
+    fs = jnp.zeros(N).at[i_m].add(motor_torque).at[i_l].add(-motor_torque * gear_ratio(model.drive))
+    keep = np.array([i for i in range(N) if i != i_m])
+    zero = jnp.zeros(N)
+
+    def res(x):
+        q = jnp.zeros(N).at[keep].set(x)
+        return (model.internal_forces(0.0, q, zero) + fs)[keep]
+
+    def step(_, x):
+        return x - jnp.linalg.solve(jax.jacfwd(res)(x), res(x))
+
+    x = jax.lax.fori_loop(0, iters, step, jnp.zeros(N - 1))
+    return jnp.zeros(N).at[keep].set(x)
 
 
 # --- design data ----------------------------------------------------------------------------------------------------
