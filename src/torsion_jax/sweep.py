@@ -894,9 +894,16 @@ def _sweep_to_dir(out, evaluator, ranges, samples, method, seed, rpm, columns, s
         write_text_atomic(manifest_path, to_json({"args_hash": args_hash, "args": args, "n_chunks": n_chunks,
                                                   "complete": False}))
     paths = [chunk_dir / f"chunk_{c:06d}.{fmt}" for c in range(n_chunks)]
+    # Decide once which chunks are done, before any is written: with several processes every one must run the same
+    # chunks (each chunk is a collective computation), so the listing is taken before a barrier.
+    done = [p.exists() for p in paths]
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"torsion-jax sweep {args_hash[:16]} start")
     resumed = 0
     for c in range(n_chunks):
-        if paths[c].exists():
+        if done[c]:
             stats.update_from_file(paths[c], fmt)
             resumed += 1
             if bar is not None:
