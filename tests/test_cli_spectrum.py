@@ -139,6 +139,14 @@ def test_bad_inputs_exit_2(short_campaign, tmp_path, capsys):
     # a record too short for any spectrum
     tiny = _shorten("rated", tmp_path / "tiny", dur=0.002)  # 41 samples: no 8 segments of 16
     assert "too short for a spectrum" in _bad(tmp_path, capsys, [str(tiny)])
+    # a sidecar whose design file does not exist (and no --design)
+    d3 = tmp_path / "nodesignfile"
+    d3.mkdir()
+    obj = json.loads(rated.read_text())
+    obj["design"] = "gone.toml"
+    (d3 / "rated.json").write_text(json.dumps(obj))
+    shutil.copy(rated.parent / "rated.uff", d3 / "rated.uff")
+    assert "key 'design' has value" in _bad(tmp_path, capsys, [str(d3 / "rated.json")])
     # two sidecars with the same name
     d2 = tmp_path / "dup"
     d2.mkdir()

@@ -262,6 +262,20 @@ def test_dofs_of_an_extended_model(written, tmp_path):
     assert r.channels[1].dof == "housing_x"
 
 
+def test_design_by_bundled_name(written, tmp_path):
+    from torsion_jax.measurement import sidecar_design
+
+    p = _copy_run(written["csv"][0], tmp_path)
+    obj = json.loads(p.read_text())
+    obj["design"] = "rdu1"
+    p.write_text(json.dumps(obj))
+    assert read_measurement(p).design == tj.bundled_path("rdu1")
+    assert sidecar_design(p) == tj.bundled_path("rdu1")
+    obj["design"] = "../design.toml"
+    p.write_text(json.dumps(obj))
+    assert sidecar_design(p) == tmp_path.parent / "design.toml"  # relative to the sidecar's folder
+
+
 def test_record_too_short_for_caller(written):
     path, _ = written["csv"]
     with pytest.raises(InputError, match=r"'duration_s' has value 0.5; expected a record of at least 2 s"):
@@ -523,3 +537,48 @@ def test_corrupt_uff_never_silently_wrong(written, key, data):
         assert np.all(np.isfinite(r.data)) and math.isfinite(r.sample_rate_hz)
     finally:
         shutil.rmtree(d)
+
+
+def test_uff_with_explicit_abscissa(written, tmp_path):
+    """UFF58 may store the time of every sample (uneven abscissa): it is checked like a CSV time column."""
+    import pyuff
+
+    src, m = written["uffb"]
+    p = _copy_run(src, tmp_path)
+    uff = tmp_path / "run.uff"
+
+    def write(t):
+        uff.unlink()
+        sets = []
+        for j, c in enumerate(m.channels):
+            sets.append(
+                pyuff.prepare_58(
+                    binary=1,
+                    id1=c.name,
+                    func_type=1,
+                    rsp_node=j + 1,
+                    rsp_dir=0,
+                    ref_node=0,
+                    ref_dir=0,
+                    abscissa_spacing=0,
+                    abscissa_spec_data_type=17,
+                    ordinate_spec_data_type=0,
+                    orddenom_spec_data_type=0,
+                    z_axis_spec_data_type=0,
+                    data=m.data[:, j].copy(),
+                    x=t,
+                )
+            )
+        pyuff.UFF(str(uff)).write_sets(sets, mode="add")
+
+    t = np.arange(N) / FS
+    write(t)
+    np.testing.assert_array_equal(read_measurement(p).data, m.data)
+    t2 = t.copy()
+    t2[100] += 0.4 / FS
+    write(t2)
+    with pytest.raises(InputError, match=r"abscissa is irregular at sample 100"):
+        read_measurement(p)
+    write(t * 1.001)
+    with pytest.raises(InputError, match=r"abscissa has a time step"):
+        read_measurement(p)

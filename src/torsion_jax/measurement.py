@@ -423,6 +423,18 @@ def _resolve_design_ref(sidecar: Path, ref: str) -> Path:
     return Path(os.path.normpath(p))
 
 
+def sidecar_design(path: str | Path) -> Path | None:
+    """The design a sidecar names (resolved against its folder, or a bundled example), without reading its data.
+
+    Lets a command choose the model — and so the DOF names a channel may use — before validating the files.
+    """
+    path = Path(path)
+    obj = _load_sidecar(path)
+    if "design" not in obj:
+        return None
+    return _resolve_design_ref(path, _string(path, obj, "", "design", nonempty=True))
+
+
 def read_measurement(
     path: str | Path, *, dofs: Iterable[str] | None = None, min_duration_s: float | None = None
 ) -> Measurement:
@@ -674,7 +686,8 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
             width = 8 if odt == 4 else 4
             per = 1 if ds.get("abscissa_spacing") == 1 else 2
             if (
-                ds.get("n_bytes") != num_pts * width * per
+                # uneven abscissa: pyuff's own writer counts only the ordinates, the format all values
+                ds.get("n_bytes") not in {num_pts * width * per, num_pts * width}
                 or ds.get("byte_ordering") not in (1, 2)
                 or ds.get("fp_format") != 2
             ):

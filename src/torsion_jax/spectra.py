@@ -867,12 +867,19 @@ def run_spectrum(args) -> str:
     design_arg = getattr(args, "design", None)
     model = None
     meas_list = []
-    dofs = None
     if design_arg is not None:
         model = resolve_design_for([], design_arg)
-        from .model.drive_unit import dof_names
+    else:  # the sidecars' design, found before their data are read: its DOFs are what a channel may name
+        from types import SimpleNamespace
 
-        dofs = dof_names(model)
+        from .measurement import sidecar_design
+
+        named = [SimpleNamespace(path=p, design=sidecar_design(p)) for p in paths]
+        if any(n.design is not None for n in named):
+            model = resolve_design_for(named, None)
+    from .model.drive_unit import dof_names
+
+    dofs = dof_names(model) if model is not None else None
     for p in paths:
         meas_list.append(read_measurement(p, dofs=dofs))
     names = [m.name for m in meas_list]
@@ -881,16 +888,6 @@ def run_spectrum(args) -> str:
         raise InputError(
             f"{paths[names.index(dup)]}: two measurements are named {dup!r}; expected distinct sidecar names."
         )
-    if model is None and any(m.design is not None for m in meas_list):
-        model = resolve_design_for(meas_list, None)
-        from .model.drive_unit import dof_names
-
-        for m in meas_list:
-            bad = [c for c in m.channels if c.dof not in dof_names(model)]
-            if bad:
-                raise InputError(
-                    f"{m.path}: channel '{bad[0].name}' names dof {bad[0].dof!r}; expected one of the model's DOFs."
-                )
     specs = []
     for m in meas_list:
         nper = default_nperseg(m.sample_rate_hz, m.duration_s, where=str(m.path))
