@@ -278,3 +278,67 @@ def test_modes_cli_on_the_embd_design(capsys):
     f = [x["frequency_hz"] for x in obj["modes"]]
     assert f == sorted(f) and len(f) > 7
     assert any(x["dominant_element"] in ("housing", "housing_mounts") for x in obj["modes"])
+
+
+def _law(**kw):
+    base = dict(pinion1_stiffness=5e7, pinion1_damping=30.0, pinion1_mass=0.1, clearance=0.0,
+                stiffening_exponent=0.0, reference_load=100.0)
+    base.update(kw)
+    vals = {k: base.get(k, 1.0) for k in [f.name for f in dataclasses.fields(embd.Bearings)
+                                           if not f.metadata.get("static", False)]}
+    static = dict(has_clearance=base["clearance"] > 0, stiffening=base["stiffening_exponent"] > 0)
+    return embd.Bearings(**vals, **static)
+
+
+def test_bearing_law_linear_clearance_and_stiffening():
+    d = jnp.array([3e-6])
+    v = jnp.array([1e-3])
+    lin = _law()
+    np.testing.assert_allclose(np.asarray(embd.bearing_force(lin, "pinion1", d, v)), 5e7 * 3e-6 + 30.0 * 1e-3, rtol=1e-14)
+    # clearance: dead zone of radius c, the sharp law away from its corner
+    c = 10e-6
+    cl = _law(clearance=c)
+    for x, sharp in ((0.5 * c, 0.0), (2 * c, 5e7 * c), (-3 * c, -5e7 * 2 * c)):
+        F = float(embd.bearing_force(cl, "pinion1", jnp.array([x]), jnp.array([0.0]))[0])
+        assert abs(F - sharp) < 1e-3 * 5e7 * c, (x, F, sharp)
+    # in 2-D the clearance is radial: the force points along the displacement
+    F2 = np.asarray(embd.bearing_force(cl, "pinion1", jnp.array([3 * c, 4 * c]), jnp.zeros(2)))
+    np.testing.assert_allclose(F2 / np.linalg.norm(F2), [0.6, 0.8], rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(F2), 5e7 * 4 * c, rtol=1e-3)
+    # stiffening: the law's slope is k (1 + F/F_ref)^n everywhere, and the tangent at a load agrees
+    st = _law(stiffening_exponent=1.0 / 3.0)
+    fF = lambda x: embd.bearing_force(st, "pinion1", jnp.array([x]), jnp.zeros(1))[0]  # noqa: E731
+    for x in (0.0, 1e-7, 2e-6, 2e-5):
+        F = float(fF(x))
+        slope = float(jax.grad(fF)(x))
+        np.testing.assert_allclose(slope, 5e7 * (1 + abs(F) / 100.0) ** (1 / 3), rtol=1e-9)
+        np.testing.assert_allclose(float(embd.bearing_tangent(st, "pinion1", F)), slope, rtol=1e-9)
+    assert float(fF(2e-5)) > 5e7 * 2e-5  # stiffening: more force than the linear spring
+
+
+def test_stiffening_bearings_linearise_at_the_load(rdu1):
+    m = embd.build_extended(rdu1, {"stiffening_exponent": 1.0 / 3.0, "reference_load": 50.0})
+    f0 = np.asarray(tj.frequencies_hz(m))
+    M, C, _ = m.linearized(4.0)
+    lam = scipy.linalg.eigh(np.asarray(C), np.asarray(M), eigvals_only=True)[1:]
+    f4 = np.sqrt(lam) / (2 * math.pi)
+    assert np.all(f4 >= f0 * (1 - 1e-12)) and np.max(f4 / f0) > 1.01  # loaded bearings are stiffer
+    np.testing.assert_allclose(f4, np.asarray(tj.frequencies_hz(m.at_load(4.0))), rtol=1e-10)
+    # the static mesh force of stage 1 is T/r_p1 on both of its gear centres
+    loads = m.static_bearing_loads(4.0)
+    np.testing.assert_allclose(float(loads["pinion1"]), 4.0 / float(rdu1.radius.pinion1), rtol=1e-12)
+
+
+def test_rigid_bearings_on_a_stiffened_housing_approach_the_8dof_model(rdu1, embd_model):
+    m = _bearings(embd_model, rigid=GEARS)
+    assert all(f"{g}_loa" not in m.dof_names() for g in GEARS)
+    f8 = np.asarray(tj.frequencies_hz(rdu1))
+    dev = []
+    for s in (1e2, 1e3):  # housing E and mounts scaled by s: the seat compliance falls like 1/s
+        ms = tj.set_params(m, {"housing.youngs_modulus": s * float(m.housing.youngs_modulus),
+                               "housing.mount_stiffness": s * float(m.housing.mount_stiffness)})
+        f = np.asarray(tj.frequencies_hz(ms))
+        dev.append(np.array([np.min(np.abs(f / x - 1)) for x in f8]))  # every torsional mode is still there
+    assert np.max(dev[1]) < 5e-4, dev[1]
+    ratio = dev[0][1:] / dev[1][1:]
+    assert np.all((ratio > 8) & (ratio < 12)), ratio

@@ -289,7 +289,9 @@ def bearing_force(bearings: Bearings, gear: str, delta, delta_dot):
     a = (1.0 - n) * k / bearings.reference_load
     p = 1.0 / (1.0 - n)
     if not bearings.has_clearance:
-        rho = jnp.sqrt(jnp.sum(delta**2))
+        r2 = jnp.sum(delta**2)
+        pos = r2 > 0
+        rho = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)  # |δ| with a finite gradient at δ = 0
         ratio = _stiffening_ratio(rho, a, p) if bearings.stiffening else 1.0
         return k * ratio * delta + damp
     c = bearings.clearance
