@@ -72,7 +72,7 @@ def _optional_section_parsers() -> dict[str, Callable[[dict, "Ctx"], Any]]:
     return parsers
 
 
-BUNDLED = {"rdu1": "rdu1/design.toml"}
+BUNDLED = {"rdu1": "rdu1/design.toml", "rdu1-embd": "rdu1/design_embd.toml"}
 
 
 def bundled_path(name: str) -> Path:
