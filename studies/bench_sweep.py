@@ -197,6 +197,9 @@ def main(argv=None):
     print(f"max abs. deviation of min_margin_pct vs SciPy : {float(np.max(np.abs(mb[:a.subset] - ms_))):.2e}")
     print(f"max rel. deviation of f, NumPy vs batched     : {rel(fn_, fb):.2e}")
     print(f"max rel. deviation of f, OpenTorsion vs SciPy : {rel(fo_, fs_[:n_ot]):.2e}")
+    dev_s = float(np.max(np.abs(sb[:a.subset] - ss_)))
+    if rel(fb[:a.subset], fs_) > 1e-9 or dev_s > 1e-8:
+        print("WARNING: the batched results disagree with the SciPy reference; the throughput below is not valid")
     _, peak_py = tracemalloc.get_traced_memory()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"peak memory: {rss:.0f} MiB resident (whole process, JAX runtime included), {peak_py / 2**20:.0f} MiB "

@@ -68,6 +68,24 @@ def test_swept_designs_equal_single_design_functions(rdu1, ranges, swept):
                                    atol=1e-10)
 
 
+def test_fast_path_without_tracking_equals_single_design_functions(rdu1):
+    """track=False takes `batched.batched_modes` (the fast formulation, no shapes): same numbers as modal.py.
+
+    All 15 inertias and stiffnesses vary within ±25 %, so the designs cover near-coincident modes too."""
+    names = tj.param_names(rdu1, ("inertia", "stiffness"))
+    nominal = [float(tj.get_param(rdu1, n)) for n in names]
+    r = [sw.ParamRange(n, 0.75 * v, 1.25 * v) for n, v in zip(names, nominal)]
+    table, _ = sw.sweep(rdu1, r, 64, method="random", seed=0, rpm=RPM, chunk=64, track=False)
+    for i in range(0, 64, 7):
+        mdl = tj.set_params(rdu1, {n: table[n][i] for n in names})
+        m = tj.modes(mdl)
+        s = np.asarray(tj.sensitivity_closed_form(mdl, names, m))
+        np.testing.assert_allclose([table[f"f{k + 1}_hz"][i] for k in range(7)], np.asarray(m.frequency_hz),
+                                   rtol=1e-10)
+        got = np.array([[table[f"dlnf{k + 1}/dln[{p}]"][i] for p in names] for k in range(7)])
+        np.testing.assert_allclose(got, s, rtol=1e-10, atol=1e-10, err_msg=f"design {i}")
+
+
 def test_generic_path_equals_batched_8dof_path(rdu1, ranges, swept):
     """The vmap-of-modal.modes path (used for extended models) gives the batched path's numbers."""
     table, _ = swept
