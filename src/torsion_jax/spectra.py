@@ -364,15 +364,28 @@ def pick_peaks(
 # --- designations -----------------------------------------------------------------------------------------------------
 
 
+SIDEBAND_MAX_ZETA = 0.1  # Q = 1/(2ζ) ≥ 5: a mode sharp enough for its parametric sidebands to show
+
+
 class Line(NamedTuple):
     """A frequency the model explains: `name` (the designation), `frequency_hz`, its tolerance `tol_hz`, `rank`
-    (0 order, 1 mode, 2 order sideband, 3 mode sideband: the lower wins a tie) and `family`."""
+    (0 order, 1 mode, 2 order sideband, 3 mode sideband: the lower wins a tie), `family`, and the `kind` of peak it
+    makes: "tonal" (a forced line: orders and their sidebands) or "broad" (a resonance: modes and their sidebands
+    under parametric excitation, as wide as the mode)."""
 
     name: str
     frequency_hz: float
     tol_hz: float
     rank: int
     family: str
+    kind: str = "tonal"
+
+
+def _resonates(zeta: float) -> bool:
+    """Whether a mode of damping ratio ζ makes a visible peak: its dynamic amplification 1/(2ζ√(1−ζ²)) reaches √2
+    (the top a half-power step above the quasi-static level; ζ ≲ 0.38). Above 1/√2 there is no peak at all."""
+    z = abs(float(zeta))
+    return z < 1.0 / math.sqrt(2.0) and 1.0 / (2.0 * max(z, 1e-300) * math.sqrt(1.0 - z * z)) >= math.sqrt(2.0)
 
 
 def model_lines(
@@ -389,8 +402,9 @@ def model_lines(
     """Every line the model explains at a rotor speed, with its tolerance.
 
     Tolerances: `tol_bins`·`df_hz` (the peak placement and the bin), plus for an order k the spread of the line
-    k·f_r·`speed_spread_rel` (the measured speed fluctuation), plus for a mode the half-power half-width ζ_i f_i
-    (`damping_ratios`, if known). Sidebands add the tolerances of their parts.
+    k·f_r·`speed_spread_rel` (the measured speed drift), plus for a mode the half-power half-width ζ_i f_i
+    (`damping_ratios`, if known). Sidebands add the tolerances of their parts. Modes too damped to make a peak
+    (`_resonates`) are left out.
 
     **Arguments:**
     - `model`: the design model; `rotor_speed_rpm` [rpm]; `df_hz`: the bin width [Hz].
@@ -410,9 +424,10 @@ def model_lines(
     orders = excitation_orders(model)
     for o in orders:
         fo = o.order * fr
-        lines.append(Line(o.name, fo, base + fo * speed_spread_rel, 0, o.family))
-    for i, (fm, z) in enumerate(zip(modes_hz, zetas, strict=True), 1):
-        lines.append(Line(f"mode {i}", fm, base + abs(z) * fm, 1, "mode"))
+        lines.append(Line(o.name, fo, base + fo * speed_spread_rel, 0, o.family, "tonal"))
+    peaked = [(i, fm, z) for i, (fm, z) in enumerate(zip(modes_hz, zetas, strict=True), 1) if _resonates(z)]
+    for i, fm, z in peaked:
+        lines.append(Line(f"mode {i}", fm, base + abs(z) * fm, 1, "mode", "broad"))
     # order ± order: a mesh (or chain) order modulated by the rotation of either of its shafts
     sp = shaft_speed_ratios(model)
     shafts = {
@@ -427,29 +442,37 @@ def model_lines(
                 fo = (o.order + s * sord) * fr
                 if fo > 0:
                     spread = (o.order + sord) * fr * speed_spread_rel
-                    lines.append(Line(f"sideband {o.name} {sign} {sname}", fo, 2 * base + spread, 2, "sideband"))
-    # mode ± mesh order (parametric excitation by the mesh stiffness variation)
+                    name = f"sideband {o.name} {sign} {sname}"
+                    lines.append(Line(name, fo, 2 * base + spread, 2, "sideband", "tonal"))
+    # mode ± mesh order (parametric excitation by the mesh stiffness variation). Such a sideband is weaker than its
+    # mode by the modulation depth (5–30 %), so it stands out only beside a sharp mode: quality factor Q ≥ 5
+    # (ζ ≤ 0.1), and only for the first mesh harmonic, whose stiffness variation dominates.
+    sharp = [(i, fm, z) for i, fm, z in peaked if abs(z) <= SIDEBAND_MAX_ZETA]
     for o in meshes:
-        if o.family == "chain" or o.harmonic > 2:
+        if o.family == "chain" or o.harmonic > 1:
             continue
         fo = o.order * fr
-        for i, (fm, z) in enumerate(zip(modes_hz, zetas, strict=True), 1):
+        for i, fm, z in sharp:
             tol = 2 * base + abs(z) * fm + fo * speed_spread_rel
-            lines.append(Line(f"sideband {o.name} + mode {i}", fo + fm, tol, 3, "sideband"))
+            lines.append(Line(f"sideband {o.name} + mode {i}", fo + fm, tol, 3, "sideband", "broad"))
             if fo > fm:
-                lines.append(Line(f"sideband {o.name} - mode {i}", fo - fm, tol, 3, "sideband"))
+                lines.append(Line(f"sideband {o.name} - mode {i}", fo - fm, tol, 3, "sideband", "broad"))
             elif fm > fo:
-                lines.append(Line(f"sideband mode {i} - {o.name}", fm - fo, tol, 3, "sideband"))
+                lines.append(Line(f"sideband mode {i} - {o.name}", fm - fo, tol, 3, "sideband", "broad"))
     if fmax_hz is not None:
         lines = [ln for ln in lines if ln.frequency_hz - ln.tol_hz <= fmax_hz]
     return lines
 
 
-def designate_with(frequency_hz: float, lines: Sequence[Line]) -> str:
+def designate_with(frequency_hz: float, lines: Sequence[Line], kind: str | None = None) -> str:
     """The designation of a peak among precomputed `lines`: the best-ranked line whose tolerance holds it (nearest,
-    with the smallest distance among equal ranks), else "unknown"."""
+    with the smallest distance among equal ranks), else "unknown". With `kind` ("tonal" or "broad", from
+    `pick_peaks`) only lines that make that kind of peak: a narrow line is an order or an order sideband, a broad one
+    a mode or a mode sideband — a narrow line at a mode that no order explains stays "unknown"."""
     best = None
     for ln in lines:
+        if kind is not None and ln.kind != kind:
+            continue
         d = abs(frequency_hz - ln.frequency_hz)
         if d <= ln.tol_hz:
             key = (ln.rank, d)
@@ -511,7 +534,8 @@ def table7(measured_peaks, simulated_peaks, *, max_shift_rel: float = 0.25) -> l
     Pairing: (1) equal designations (not "unknown"), nearest in frequency, each peak used once; (2) a remaining
     measured peak with no designation of its own, or designated a mode, is paired with the nearest remaining
     simulated *mode* peak within `max_shift_rel` (a resonance the design model places elsewhere: that shift is what
-    the table is for); it takes the simulated designation.
+    the table is for); it takes the simulated designation. A measured peak of kind "tonal" (a narrow line) is never
+    paired with a mode this way: a line no order explains is an unknown excitation, not a shifted resonance.
 
     **Arguments:** peaks as dicts `{frequency_hz, level_db, designation}` or tuples `(f, level_db, designation)`.
 
@@ -520,6 +544,7 @@ def table7(measured_peaks, simulated_peaks, *, max_shift_rel: float = 0.25) -> l
     """
     meas = [_pk(p) for p in measured_peaks]
     sim = [_pk(p) for p in simulated_peaks]
+    kinds = [p.get("kind", "broad") if isinstance(p, dict) else "broad" for p in measured_peaks]
     used_m: set[int] = set()
     used_s: set[int] = set()
     rows = []
@@ -557,6 +582,7 @@ def table7(measured_peaks, simulated_peaks, *, max_shift_rel: float = 0.25) -> l
         for i in range(len(meas))
         for j in range(len(sim))
         if (meas[i][2] == "unknown" or meas[i][2].startswith("mode "))
+        and kinds[i] != "tonal"
         and sim[j][2].startswith("mode ")
         and abs(meas[i][0] - sim[j][0]) <= max_shift_rel * meas[i][0]
     )
@@ -793,7 +819,7 @@ def _spectrum_of(meas, nperseg: int, lines: list | None) -> list[ChannelSpectrum
         f, P = welch(meas.data[:, j], fs, nperseg, detrend=detrend)
         P = np.asarray(P)
         peaks = pick_peaks(f, P, meas.n_samples, nperseg)
-        des = [designate_with(p.frequency_hz, lines) if lines is not None else "unknown" for p in peaks]
+        des = [designate_with(p.frequency_hz, lines, p.kind) if lines is not None else "unknown" for p in peaks]
         out.append(ChannelSpectrum(c.name, c.quantity, f, P, peaks, des))
     return out
 
@@ -940,7 +966,9 @@ def run_spectrum(args) -> str:
                     sim_chans = []
                     for j, c in enumerate(chans):
                         pk = pick_peaks(c.f, Pf[:, j], m.n_samples, nper)
-                        des = [designate_with(p.frequency_hz, sim_lines) if sim_lines else "unknown" for p in pk]
+                        des = [
+                            designate_with(p.frequency_hz, sim_lines, p.kind) if sim_lines else "unknown" for p in pk
+                        ]
                         sim_chans.append(ChannelSpectrum(c.name, c.quantity, c.f, Pf[:, j], pk, des))
                     run["simulated"] = dict(source="freqresp.response_psd (linear model, frequency domain)")
             if sim_chans is not None:
