@@ -247,3 +247,20 @@ def test_campbell_follows_the_order_line(rdu1):
     # (the mean over a slice's samples sits half a sample before scipy's slice centre time)
     np.testing.assert_allclose(cb.rotor_speed_rpm, 600.0 + 1200.0 * (cb.time_s - 0.5 / 4096.0) / 4.0, rtol=1e-9)
     assert ("mesh1 x1", 13.0) in cb.order_lines and len(cb.mode_lines) == 7
+
+
+def test_designation_by_peak_kind(rdu1):
+    """A narrow line at a mode is no resonance; a mode too damped to peak is no designation; sidebands of a
+    heavily damped mode are not listed."""
+    rpm, df = 1680.0, 1.25
+    fm = [500.0, 2000.0, 3000.0]
+    lines = sp.model_lines(rdu1, rpm, df, modes_hz=fm, damping_ratios=[0.02, 0.6, 0.2])
+    assert sp.designate_with(500.0, lines, "broad") == "mode 1"
+    assert sp.designate_with(500.0, lines, "tonal") == "unknown"
+    assert sp.designate_with(364.0, lines, "tonal") == "mesh1 x1"
+    assert sp.designate_with(364.0, lines, "broad") != "mesh1 x1"
+    names = {ln.name for ln in lines}
+    assert "mode 2" not in names  # ζ = 0.6: amplification 1/(2ζ√(1−ζ²)) = 1.04 < √2, no visible peak
+    assert "mode 3" in names and not any("mode 3" in n and "sideband" in n for n in names)  # ζ = 0.2 > 0.1
+    assert "sideband mesh1 x1 + mode 1" in names and not any("x2 + mode 1" in n for n in names)
+    assert sp._resonates(0.3) and not sp._resonates(0.5) and not sp._resonates(0.75)
