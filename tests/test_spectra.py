@@ -40,6 +40,8 @@ def test_welch_jit_and_grad(noise):
     f, P = sp.welch(x, 1000.0, 512)
     Pj = jax.jit(lambda y: sp.welch(y, 1000.0, 512)[1])(x)
     np.testing.assert_allclose(np.asarray(Pj), np.asarray(P), rtol=1e-13)
+    Pv = jax.vmap(lambda y: sp.welch(y, 1000.0, 512)[1])(jnp.asarray(noise))
+    np.testing.assert_allclose(np.asarray(Pv[0]), np.asarray(P), rtol=1e-13)
     # P(a x) = a² P(x): d/da Σ P(a x) = 2 a Σ P(x), exactly
     g = jax.grad(lambda a: jnp.sum(sp.welch(a * x, 1000.0, 512)[1]))(1.5)
     assert float(g) == pytest.approx(2 * 1.5 * float(jnp.sum(P)), rel=1e-12)
