@@ -57,7 +57,7 @@ def test_reduction_is_rayleigh_ritz_upper_bound_converging_with_modes(body):
         f = np.asarray(reduced_frequencies_hz(craig_bampton(M, K, tuple(fe.interface), n)))[:4]
         assert np.all(f >= f_full[:4] * (1 - 1e-10))  # a Ritz basis never undershoots
         errs.append(np.max(f / f_full[:4] - 1))
-    assert all(b <= a * (1 + 1e-9) for a, b in zip(errs, errs[1:])), errs
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(errs, errs[1:], strict=False)), errs
     assert errs[-1] < 0.1 * errs[0]
 
 

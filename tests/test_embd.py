@@ -56,7 +56,7 @@ def test_stiff_bearing_limit_converges_to_8dof_like_1_over_k(rdu1, ground):
         dev.append(np.max(np.abs(f / f8 - 1)))
     assert dev[-1] < 2e-4
     # first-order convergence: the deviation falls tenfold per decade of bearing stiffness
-    for a, b in zip(dev, dev[1:]):
+    for a, b in zip(dev, dev[1:], strict=False):
         assert 9.0 < a / b < 11.0, dev
     # Richardson extrapolation of the 1/k law to k -> oo reproduces the 8-DOF model to 1e-6
     ks = (1e11, 1e12)
@@ -294,7 +294,8 @@ def test_bearing_law_linear_clearance_and_stiffening():
     d = jnp.array([3e-6])
     v = jnp.array([1e-3])
     lin = _law()
-    np.testing.assert_allclose(np.asarray(embd.bearing_force(lin, "pinion1", d, v)), 5e7 * 3e-6 + 30.0 * 1e-3, rtol=1e-14)
+    F = np.asarray(embd.bearing_force(lin, "pinion1", d, v))
+    np.testing.assert_allclose(F, 5e7 * 3e-6 + 30.0 * 1e-3, rtol=1e-14)
     # clearance: dead zone of radius c, the sharp law away from its corner
     c = 10e-6
     cl = _law(clearance=c)

@@ -164,8 +164,10 @@ def table7_last(result, measurement, *, min_prominence_db: float = 6.0) -> list[
         pm = spectra.find_peaks(f, result["measured_psd"][:, c], min_prominence_db=min_prominence_db)
         ps = spectra.find_peaks(f, last["psd"][:, c], min_prominence_db=min_prominence_db)
         df = float(result["runs"][0].df_hz)
-        des = lambda p: (p.frequency_hz, p.level_db,  # noqa: E731
-                         spectra.designate(p.frequency_hz, model, rpm, modes_hz=modes, df_hz=df))
+
+        def des(p, df=df):
+            return (p.frequency_hz, p.level_db, spectra.designate(p.frequency_hz, model, rpm, modes_hz=modes, df_hz=df))
+
         for r in spectra.table7([des(p) for p in pm], [des(p) for p in ps]):
             rows.append(dict(channel=ch, **r))
     return rows
@@ -200,9 +202,11 @@ def run_ladder(args) -> str:
         (tmp / "ladder.json").write_text(to_json(obj))
         ladder_png(tmp / "ladder.png", res, title=f"{model.name}: model ladder vs {meas.name}")
         ladder_last_png(tmp / "ladder_last.png", res, title=f"{model.name}: variant G vs {meas.name}")
-    lines = [f"{model.name} ladder at {meas.motor_torque_Nm:g} N m, {meas.mean_rotor_speed_rpm:.0f} rpm vs {meas.name}:"]
+    op = f"{meas.motor_torque_Nm:g} N m, {meas.mean_rotor_speed_rpm:.0f} rpm"
+    lines = [f"{model.name} ladder at {op} vs {meas.name}:"]
     for v in res["variants"]:
-        lines.append(f"  {v['name']}  misfit {v['misfit_db']:6.2f} dB  {len(v['modes_hz']):3d} modes  {v['description']}")
+        n_modes = len(v["modes_hz"])
+        lines.append(f"  {v['name']}  misfit {v['misfit_db']:6.2f} dB  {n_modes:3d} modes  {v['description']}")
     lines.append(f"Table 7 ({res['variants'][-1]['name']}): {len(rows)} paired peaks")
     for r in rows[:20]:
         lines.append(f"  {r['channel']:<18} {r['designation']:<32} {r['measured_hz']:9.1f} {r['simulated_hz']:9.1f} "

@@ -49,11 +49,11 @@ from .drive_unit import (
     ELEMENT_TOPOLOGY,
     ELEMENTS,
     coupling_matrix,
+    damping_vector,
     gear_ratio,
     rigid_mode,
     static_element_loads,
     stiffness_vector,
-    damping_vector,
 )
 
 _f64 = dict(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
@@ -131,8 +131,8 @@ class Structure(eqx.Module):
 
     **Parameters** (names `<kind>.<key>`): `youngs_modulus` E [Pa], `density` ρ [kg/m³], `mount_stiffness` k_m [N/m]
     (each mounting point to ground, both directions), `damping_ratio` ζ [-] (stiffness-proportional, at the first
-    mode). Reduced matrices scale exactly with them: K = (E/E₀) K₀ (+ mounts), M = (ρ/ρ₀) M₀, because a uniform change of
-    E or ρ leaves the constraint and fixed-interface mode shapes unchanged.
+    mode). Reduced matrices scale exactly with them: K = (E/E₀) K₀ (+ mounts), M = (ρ/ρ₀) M₀, because a uniform
+    change of E or ρ leaves the constraint and fixed-interface mode shapes unchanged.
 
     **Fields:** `mass0`, `stiffness0` reduced at E₀, ρ₀; static `kind`, `interface_names`, `seat_names`,
     `n_mounts`, `omega_ref` (first mode of the mounted body at the reference values [rad/s]), `e0`, `rho0`,
@@ -221,7 +221,8 @@ def build_structure(kind: str, seats: dict[str, np.ndarray], params: dict[str, A
     nb = len(fe.interface)
     j = np.arange(nb - 2 * fe.n_mounts, nb)
     Kr[j, j] += p["mount_stiffness"]
-    f1 = float(np.sqrt(max(scipy.linalg.eigh(Kr, Mr, eigvals_only=True, subset_by_index=[0, 0])[0], 0.0)) / (2 * math.pi))
+    lam1 = scipy.linalg.eigh(Kr, Mr, eigvals_only=True, subset_by_index=[0, 0])[0]
+    f1 = float(np.sqrt(max(lam1, 0.0)) / (2 * math.pi))
     return Structure(
         youngs_modulus=p["youngs_modulus"], density=p["density"], mount_stiffness=p["mount_stiffness"],
         damping_ratio=p["damping_ratio"], mass0=body.mass, stiffness0=body.stiffness, kind=kind,
@@ -242,7 +243,7 @@ def line_of_action(bearings: Bearings) -> dict[str, np.ndarray]:
     """
     alpha = math.radians(bearings.pressure_angle_deg)
     n = {}
-    for stage, g in zip(STAGES, bearings.centre_angle_deg):
+    for stage, g in zip(STAGES, bearings.centre_angle_deg, strict=True):
         e = np.array([math.cos(math.radians(g)), math.sin(math.radians(g))])
         t = np.array([-e[1], e[0]])
         n[stage] = math.cos(alpha) * t + math.sin(alpha) * e
@@ -318,7 +319,7 @@ def bearing_tangent(bearings: Bearings, gear: str, load):
 class _Layout:
     """Static bookkeeping of the full coordinates, the constraints and the reduced coordinates (NumPy)."""
 
-    def __init__(self, m: "ExtendedDriveUnit"):
+    def __init__(self, m: ExtendedDriveUnit):
         b = m.bearings
         self.names: list[str] = list(DOFS)
         self.lat: dict[str, list[int]] = {}
@@ -665,7 +666,7 @@ class ExtendedDriveUnit(eqx.Module):
         loads = static_element_loads(self.drive, motor_torque)
         return {g: jnp.abs(loads[ELEMENTS.index(GEAR_STAGE[g])]) for g in GEARS}
 
-    def at_load(self, motor_torque) -> "ExtendedDriveUnit":
+    def at_load(self, motor_torque) -> ExtendedDriveUnit:
         """The model with its bearing stiffnesses replaced by their tangents at the static load of `motor_torque`
         [N m] (`bearing_tangent`); unchanged for linear bearings."""
         if self.bearings is None or not self.bearings.stiffening:
@@ -838,8 +839,9 @@ def _builder(ctx):
             static = dict(static, seats="housing" if "housing" in secs else
                           ("test_rig" if "test_rig" in secs else "ground"))
         if static["seats"] != "ground" and static["seats"] not in secs:
-            raise InputError(f"{ctx.path}: key 'bearings.seats' has value {static['seats']!r} but the file has no "
-                             f"[{static['seats']}] section; expected a [{static['seats']}] section or seats = \"ground\".")
+            s = static["seats"]
+            raise InputError(f"{ctx.path}: key 'bearings.seats' has value {s!r} but the file has no [{s}] section; "
+                             f"expected a [{s}] section or seats = \"ground\".")
         return build_extended(drive, values, static, {k: v for k, v in secs.items() if k in BODY_KINDS})
 
     return build

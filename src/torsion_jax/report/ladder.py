@@ -21,27 +21,31 @@ def _db(P):
     return 10.0 * np.log10(np.maximum(np.asarray(P, float), 1e-300))
 
 
-def ladder_png(path: str | Path, result: dict, *, title: str = "", channel: int = 0) -> Path:
-    """One panel per variant (A at the top), its model PSD of `channel` over the measured one (grey), misfit in the
-    panel title — the layout of the paper's Figure 23 with the measurement added."""
+def ladder_png(path: str | Path, result: dict, *, title: str = "") -> Path:
+    """One row per variant (A at the top), one column per channel: the variant's model PSD over the measured one
+    (grey), its misfit in the row label — the layout of the paper's Figure 23 with the measurement added."""
     plt = _plt()
     vs = result["variants"]
-    fig, axes = plt.subplots(len(vs), 1, figsize=(9, 1.6 * len(vs) + 1.0), sharex=True, sharey=True)
-    axes = np.atleast_1d(axes)
+    chans = list(result["channels"])
+    fig, axes = plt.subplots(len(vs), len(chans), figsize=(6.5 * len(chans), 1.55 * len(vs) + 1.0), sharex=True,
+                             sharey="col", squeeze=False)
     f = result["freqs_hz"]
-    Pm = _db(result["measured_psd"][:, channel])
-    for ax, v in zip(axes, vs):
-        ax.plot(f, Pm, color="0.65", lw=0.7, label="measured")
-        ax.plot(v.get("freqs_hz", f), _db(v["psd"][:, channel]), lw=0.8, color="C0", label=f"variant {v['name']}")
-        ax.set_xscale("log")
-        ax.text(0.005, 0.93, f"{v['name']}: {v['description']}  —  misfit {v['misfit_db']:.1f} dB",
-                transform=ax.transAxes, fontsize=7, va="top")
-        ax.grid(True, which="both", lw=0.3)
-    axes[-1].set_xlabel("frequency [Hz]")
-    ch = result["channels"][channel]
-    axes[len(vs) // 2].set_ylabel(f"PSD of {ch} [dB re 1 (rad/s)²/Hz]")
-    axes[0].legend(loc="upper right", fontsize=7)
-    fig.suptitle(title, fontsize=9)
+    for c, ch in enumerate(chans):
+        Pm = _db(result["measured_psd"][:, c])
+        for r, v in enumerate(vs):
+            ax = axes[r, c]
+            ax.plot(f, Pm, color="0.65", lw=0.6, label="measured")
+            ax.plot(v.get("freqs_hz", f), _db(v["psd"][:, c]), lw=0.8, color=f"C{r}", label=f"variant {v['name']}")
+            ax.set_xscale("log")
+            ax.grid(True, which="both", lw=0.3)
+            label = f"{v['name']}  ({v['misfit_db']:.1f} dB)" if c == 0 else v["name"]
+            ax.text(0.01, 0.92, label, transform=ax.transAxes, fontsize=8, va="top", weight="bold")
+            if r == 0:
+                ax.set_title(f"{ch} [dB re 1 (rad/s)²/Hz]", fontsize=8)
+        axes[-1, c].set_xlabel("frequency [Hz]")
+    axes[0, -1].legend(loc="upper right", fontsize=7)
+    fig.suptitle(title + "  —  A: torsional, rigid shafts … G: + bearings, EMAG, housing (Table 6); "
+                 "misfit over all channels", fontsize=8)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
