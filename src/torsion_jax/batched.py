@@ -147,7 +147,7 @@ def _eigenvalues_soa(a, b2):
     def bisect(_, c):
         lo, hi, clo, chi = c
         mid = 0.5 * (lo + hi)
-        cnt = _sturm_count(a3, b3, jnp.exp(mid))
+        cnt = jax.lax.optimization_barrier(_sturm_count(a3, b3, jnp.exp(mid)))  # one decision per bracket
         up = cnt > idx
         return jnp.where(up, lo, mid), jnp.where(up, mid, hi), jnp.where(up, clo, cnt), jnp.where(up, cnt, chi)
 
@@ -162,7 +162,7 @@ def _eigenvalues_soa(a, b2):
 
     def body(c):
         it, x, lo, hi, clo, chi, done = c
-        cnt, G, H = _laguerre_terms(a3, b3, x)
+        cnt, G, H = jax.lax.optimization_barrier(_laguerre_terms(a3, b3, x))  # one decision per bracket
         up = cnt > idx
         lo2, hi2 = jnp.where(up, lo, x), jnp.where(up, x, hi)
         clo2, chi2 = jnp.where(up, clo, cnt), jnp.where(up, cnt, chi)
@@ -205,27 +205,36 @@ def _twisted_vectors(a, b, x, lo, hi):
     a, b = a[:, None, :], b[:, None, :]  # (row, 1, B): broadcast over the mode axis
     b2 = b * b
 
-    def safe(d):
-        return jnp.where(jnp.abs(d) < tiny, tiny, d)
+    def recip(d):  # 1/d with an exactly singular pivot nudged to the smallest normal number
+        return 1.0 / jnp.where(jnp.abs(d) < tiny, tiny, d)
 
-    dplus = [safe(a[0] - x)]
+    ax = [a[i] - x for i in range(n)]
+    rp = [recip(ax[0])]  # 1/D⁺_i, top-down LDLᵀ pivots of B − x I
     for i in range(1, n):
-        dplus.append(safe(a[i] - x - b2[i - 1] / dplus[-1]))
-    dminus = [None] * n
-    dminus[n - 1] = safe(a[n - 1] - x)
+        rp.append(recip(ax[i] - b2[i - 1] * rp[-1]))
+    rm = [None] * n  # 1/D⁻_i, bottom-up UDUᵀ pivots
+    rm[n - 1] = recip(ax[n - 1])
     for i in range(n - 2, -1, -1):
-        dminus[i] = safe(a[i] - x - b2[i] / dminus[i + 1])
-    gamma = jnp.stack([dplus[i] + dminus[i] - (a[i] - x) for i in range(n)])  # (n, m, B)
-    k = jnp.argmin(jnp.abs(gamma), axis=0)
+        rm[i] = recip(ax[i] - b2[i] * rm[i + 1])
+    # twist index k = argmin |γ_k|, γ_k = D⁺_k + D⁻_k − (α_k − x) = D⁺_k − β_k² / D⁻_{k+1}, kept as a running minimum
+    gk = 1.0 / rp[n - 1]
+    k = jnp.full(x.shape, n - 1, jnp.int32)
+    for i in range(n - 2, -1, -1):
+        g = 1.0 / rp[i] - b2[i] * rm[i + 1]
+        better = jnp.abs(g) < jnp.abs(gk)
+        gk = jnp.where(better, g, gk)
+        k = jnp.where(better, i, k)
+    # Near-ties of |γ| are common (any k with a small γ gives the same vector up to scale). XLA may recompute k in
+    # several fusions with different FMA contraction and so pick different k for z and for its norm: materialise it.
+    k, gk = jax.lax.optimization_barrier((k, gk))
     z = [jnp.where(k == i, 1.0, 0.0).astype(x.dtype) for i in range(n)]
     for i in range(n - 2, -1, -1):  # above the twist: z_i = −β_i z_{i+1} / D⁺_i
-        z[i] = jnp.where(i < k, -b[i] * z[i + 1] / dplus[i], z[i])
+        z[i] = jnp.where(i < k, -b[i] * rp[i] * z[i + 1], z[i])
     for i in range(1, n):  # below the twist: z_i = −β_{i−1} z_{i−1} / D⁻_i
-        z[i] = jnp.where(i > k, -b[i - 1] * z[i - 1] / dminus[i], z[i])
+        z[i] = jnp.where(i > k, -b[i - 1] * rm[i] * z[i - 1], z[i])
     z = jnp.stack(z)
     nrm2 = jnp.sum(z * z, axis=0)
-    g = jnp.take_along_axis(gamma, k[None], axis=0)[0]
-    x_rq = jnp.clip(x + g / nrm2, lo, hi)
+    x_rq = jnp.clip(x + gk / nrm2, lo, hi)
     return z / jnp.sqrt(nrm2)[None], x_rq
 
 
@@ -254,7 +263,7 @@ def _batched_fast_soa(inertia, radius, stiffness):
     # sign convention (as `modal.modes`): the largest-magnitude DOF entry of each mode is positive
     imax = jnp.argmax(jnp.abs(v), axis=0)
     sign = jnp.sign(jnp.take_along_axis(v, imax[None], axis=0)[0])
-    sign = jnp.where(sign == 0, 1.0, sign)
+    sign = jax.lax.optimization_barrier(jnp.where(sign == 0, 1.0, sign))  # the same sign for w and v
     return omega / TWO_PI, w * sign[None], v * sign[None], converged
 
 
