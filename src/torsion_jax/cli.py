@@ -48,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("spectrum", help="PSDs, peak tables, simulated vs measured (Table 7)")
     p.add_argument("measurements", nargs="+", help="measurement sidecars MEAS.json")
     _design_arg(p, optional=True)
+    p.add_argument("--sim-duration", type=float, default=None, help="length of the simulated twin [s] (default: as measured)")
     p.add_argument("--out", required=True, help="output folder")
 
     p = sub.add_parser("fit", help="fit parameters to measured spectra")
