@@ -343,3 +343,25 @@ def test_rigid_bearings_on_a_stiffened_housing_approach_the_8dof_model(rdu1, emb
     assert np.max(dev[1]) < 5e-4, dev[1]
     ratio = dev[0][1:] / dev[1][1:]
     assert np.all((ratio > 8) & (ratio < 12)), ratio
+
+
+def test_bearing_compliance_candidate_model(rdu1):
+    m = embd.bearing_compliance_model(rdu1, "mesh1", stiffness=2e7)
+    assert m.dof_names() == DOFS + ("pinion1_loa", "wheel1_loa")
+    assert float(m.bearings.pinion1_stiffness) == 2e7
+    f, f8 = np.asarray(tj.frequencies_hz(m)), np.asarray(tj.frequencies_hz(rdu1))
+    assert f.size == f8.size + 2 and np.all(f[:7] <= f8 * (1 + 1e-12))  # softer: no mode rises (interlacing)
+    with pytest.raises(ValueError):
+        embd.bearing_compliance_model(rdu1, "chain")
+
+
+def test_ladder_adds_the_design_torque_ripple_at_step_e(rdu1):
+    from torsion_jax.ladder import ladder_model
+    from torsion_jax.model import elements as el
+
+    ripple = el.TorqueRipple(orders=[24.0], amplitude_Nm=[0.02], phase_rad=[0.0])
+    m = eqx.tree_at(lambda x: x.torque_ripple, rdu1, ripple, is_leaf=lambda x: x is None)
+    d, _ = ladder_model(m, "D")
+    e, notes = ladder_model(m, "E")
+    assert d.torque_ripple is None and e.torque_ripple is not None
+    assert not any("torque_ripple" in n for n in notes)

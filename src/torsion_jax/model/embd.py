@@ -871,3 +871,28 @@ SECTION_PARSERS = {
     "housing": _parse_body("housing"),
     "test_rig": _parse_body("test_rig"),
 }
+
+
+def bearing_compliance_model(model, stage: str, stiffness: float | None = None, *, directions: int = 1):
+    """The model with flexible bearings at one gear stage only (the other stage's bearings rigid, seats on ground):
+    the candidate model of the diagnosis cause `bearing_compliance` at `stage` (CONTRACT §3).
+
+    **Arguments:**
+    - `model`: a `DriveUnit` or an `ExtendedDriveUnit` (its bearing values are used where present).
+    - `stage`: `"mesh1"` or `"mesh2"`.
+    - `stiffness`: radial stiffness of both gear centres of the stage [N/m] (default: the design's or the package
+      default); fit it by name afterwards (`bearings.pinion1_stiffness`, …).
+    - `directions`: 1 (along the line of action) or 2.
+    """
+    if stage not in STAGES:
+        raise ValueError(f"stage {stage!r}; expected one of {STAGES}")
+    drive = model.drive if isinstance(model, ExtendedDriveUnit) else model
+    other = tuple(g for g in GEARS if GEAR_STAGE[g] != stage)
+    if isinstance(model, ExtendedDriveUnit) and model.bearings is not None:
+        b = dataclasses.replace(model.bearings, rigid=tuple(sorted(set(other))), seats="ground", directions=directions)
+    else:
+        b = make_bearings(drive, rigid=other, directions=directions, seats="ground", defaults=True)
+    if stiffness is not None:
+        for g in STAGE_GEARS[stage]:
+            b = eqx.tree_at(lambda x, g=g: getattr(x, f"{g}_stiffness"), b, jnp.asarray(stiffness, jnp.float64))
+    return ExtendedDriveUnit(drive=drive, bearings=b)
