@@ -365,3 +365,21 @@ def test_ladder_adds_the_design_torque_ripple_at_step_e(rdu1):
     e, notes = ladder_model(m, "E")
     assert d.torque_ripple is None and e.torque_ripple is not None
     assert not any("torque_ripple" in n for n in notes)
+
+
+def test_one_trace_per_structure_and_vmap_over_bearing_stiffness(ground):
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def freqs(m):
+        M, C, _ = m.matrices()
+        L = jnp.linalg.cholesky(M)
+        return jnp.linalg.eigvalsh(jnp.linalg.solve(L, jnp.linalg.solve(L, C).T))  # L⁻¹ C L⁻ᵀ
+
+    ks = jnp.array([2e7, 5e7, 1e8])
+    outs = [freqs(tj.set_params(ground, {"bearings.pinion1_stiffness": k})) for k in ks]  # one trace for all
+    vm = jax.vmap(lambda k: tj.frequencies_hz(tj.set_params(ground, {"bearings.pinion1_stiffness": k})))(ks)
+    for j, k in enumerate(ks):
+        ref = np.asarray(tj.frequencies_hz(tj.set_params(ground, {"bearings.pinion1_stiffness": k})))
+        np.testing.assert_allclose(np.asarray(vm[j]), ref, rtol=1e-10)
+        lam = np.sort(np.asarray(outs[j]))[1:]
+        np.testing.assert_allclose(np.sqrt(np.maximum(lam, 0)) / (2 * math.pi), ref, rtol=1e-7)
