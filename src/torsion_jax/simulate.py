@@ -90,6 +90,7 @@ class TransientContext(eqx.Module):
     motor_dof: int = eqx.field(static=True, default=0)
     load_dof: int = eqx.field(static=True, default=7)
     ramp: bool = eqx.field(static=True, default=False)
+    fw_slopes: jax.Array | None = None  # PCHIP knot slopes of a freewheel table, computed once per solve
 
 
 def output_dof_index(model, name: str) -> int:
@@ -193,7 +194,7 @@ def make_context(
 # --- forces --------------------------------------------------------------------------------------------------------
 
 
-def _drive_unit_forces(model: DriveUnit, t, q, qd):
+def _drive_unit_forces(model: DriveUnit, t, q, qd, fw_slopes=None):
     """The 8-DOF element chain: generalised forces on the DOFs [N m] (M q̈ = this + external torques)."""
     r = model.radius
     T_rs = elements.shaft_torque(model, "rotorshaft", q[0] - q[1], qd[0] - qd[1])
@@ -206,7 +207,7 @@ def _drive_unit_forces(model: DriveUnit, t, q, qd):
     d2 = r.pinion2 * q[3] - r.wheel2 * q[4] - e2
     dd2 = r.pinion2 * qd[3] - r.wheel2 * qd[4] - de2
     F2 = elements.mesh_force(model, "mesh2", d2, dd2, q[3])
-    T_fw = elements.shaft_torque(model, "freewheel", q[4] - q[5], qd[4] - qd[5])
+    T_fw = elements.shaft_torque(model, "freewheel", q[4] - q[5], qd[4] - qd[5], fw_slopes)
     T_ds = elements.shaft_torque(model, "driveshaft", q[5] - q[6], qd[5] - qd[6])
     ec, dec = excitation.transmission_error_and_rate(model, "chain", q[6], qd[6])
     dc = r.chainring * q[6] - r.sprocket * q[7] - ec
@@ -232,7 +233,7 @@ def internal_forces(model, t, q, qd, ctx):
     A `DriveUnit` uses the built-in element chain; any other model supplies `model.internal_forces(t, q, qd, ctx)`.
     """
     if isinstance(model, DriveUnit):
-        return _drive_unit_forces(model, t, q, qd)
+        return _drive_unit_forces(model, t, q, qd, getattr(ctx, "fw_slopes", None))
     return model.internal_forces(t, q, qd, ctx)
 
 
@@ -434,6 +435,16 @@ def _make_solver(name: str):
     }[name]()
 
 
+def prepare_context(model, ctx):
+    """Hoist what depends on parameters only (not on t, y) out of the right-hand side: once per solve."""
+    law = getattr(model, "freewheel_law", None)
+    if law is not None and law.kind == "table":
+        ctx = eqx.tree_at(
+            lambda c: c.fw_slopes, ctx, elements.pchip_slopes(law.twist_rad, law.torque_Nm), is_leaf=lambda x: x is None
+        )
+    return ctx
+
+
 def _solve_impl(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000):
     """Integrate from t = 0 to ts[-1] and return the state components `save_index` at the times `ts`.
 
@@ -449,10 +460,12 @@ def _solve_impl(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e
 
     **Returns:** `TransientSolution`.
     """
+    ctx = prepare_context(model, ctx)
     term = diffrax.ODETerm(vector_field)
     idx = jnp.asarray(save_index)
     saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, args: y[idx])
-    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.0, icoeff=1.0)
+    # PI(D) coefficients as recommended for high-order explicit RK in diffrax's docs: fewer rejected steps than I-only
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4)
     sol = diffrax.diffeqsolve(
         term,
         _make_solver(solver),
@@ -465,6 +478,8 @@ def _solve_impl(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e
         stepsize_controller=controller,
         max_steps=max_steps,
         throw=False,
+        # a forward simulation: a plain while loop (no checkpointing for reverse mode); jvp/jacfwd still work
+        adjoint=diffrax.ForwardMode(),
     )
     return TransientSolution(
         ts=sol.ts,

@@ -150,10 +150,10 @@ def smoothed_rectangle(u, duty, width):
     (to e^(−2/w)), and it tends to the sharp rectangle as w → 0.
     """
     up = u - jnp.floor(u)
-    out = 0.0
-    for k in (-1.0, 0.0, 1.0):
-        out = out + 0.5 * (jnp.tanh((up - k) / width) - jnp.tanh((up - k - duty) / width))
-    return out
+    # the six edges as one stacked tanh: one fused kernel inside the ODE right-hand side
+    shifts = jnp.stack([jnp.asarray(-1.0), jnp.asarray(0.0), jnp.asarray(1.0), -1.0 + duty, duty, 1.0 + duty])
+    th = jnp.tanh((up[..., None] - shifts.reshape((1,) * jnp.ndim(up) + (6,))) / width)
+    return 0.5 * (th[..., 0] + th[..., 1] + th[..., 2] - th[..., 3] - th[..., 4] - th[..., 5])
 
 
 def _cos_sin_series(theta, a, b):
@@ -279,8 +279,14 @@ def pchip_eval(x, y, d, xq):
     """Evaluate the cubic Hermite interpolant with knot slopes `d`; linear extrapolation with the end slopes."""
     xq = jnp.asarray(xq, dtype=jnp.float64)
     n = x.shape[0]
-    i = jnp.clip(jnp.searchsorted(x, xq, side="right") - 1, 0, n - 2)
-    x0, x1, y0, y1, d0, d1 = x[i], x[i + 1], y[i], y[i + 1], d[i], d[i + 1]
+    # segment selection by an unrolled chain of `where` over the (few, static) knots: elementwise only, so XLA fuses
+    # it into the ODE right-hand side (a searchsorted loop or a gather each cost a kernel launch per evaluation)
+    x0, x1, y0, y1, d0, d1 = x[0], x[1], y[0], y[1], d[0], d[1]
+    for j in range(1, n - 1):
+        right = xq >= x[j]
+        x0, x1 = jnp.where(right, x[j], x0), jnp.where(right, x[j + 1], x1)
+        y0, y1 = jnp.where(right, y[j], y0), jnp.where(right, y[j + 1], y1)
+        d0, d1 = jnp.where(right, d[j], d0), jnp.where(right, d[j + 1], d1)
     h = x1 - x0
     t = (xq - x0) / h
     t2, t3 = t * t, t * t * t
@@ -290,10 +296,12 @@ def pchip_eval(x, y, d, xq):
     return jnp.where(xq < x[0], below, jnp.where(xq > x[-1], above, inside))
 
 
-def _drive_torque(law: FreewheelLaw, theta):
-    """Drive-side characteristic T_drive(θ) for θ ≥ 0 [N m] (continued smoothly/oddly to θ < 0 where used)."""
+def _drive_torque(law: FreewheelLaw, theta, slopes=None):
+    """Drive-side characteristic T_drive(θ) for θ ≥ 0 [N m] (continued smoothly/oddly to θ < 0 where used).
+
+    `slopes`: the table's PCHIP knot slopes if already computed (the simulator computes them once per solve)."""
     if law.kind == "table":
-        d = pchip_slopes(law.twist_rad, law.torque_Nm)
+        d = pchip_slopes(law.twist_rad, law.torque_Nm) if slopes is None else slopes
         return pchip_eval(law.twist_rad, law.torque_Nm, d, theta)
     if law.kind == "power":
         a = jnp.abs(theta)
@@ -316,7 +324,7 @@ def freewheel_small_twist_stiffness(model):
     return law.k0
 
 
-def freewheel_torque(model, twist):
+def freewheel_torque(model, twist, slopes=None):
     """Elastic freewheel torque T(θ) [N m] (damping excluded), θ = φ_wheel2 − φ_driveshaft.
 
     Locked (`test_bench.freewheel_locked`): T = sign(θ) T_drive(|θ|), or c_FW θ without `[freewheel_law]`.
@@ -331,11 +339,12 @@ def freewheel_torque(model, twist):
         eps = 1.0e-5
         k = model.stiffness.freewheel
         return k * eps * _softplus(twist / eps) + DEFAULT_FREEWHEEL_OVERRUN_REL * k * twist
-    if locked:  # odd extension; `where` (not sign·T(|θ|)) keeps the tangent T'(0) at θ = 0
-        return jnp.where(twist >= 0, _drive_torque(law, twist), -_drive_torque(law, -twist))
+    if locked:  # odd extension, one evaluation; |θ| by `where` keeps the tangent T'(0) at θ = 0 (d|θ|/dθ = 1 there)
+        pos = twist >= 0
+        return jnp.where(pos, 1.0, -1.0) * _drive_torque(law, jnp.where(pos, twist, -twist), slopes)
     eps = law.smoothing_rad
     k_over = law.overrun_stiffness_rel * freewheel_small_twist_stiffness(model)
-    return _drive_torque(law, eps * _softplus(twist / eps)) + k_over * twist
+    return _drive_torque(law, eps * _softplus(twist / eps), slopes) + k_over * twist
 
 
 def freewheel_torque_sharp(model, twist):
@@ -358,14 +367,15 @@ def freewheel_tangent(model, twist):
     return _tangent(lambda x: freewheel_torque(model, x), twist)
 
 
-def shaft_torque(model, element: str, twist, twist_rate):
+def shaft_torque(model, element: str, twist, twist_rate, fw_slopes=None):
     """Torque of a torsional element ∈ {rotorshaft, intermediate_shaft, freewheel, driveshaft} [N m].
 
-    Shafts: k θ + d θ̇. Freewheel: `freewheel_torque(θ) + d θ̇ · freewheel_engagement(θ)`.
+    Shafts: k θ + d θ̇. Freewheel: `freewheel_torque(θ) + d θ̇ · freewheel_engagement(θ)` (`fw_slopes`: optional
+    precomputed PCHIP slopes of a `[freewheel_law]` table).
     """
     d = getattr(model.damping, element)
     if element == "freewheel":
-        return freewheel_torque(model, twist) + d * twist_rate * freewheel_engagement(model, twist)
+        return freewheel_torque(model, twist, fw_slopes) + d * twist_rate * freewheel_engagement(model, twist)
     return getattr(model.stiffness, element) * twist + d * twist_rate
 
 
