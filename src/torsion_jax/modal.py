@@ -101,8 +101,16 @@ def frequencies_hz(model) -> Float[Array, " m"]:
 def energy_fractions(model, m: Modes | None = None) -> Float[Array, "E m"]:
     """Strain-energy share of each element in each elastic mode: k_e (g_eᵀ v)² / (vᵀ C v); columns sum to 1."""
     m = modes(model) if m is None else m
-    e = element_energies(model, m.shapes)
+    return _energy_fractions(model, m.shapes)
+
+
+@eqx.filter_jit
+def _energy_fractions(model, shapes):
+    e = element_energies(model, shapes)
     return e / jnp.sum(e, axis=0, keepdims=True)
+
+
+_matrices = eqx.filter_jit(model_matrices)  # one compiled assembly instead of dozens of dispatched small ops
 
 
 def sensitivity_closed_form(model, names: list[str] | None = None, m: Modes | None = None) -> Float[Array, "m P"]:
@@ -155,10 +163,14 @@ def degenerate_pairs(freq_hz, rel_tol: float = 1e-6) -> list[tuple[int, int]]:
 def damped_modes(model, load_damping: float = 0.0):
     """Damped modes from the state-space eigenvalues λ = −ζω ± iω√(1−ζ²), matched to the undamped modes.
 
-    **Returns:** `(frequency_hz, damping_ratio)` as NumPy arrays of shape (m,): the damped natural frequency
-    |λ|/2π and ζ = −Re λ / |λ|. Overdamped modes (no complex pair) get ζ from the modal estimate vᵀDv / 2ω.
+    **Arguments:**
+    - `load_damping`: bench load coefficient b [N m s/rad] on the sprocket (8-DOF models only).
+
+    **Returns:** `(frequency_hz, damping_ratio)` as NumPy arrays of shape (m,): the natural frequency of each damped
+    mode, ω = |λ| [Hz after /2π] (the damped oscillation frequency is ω√(1−ζ²) = Im λ), and ζ = −Re λ / |λ|.
+    Overdamped modes (no complex pair) get ω from the undamped mode and ζ from the modal estimate vᵀDv / 2ω.
     """
-    M, C, D = (np.asarray(x) for x in model_matrices(model))
+    M, C, D = (np.asarray(x) for x in _matrices(model))
     D = D.copy()
     D[-1, -1] += load_damping if D.shape[0] == 8 else 0.0
     n = M.shape[0]
@@ -194,7 +206,8 @@ def modal_summary(model, load_damping: float = 0.0) -> dict:
     names = param_names(model, ("inertia", "stiffness"))
     sens = np.asarray(sensitivity_closed_form(model, names, m))
     frac = np.asarray(energy_fractions(model, m))
-    fd, zeta = damped_modes(model, load_damping)
+    fn, zeta = damped_modes(model, load_damping)
+    fd = fn * np.sqrt(np.clip(1.0 - zeta**2, 0.0, None))  # damped oscillation frequency Im λ / 2π
     elems = element_names(model)
     freq = np.asarray(m.frequency_hz)
     deg = degenerate_pairs(freq)
