@@ -151,10 +151,11 @@ def main(argv=None):
                 v = np.concatenate([v, np.repeat(v[-1:], a.chunk - v.shape[0], axis=0)])
             out = jax.device_get(ev.raw(jnp.asarray(v)))
             n = min(a.chunk, a.designs - s)
-            fs.append(out["freq"][:n])
-            ss.append(out["sens"][:n])
+            fs.append(out["freq"][:, :n])  # the evaluator's outputs have the design axis last
+            ss.append(out["sens"][..., :n])
             ms.append(out["min_margin"][:n])
-        return np.concatenate(fs), np.concatenate(ss), np.concatenate(ms)
+        return (np.concatenate(fs, axis=1).T, np.transpose(np.concatenate(ss, axis=2), (2, 0, 1)),
+                np.concatenate(ms))
 
     t = time.perf_counter()
     jax.block_until_ready(ev.raw(jnp.asarray(values[: a.chunk])))

@@ -360,6 +360,40 @@ def _fast_batched_modes(shapes: bool = False) -> Callable | None:
     return getattr(batched, "batched_modes_eigh" if shapes else "batched_modes", None)
 
 
+def _fast_batched_soa() -> Callable | None:
+    """`batched.batched_modes_soa` (design axis last: (8, B), (6, B), (7, B) → (7, B), (15, 7, B), …) if present."""
+    try:
+        from . import batched
+    except ImportError:
+        return None
+    return getattr(batched, "batched_modes_soa", None)
+
+
+def _margins_soa(freq, orders: np.ndarray, n_lo: float, n_hi: float):
+    """`resonance_margins` on freq (m, B), design axis last, without the (m, K) array: a running minimum over the
+    K orders (unrolled; every operation is elementwise over the designs, so it vectorises).
+
+    **Returns:** `mode_margin` (m, B) [%], `nearest` (m, B) int32, `min_margin` (B,), `n_cross` (B,),
+    `critical` (B,) int32 (the mode of `min_margin`).
+    """
+    best = None
+    nearest = None
+    n_cross = None
+    for k, o in enumerate(np.asarray(orders, dtype=np.float64)):
+        d = jnp.maximum(jnp.maximum(o * n_lo - freq, freq - o * n_hi), 0.0)
+        c = (d == 0.0).astype(jnp.int32)
+        if best is None:
+            best, nearest, n_cross = d, jnp.zeros(freq.shape, jnp.int32), c
+        else:
+            better = d < best
+            best = jnp.where(better, d, best)
+            nearest = jnp.where(better, jnp.int32(k), nearest)
+            n_cross = n_cross + c
+    mode_margin = 100.0 * best / freq
+    critical = jnp.argmin(mode_margin, axis=0).astype(jnp.int32)
+    return mode_margin, nearest, jnp.min(mode_margin, axis=0), jnp.sum(n_cross, axis=0), critical
+
+
 def _is_plain_drive_unit(model) -> bool:
     return type(model) is DriveUnit
 
@@ -450,35 +484,42 @@ class DesignEvaluator:
             cols += [f"op{k + 1}_{ch}_rms_db" for ch in _RESPONSE_DOFS]
         return cols
 
-    def _modes_plain(self, values):
+    def _modes_plain(self, values_t):
+        """8-DOF path on (P, B) values → freq (m, B), sens (m, S, B), y (N, m, B) or None (design axis last)."""
         model, names = self.model, self.config.names
-        B = values.shape[0]
-        inertia = jnp.broadcast_to(jnp.stack([getattr(model.inertia, d) for d in DOFS]), (B, 8))
-        radius = jnp.broadcast_to(jnp.stack([getattr(model.radius, k) for k in RADII]), (B, 6))
-        stiff = jnp.broadcast_to(jnp.stack([getattr(model.stiffness, e) for e in ELEMENTS]), (B, 7))
-        for j, n in enumerate(names):
-            sec, key = n.split(".")
-            if sec == "inertia":
-                inertia = inertia.at[:, DOFS.index(key)].set(values[:, j])
-            elif sec == "radius":
-                radius = radius.at[:, RADII.index(key)].set(values[:, j])
-            elif sec == "stiffness":
-                stiff = stiff.at[:, ELEMENTS.index(key)].set(values[:, j])
+        base = np.concatenate([
+            [float(getattr(model.inertia, d)) for d in DOFS],
+            [float(getattr(model.radius, k)) for k in RADII],
+            [float(getattr(model.stiffness, e)) for e in ELEMENTS],
+        ])
+        keys = [f"inertia.{d}" for d in DOFS] + [f"radius.{k}" for k in RADII] + [f"stiffness.{e}" for e in ELEMENTS]
+        B = values_t.shape[1]
+        # rows of the (21, B) parameter block: a swept row from `values_t`, else the nominal value (static gather)
+        rows = []
+        for k, v in zip(keys, base):
+            rows.append(values_t[names.index(k)] if k in names else jnp.full((B,), v))
+        full = jnp.stack(rows)
+        inertia, radius, stiff = full[:8], full[8:14], full[14:]
         track = self.config.track
         fast = _fast_batched_modes(track) if self.config.fast else None
-        y = None
+        soa = _fast_batched_soa() if (self.config.fast and not track) else None
+        if soa is not None:
+            freq, sens, _, _ = soa(inertia, radius, stiff)  # (m, B), (S, m, B)
+            return freq, jnp.swapaxes(sens, 0, 1), None
         if fast is not None and track:
-            freq, sens, v = fast(inertia, radius, stiff)
-            y = jnp.sqrt(inertia)[:, :, None] * v
+            freq, sens, v = fast(inertia.T, radius.T, stiff.T)
+            y = jnp.sqrt(inertia.T)[:, :, None] * v
         elif fast is not None:
-            freq, sens = fast(inertia, radius, stiff)
+            freq, sens = fast(inertia.T, radius.T, stiff.T)
+            y = None
         elif track:
-            freq, sens, y = modes_8dof(inertia, radius, stiff, shapes=True)
+            freq, sens, y = modes_8dof(inertia.T, radius.T, stiff.T, shapes=True)
         else:
-            freq, sens = modes_8dof(inertia, radius, stiff)
-        return freq, sens, y
+            freq, sens = modes_8dof(inertia.T, radius.T, stiff.T)
+            y = None
+        return freq.T, jnp.transpose(sens, (1, 2, 0)), (None if y is None else jnp.transpose(y, (1, 2, 0)))
 
-    def _modes_general(self, values):
+    def _modes_general(self, values_t):
         from .modal import _sensitivity_closed_form, modes
 
         model, names, sens_names = self.model, self.config.names, self.sens_names
@@ -491,30 +532,36 @@ class DesignEvaluator:
             y = jnp.sqrt(jnp.diag(M))[:, None] * m.shapes
             return m.frequency_hz, s, y
 
-        return jax.vmap(one)(values)
+        f, s, y = jax.vmap(one)(values_t.T)
+        return f.T, jnp.transpose(s, (1, 2, 0)), jnp.transpose(y, (1, 2, 0))
 
     def _evaluate(self, values):
+        """values (B, P) → dict of arrays with the design axis last."""
         cfg = self.config
+        values_t = values.T
         if self.plain:
-            freq, sens, y = self._modes_plain(values)
+            freq, sens, y = self._modes_plain(values_t)
         else:
-            freq, sens, y = self._modes_general(values)
+            freq, sens, y = self._modes_general(values_t)
         n_lo, n_hi = cfg.rpm[0] / 60.0, cfg.rpm[1] / 60.0
-        _, mode_margin, nearest, min_margin, n_cross = resonance_margins(freq, self.order_values, n_lo, n_hi)
+        mode_margin, nearest, min_margin, n_cross, critical = _margins_soa(freq, self.order_values, n_lo, n_hi)
         out = {"freq": freq, "mode_margin": mode_margin, "nearest": nearest, "min_margin": min_margin,
-               "n_cross": n_cross, "critical_mode": jnp.argmin(mode_margin, axis=-1)}
+               "n_cross": n_cross, "critical_mode": critical}
         if cfg.sensitivities:
             out["sens"] = sens
         if cfg.track:
-            perm, mac = mac_tracking(self.y_ref, y)
-            out["tracked_hz"] = jnp.take_along_axis(freq, perm, axis=1)
-            out["tracked_mac"] = mac
+            perm, mac = mac_tracking(self.y_ref, jnp.transpose(y, (2, 0, 1)))
+            out["tracked_hz"] = jnp.take_along_axis(freq.T, perm, axis=1).T
+            out["tracked_mac"] = mac.T
         if cfg.operating_points:
-            out["response_db"] = _response_levels(self.model, cfg.names, values, cfg.operating_points)
+            out["response_db"] = jnp.transpose(
+                _response_levels(self.model, cfg.names, values, cfg.operating_points), (1, 2, 0))
         return out
 
     def raw(self, values) -> dict[str, Any]:
-        """Run the compiled function on a (B, P) array (any placement/sharding); returns device arrays."""
+        """Run the compiled function on a (B, P) array (any placement/sharding); returns device arrays with the
+        design axis last: `freq` (m, B), `sens` (m, S, B), `mode_margin`, `nearest` (m, B), `min_margin`,
+        `n_cross`, `critical_mode` (B,), `tracked_hz`, `tracked_mac` (m, B), `response_db` (n_op, 2, B)."""
         return self._fn(values)
 
     def table(self, values: np.ndarray, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -525,41 +572,56 @@ class DesignEvaluator:
             cols[n] = np.asarray(values[:, j], dtype=np.float64)
         freq = np.asarray(raw["freq"])
         for i in range(m):
-            cols[f"f{i + 1}_hz"] = freq[:, i]
+            cols[f"f{i + 1}_hz"] = freq[i]
         cols["min_margin_pct"] = np.asarray(raw["min_margin"])
         crit = np.asarray(raw["critical_mode"])
         nearest = np.asarray(raw["nearest"])
         names = np.array([o.name for o in self.orders], dtype=object)
         cols["critical_mode"] = crit.astype(np.int64) + 1
-        cols["critical_order"] = names[nearest[np.arange(len(crit)), crit]]
+        cols["critical_order"] = names[nearest[crit, np.arange(len(crit))]]
         cols["n_crossings"] = np.asarray(raw["n_cross"]).astype(np.int64)
         mm = np.asarray(raw["mode_margin"])
         for i in range(m):
-            cols[f"margin{i + 1}_pct"] = mm[:, i]
+            cols[f"margin{i + 1}_pct"] = mm[i]
         for i in range(m):
-            cols[f"order{i + 1}"] = names[nearest[:, i]]
+            cols[f"order{i + 1}"] = names[nearest[i]]
         if cfg.track:
             th, tm = np.asarray(raw["tracked_hz"]), np.asarray(raw["tracked_mac"])
             for j in range(m):
-                cols[f"mode{j + 1}_hz"] = th[:, j]
+                cols[f"mode{j + 1}_hz"] = th[j]
             for j in range(m):
-                cols[f"mode{j + 1}_mac"] = tm[:, j]
+                cols[f"mode{j + 1}_mac"] = tm[j]
         if cfg.sensitivities:
-            s = np.asarray(raw["sens"])
+            sa = np.asarray(raw["sens"])
             for i in range(m):
                 for k, p in enumerate(self.sens_names):
-                    cols[f"dlnf{i + 1}/dln[{p}]"] = s[:, i, k]
+                    cols[f"dlnf{i + 1}/dln[{p}]"] = sa[i, k]
         if cfg.operating_points:
             r = np.asarray(raw["response_db"])
             for k in range(len(cfg.operating_points)):
                 for c, ch in enumerate(_RESPONSE_DOFS):
-                    cols[f"op{k + 1}_{ch}_rms_db"] = r[:, k, c]
+                    cols[f"op{k + 1}_{ch}_rms_db"] = r[k, c]
         return cols
 
     def __call__(self, values) -> dict[str, np.ndarray]:
         """Evaluate designs `values` (B, P) on the default device; returns the column dict."""
         values = np.asarray(values, dtype=np.float64)
         return self.table(values, jax.device_get(self.raw(jnp.asarray(values))))
+
+
+_EVALUATORS: dict = {}
+
+
+def get_evaluator(model, config: SweepConfig) -> DesignEvaluator:
+    """A `DesignEvaluator` for (model values, config), cached in-process so repeated sweeps of the same design and
+    configuration compile once (the model's values are constants of the compiled function, hence the fingerprint)."""
+    key = (_design_fingerprint(model), config)
+    ev = _EVALUATORS.get(key)
+    if ev is None:
+        if len(_EVALUATORS) >= 16:
+            _EVALUATORS.pop(next(iter(_EVALUATORS)))
+        ev = _EVALUATORS[key] = DesignEvaluator(model, config)
+    return ev
 
 
 def _mass(model):
@@ -687,7 +749,7 @@ def evaluate_sharded(evaluator: DesignEvaluator, values: np.ndarray, mesh=None, 
     target = -(-target // nd) * nd
     padded = values if target == B else np.concatenate([values, np.repeat(values[-1:], target - B, axis=0)])
     raw = _gather(evaluator.raw(_place(np.ascontiguousarray(padded), mesh)))
-    raw = {k: np.asarray(v)[:B] for k, v in raw.items()}
+    raw = {k: np.asarray(v)[..., :B] for k, v in raw.items()}
     return evaluator.table(values, raw)
 
 
@@ -820,7 +882,7 @@ def sweep(model, ranges: Sequence[ParamRange], samples: int, *, method: str = "l
     nd = mesh.devices.size
     chunk_eff = -(-min(chunk, samples) // nd) * nd
     n_chunks = -(-samples // chunk_eff)
-    evaluator = DesignEvaluator(model, cfg)
+    evaluator = get_evaluator(model, cfg)
     columns = evaluator.columns()
     fmt = "parquet" if _have_pyarrow() else "csv"
     args = {
@@ -1083,8 +1145,8 @@ def margin_improvements(model, rpm: tuple[float, float] | None = None, *, names:
             v[j] *= a
             rows.append(v)
             meta.append((j, n, a))
-    ev = DesignEvaluator(model, SweepConfig(tuple(names), (float(rpm[0]), float(rpm[1])), sensitivities=False,
-                                            track=False))
+    ev = get_evaluator(model, SweepConfig(tuple(names), (float(rpm[0]), float(rpm[1])), sensitivities=False,
+                                          track=False))
     cols = ev(np.array(rows))
     m = ev.n_modes
     mm = np.stack([cols[f"margin{i + 1}_pct"] for i in range(m)], axis=1)

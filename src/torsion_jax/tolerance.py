@@ -411,7 +411,7 @@ def tolerance_study(model, spec: ToleranceSpec | Sequence[Distribution], *, samp
 
     **Returns:** a `ToleranceResult`.
     """
-    from .sweep import DesignEvaluator, SweepConfig, evaluate_sharded, parse_rpm
+    from .sweep import SweepConfig, evaluate_sharded, get_evaluator, parse_rpm
 
     if not isinstance(spec, ToleranceSpec):
         spec = ToleranceSpec(tuple(spec))
@@ -423,7 +423,7 @@ def tolerance_study(model, spec: ToleranceSpec | Sequence[Distribution], *, samp
     rpm = rpm or spec.rpm or parse_rpm(None, model)
     A, B, ABs = saltelli_matrices(dists, samples, seed)
     N, P = A.shape
-    ev = DesignEvaluator(model, SweepConfig(tuple(names), (float(rpm[0]), float(rpm[1])), sensitivities=False,
+    ev = get_evaluator(model, SweepConfig(tuple(names), (float(rpm[0]), float(rpm[1])), sensitivities=False,
                                             track=False))
     X = np.concatenate([A, B, *ABs])
     parts = []
