@@ -282,7 +282,8 @@ def mass_matrix(model: DriveUnit) -> Float[Array, "8 8"]:
 def stiffness_matrix(model: DriveUnit) -> Float[Array, "8 8"]:
     """C = Gᵀ diag(c) G [N m/rad] (Eq. 5, corrected)."""
     G = coupling_matrix(model)
-    return G.T @ (stiffness_vector(model)[:, None] * G)
+    C = G.T @ (stiffness_vector(model)[:, None] * G)
+    return 0.5 * (C + C.T)  # exactly symmetric (the matmul's rounding is not)
 
 
 def damping_matrix(model: DriveUnit, load_damping: Float[Array, ""] | float = 0.0) -> Float[Array, "8 8"]:
@@ -293,6 +294,7 @@ def damping_matrix(model: DriveUnit, load_damping: Float[Array, ""] | float = 0.
     """
     G = coupling_matrix(model)
     D = G.T @ (damping_vector(model)[:, None] * G)
+    D = 0.5 * (D + D.T)  # exactly symmetric
     return D.at[7, 7].add(load_damping)
 
 
