@@ -181,6 +181,8 @@ def sweep_scatter(table, x: str, path: str | Path, *, y: str = "min_margin_pct",
         fig.colorbar(sc, ax=ax, label=colour)
     else:
         ax.scatter(xs[idx], ys[idx], s=6)
+    if xs.min() > 0 and xs.max() / xs.min() > 8:
+        ax.set_xscale("log")
     ax.set_xlabel(x)
     ax.set_ylabel(y)
     ax.grid(alpha=0.3)
