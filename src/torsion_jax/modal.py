@@ -142,12 +142,22 @@ def sensitivity_autodiff(model, names: list[str] | None = None) -> Float[Array, 
     """Normalised sensitivities ∂ln f_i/∂ln p_j by forward-mode autodiff through the eigen-solution."""
     names = param_names(model, ("inertia", "stiffness")) if names is None else names
     p0 = jnp.stack([get_param(model, n) for n in names])
+    _warn_if_degenerate(p0, lambda: frequencies_hz(model), "the autodiff of eigh is wrong for them")
 
     def logf(logp):
         mdl = set_params(model, {n: jnp.exp(x) for n, x in zip(names, logp)})
         return jnp.log(frequencies_hz(mdl))
 
     return jax.jacfwd(logf)(jnp.log(p0))
+
+
+def _warn_if_degenerate(probe, freqs, why: str) -> None:
+    """Warn about near-degenerate modes when called with concrete values (silent under jit/vmap tracing)."""
+    if isinstance(probe, jax.core.Tracer):
+        return
+    deg = degenerate_pairs(freqs())
+    if deg:
+        warnings.warn(f"near-degenerate modes {deg}: {why}; track them by MAC.", stacklevel=3)
 
 
 def degenerate_pairs(freq_hz, rel_tol: float = 1e-6) -> list[tuple[int, int]]:
