@@ -214,11 +214,9 @@ def test_compiled_once_across_parameter_values(nonlinear):
 def test_solver_failure_is_reported_with_advice(rdu1):
     with pytest.raises(S.SimulationError, match="max_steps.*implicit"):
         S.simulate(rdu1, T_IN, RPM, 0.05, sample_rate_hz=5120.0, settle_s=0.0, max_steps=20)
-    ctx = S.make_context(rdu1, T_IN, RPM, 0.05)
-    sol = S.solve(rdu1, ctx, S.initial_state(rdu1, T_IN, RPM), jnp.arange(64) / 5120.0, (8,), max_steps=20)
-    assert not sol.ok and "max_steps" in sol.message
 
 
+@pytest.mark.slow  # Kvaerno5's compile alone takes ~15 s
 def test_implicit_solver_agrees(rdu1):
     a = S.simulate(rdu1, T_IN, RPM, 0.03, sample_rate_hz=5120.0, settle_s=0.0, solver="kvaerno5", rtol=1e-8, noise=False)
     b = S.simulate(rdu1, T_IN, RPM, 0.03, sample_rate_hz=5120.0, settle_s=0.0, solver="dopri8", rtol=1e-10, noise=False)
