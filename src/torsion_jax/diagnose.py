@@ -1,0 +1,134 @@
+"""Diagnose: what the simulation gets wrong, which physical cause explains it, the extended model, and the gain.
+
+`diagnose(model, measurements)` compares the design model with a bench campaign run by run and channel by channel
+(the discrepancies), then runs the extend–fit–measure loop over the candidate causes of CONTRACT §3 and accepts
+those whose held-out likelihood gain is statistically significant (see `diagnosis.search` for the test).
+`run_diagnose(args)` is the `torsion-jax diagnose` command: `DIR/diagnosis.json`, `DIR/report.md` and PNGs.
+
+The modules behind it (`torsion_jax.diagnosis`): `fdmodel` (frequency-domain model of a campaign with every
+candidate extension), `campaign` (Welch spectra and their statistics), `likelihood` (Whittle likelihood, optax fit),
+`candidates`, `search` (the loop and the test), `discrepancies`.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .diagnosis.core import Diagnosis, diagnose_campaign
+from .errors import InputError
+from .outputs import atomic_dir, to_json
+
+SCHEMA = "torsion-jax/diagnosis/1"
+
+__all__ = ["diagnose", "diagnosis_json", "summary_text", "run_diagnose", "Diagnosis"]
+
+
+def diagnose(model, measurements, *, progress=None, log=None) -> Diagnosis:
+    """Diagnose a campaign against a design model.
+
+    **Arguments:**
+    - `model`: the design `DriveUnit` (`load_design`).
+    - `measurements`: a sequence of `Measurement` (`read_measurement`); steady runs are fitted, ramps are skipped
+      with a stated reason.
+    - `progress`, `log`: optional callables taking a message.
+
+    **Returns:** a `Diagnosis` (`diagnosis_json` turns it into the CONTRACT §3 object).
+    """
+    from .diagnosis.discrepancies import find_discrepancies
+
+    d = diagnose_campaign(model, list(measurements), progress=progress, log=log)
+    d.discrepancies = find_discrepancies(model, d.infos, d.problem, d.search.z_design)
+    return d
+
+
+def diagnosis_json(d: Diagnosis) -> dict:
+    """The `torsion-jax/diagnosis/1` object of CONTRACT §3."""
+    return {
+        "schema": SCHEMA,
+        "design": getattr(d.design_model, "name", ""),
+        "baseline_misfit_db": round(d.baseline_misfit_db, 3),
+        "final_misfit_db": round(d.final_misfit_db, 3),
+        "discrepancies": d.discrepancies,
+        "findings": [f.as_json() for f in d.search.findings],
+        "accepted": [{"cause": f.cause, "location": f.location, "gain_db": round(f.gain_db, 3),
+                      "parameters": f.parameters} for f in d.search.accepted],
+        "runs": [{"measurement": i.name, "motor_torque_Nm": i.motor_torque_Nm, "rotor_speed_rpm": i.rotor_speed_rpm,
+                  "channels": list(i.channels), "band_hz": list(i.band), "welch_segments": i.K,
+                  "nperseg": i.run.nperseg} for i in d.infos],
+        "skipped": [{"what": a, "reason": b} for a, b in d.skipped],
+        "timing_s": {k: round(v, 2) for k, v in d.timing.items()},
+    }
+
+
+def _plain(f) -> str:
+    p = f.parameters
+    if f.cause == "parameter_error":
+        r = p["ratio"]
+        word = "stiffer" if f.location.startswith("stiffness") else "more damped"
+        if r < 1:
+            word = "softer" if f.location.startswith("stiffness") else "less damped"
+        what = f.location.split(".")[1].replace("_", " ")
+        pct = abs(r - 1) * 100 if r >= 1 else abs(1 / r - 1) * 100
+        return f"the {what} is {pct:.0f} % {word} than designed ({f.location} × {r:.2f})"
+    if f.cause == "motor_torque_ripple":
+        amps = ", ".join(f"order {o:g}: {a * 1000:.1f} mN m" for o, a in zip(p["orders"], p["amplitude_Nm"]) if a > 1e-4)
+        return f"the motor has torque ripple ({amps})"
+    if f.cause == "gear_backlash":
+        return f"{f.location} has backlash (half clearance {p['half_clearance_m'] * 1e6:.0f} µm)"
+    if f.cause == "mesh_stiffness_variation":
+        return f"the {f.location} stiffness varies over the mesh cycle (first-harmonic depth {p['depth_rel_first_harmonic']:.2f})"
+    if f.cause == "freewheel_nonlinear_stiffness":
+        return f"the freewheel stiffens with load (k0 {p['k0_Nm_per_rad']:.0f} N m/rad, T_ref {p['torque_ref_Nm']:.1f} N m)"
+    if f.cause == "bearing_compliance":
+        return f"the {f.location} stage bearings are compliant ({p['bearing_stiffness_N_per_m']:.2e} N/m)"
+    return f"{f.cause} at {f.location}"
+
+
+def summary_text(d: Diagnosis) -> str:
+    """The plain-words summary printed at the end of `torsion-jax diagnose`."""
+    lines = [f"{getattr(d.design_model, 'name', 'design')}: {len(d.infos)} steady run(s), misfit "
+             f"{d.baseline_misfit_db:.2f} dB (design) → {d.final_misfit_db:.2f} dB (final model)"]
+    if not d.search.accepted:
+        lines.append("no cause gains significantly: the design model explains the data.")
+    for f in d.search.accepted:
+        lines.append(f"- {_plain(f)}; gain {f.gain_db:.1f} dB")
+    for a, b in d.skipped:
+        lines.append(f"(skipped {a}: {b})")
+    return "\n".join(lines)
+
+
+def run_diagnose(args) -> str:
+    """`torsion-jax diagnose [--design DESIGN] MEAS.json… --out DIR` (CONTRACT §3)."""
+    from .measurement import read_measurement, resolve_design_for
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder; expected an output folder for --out.")
+    # validate every input before computing anything
+    meas = [read_measurement(p) for p in args.measurements]
+    model = resolve_design_for(meas, getattr(args, "design", None))
+    if not any(m.run == "steady" for m in meas):
+        raise InputError(
+            f"{meas[0].path}: key 'run' is '{meas[0].run}' in every measurement; expected at least one steady run."
+        )
+    from tqdm import tqdm
+
+    bar = tqdm(total=None, desc="diagnose", file=sys.stderr, leave=False, disable=None)
+
+    def progress(msg):
+        bar.set_postfix_str(msg[:60])
+        bar.update(1)
+
+    d = diagnose(model, meas, progress=progress)
+    bar.close()
+    obj = diagnosis_json(d)
+    with atomic_dir(out) as tmp:
+        (tmp / "diagnosis.json").write_text(to_json(obj))
+        from .report.diagnose import write_report
+
+        write_report(d, obj, tmp)
+    return summary_text(d) + f"\nwrote {out / 'diagnosis.json'} and {out / 'report.md'}"

@@ -1,0 +1,171 @@
+"""Measured spectra of a campaign, the statistics of Welch estimates, and the Whittle likelihood.
+
+A Welch estimate with K Hann segments at 50 % overlap is, per bin, P̂ ≈ S · χ²_{2K_eff} / (2 K_eff), with K_eff < K
+because overlapping segments are correlated (Welch 1967):
+
+    1/K_eff = (1/K) [1 + 2 Σ_{j=1}^{K−1} (1 − j/K) ρ_j],   ρ_j = (Σ_n w_n w_{n+jR})² / (Σ_n w_n²)²,
+
+R the hop. Its negative log-likelihood (Whittle) is K_eff Σ_bins [log S + P̂/S] up to a constant. Neighbouring bins
+are correlated through the window's spectral leakage: for white noise the periodograms of bins m apart correlate as
+|Σ w_n² e^{−i2πmn/L}|² / (Σ w²)² (4/9 for m = 1 with Hann). A likelihood summed over n correlated bins carries the
+information of n / c_bins independent ones, c_bins = 1 + 2 Σ_m ρ_bin(m); the likelihood-ratio statistic is divided
+by c_bins before it is compared with a χ² quantile.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.signal
+
+from ..errors import InputError
+from ..model.drive_unit import DOFS
+from ..model.orders import shaft_speed_ratios
+from .fdmodel import RunData
+
+# the frequency resolution the diagnosis aims at: at least this many Welch averages, and a bin no wider than this
+MIN_AVERAGES = 15
+MAX_BIN_HZ = 5.0
+MIN_BIN_HZ = 1.0
+
+
+def welch_psd(x: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided Welch PSD (Hann, 50 % overlap, mean removed per segment) [unit²/Hz]; uses the project's
+    `spectra.welch` when present, else scipy's (they agree to 1e-10 by the spectra module's own tests)."""
+    try:  # the project's JAX Welch
+        from .. import spectra as _sp
+
+        f, P = _sp.welch(np.asarray(x), fs, nperseg)
+        return np.asarray(f), np.asarray(P)
+    except Exception:  # noqa: BLE001 — module not present yet or different signature
+        f, P = scipy.signal.welch(x, fs=fs, window="hann", nperseg=nperseg, noverlap=nperseg // 2, detrend="constant")
+        return f, P
+
+
+def choose_nperseg(fs: float, n_samples: int) -> int:
+    """Segment length: a power of two giving ≥ MIN_AVERAGES averages, a bin ≤ MAX_BIN_HZ wide where the record
+    allows, and never finer than MIN_BIN_HZ (finer bins buy nothing for modes of a few % damping)."""
+    n_max = 2 * n_samples // (MIN_AVERAGES + 1)  # K = 2n/L − 1 ≥ MIN_AVERAGES
+    L = 2 ** int(math.floor(math.log2(max(n_max, 16))))
+    while fs / L > MAX_BIN_HZ and 2 * L <= n_samples // 4:
+        L *= 2
+    while fs / L < MIN_BIN_HZ and L > 64:
+        L //= 2
+    return int(L)
+
+
+def window_statistics(nperseg: int, n_samples: int) -> tuple[float, float, int]:
+    """(K_eff, c_bins, K) of a Hann Welch estimate with 50 % overlap (see the module docstring)."""
+    w = scipy.signal.get_window("hann", nperseg)
+    hop = nperseg - nperseg // 2
+    K = 1 + (n_samples - nperseg) // hop
+    s2 = np.sum(w**2)
+    rho = []
+    for j in range(1, K):
+        sh = j * hop
+        if sh >= nperseg:
+            break
+        rho.append((np.sum(w[: nperseg - sh] * w[sh:]) / s2) ** 2)
+    var = (1.0 + 2.0 * sum((1 - (j + 1) / K) * r for j, r in enumerate(rho))) / K
+    n = np.arange(nperseg)
+    c_bins = 1.0 + 2.0 * sum(abs(np.sum(w**2 * np.exp(-2j * np.pi * m * n / nperseg))) ** 2 / s2**2 for m in range(1, 5))
+    return float(1.0 / var), float(c_bins), int(K)
+
+
+@dataclass
+class RunInfo:
+    """Book-keeping of one run beside its arrays: names, channels, spectra for the report."""
+
+    name: str
+    run: RunData
+    channels: tuple[str, ...]
+    channel_dofs: tuple[str, ...]
+    quantities: tuple[str, ...]
+    f_all: np.ndarray
+    P_all: np.ndarray
+    band: tuple[float, float]
+    K: int
+    c_bins: float
+    motor_torque_Nm: float
+    rotor_speed_rpm: float
+    source: str = ""
+    floor: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def mean_rotor_speed(meas, model) -> float:
+    """Mean rotor speed [rad/s]: from an angular-velocity channel when there is one (the bench holds the speed only
+    on average, the lines sit at the actual speed), else the sidecar's operating point."""
+    ratios = shaft_speed_ratios(model)
+    dof_ratio = {
+        "rotor": 1.0, "pinion1": 1.0, "wheel1": ratios["intermediate"], "pinion2": ratios["intermediate"],
+        "wheel2": ratios["driveshaft"], "driveshaft": ratios["driveshaft"], "chainring": ratios["driveshaft"],
+        "sprocket": ratios["sprocket"],
+    }
+    for ch in meas.channels:
+        if ch.quantity == "angular_velocity" and ch.dof in dof_ratio:
+            m = float(np.mean(meas.channel(ch.name)))
+            if m > 0:
+                return m / dof_ratio[ch.dof]
+    return float(meas.rotor_speed_rpm) * math.pi / 30.0
+
+
+def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None = None, f_hi: float | None = None):
+    """Welch spectra of the usable channels of a steady run and its `RunData` for the likelihood.
+
+    Channels whose DOF is not one of the 8 torsional DOFs, or whose quantity is not an angle or an angular
+    velocity, are left out (the returned tuple names them with the reason)."""
+    fs = float(meas.sample_rate_hz)
+    n = int(meas.data.shape[0])
+    L = choose_nperseg(fs, n) if nperseg is None else int(nperseg)
+    if L > n:
+        raise InputError(
+            f"{meas.path or meas.name}: record of {n} samples is shorter than one Welch segment of {L} samples; "
+            f"expected at least {L / fs:.2f} s of data."
+        )
+    k_eff, c_bins, K = window_statistics(L, n)
+    df = fs / L
+    lo = max(4.0 * df, 8.0) if f_lo is None else f_lo
+    bw = float(model.excitation.noise_bandwidth_hz)
+    hi = min(0.95 * bw, 0.4 * fs) if f_hi is None else f_hi
+    skipped = []
+    names, dofs, qs, Ps = [], [], [], []
+    f_all = None
+    for i, ch in enumerate(meas.channels):
+        if ch.dof not in DOFS:
+            skipped.append((ch.name, f"DOF '{ch.dof}' is not a torsional DOF"))
+            continue
+        if ch.quantity not in ("angular_velocity", "angle"):
+            skipped.append((ch.name, f"quantity '{ch.quantity}' is not modelled by the diagnosis"))
+            continue
+        x = np.asarray(meas.data[:, i], dtype=np.float64)
+        f_all, P = welch_psd(x - x.mean(), fs, L)
+        names.append(ch.name)
+        dofs.append(ch.dof)
+        qs.append(ch.quantity)
+        Ps.append(P)
+    if not names:
+        return None, skipped
+    P_all = np.stack(Ps, axis=1)
+    sel = (f_all >= lo) & (f_all <= hi)
+    w1 = mean_rotor_speed(meas, model)
+    run = RunData(
+        freqs=jnp.asarray(f_all[sel]),
+        P=jnp.asarray(P_all[sel]),
+        k_eff=jnp.asarray(k_eff),
+        motor_torque=jnp.asarray(float(meas.motor_torque_Nm)),
+        rotor_speed=jnp.asarray(w1),
+        fs=jnp.asarray(fs),
+        nperseg=L,
+        out_dofs=tuple(DOFS.index(d) for d in dofs),
+        velocity=tuple(q == "angular_velocity" for q in qs),
+    )
+    info = RunInfo(
+        name=meas.name, run=run, channels=tuple(names), channel_dofs=tuple(dofs), quantities=tuple(qs),
+        f_all=f_all, P_all=P_all, band=(lo, hi), K=K, c_bins=c_bins,
+        motor_torque_Nm=float(meas.motor_torque_Nm), rotor_speed_rpm=w1 * 30.0 / math.pi,
+        source=str(meas.path or meas.name),
+    )
+    return info, skipped

@@ -1,0 +1,107 @@
+"""Candidate causes (CONTRACT §3 vocabulary): each a model extension with its own parameters, as a mask on the flat
+parameter vector, a switch, and a grid of starting values (a spectral likelihood has almost no gradient when a model
+peak does not overlap the measured one, PHYSICS.md §5, so every candidate starts from the best point of a grid).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..model.drive_unit import ELEMENTS
+from . import fdmodel as fd
+from .likelihood import layout
+
+# candidate parameter ranges of the start grids (not fitted to any data: generic physical ranges)
+STIFFNESS_LOG_GRID = np.linspace(math.log(0.4), math.log(2.5), 13)
+DAMPING_LOG_GRID = np.linspace(math.log(0.2), math.log(5.0), 9)
+BACKLASH_GRID_M = np.geomspace(2e-6, 2e-4, 9)  # half clearances from fine-pitch to worn gears
+FREEWHEEL_TS_GRID = np.geomspace(1.0, 1000.0, 7)  # stiffening torque of the freewheel law [N m]
+FREEWHEEL_K0_LOG = np.log([0.5, 0.7, 1.0, 1.4])
+BEARING_GRID = np.geomspace(3e6, 3e9, 10)  # lateral bearing stiffness [N/m] (ball bearings 1e7–1e8, PHYSICS §3)
+RIPPLE_LEVELS = np.array([0.03, 0.1, 0.3, 1.0])  # start amplitudes relative to the noise RMS
+MSV_LEVELS = np.array([0.03, 0.1, 0.3])
+MSV_PHASES = np.array([0.0, 0.5, 1.0, 1.5]) * math.pi
+
+
+@dataclass
+class Candidate:
+    """One candidate cause: `cause`, `location`, the flat indices it frees (`free`, its own parameters; the noise
+    nuisance is always freed too), the switches it turns on, and its start grid (a list of {index: value})."""
+
+    cause: str
+    location: str
+    free: list[int]
+    switches: dict[int, float] = field(default_factory=dict)
+    starts: list[dict[int, float]] = field(default_factory=list)
+    n_params: int = 0
+    describe: str = ""
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return (self.cause, self.location)
+
+
+def build_candidates(n_emag: int, emag_orders: tuple[float, ...], *, accepted: set, z_current: np.ndarray):
+    """All candidates of the vocabulary not yet accepted."""
+    L = layout(n_emag)
+    out: list[Candidate] = []
+    # parameter errors: stiffnesses and dampings (inertias come from CAD and are the best-known values of a design)
+    for j, e in enumerate(ELEMENTS):
+        i = int(L["log_stiffness"][j])
+        out.append(Candidate("parameter_error", f"stiffness.{e}", [i], starts=[{i: float(v)} for v in STIFFNESS_LOG_GRID],
+                             n_params=1, describe=f"stiffness.{e} differs from its design value"))
+    for j, e in enumerate(ELEMENTS):
+        i = int(L["log_damping"][j])
+        out.append(Candidate("parameter_error", f"damping.{e}", [i], starts=[{i: float(v)} for v in DAMPING_LOG_GRID],
+                             n_params=1, describe=f"damping.{e} differs from its design value"))
+    # motor torque ripple at the EMAG orders
+    rip = [int(x) for x in L["ripple"].ravel()]
+    starts = []
+    for lv in RIPPLE_LEVELS:
+        starts.append({int(L["ripple"][k, 0]): float(lv) for k in range(n_emag)} | {int(L["ripple"][k, 1]): 0.0 for k in range(n_emag)})
+    out.append(Candidate("motor_torque_ripple", "motor", rip, starts=starts, n_params=len(rip),
+                         describe="torque ripple at EMAG orders " + ", ".join(f"{o:g}" for o in emag_orders)))
+    # mesh stiffness variation: complex depth per harmonic
+    for s, mesh in enumerate(fd.MESHES):
+        idx = [int(x) for x in L["msv"][s].ravel()]
+        starts = []
+        for lv in MSV_LEVELS:
+            for ph in MSV_PHASES:
+                st = {}
+                for h in range(fd.N_MSV_HARMONICS):
+                    a = lv / (h + 1)
+                    st[int(L["msv"][s, h, 0])] = a * math.cos(ph)
+                    st[int(L["msv"][s, h, 1])] = a * math.sin(ph)
+                starts.append(st)
+        out.append(Candidate("mesh_stiffness_variation", mesh, idx, starts=starts, n_params=len(idx),
+                             describe=f"{mesh} stiffness varies over the mesh cycle"))
+    # backlash per mesh
+    for s, mesh in enumerate(fd.MESHES):
+        i = int(L["log_backlash"][s])
+        out.append(Candidate("gear_backlash", mesh, [i], switches={int(L["backlash_on"][s]): 1.0},
+                             starts=[{i: math.log(b)} for b in BACKLASH_GRID_M], n_params=1,
+                             describe=f"clearance in {mesh}: contact loss at light load"))
+    # freewheel stiffening: T_s and the small-twist stiffness
+    i_ts = int(L["log_fw_ts"])
+    i_k = int(L["log_stiffness"][ELEMENTS.index("freewheel")])
+    starts = [{i_ts: math.log(t), i_k: float(k)} for t in FREEWHEEL_TS_GRID for k in FREEWHEEL_K0_LOG]
+    out.append(Candidate("freewheel_nonlinear_stiffness", "freewheel", [i_ts, i_k], switches={int(L["fw_on"]): 1.0},
+                         starts=starts, n_params=2, describe="the freewheel stiffens with its torque"))
+    # bearing compliance per stage
+    for s, mesh in enumerate(fd.MESHES):
+        i = int(L["log_bearing"][s])
+        out.append(Candidate("bearing_compliance", mesh, [i], switches={int(L["bearing_on"][s]): 1.0},
+                             starts=[{i: math.log(k)} for k in BEARING_GRID], n_params=1,
+                             describe=f"the bearings of the {mesh} stage are compliant"))
+    out = [c for c in out if c.key not in accepted]
+    # a parameter already freed by an accepted extension (the freewheel law frees stiffness.freewheel) stays a
+    # candidate; it is then refitted from its current value
+    for c in out:
+        for st in c.starts:
+            for i in list(st):
+                if i in c.free and c.cause == "parameter_error":
+                    st[i] = float(z_current[i]) + st[i]
+    return out

@@ -1,0 +1,72 @@
+"""The diagnosis of a campaign: prepare the spectra, run the extend–fit–measure loop, collect the discrepancies."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import fdmodel as fd
+from . import likelihood as lk
+from .campaign import prepare_run
+from .search import SearchResult, run_search
+
+FLOOR_REL = 1e-6  # numerical floor of the log-PSD, relative to the channel's median level (60 dB below it)
+
+
+@dataclass
+class Diagnosis:
+    """Everything the diagnosis found, for the JSON, the report and the summary."""
+
+    design_model: object
+    infos: list
+    skipped: list
+    problem: lk.Problem
+    search: SearchResult
+    baseline_misfit_db: float
+    final_misfit_db: float
+    discrepancies: list = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
+
+
+def build_problem(model, measurements, *, nperseg=None):
+    """The campaign's steady runs as a likelihood `Problem`; ramps and unusable runs are skipped with a reason."""
+    infos, skipped = [], []
+    for m in measurements:
+        if m.run != "steady":
+            skipped.append((m.name, "ramp run: used for Campbell/order evidence only, not in the steady-state fit"))
+            continue
+        info, sk = prepare_run(m, model, nperseg=nperseg)
+        for ch, why in sk:
+            skipped.append((f"{m.name}/{ch}", why))
+        if info is None:
+            skipped.append((m.name, "no channel the torsional model can predict"))
+            continue
+        infos.append(info)
+    ctx = fd.make_context(model)
+    floors = []
+    for info in infos:
+        floors.append(jnp.asarray(FLOOR_REL * np.median(np.asarray(info.run.P), axis=0)))
+    prob = lk.make_problem([i.run for i in infos], model, ctx, floors)
+    return prob, infos, skipped
+
+
+def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=None) -> Diagnosis:
+    """Diagnose `measurements` (a list of `Measurement`) against the design `model` (see `diagnose.diagnose`)."""
+    t0 = time.time()
+    prob, infos, skipped = build_problem(model, measurements, nperseg=nperseg)
+    if not infos:
+        from ..errors import InputError
+
+        raise InputError("no steady run with a usable channel among the measurements; expected at least one steady run.")
+    c_bins = float(np.mean([i.c_bins for i in infos]))
+    res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log)
+    base = lk.misfit_db(jnp.asarray(res.z_design), prob)
+    final = lk.misfit_db(jnp.asarray(res.z_final), prob)
+    d = Diagnosis(design_model=model, infos=infos, skipped=skipped, problem=prob, search=res,
+                  baseline_misfit_db=base, final_misfit_db=final)
+    d.timing = dict(res.timing) | {"total": time.time() - t0}
+    return d

@@ -1,0 +1,207 @@
+"""The Whittle likelihood of a campaign under the frequency-domain model, and its optax L-BFGS fit.
+
+One flat parameter vector z (the `Theta` of `fdmodel`, raveled) describes the current model; a candidate frees a
+subset of its entries (a 0/1 mask). The likelihood is compiled once per campaign *shape* (runs, bins, channels) and
+model structure, and shared by every candidate, fold and start (`jax.vmap` over them).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import fdmodel as fd
+
+LBFGS_STEPS = 60
+ADAM_LR = 0.05
+
+
+def theta_sizes(n_emag: int) -> list[tuple[str, tuple[int, ...]]]:
+    H = fd.N_MSV_HARMONICS
+    return [
+        ("log_inertia", (8,)), ("log_stiffness", (7,)), ("log_damping", (7,)), ("log_noise", ()),
+        ("ripple", (n_emag, 2)), ("msv", (2, H, 2)), ("log_backlash", (2,)), ("log_fw_ts", ()),
+        ("log_bearing", (2,)), ("backlash_on", (2,)), ("fw_on", ()), ("bearing_on", (2,)),
+    ]
+
+
+def layout(n_emag: int) -> dict[str, np.ndarray]:
+    """Indices of every field of `Theta` in the flat vector."""
+    out, k = {}, 0
+    for name, shape in theta_sizes(n_emag):
+        n = int(np.prod(shape)) if shape else 1
+        out[name] = np.arange(k, k + n).reshape(shape)
+        k += n
+    return out
+
+
+def to_flat(theta: fd.Theta) -> jnp.ndarray:
+    return jnp.concatenate([jnp.ravel(jnp.asarray(getattr(theta, n))) for n, _ in theta_sizes(theta.ripple.shape[0])])
+
+
+def from_flat(z, n_emag: int) -> fd.Theta:
+    vals, k = {}, 0
+    for name, shape in theta_sizes(n_emag):
+        n = int(np.prod(shape)) if shape else 1
+        vals[name] = z[k : k + n].reshape(shape)
+        k += n
+    return fd.Theta(**vals)
+
+
+class Problem(eqx.Module):
+    """A campaign bound to its design: the arrays of every run, the model and the static context.
+
+    Runs of the same shape (sample rate, segment length, band, channel layout) are stacked into `groups` and the
+    model is `vmap`ped over them, so the compiled program has one run's size whatever the number of runs."""
+
+    runs: tuple
+    model: object
+    ctx: fd.Context
+    floors: tuple  # (n_ch,) per run: numerical floor added to model and measurement in the log [unit²/Hz]
+    groups: tuple = ()
+    group_index: tuple = eqx.field(static=True, default=())
+
+
+def make_problem(runs, model, ctx, floors) -> "Problem":
+    """Group the runs by shape and stack each group (see `Problem`)."""
+    import jax.tree_util as jtu
+
+    keys: dict = {}
+    for i, r in enumerate(runs):
+        k = (r.freqs.shape[0], r.P.shape[1], r.nperseg, r.out_dofs, r.velocity)
+        keys.setdefault(k, []).append(i)
+    groups, index = [], []
+    for k, idx in keys.items():
+        groups.append(jtu.tree_map(lambda *xs: jnp.stack(xs), *[runs[i] for i in idx]))
+        index.append(tuple(idx))
+    return Problem(runs=tuple(runs), model=model, ctx=ctx, floors=tuple(floors), groups=tuple(groups),
+                   group_index=tuple(index))
+
+
+def _group_psd(z, prob: "Problem", g: int):
+    th = from_flat(z, len(prob.ctx.emag))
+    return jax.vmap(lambda r: fd.run_psd(th, prob.model, prob.ctx, r))(prob.groups[g])
+
+
+def run_terms(z, prob: Problem, i: int):
+    """Per-bin Whittle terms K_eff (log S + P̂/S) of run i, shape (n_f, n_ch), and the model PSD."""
+    run = prob.runs[i]
+    th = from_flat(z, len(prob.ctx.emag))
+    S = fd.run_psd(th, prob.model, prob.ctx, run) + prob.floors[i][None, :]
+    P = run.P + prob.floors[i][None, :]
+    return run.k_eff * (jnp.log(S) + P / S), S
+
+
+def nll(z, prob: Problem, weights: tuple):
+    """Σ_runs Σ_bins w · K_eff (log S + P̂/S): the negative Whittle log-likelihood on the weighted bins."""
+    total = 0.0
+    for g, idx in enumerate(prob.group_index):
+        grp = prob.groups[g]
+        fl = jnp.stack([prob.floors[i] for i in idx])[:, None, :]
+        w = jnp.stack([weights[i] for i in idx])[:, :, None]
+        S = _group_psd(z, prob, g) + fl
+        P = grp.P + fl
+        t = grp.k_eff[:, None, None] * (jnp.log(S) + P / S)
+        total = total + jnp.sum(w * t)
+    return total
+
+
+@eqx.filter_jit
+def nll_batch(zs, prob: Problem, weights: tuple):
+    """`nll` for a batch of parameter vectors (n, P) → (n,), in chunks to bound memory."""
+    return jax.lax.map(lambda z: nll(z, prob, weights), zs, batch_size=8)
+
+
+@eqx.filter_jit
+def nll_batch_w(zs, prob: Problem, weights_batch: tuple):
+    """`nll` for paired batches of parameter vectors and bin weights."""
+    return jax.vmap(lambda z, w: nll(z, prob, w))(zs, weights_batch)
+
+
+def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
+    scale = jnp.maximum(sum(jnp.sum(w) for w in weights), 1.0)
+    ref = nll(z0, prob, weights)
+
+    def f(u):
+        z = jnp.where(mask > 0, z0 + u, z0)
+        return (nll(z, prob, weights) - ref) / scale
+
+    # Adam with clipped gradients (STYLE.md "to start"): one value-and-gradient per step keeps the compiled
+    # program small; the start comes from the candidate's grid, so a short run refines a good basin.
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(ADAM_LR))
+    u0 = jnp.zeros_like(z0)
+    state = opt.init(u0)
+    vg = jax.value_and_grad(f)
+
+    def step(carry, _):
+        u, state, best_u, best_v = carry
+        value, grad = vg(u)
+        grad = jnp.where((mask > 0) & jnp.isfinite(grad), grad, 0.0)
+        better = jnp.isfinite(value) & (value < best_v)
+        best_u = jnp.where(better, u, best_u)
+        best_v = jnp.where(better, value, best_v)
+        updates, state = opt.update(grad, state, u)
+        u = optax.apply_updates(u, updates)
+        return (u, state, best_u, best_v), value
+
+    (u, _, best_u, best_v), _ = jax.lax.scan(step, (u0, state, u0, jnp.asarray(0.0)), None, length=steps)
+    z = jnp.where(mask > 0, z0 + best_u, z0)
+    return z, ref + best_v * scale
+
+
+@eqx.filter_jit
+def fit_batch(z0s, masks, prob: Problem, weights_batch: tuple, steps: int = LBFGS_STEPS):
+    """Adam (optax) of each z0 over its masked entries, on its own bin weights; vmapped.
+
+    **Returns:** `(z, nll)` of shapes (n, P) and (n,).
+    """
+    return jax.vmap(lambda z0, m, w: _fit_one(z0, m, prob, w, steps))(z0s, masks, weights_batch)
+
+
+@eqx.filter_jit
+def psd_all(z, prob: Problem):
+    """Model PSD of every run (tuple of (n_f, n_ch)), floors excluded."""
+    out = [None] * len(prob.runs)
+    for g, idx in enumerate(prob.group_index):
+        S = _group_psd(z, prob, g)
+        for k, i in enumerate(idx):
+            out[i] = S[k]
+    return tuple(out)
+
+
+def fold_weights(prob: Problem, block: int = 2) -> tuple[tuple, tuple]:
+    """Two interleaved folds of bins: blocks of `block` bins alternate between fold A and fold B, so that every
+    resonance and every line (the Hann main lobe spans 4 bins) is seen by both folds, while most neighbouring-bin
+    correlation stays inside a fold."""
+    A, B = [], []
+    for r in prob.runs:
+        n = r.freqs.shape[0]
+        k = (np.arange(n) // block) % 2
+        A.append(jnp.asarray((k == 0).astype(np.float64)))
+        B.append(jnp.asarray((k == 1).astype(np.float64)))
+    return tuple(A), tuple(B)
+
+
+def all_weights(prob: Problem) -> tuple:
+    return tuple(jnp.ones(r.freqs.shape[0]) for r in prob.runs)
+
+
+def stack_weights(ws: list[tuple]) -> tuple:
+    return tuple(jnp.stack([w[i] for w in ws]) for i in range(len(ws[0])))
+
+
+def misfit_db(z, prob: Problem, weights: tuple | None = None) -> float:
+    """RMS over the (weighted) bins of all runs and channels of 10 log10((P̂ + floor)/(S + floor)) [dB]."""
+    S = psd_all(z, prob)
+    num, den = 0.0, 0.0
+    for i, r in enumerate(prob.runs):
+        w = np.ones(r.freqs.shape[0]) if weights is None else np.asarray(weights[i])
+        d = 10 * np.log10((np.asarray(r.P) + np.asarray(prob.floors[i])) / (np.asarray(S[i]) + np.asarray(prob.floors[i])))
+        num += float(np.sum(w[:, None] * d**2))
+        den += float(np.sum(w) * d.shape[1])
+    return math.sqrt(num / max(den, 1.0))

@@ -1,0 +1,282 @@
+"""Extend, fit, measure: the diagnosis loop and the statistics of its gain test.
+
+For every candidate: extend the current model (switch the extension on), fit its parameters (plus the noise-level
+nuisance, which every model refits) and measure the gain on bins the fit did not see: two interleaved folds of
+frequency bins (`likelihood.fold_weights`), fit on one, score on the other, and swap.
+
+**The test.** With the held-out negative Whittle log-likelihoods ℓ of the current model and of the candidate,
+
+    Λ = 2 Σ_folds (ℓ_current − ℓ_candidate) / (c_bins · φ)
+
+where c_bins corrects for the correlation of neighbouring Welch bins (`campaign.window_statistics`) and φ ≥ 1 is
+the dispersion of the candidate's held-out residuals: the robust (MAD) spread of log(P̂/S) over the spread that
+log χ²_{2K}/2K has, squared (quasi-likelihood: a model that does not explain the data to within Welch statistics has
+its likelihood ratio deflated accordingly). Under the hypothesis that the candidate adds nothing, Λ is at most a
+χ²_p variable (p the candidate's added parameters; held out, fitting noise lowers Λ). The candidate is significant
+when Λ exceeds the χ²_p quantile at 1 − α/m (Bonferroni over the m candidates measured). The best significant
+candidate — ranked by Λ minus its threshold, so that every added parameter costs — is accepted, and the loop repeats
+with the extended model until no candidate is significant. Nothing here depends on a particular campaign.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.stats
+
+from . import likelihood as lk
+from .candidates import Candidate, build_candidates
+
+ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop
+N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
+MAX_STEPS = 4
+
+
+def chi2_log_mad(k_eff: float) -> float:
+    """MAD of log(χ²_{2K}/2K): the spread a perfect model leaves in log(P̂/S)."""
+    x = scipy.stats.chi2.ppf([0.25, 0.5, 0.75], 2 * k_eff) / (2 * k_eff)
+    lx = np.log(x)
+    # MAD of a unimodal near-symmetric law ≈ half its interquartile range
+    return float(0.5 * (lx[2] - lx[0]))
+
+
+@dataclass
+class Finding:
+    cause: str
+    location: str
+    gain_db: float
+    statistic: float
+    threshold: float
+    n_params: int
+    significant: bool
+    parameters: dict
+    evidence: str
+    z: np.ndarray | None = None
+    step: int = 0
+    seconds: float = 0.0
+
+    def as_json(self) -> dict:
+        return {
+            "cause": self.cause, "location": self.location, "gain_db": round(self.gain_db, 3),
+            "parameters": self.parameters, "evidence": self.evidence,
+            "statistic": round(self.statistic, 2), "threshold": round(self.threshold, 2),
+            "n_params": self.n_params, "significant": self.significant, "step": self.step,
+        }
+
+
+@dataclass
+class SearchResult:
+    z_design: np.ndarray
+    z_final: np.ndarray
+    findings: list[Finding]
+    accepted: list[Finding]
+    timing: dict = field(default_factory=dict)
+    log: list[str] = field(default_factory=list)
+
+
+def _start_vector(z_cur: np.ndarray, cand: Candidate, start: dict) -> np.ndarray:
+    z = np.array(z_cur, dtype=np.float64)
+    for i, v in cand.switches.items():
+        z[i] = v
+    for i, v in start.items():
+        z[i] = v
+    return z
+
+
+def _mask(n: int, cand: Candidate, i_noise: int) -> np.ndarray:
+    m = np.zeros(n)
+    m[cand.free] = 1.0
+    m[i_noise] = 1.0
+    return m
+
+
+def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
+    """φ ≥ 1: robust spread of log(P̂/S) on the weighted bins over that of a perfect model."""
+    S = lk.psd_all(jnp.asarray(z), prob)
+    devs, ref = [], []
+    for i, r in enumerate(prob.runs):
+        w = np.asarray(weights[i]) > 0
+        fl = np.asarray(prob.floors[i])
+        d = np.log((np.asarray(r.P) + fl) / (np.asarray(S[i]) + fl))[w]
+        devs.append(d.ravel())
+        ref.append(chi2_log_mad(float(r.k_eff)))
+    d = np.concatenate(devs)
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return max(1.0, (mad / float(np.mean(ref))) ** 2)
+
+
+def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_orders) -> dict:
+    """The candidate's fitted parameters in physical units (CONTRACT: `parameters`)."""
+    from ..model.drive_unit import get_param
+
+    if cand.cause == "parameter_error":
+        sec, key = cand.location.split(".")
+        i = cand.free[0]
+        ratio = math.exp(float(z[i]))
+        design = float(get_param(design_model, cand.location))
+        return {"ratio": ratio, "design": design, "fitted": design * ratio}
+    if cand.cause == "motor_torque_ripple":
+        rms = float(design_model.excitation.motor_torque_noise_Nm)
+        amps = [math.hypot(float(z[L["ripple"][k, 0]]), float(z[L["ripple"][k, 1]])) * rms for k in range(len(emag_orders))]
+        return {"orders": [float(o) for o in emag_orders], "amplitude_Nm": amps}
+    if cand.cause == "mesh_stiffness_variation":
+        s = 0 if cand.location == "mesh1" else 1
+        H = L["msv"].shape[1]
+        depth = [math.hypot(float(z[L["msv"][s, h, 0]]), float(z[L["msv"][s, h, 1]])) for h in range(H)]
+        return {"harmonic_depth_rel": depth, "depth_rel_first_harmonic": depth[0]}
+    if cand.cause == "gear_backlash":
+        s = 0 if cand.location == "mesh1" else 1
+        return {"half_clearance_m": math.exp(float(z[L["log_backlash"][s]]))}
+    if cand.cause == "freewheel_nonlinear_stiffness":
+        from ..model.drive_unit import ELEMENTS
+
+        k0 = float(design_model.stiffness.freewheel) * math.exp(float(z[L["log_stiffness"][ELEMENTS.index("freewheel")]]))
+        return {"k0_Nm_per_rad": k0, "torque_ref_Nm": math.exp(float(z[L["log_fw_ts"]])),
+                "law": "tangent stiffness k(T) = k0 (1 + |T|/T_ref)^(2/3)"}
+    if cand.cause == "bearing_compliance":
+        s = 0 if cand.location == "mesh1" else 1
+        return {"bearing_stiffness_N_per_m": math.exp(float(z[L["log_bearing"][s]]))}
+    return {}
+
+
+def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, log=None) -> SearchResult:
+    """The extend–fit–measure loop on a prepared campaign (see the module docstring)."""
+    ctx = prob.ctx
+    n_emag = len(ctx.emag)
+    L = lk.layout(n_emag)
+    i_noise = int(L["log_noise"])
+    n = sum(int(np.prod(s)) if s else 1 for _, s in lk.theta_sizes(n_emag))
+    from . import fdmodel as fd
+
+    z0 = np.asarray(lk.to_flat(fd.neutral_theta(n_emag)))
+    W_all = lk.all_weights(prob)
+    WA, WB = lk.fold_weights(prob)
+    timing: dict[str, float] = {}
+    messages: list[str] = []
+
+    def say(msg):
+        messages.append(msg)
+        if log:
+            log(msg)
+
+    # the design model with its noise level fitted (the nuisance every model refits)
+    t0 = time.time()
+    noise_mask = np.zeros(n)
+    noise_mask[i_noise] = 1.0
+    zs, _ = lk.fit_batch(jnp.asarray(z0[None]), jnp.asarray(noise_mask[None]), prob, lk.stack_weights([W_all]))
+    z_cur = np.asarray(zs[0])
+    timing["baseline"] = time.time() - t0
+    accepted: list[Finding] = []
+    findings: list[Finding] = []
+    accepted_keys: set = set()
+
+    for step in range(1, MAX_STEPS + 1):
+        cands = build_candidates(n_emag, ctx.emag, accepted=accepted_keys, z_current=z_cur)
+        # --- screening: the in-sample profile on each candidate's start grid (forward evaluations only)
+        t0 = time.time()
+        starts, owner = [], []
+        for ci, c in enumerate(cands):
+            for st in c.starts:
+                starts.append(_start_vector(z_cur, c, st))
+                owner.append(ci)
+        vals = np.asarray(lk.nll_batch(jnp.asarray(np.stack(starts)), prob, W_all))
+        owner = np.asarray(owner)
+        nll_cur = float(lk.nll_batch(jnp.asarray(z_cur[None]), prob, W_all)[0])
+        best_start, best_val = {}, {}
+        for ci in range(len(cands)):
+            sel = np.where(owner == ci)[0]
+            v = vals[sel]
+            v = np.where(np.isfinite(v), v, np.inf)
+            j = sel[int(np.argmin(v))]
+            best_start[ci] = starts[j]
+            best_val[ci] = float(vals[j])
+        timing[f"step{step}_screen"] = time.time() - t0
+        order = sorted(range(len(cands)), key=lambda ci: best_val[ci] - nll_cur)
+        # keep the best candidate of each cause in the shortlist first, so one cause cannot crowd out the others
+        short, seen = [], set()
+        for ci in order:
+            if cands[ci].cause not in seen and best_val[ci] < nll_cur:
+                short.append(ci)
+                seen.add(cands[ci].cause)
+        for ci in order:
+            if len(short) >= N_SHORTLIST:
+                break
+            if ci not in short and best_val[ci] < nll_cur:
+                short.append(ci)
+        short = short[:N_SHORTLIST]
+        if progress:
+            progress(f"step {step}: {len(cands)} candidates screened, {len(short)} cross-validated")
+        if not short:
+            say(f"step {step}: no candidate lowers the likelihood at any start; stop")
+            break
+        # --- cross-validated fits: fold A → score on B, fold B → score on A, and the full fit
+        t0 = time.time()
+        Z0, M, Wfit = [], [], []
+        for ci in short:
+            c = cands[ci]
+            m = _mask(n, c, i_noise)
+            for w in (WA, WB, W_all):
+                Z0.append(best_start[ci])
+                M.append(m)
+                Wfit.append(w)
+        # the current model refitted (noise only) on each fold
+        for w in (WA, WB):
+            Z0.append(z_cur)
+            M.append(noise_mask)
+            Wfit.append(w)
+        zf, _ = lk.fit_batch(jnp.asarray(np.stack(Z0)), jnp.asarray(np.stack(M)), prob, lk.stack_weights(Wfit))
+        zf = np.asarray(zf)
+        z_cur_A, z_cur_B = zf[-2], zf[-1]
+        # held-out scores
+        Zs, Ws = [], []
+        for k, ci in enumerate(short):
+            Zs += [zf[3 * k], zf[3 * k + 1]]
+            Ws += [WB, WA]
+        Zs += [z_cur_A, z_cur_B]
+        Ws += [WB, WA]
+        held = np.asarray(lk.nll_batch_w(jnp.asarray(np.stack(Zs)), prob, lk.stack_weights(Ws)))
+        cur_held = held[-2] + held[-1]
+        mis_cur = 0.5 * (lk.misfit_db(z_cur_A, prob, WB) + lk.misfit_db(z_cur_B, prob, WA))
+        m_tests = len(short)
+        step_findings = []
+        for k, ci in enumerate(short):
+            c = cands[ci]
+            cand_held = held[2 * k] + held[2 * k + 1]
+            phi = 0.5 * (_dispersion(zf[3 * k], prob, WB) + _dispersion(zf[3 * k + 1], prob, WA))
+            lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
+            thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
+            mis_c = 0.5 * (lk.misfit_db(zf[3 * k], prob, WB) + lk.misfit_db(zf[3 * k + 1], prob, WA))
+            gain = mis_cur - mis_c
+            z_full = zf[3 * k + 2]
+            f = Finding(
+                cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(lam), threshold=thr,
+                n_params=c.n_params, significant=bool(lam > thr and gain > 0), z=z_full, step=step,
+                parameters=parameters_of(c, z_full, L, design_model, ctx.emag),
+                evidence=(
+                    f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; likelihood-ratio statistic "
+                    f"{lam:.1f} vs χ²_{c.n_params} threshold {thr:.1f} (α = {ALPHA:g}/{m_tests}, dispersion {phi:.2f})"
+                ),
+            )
+            step_findings.append(f)
+            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f})")
+        timing[f"step{step}_crossval"] = time.time() - t0
+        findings += step_findings
+        sig = [f for f in step_findings if f.significant]
+        if not sig:
+            say(f"step {step}: nothing significant; stop")
+            break
+        best = max(sig, key=lambda f: f.statistic - f.threshold)
+        accepted.append(best)
+        accepted_keys.add((best.cause, best.location))
+        z_cur = np.array(best.z)
+        say(f"step {step}: accepted {best.cause} {best.location}")
+    # findings: each candidate once, its latest measurement, ranked by gain
+    latest: dict = {}
+    for f in findings:
+        latest[(f.cause, f.location)] = f
+    ranked = sorted(latest.values(), key=lambda f: -f.gain_db)
+    return SearchResult(z_design=z0, z_final=z_cur, findings=ranked, accepted=accepted, timing=timing, log=messages)

@@ -1,0 +1,116 @@
+"""The diagnosis report: `report.md` with the discrepancy table, the findings table with gains, Table 7 before and
+after, and PNG overlays of measured vs design model vs final model per run and channel (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _fmt(x, spec=".1f"):
+    if x is None:
+        return "–"
+    if isinstance(x, float):
+        return format(x, spec)
+    return str(x)
+
+
+def _table7_rows(d, z):
+    """Table 7 (measured vs simulated peaks) of each run and channel under the model `z`."""
+    import jax.numpy as jnp
+
+    from .. import spectra
+    from ..diagnosis import likelihood as lk
+
+    S_all = lk.psd_all(jnp.asarray(z), d.problem)
+    rows = []
+    for i, info in enumerate(d.infos):
+        f = np.asarray(info.run.freqs)
+        df = float(info.run.fs) / info.run.nperseg
+        for c, ch in enumerate(info.channels):
+            try:
+                pm = spectra.find_peaks(f, np.asarray(info.run.P)[:, c], min_prominence_db=10.0)
+                ps = spectra.find_peaks(f, np.asarray(S_all[i])[:, c], min_prominence_db=10.0)
+                des = lambda p: spectra.designate(p.frequency_hz, d.design_model, info.rotor_speed_rpm, df_hz=df)
+                t = spectra.table7([(p.frequency_hz, p.level_db, des(p)) for p in pm],
+                                   [(p.frequency_hz, p.level_db, des(p)) for p in ps])
+            except Exception:  # noqa: BLE001 — the spectra module is optional for the report
+                t = []
+            for r in t:
+                rows.append(dict(measurement=info.name, channel=ch) | r)
+    return rows
+
+
+def write_report(d, obj: dict, out: Path) -> None:
+    """Write `report.md` and its PNGs into `out`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import jax.numpy as jnp
+    import matplotlib.pyplot as plt
+
+    from ..diagnosis import likelihood as lk
+
+    S0 = lk.psd_all(jnp.asarray(d.search.z_design), d.problem)
+    S1 = lk.psd_all(jnp.asarray(d.search.z_final), d.problem)
+    pngs = []
+    for i, info in enumerate(d.infos):
+        f = np.asarray(info.run.freqs)
+        fig, axes = plt.subplots(len(info.channels), 1, figsize=(9, 3.2 * len(info.channels)), squeeze=False)
+        for c, ch in enumerate(info.channels):
+            ax = axes[c, 0]
+            ax.semilogx(f, 10 * np.log10(np.asarray(info.run.P)[:, c]), color="0.3", lw=0.8, label="measured")
+            ax.semilogx(f, 10 * np.log10(np.asarray(S0[i])[:, c] + 1e-300), color="tab:blue", lw=1.0, label="design model")
+            ax.semilogx(f, 10 * np.log10(np.asarray(S1[i])[:, c] + 1e-300), color="tab:red", lw=1.0, ls="--",
+                        label="final model")
+            ax.set_ylabel(f"{ch} PSD [dB]")
+            ax.set_title(f"{info.name}: {info.motor_torque_Nm:g} N m, {info.rotor_speed_rpm:.0f} rpm — {ch}", fontsize=9)
+            lo = np.percentile(10 * np.log10(np.asarray(info.run.P)[:, c]), 1) - 15
+            ax.set_ylim(bottom=lo)
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=8, loc="lower left")
+        axes[-1, 0].set_xlabel("frequency [Hz]")
+        fig.tight_layout()
+        name = f"overlay_{info.name}.png"
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        pngs.append(name)
+
+    L = ["# Diagnosis report", "",
+         f"Design **{obj.get('design', '')}**; {len(d.infos)} steady run(s). Campaign misfit (RMS of the log-PSD "
+         f"difference): **{obj['baseline_misfit_db']:.2f} dB** with the design model, **{obj['final_misfit_db']:.2f} dB** "
+         "with the final model.", ""]
+    if d.skipped:
+        L += ["Skipped: " + "; ".join(f"{a} ({b})" for a, b in d.skipped), ""]
+    L += ["## Discrepancies (design model vs measurement)", "",
+          "| measurement | channel | kind | measured Hz | simulated Hz | designation | deviation % | size dB |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for x in obj["discrepancies"]:
+        L.append(f"| {x['measurement']} | {x['channel']} | {x['kind']} | {_fmt(x.get('frequency_hz'))} | "
+                 f"{_fmt(x.get('simulated_hz'))} | {x.get('designation', '')} | {_fmt(x.get('deviation_pct'))} | "
+                 f"{_fmt(x.get('size_db'))} |")
+    L += ["", "## Findings (all candidates measured, ranked by held-out gain)", "",
+          "| cause | location | gain dB | Λ | threshold | params | significant | parameters |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for f in obj["findings"]:
+        par = ", ".join(f"{k}={_fmt(v, '.3g') if isinstance(v, float) else v}" for k, v in f["parameters"].items()
+                        if not isinstance(v, list))
+        L.append(f"| {f['cause']} | {f['location']} | {f['gain_db']:.2f} | {f['statistic']:.1f} | {f['threshold']:.1f} | "
+                 f"{f['n_params']} | {'yes' if f['significant'] else 'no'} | {par} |")
+    L += ["", "## Accepted causes, in order", ""]
+    if not obj["accepted"]:
+        L.append("None: no candidate gains significantly; the design model explains the campaign.")
+    for k, a in enumerate(obj["accepted"], 1):
+        L.append(f"{k}. `{a['cause']}` at `{a['location']}`: gain {a['gain_db']:.2f} dB — {a['parameters']}")
+    for title, z in (("design model", d.search.z_design), ("final model", d.search.z_final)):
+        rows = _table7_rows(d, z)
+        L += ["", f"## Table 7 — measured vs simulated peaks, {title}", "",
+              "| measurement | channel | designation | measured Hz | simulated Hz | deviation % |",
+              "| --- | --- | --- | --- | --- | --- |"]
+        for r in rows:
+            L.append(f"| {r['measurement']} | {r['channel']} | {r['designation']} | {_fmt(r.get('measured_hz'))} | "
+                     f"{_fmt(r.get('simulated_hz'))} | {_fmt(r.get('deviation_pct'))} |")
+    L += ["", "## Spectra: measured, design model, final model", ""]
+    L += [f"![{p}]({p})" for p in pngs]
+    (out / "report.md").write_text("\n".join(L) + "\n")

@@ -1,0 +1,213 @@
+"""Hidden-effect campaigns: synthetic bench measurements with a known cause, to test a diagnosis on any unit.
+
+`make_campaign` takes a design (yours, or a bundled one), optionally perturbs every parameter by a seeded factor so
+that the unit under test is not the one a method was developed on, adds exactly the hidden effects you name with a
+size drawn (seeded) from the documented realistic range below, simulates steady runs with the project's own
+transient simulator (`simulate.simulate`, diffrax, nonlinear element laws of `model.elements`) and writes
+
+- `design.toml`: the (perturbed) design **without** the hidden effects — what the diagnosis is given;
+- one `drive-unit-measurement/1` sidecar + data file per run;
+- `truth.json`: the hidden effects and their drawn sizes (the diagnosis never reads it).
+
+Realistic ranges (PHYSICS.md §2–3, drawn log-uniformly unless stated):
+
+| cause | location | size |
+| --- | --- | --- |
+| `parameter_error` | a stiffness `stiffness.<element>` | factor 1.3–1.7, up or down (sign drawn) |
+| `motor_torque_ripple` | `motor` | amplitude 0.4–1.2 % of the rated torque at each of the orders 6p and lcm(slots, 2p)·2 |
+| `gear_backlash` | `mesh1` / `mesh2` | half clearance 10–40 µm |
+| `mesh_stiffness_variation` | `mesh1` / `mesh2` | rectangle depth 0.10–0.30 (uniform), contact ratio 1.4–1.8 (uniform) |
+| `freewheel_nonlinear_stiffness` | `freewheel` | exponential law, stiffness at the rated freewheel torque ×1.8–3 |
+| `bearing_compliance` | `mesh1` / `mesh2` | lateral bearing stiffness 1e7–1e8 N/m (needs the eMBD extension) |
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import equinox as eqx
+import numpy as np
+
+from .design import load_design
+from .errors import InputError
+from .model.drive_unit import DOFS, ELEMENTS, RADII, gear_ratio, static_element_loads
+from .outputs import to_json, write_text_atomic
+
+RUNS = (("rated", 4.0), ("part_load", 1.0), ("light_load", 0.03))
+CAUSES = (
+    "parameter_error", "motor_torque_ripple", "gear_backlash", "mesh_stiffness_variation",
+    "freewheel_nonlinear_stiffness", "bearing_compliance",
+)
+RANGES = {
+    "parameter_error": (1.3, 1.7),
+    "motor_torque_ripple": (0.004, 0.012),
+    "gear_backlash": (10e-6, 40e-6),
+    "mesh_stiffness_variation": ((0.10, 0.30), (1.4, 1.8)),
+    "freewheel_nonlinear_stiffness": (1.8, 3.0),
+    "bearing_compliance": (1e7, 1e8),
+}
+
+
+def _loguniform(rng, lo, hi):
+    return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+
+
+def perturbed_design(model, seed: int, spread: float = 0.15):
+    """Every inertia, stiffness and damping of `model` scaled by a seeded log-uniform factor in [1/(1+s), 1+s]
+    (radii, teeth and excitations kept: the topology and the known excitations of the unit)."""
+    from .model.drive_unit import set_params
+
+    rng = np.random.default_rng(seed)
+    vals = {}
+    for sec, keys in (("inertia", DOFS), ("stiffness", ELEMENTS), ("damping", ELEMENTS)):
+        for k in keys:
+            v = float(getattr(getattr(model, sec), k))
+            vals[f"{sec}.{k}"] = v * _loguniform(rng, 1 / (1 + spread), 1 + spread)
+    out = set_params(model, vals)
+    return eqx.tree_at(lambda m: m.name, out, f"{model.name}-perturbed-{seed}") if False else out
+
+
+def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4.0):
+    """`model` with one hidden effect of the given cause at `location`, its size drawn from `RANGES` with `rng`.
+
+    **Returns:** `(model, truth)` with `truth` = {cause, location, parameters}.
+    """
+    from .model import elements as el
+    from .model.drive_unit import set_params
+
+    none_leaf = lambda x: x is None
+    if cause == "parameter_error":
+        lo, hi = RANGES[cause]
+        f = _loguniform(rng, lo, hi)
+        if rng.uniform() < 0.5:
+            f = 1.0 / f
+        v = float(getattr(getattr(model, location.split(".")[0]), location.split(".")[1]))
+        return set_params(model, {location: v * f}), dict(ratio=f)
+    if cause == "motor_torque_ripple":
+        from .model.orders import emag_orders
+
+        p, s = model.motor.pole_pairs, model.motor.slots
+        orders = [float(6 * p), float(2 * math.lcm(s, 2 * p))]
+        if orders[1] == orders[0]:
+            orders[1] = float(12 * p)
+        lo, hi = RANGES[cause]
+        amps = [_loguniform(rng, lo, hi) * rated_torque for _ in orders]
+        phases = [float(rng.uniform(0, 2 * math.pi)) for _ in orders]
+        tr = el.TorqueRipple(orders=orders, amplitude_Nm=amps, phase_rad=phases)
+        return eqx.tree_at(lambda m: m.torque_ripple, model, tr, is_leaf=none_leaf), dict(orders=orders, amplitude_Nm=amps)
+    if cause == "gear_backlash":
+        b = _loguniform(rng, *RANGES[cause])
+        bl = el.Backlash(**{location: b})
+        return eqx.tree_at(lambda m: m.backlash, model, bl, is_leaf=none_leaf), dict(half_clearance_m=b)
+    if cause == "mesh_stiffness_variation":
+        (d0, d1), (e0, e1) = RANGES[cause]
+        depth = float(rng.uniform(d0, d1))
+        eps = float(rng.uniform(e0, e1))
+        mv = el.MeshVariation(**{f"{location}_depth": depth, f"{location}_contact_ratio": eps})
+        return eqx.tree_at(lambda m: m.mesh_variation, model, mv, is_leaf=none_leaf), dict(depth=depth, contact_ratio=eps)
+    if cause == "freewheel_nonlinear_stiffness":
+        factor = _loguniform(rng, *RANGES[cause])
+        t_fw = float(static_element_loads(model, rated_torque)[ELEMENTS.index("freewheel")])
+        t_ref = t_fw / (factor - 1.0)
+        law = el.FreewheelLaw(kind="exponential", k0=float(model.stiffness.freewheel), torque_ref_Nm=t_ref,
+                              smoothing_rad=0.01 * t_ref / float(model.stiffness.freewheel))
+        return eqx.tree_at(lambda m: m.freewheel_law, model, law, is_leaf=none_leaf), dict(
+            law="exponential", torque_ref_Nm=t_ref, stiffening_at_rated=factor)
+    if cause == "bearing_compliance":
+        try:
+            from .model import embd  # noqa: F401
+        except ImportError:
+            raise InputError("bearing_compliance needs the eMBD extension (torsion_jax.model.embd), which is not installed.") from None
+        kb = _loguniform(rng, *RANGES[cause])
+        return _with_bearings(model, location, kb), dict(bearing_stiffness_N_per_m=kb)
+    raise InputError(f"hidden effect cause {cause!r}; expected one of {', '.join(CAUSES)}.")
+
+
+def _with_bearings(model, location: str, kb: float):
+    """The eMBD extended model with compliant bearings of the stage `location` (all others rigid)."""
+    from .model import embd
+
+    builder = getattr(embd, "with_compliant_bearings", None)
+    if builder is None:
+        raise InputError("the eMBD extension offers no `with_compliant_bearings(model, stage, stiffness)`; "
+                         "expected it for the bearing_compliance hidden effect.")
+    return builder(model, location, kb)
+
+
+def design_toml(model, name: str | None = None) -> str:
+    """The CONTRACT §1 TOML text of a `DriveUnit`'s design data (without extension sections)."""
+    def f(x):
+        return repr(float(x))
+
+    ex = model.excitation
+    lines = ["[meta]", f'name = "{name or model.name}"', f'description = "{model.description or "synthetic unit"}"',
+             'units = "SI"', "", "[inertia]"]
+    lines += [f"{k} = {f(getattr(model.inertia, k))}" for k in DOFS]
+    lines += ["", "[radius]"] + [f"{k} = {f(getattr(model.radius, k))}" for k in RADII]
+    lines += ["", "[teeth]"] + [f"{k} = {int(getattr(model.teeth, k))}" for k in RADII]
+    lines += ["", "[stiffness]"] + [f"{k} = {f(getattr(model.stiffness, k))}" for k in ELEMENTS]
+    lines += ["", "[damping]"] + [f"{k} = {f(getattr(model.damping, k))}" for k in ELEMENTS]
+    lines += ["", "[motor]", f"pole_pairs = {model.motor.pole_pairs}", f"slots = {model.motor.slots}"]
+    lines += ["", "[excitation]", f"motor_torque_noise_Nm = {f(ex.motor_torque_noise_Nm)}",
+              f"noise_bandwidth_hz = {f(ex.noise_bandwidth_hz)}", f"rotor_order1_torque_rel = {f(ex.rotor_order1_torque_rel)}",
+              "transmission_error_mesh1_m = [" + ", ".join(f(x) for x in np.atleast_1d(ex.transmission_error_mesh1_m)) + "]",
+              "transmission_error_mesh2_m = [" + ", ".join(f(x) for x in np.atleast_1d(ex.transmission_error_mesh2_m)) + "]",
+              f"chain_polygon_m = {f(ex.chain_polygon_m)}"]
+    lines += ["", "[test_bench]", 'load = "viscous"', f"freewheel_locked = {'true' if model.test_bench.freewheel_locked else 'false'}", ""]
+    return "\n".join(lines)
+
+
+def make_campaign(
+    out_dir,
+    effects=(),
+    *,
+    seed: int = 0,
+    base="rdu1",
+    perturb: float = 0.15,
+    duration_s: float = 2.0,
+    sample_rate_hz: float = 20480.0,
+    rotor_speed_rpm: float = 1680.0,
+    runs=RUNS,
+    data_format: str = "csv",
+) -> dict:
+    """Write a synthetic campaign with hidden `effects` (a sequence of `(cause, location)`) to `out_dir`.
+
+    **Arguments:**
+    - `effects`: the hidden effects, e.g. `[("gear_backlash", "mesh1")]`; empty for a campaign without effect.
+    - `seed`: seeds the perturbation of the design, the effect sizes and the motor noise of each run.
+    - `base`: the design to start from (path or bundled name); `perturb`: the spread of the perturbation (0: none).
+    - `duration_s`, `sample_rate_hz`, `rotor_speed_rpm`, `runs` ((name, motor torque [N m]) pairs), `data_format`.
+
+    **Returns:** the truth dict (also written to `truth.json`): design path, sidecars, effects and their sizes.
+    """
+    from .measurement import write_measurement
+    from .simulate import simulate
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    design = load_design(base)
+    design = perturbed_design(design, seed, perturb) if perturb > 0 else design
+    name = f"{design.name}-synthetic-{seed}"
+    design_text = design_toml(design, name=name)
+    write_text_atomic(out / "design.toml", design_text)
+    rng = np.random.default_rng(10_000 + seed)
+    truth_model = design
+    truths = []
+    for cause, location in effects:
+        truth_model, params = add_effect(truth_model, cause, location, rng)
+        truths.append(dict(cause=cause, location=location, parameters=params))
+    sidecars = []
+    for k, (run, torque) in enumerate(runs):
+        meas = simulate(truth_model, float(torque), float(rotor_speed_rpm), float(duration_s),
+                        sample_rate_hz=float(sample_rate_hz), seed=seed * 100 + k, name=run,
+                        unit_under_test=f"{name} (synthetic, hidden effects)")
+        meas.design = out / "design.toml"
+        meas.notes = f"synthetic steady run at {torque} N m"
+        p = write_measurement(meas, out / f"{run}.json", data_format=data_format)
+        sidecars.append(str(p))
+    truth = dict(design=str(out / "design.toml"), sidecars=sidecars, effects=truths, seed=seed, perturb=perturb,
+                 duration_s=duration_s, sample_rate_hz=sample_rate_hz)
+    write_text_atomic(out / "truth.json", to_json(truth))
+    return truth

@@ -1,0 +1,80 @@
+"""Tests of the diagnosis: the frequency-domain model against independent references, the statistics of the gain
+test, bad input, and the hidden-effect campaigns (data made with an effect the test knows and the code does not)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.signal
+import scipy.stats
+
+import torsion_jax as tj
+from torsion_jax.diagnosis import campaign as cp
+from torsion_jax.diagnosis import fdmodel as fd
+
+# --- the window kernel and the Welch statistics ---------------------------------------------------------------------
+
+
+def test_hann_kernel_equals_scipy_welch_of_a_sinusoid():
+    fs, L, f0, a = 2048.0, 512, 123.37, 0.7
+    t = np.arange(16 * L) / fs
+    x = a * np.cos(2 * np.pi * f0 * t + 0.3)
+    f, P = scipy.signal.welch(x, fs=fs, window="hann", nperseg=L, noverlap=L // 2, detrend=False)
+    model = 0.5 * a**2 * (np.asarray(fd.hann_kernel(jnp.asarray(f - f0), L, fs))
+                          + np.asarray(fd.hann_kernel(jnp.asarray(f + f0), L, fs)))
+    near = np.abs(f - f0) < 3 * fs / L
+    np.testing.assert_allclose(model[near], P[near], rtol=2e-3)
+    # the total power of the line is a²/2 (Parseval over the kernel)
+    assert abs(np.sum(model) * fs / L / (0.5 * a**2) - 1) < 1e-3
+
+
+def test_window_statistics_match_monte_carlo_and_closed_form():
+    L, n = 256, 256 * 16
+    k_eff, c_bins, K = cp.window_statistics(L, n)
+    assert K == 31
+    # Hann: neighbouring-bin periodogram correlations (2/3)² and (1/6)²
+    assert abs(c_bins - (1 + 2 * (4 / 9 + 1 / 36))) < 1e-9
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((400, n))
+    _, P = scipy.signal.welch(x, fs=1.0, window="hann", nperseg=L, noverlap=L // 2, axis=-1)
+    r = P[:, 10:100] / 2.0  # white noise of unit variance: S = 2 (one-sided, fs = 1)
+    k_emp = 1.0 / np.var(r)
+    assert abs(k_emp / k_eff - 1) < 0.06, (k_emp, k_eff)
+
+
+def test_backlash_linearisation_limits():
+    # no clearance: the linear mesh; teeth that never separate (σ ≪ static deflection): κ → 1
+    assert abs(float(fd._backlash_kappa(1e-12, 1e-5, 1e-7)) - 1) < 1e-9
+    assert abs(float(fd._backlash_kappa(2e-5, 1e-4, 1e-6)) - 1) < 1e-9
+    # a large clearance and a vanishing mean load: the teeth float in the gap most of the time
+    assert float(fd._backlash_kappa(4e-5, 1e-8, 2e-6)) < 0.6
+
+
+# --- the frequency-domain model against the transient simulator ------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def linear_run(rdu1):
+    from torsion_jax.simulate import simulate
+
+    return simulate(rdu1, 1.0, 1680.0, 2.0, seed=3)
+
+
+def test_frequency_domain_model_matches_the_transient(rdu1, linear_run):
+    """The expected Welch PSD of the design model (frequency domain, lines through the window kernel) against the
+    Welch PSD of the project's diffrax transient of the same linear model: band medians within 1.5 dB."""
+    info, _ = cp.prepare_run(linear_run, rdu1, nperseg=2048)
+    ctx = fd.make_context(rdu1)
+    S = np.asarray(jax.jit(fd.run_psd)(fd.neutral_theta(len(ctx.emag)), rdu1, ctx, info.run))
+    P = np.asarray(info.run.P)
+    f = np.asarray(info.run.freqs)
+    for lo, hi in ((20, 200), (200, 1000), (1000, 3000), (3000, 4500)):
+        sel = (f >= lo) & (f < hi)
+        med = np.median(10 * np.log10(P[sel] / S[sel]), axis=0)
+        # the median of log χ²_{2K}/2K is slightly below 0 dB (−0.2 dB at K ≈ 15)
+        assert np.all(np.abs(med) < 1.5), (lo, hi, med)
