@@ -347,3 +347,27 @@ def test_response_levels_equal_single_design_psd(rdu1):
         lv = 10 * np.log10(S.sum(axis=0) * (f[1] - f[0]))
         np.testing.assert_allclose([table["op1_rotor_rms_db"][i], table["op1_driveshaft_rms_db"][i]], lv,
                                    rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.slow
+def test_sensitivity_report_study(tmp_path, rdu1):
+    """studies/sensitivity_report.py: the crossings it reports are the hand-computable ones f_i/k ∈ speed range."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = tmp_path / "rep"
+    res = subprocess.run([sys.executable, os.path.join(root, "studies", "sensitivity_report.py"), "rdu1", "--out",
+                          str(out), "--rpm", "900:2600", "--samples", "64"], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    f = np.asarray(tj.frequencies_hz(rdu1))
+    expected = sorted((i + 1, o.name) for i, fi in enumerate(f) for o in excitation_orders(rdu1)
+                      if 900 <= 60 * fi / o.order <= 2600)
+    assert sorted((c["mode"], c["order"]) for c in rep["crossings"]) == expected
+    assert len(rep["margin_changes"]["changes"]) == 5
+    for png in ("campbell.png", "sensitivities.png", "tolerance_histograms.png", "sobol.png", "margin_changes.png"):
+        assert (out / png).stat().st_size > 10_000
+    md = (out / "report.md").read_text()
+    assert "![Campbell diagram](campbell.png)" in md and "five design changes" in md.lower()
+    bad = subprocess.run([sys.executable, os.path.join(root, "studies", "sensitivity_report.py"), "rdu1", "--out",
+                          str(tmp_path / "bad"), "--rpm", "3000:100"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--rpm" in bad.stderr and not (tmp_path / "bad").exists()
