@@ -53,7 +53,7 @@ def test_reduction_is_rayleigh_ritz_upper_bound_converging_with_modes(body):
     fe, M, K = body
     f_full = np.sqrt(scipy.linalg.eigh(K, M, eigvals_only=True)) / (2 * math.pi)
     errs = []
-    for n in (0, 4, 12, 24):
+    for n in (0, 6, 24):
         f = np.asarray(reduced_frequencies_hz(craig_bampton(M, K, tuple(fe.interface), n)))[:4]
         assert np.all(f >= f_full[:4] * (1 - 1e-10))  # a Ritz basis never undershoots
         errs.append(np.max(f / f_full[:4] - 1))

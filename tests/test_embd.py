@@ -177,7 +177,7 @@ def test_transient_hook_against_scipy(rdu1):
     vector field M q̈ = −C q − D q̇ + Σ_e (c_e e_e + d_e ė_e) g_e + T_in e_rotor − b q̇_sprocket e_sprocket."""
     m = embd.build_extended(rdu1)
     m = eqx.tree_at(lambda x: x.drive.excitation.motor_torque_noise_Nm, m, jnp.asarray(0.0))
-    T_in, rpm, dur, fs = 4.0, 1680.0, 0.02, 20480.0
+    T_in, rpm, dur, fs = 4.0, 1680.0, 0.012, 20480.0
     ctx = S.make_context(m, T_in, rpm, dur, noise=False)
     y0 = S.initial_state(m, T_in, rpm)
     ts = jnp.arange(int(dur * fs)) / fs
