@@ -100,7 +100,7 @@ _N_BISECT = 8  # plain bisections before Laguerre (a bracket factor of e^(30/256
 _MAX_ITER = 64  # Laguerre/bisection iterations at most; exact degeneracies end here and fall back to eigh
 _STEP_TOL = 1e-11  # relative Laguerre step below which the next (cubic) iterate is at machine precision
 _BRACKET_TOL = 1e-12  # relative bracket width at which an isolated eigenvalue counts as converged
-_LOG_LO = math.log(1e-14)  # lower end of the first bracket, relative to the Gershgorin bound
+_LO = 1e-14  # lower end of the first bracket, relative to the Gershgorin bound
 
 
 def _sturm_count(a, b2, x):
@@ -139,20 +139,19 @@ def _eigenvalues_soa(a, b2):
     dt = a.dtype
     idx = jnp.arange(n, dtype=dt)[:, None]
     a3, b3 = a[:, None, :], b2[:, None, :]  # broadcast over the mode axis
-    lo = jnp.full((n, nb), _LOG_LO, dt)
-    hi = jnp.zeros((n, nb), dt)
+    lo = jnp.full((n, nb), _LO, dt)
+    hi = jnp.ones((n, nb), dt)
     clo = jnp.zeros((n, nb), dt)
     chi = jnp.full((n, nb), float(n), dt)
 
     def bisect(_, c):
         lo, hi, clo, chi = c
-        mid = 0.5 * (lo + hi)
-        cnt = jax.lax.optimization_barrier(_sturm_count(a3, b3, jnp.exp(mid)))  # one decision per bracket
+        mid = jnp.sqrt(lo * hi)  # geometric: the eigenvalues span decades
+        cnt = jax.lax.optimization_barrier(_sturm_count(a3, b3, mid))  # one decision per bracket
         up = cnt > idx
         return jnp.where(up, lo, mid), jnp.where(up, mid, hi), jnp.where(up, clo, cnt), jnp.where(up, cnt, chi)
 
     lo, hi, clo, chi = jax.lax.fori_loop(0, _N_BISECT, bisect, (lo, hi, clo, chi))
-    lo, hi = jnp.exp(lo), jnp.exp(hi)
     x = jnp.sqrt(lo * hi)
     done = jnp.zeros((n, nb), bool)
 
@@ -209,18 +208,20 @@ def _twisted_vectors(a, b, x, lo, hi):
         return 1.0 / jnp.where(jnp.abs(d) < tiny, tiny, d)
 
     ax = [a[i] - x for i in range(n)]
-    rp = [recip(ax[0])]  # 1/D⁺_i, top-down LDLᵀ pivots of B − x I
+    dp = [ax[0]]  # D⁺_i, top-down LDLᵀ pivots of B − x I, and their reciprocals
+    rp = [recip(dp[0])]
     for i in range(1, n):
-        rp.append(recip(ax[i] - b2[i - 1] * rp[-1]))
+        dp.append(ax[i] - b2[i - 1] * rp[-1])
+        rp.append(recip(dp[-1]))
     rm = [None] * n  # 1/D⁻_i, bottom-up UDUᵀ pivots
     rm[n - 1] = recip(ax[n - 1])
     for i in range(n - 2, -1, -1):
         rm[i] = recip(ax[i] - b2[i] * rm[i + 1])
     # twist index k = argmin |γ_k|, γ_k = D⁺_k + D⁻_k − (α_k − x) = D⁺_k − β_k² / D⁻_{k+1}, kept as a running minimum
-    gk = 1.0 / rp[n - 1]
+    gk = dp[n - 1]
     k = jnp.full(x.shape, n - 1, jnp.int32)
     for i in range(n - 2, -1, -1):
-        g = 1.0 / rp[i] - b2[i] * rm[i + 1]
+        g = dp[i] - b2[i] * rm[i + 1]
         better = jnp.abs(g) < jnp.abs(gk)
         gk = jnp.where(better, g, gk)
         k = jnp.where(better, i, k)
@@ -261,9 +262,10 @@ def _batched_fast_soa(inertia, radius, stiffness):
     gtks = jnp.concatenate([ga[:, None, :] * s, zrow]) - jnp.concatenate([zrow, gb[:, None, :] * s])
     v = gtks / inertia[:, None, :] / omega[None]
     # sign convention (as `modal.modes`): the largest-magnitude DOF entry of each mode is positive
-    imax = jnp.argmax(jnp.abs(v), axis=0)
-    sign = jnp.sign(jnp.take_along_axis(v, imax[None], axis=0)[0])
-    sign = jax.lax.optimization_barrier(jnp.where(sign == 0, 1.0, sign))  # the same sign for w and v
+    big = v[0]
+    for j in range(1, v.shape[0]):  # running arg-max of |v| (a gather is slow on CPU)
+        big = jnp.where(jnp.abs(v[j]) > jnp.abs(big), v[j], big)
+    sign = jax.lax.optimization_barrier(jnp.where(big < 0, -1.0, 1.0))  # the same sign for w and v
     return omega / TWO_PI, w * sign[None], v * sign[None], converged
 
 
