@@ -131,7 +131,7 @@ def main(argv=None):
     orders = np.array([o.order for o in sw.excitation_orders(model)])
     r = _radii(model)
     nominal = np.array([float(tj.get_param(model, n)) for n in NAMES])
-    ranges = [sw.ParamRange(n, 0.75 * v, 1.25 * v) for n, v in zip(NAMES, nominal)]
+    ranges = [sw.ParamRange(n, 0.75 * v, 1.25 * v) for n, v in zip(NAMES, nominal, strict=True)]
     values = sw.sample_designs(ranges, a.designs, "random", seed=0)
     sub = values[: a.subset]
     print(f"designs: {a.designs}, subset for the loops: {a.subset}, {len(orders)} orders, rotor "

@@ -62,7 +62,7 @@ def build_report(design: str, out: str | Path, rpm: str | None = None, tolerance
             "modes": [{"mode": i + 1, "frequency_hz": float(freq[i]),
                        "dominant_element": elements[int(np.argmax(frac[:, i]))],
                        "margin_pct": float(mode_margin[0, i]), "nearest_order": orders[int(nearest[0, i])].name,
-                       "sensitivity": dict(zip(names, sens[i].tolist()))} for i in range(len(freq))],
+                       "sensitivity": dict(zip(names, sens[i].tolist(), strict=True))} for i in range(len(freq))],
             "min_margin_pct": float(min_margin[0]), "crossings": crossings,
             "tolerance": summary, "margin_changes": {"baseline": base, "changes": changes},
         }
@@ -119,8 +119,10 @@ def _markdown(model, freq, elements, frac, sens, names, orders, mode_margin, nea
                  f"| {md['p_near_order']:.2f} | {study.names[j]} ({study.sobol.first[i, j]:.2f} / "
                  f"{study.linear[i, j]:.2f}) |")
     L += ["", f"P(any mode within ±{study.band_pct:g} % of an order) = {study.p_any:.2f}.", "",
-          "Ranking of the tolerances (share of the summed relative frequency variance of the modes, by total Sobol index):", "",
-          "| rank | parameter | score | most affected mode | S_i | S_Ti | linearised |", "|---:|---|---:|---:|---:|---:|---:|"]
+          "Ranking of the tolerances (share of the summed relative frequency variance of the modes, by total Sobol "
+          "index):", "",
+          "| rank | parameter | score | most affected mode | S_i | S_Ti | linearised |",
+          "|---:|---|---:|---:|---:|---:|---:|"]
     for k, r in enumerate(study.ranking[:10], 1):
         L.append(f"| {k} | {r['parameter']} | {r['score']:.3f} | {r['most_affected_mode']} | {r['sobol_first']:.3f} "
                  f"| {r['sobol_total']:.3f} | {r['linearised']:.3f} |")
@@ -133,7 +135,8 @@ def _markdown(model, freq, elements, frac, sens, names, orders, mode_margin, nea
           "exact gains are listed.", "",
           f"Current design: J = {base['score_pct']:.2f} %, min_margin_pct = {base['min_margin_pct']:.2f}, "
           f"{base['n_crossings']} crossing(s).", "",
-          "| change | J [%] | gain [%] | predicted gain [%] | min_margin_pct | crossings |", "|---|---:|---:|---:|---:|---:|"]
+          "| change | J [%] | gain [%] | predicted gain [%] | min_margin_pct | crossings |",
+          "|---|---:|---:|---:|---:|---:|"]
     for c in changes:
         L.append(f"| {c['change']} | {c['score_pct']:.2f} | {c['gain_pct']:+.2f} | {c['predicted_gain_pct']:+.2f} | "
                  f"{c['min_margin_pct']:.2f} | {c['n_crossings']} |")

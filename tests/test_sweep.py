@@ -74,7 +74,7 @@ def test_fast_path_without_tracking_equals_single_design_functions(rdu1):
     All 15 inertias and stiffnesses vary within ±25 %, so the designs cover near-coincident modes too."""
     names = tj.param_names(rdu1, ("inertia", "stiffness"))
     nominal = [float(tj.get_param(rdu1, n)) for n in names]
-    r = [sw.ParamRange(n, 0.75 * v, 1.25 * v) for n, v in zip(names, nominal)]
+    r = [sw.ParamRange(n, 0.75 * v, 1.25 * v) for n, v in zip(names, nominal, strict=True)]
     table, _ = sw.sweep(rdu1, r, 64, method="random", seed=0, rpm=RPM, chunk=64, track=False)
     for i in range(0, 64, 7):
         mdl = tj.set_params(rdu1, {n: table[n][i] for n in names})

@@ -110,8 +110,9 @@ def test_probability_near_order_against_independent_count(rdu1, study):
 
 
 def test_summary_is_json_ready(study):
-    from torsion_jax.outputs import to_json
     import json
+
+    from torsion_jax.outputs import to_json
 
     s = json.loads(to_json(study.summary()))
     assert s["schema"] == "torsion-jax/tolerance/1" and len(s["modes"]) == 7

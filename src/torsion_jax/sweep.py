@@ -41,8 +41,9 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -55,7 +56,6 @@ from .model.drive_unit import (
     RADII,
     DriveUnit,
     get_param,
-    n_rigid_modes,
     param_names,
     set_params,
 )
@@ -94,7 +94,7 @@ class ParamRange:
 
 
 def sweepable_names(model) -> list[str]:
-    """Every scalar parameter of `model` a sweep may vary: inertia, radius, stiffness, damping and extension sections."""
+    """Every scalar parameter of `model` a sweep may vary: inertia, radius, stiffness, damping, extension sections."""
     secs = ["inertia", "radius", "stiffness", "damping"]
     for f in dataclasses.fields(model):
         v = getattr(model, f.name, None)
@@ -212,7 +212,8 @@ def feistel_permutation(idx: np.ndarray, n: int, key: int, rounds: int = 6) -> n
     h = max(1, math.ceil(math.log2(n) / 2))
     mask = np.uint64((1 << h) - 1)
     with np.errstate(over="ignore"):
-        keys = _mix64(np.arange(1, rounds + 1, dtype=np.uint64) + np.uint64(key % 2**64) * np.uint64(0x9E3779B97F4A7C15))
+        golden = np.uint64(0x9E3779B97F4A7C15)
+        keys = _mix64(np.arange(1, rounds + 1, dtype=np.uint64) + np.uint64(key % 2**64) * golden)
 
     def enc(x):
         left, right = x >> np.uint64(h), x & mask
@@ -480,7 +481,7 @@ class DesignEvaluator:
             cols += [f"mode{j + 1}_hz" for j in range(m)] + [f"mode{j + 1}_mac" for j in range(m)]
         if self.config.sensitivities:
             cols += [f"dlnf{i + 1}/dln[{p}]" for i in range(m) for p in self.sens_names]
-        for k, (tq, rpm) in enumerate(self.config.operating_points):
+        for k in range(len(self.config.operating_points)):
             cols += [f"op{k + 1}_{ch}_rms_db" for ch in _RESPONSE_DOFS]
         return cols
 
@@ -496,7 +497,7 @@ class DesignEvaluator:
         B = values_t.shape[1]
         # rows of the (21, B) parameter block: a swept row from `values_t`, else the nominal value (static gather)
         rows = []
-        for k, v in zip(keys, base):
+        for k, v in zip(keys, base, strict=True):
             rows.append(values_t[names.index(k)] if k in names else jnp.full((B,), v))
         full = jnp.stack(rows)
         inertia, radius, stiff = full[:8], full[8:14], full[14:]
@@ -525,7 +526,7 @@ class DesignEvaluator:
         model, names, sens_names = self.model, self.config.names, self.sens_names
 
         def one(row):
-            mdl = set_params(model, dict(zip(names, row)))
+            mdl = set_params(model, dict(zip(names, row, strict=True)))
             m = modes(mdl)
             s = _sensitivity_closed_form(mdl, sens_names, m)
             M = _mass(mdl)
@@ -654,7 +655,7 @@ def _response_levels(model, names, values, operating_points):
     f = response_grid_hz()
 
     def one(row):
-        mdl = set_params(model, dict(zip(names, row)))
+        mdl = set_params(model, dict(zip(names, row, strict=True)))
         lv = []
         for tq, rpm in operating_points:
             S = freqresp.response_psd(mdl, tq, rpm, f, dofs=_RESPONSE_DOFS)
@@ -753,7 +754,7 @@ def evaluate_sharded(evaluator: DesignEvaluator, values: np.ndarray, mesh=None, 
     return evaluator.table(values, raw)
 
 
-# --- table I/O ---------------------------------------------------------------------------------------------------------
+# --- table I/O --------------------------------------------------------------------------------------------------------
 
 
 def _have_pyarrow() -> bool:
@@ -785,7 +786,7 @@ def _write_chunk(cols: dict[str, np.ndarray], path: Path, fmt: str) -> None:
         with open(tmp, "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(keys)
-            rows = zip(*[cols[k].tolist() for k in keys])
+            rows = zip(*[cols[k].tolist() for k in keys], strict=True)
             for r in rows:
                 w.writerow([repr(x) if isinstance(x, float) else x for x in r])
     os.replace(tmp, path)
@@ -804,7 +805,7 @@ def _concat_chunks(paths: list[Path], out: Path, fmt: str) -> None:
                 t = pq.read_table(p)
                 # unify dictionary columns to plain strings so all chunks share one schema
                 t = pa.table({n: (c.cast(pa.string()) if pa.types.is_dictionary(c.type) else c)
-                              for n, c in zip(t.column_names, t.columns)})
+                              for n, c in zip(t.column_names, t.columns, strict=True)})
                 if writer is None:
                     writer = pq.ParquetWriter(tmp, t.schema)
                 writer.write_table(t)
@@ -835,7 +836,7 @@ def read_table(path: str | Path):
     return pd.read_csv(path)
 
 
-# --- the chunked, resumable sweep --------------------------------------------------------------------------------------
+# --- the chunked, resumable sweep -------------------------------------------------------------------------------------
 
 
 def _design_fingerprint(model) -> str:
@@ -1030,8 +1031,12 @@ class _Stats:
             import pyarrow.parquet as pq
 
             t = pq.read_table(path)
-            cols = {n: (np.asarray(c.to_pylist(), dtype=object) if c.type.__class__.__name__ == "DictionaryType"
-                        or str(c.type) == "string" else c.to_numpy()) for n, c in zip(t.column_names, t.columns)}
+            import pyarrow as pa
+
+            cols = {}
+            for n, c in zip(t.column_names, t.columns, strict=True):
+                text = pa.types.is_dictionary(c.type) or pa.types.is_string(c.type)
+                cols[n] = np.asarray(c.to_pylist(), dtype=object) if text else c.to_numpy()
         else:
             import pandas as pd
 
@@ -1096,7 +1101,7 @@ def run_sweep(args) -> str:
     return "\n".join(lines)
 
 
-# --- design changes that buy margin -------------------------------------------------------------------------------------
+# --- design changes that buy margin -----------------------------------------------------------------------------------
 
 MARGIN_CAP_PCT = 10.0
 
@@ -1156,7 +1161,7 @@ def margin_improvements(model, rpm: tuple[float, float] | None = None, *, names:
     Jp = np.minimum(mmp, cap_pct).sum(axis=1)
     tie = np.minimum(mm, 2 * cap_pct).sum(axis=1)  # tie-break: margin beyond the cap, up to twice the cap
     best: dict[str, int] = {}
-    for k, (j, n, a) in enumerate(meta):
+    for k, (_, n, _) in enumerate(meta):
         if n not in best or (J[k], tie[k]) > (J[best[n]], tie[best[n]]):
             best[n] = k
     ranked = sorted(best.values(), key=lambda k: (-J[k], -tie[k]))[:top]

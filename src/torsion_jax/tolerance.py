@@ -45,8 +45,8 @@ import dataclasses
 import math
 import tomllib
 import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -76,11 +76,11 @@ class Distribution:
     high: float = 0.0
 
     @staticmethod
-    def normal(name: str, mean: float, std: float) -> "Distribution":
+    def normal(name: str, mean: float, std: float) -> Distribution:
         return Distribution(name, "normal", mean=float(mean), std=float(std))
 
     @staticmethod
-    def uniform(name: str, low: float, high: float) -> "Distribution":
+    def uniform(name: str, low: float, high: float) -> Distribution:
         return Distribution(name, "uniform", mean=0.5 * (low + high), low=float(low), high=float(high))
 
     @property
@@ -333,12 +333,12 @@ def frequency_gradient(model, names: Sequence[str], at: Sequence[float] | None =
     p0 = jnp.asarray([float(get_param(model, n)) for n in names] if at is None else at, dtype=jnp.float64)
 
     def f(p):
-        return frequencies_hz(set_params(model, dict(zip(names, p))))
+        return frequencies_hz(set_params(model, dict(zip(names, p, strict=True))))
 
     return np.asarray(jax.jacfwd(f)(p0))
 
 
-# --- the study ---------------------------------------------------------------------------------------------------------
+# --- the study --------------------------------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass
@@ -379,10 +379,10 @@ class ToleranceResult:
                 "std_hz": float(f[:, i].std(ddof=1)),
                 "p05_hz": float(np.percentile(f[:, i], 5)), "p50_hz": float(np.percentile(f[:, i], 50)),
                 "p95_hz": float(np.percentile(f[:, i], 95)), "p_near_order": float(self.p_near[i]),
-                "sobol_first": dict(zip(self.names, self.sobol.first[i].tolist())),
-                "sobol_total": dict(zip(self.names, self.sobol.total[i].tolist())),
-                "sobol_first_se": dict(zip(self.names, self.sobol.first_se[i].tolist())),
-                "linearised": dict(zip(self.names, self.linear[i].tolist())),
+                "sobol_first": dict(zip(self.names, self.sobol.first[i].tolist(), strict=True)),
+                "sobol_total": dict(zip(self.names, self.sobol.total[i].tolist(), strict=True)),
+                "sobol_first_se": dict(zip(self.names, self.sobol.first_se[i].tolist(), strict=True)),
+                "linearised": dict(zip(self.names, self.linear[i].tolist(), strict=True)),
             })
         return {
             "schema": SCHEMA, "samples": int(f.shape[0]), "band_pct": self.band_pct, "rpm_range": list(self.rpm),
@@ -390,8 +390,8 @@ class ToleranceResult:
             "modes": modes,
             "min_margin": {"mean_pct": float(self.min_margin_pct.mean()),
                            "p05_pct": float(np.percentile(self.min_margin_pct, 5)),
-                           "sobol_first": dict(zip(self.names, self.sobol.first[m].tolist())),
-                           "sobol_total": dict(zip(self.names, self.sobol.total[m].tolist()))},
+                           "sobol_first": dict(zip(self.names, self.sobol.first[m].tolist(), strict=True)),
+                           "sobol_total": dict(zip(self.names, self.sobol.total[m].tolist(), strict=True))},
             "ranking": self.ranking,
             "method": "Saltelli 2010 first-order / Jansen total Sobol indices on a scrambled Sobol' design; "
                       "linearised S_i = (df/dp_i sigma_i)^2 / sum_j (df/dp_j sigma_j)^2 at the mean design",

@@ -6,8 +6,8 @@ Every function writes one PNG and returns its path; none of them computes physic
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -150,7 +150,7 @@ def sobol_bars(result, path: str | Path, modes: Sequence[int] | None = None) -> 
     P = len(result.names)
     fig, axes = plt.subplots(len(modes), 1, figsize=(max(6, 0.7 * P + 2), 1.6 * len(modes) + 1), squeeze=False)
     x = np.arange(P)
-    for ax, i in zip(axes[:, 0], modes):
+    for ax, i in zip(axes[:, 0], modes, strict=True):
         ax.bar(x - 0.2, result.sobol.first[i], 0.4, yerr=result.sobol.first_se[i], label="Sobol S_i", color="tab:blue")
         ax.bar(x + 0.2, result.linear[i], 0.4, label="linearised", color="tab:orange")
         ax.set_ylabel(f"mode {i + 1}", fontsize=7)
