@@ -103,23 +103,19 @@ def main():
     speeds = np.linspace(1200.0, 2400.0, 16)
     ctxs = [S.make_context(m, float(a), float(b), dur, seed=i) for i, (a, b) in enumerate(zip(torques, speeds))]
     y0s = [S.initial_state(m, float(a), float(b)) for a, b in zip(torques, speeds)]
-    bctx = jax.tree.map(lambda *x: jnp.stack(x), *ctxs)
+    bctx = S.stack_contexts(ctxs)
     by0 = jnp.stack(y0s)
-
-    import equinox as eqx
-
-    @eqx.filter_jit
-    def batched(m, bctx, by0):
-        return jax.vmap(lambda c, y: S._solve_impl(m, c, y, ts, idx, **kw))(bctx, by0)
-
     t = time.perf_counter()
-    jax.block_until_ready(batched(m, bctx, by0))
+    jax.block_until_ready(S.solve_batch(m, bctx, by0, ts, idx, **kw))
     t_bcompile = time.perf_counter() - t
-    t_batch, bsol = best_of(lambda: batched(m, bctx, by0), n=2)
+    t_batch, bsol = best_of(lambda: S.solve_batch(m, bctx, by0, ts, idx, **kw), n=2)
+    assert bsol.ok, bsol.message
     t = time.perf_counter()
     seq = [jax.block_until_ready(S.solve(m, c, y, ts, idx, **kw)) for c, y in zip(ctxs, y0s)]
     t_seq = time.perf_counter() - t
     dmax = max(float(jnp.max(jnp.abs(bsol.ys[i] - seq[i].ys))) for i in range(16))
+    print(f"batch of 16 operating points (vmapped vector field, shared adaptive step, worst-member error norm): "
+          f"{int(bsol.num_steps)} steps")
     print(f"batch of 16 operating points: vmap {t_batch:.3f} s (compile {t_bcompile:.2f} s), sequential {t_seq:.3f} s, "
           f"batch speed-up {t_seq / t_batch:.1f}x, max |vmap - sequential| = {dmax:.1e} rad/s")
     print(f"best scipy method: {best}")

@@ -495,6 +495,59 @@ _solve_traced = eqx.debug.assert_max_traces(_solve_impl, max_traces=None)
 solve = eqx.filter_jit(_solve_traced)
 
 
+def _max_member_rms_norm(x):
+    """Error norm of a batch (B, 2N): the worst member's RMS norm, so every member is controlled as in its own solve."""
+    return jnp.max(jnp.sqrt(jnp.mean(x**2, axis=-1)))
+
+
+def _batched_vector_field(t, Y, args):
+    model, bctx = args
+    return jax.vmap(lambda y, c: vector_field(t, y, (model, c)))(Y, bctx)
+
+
+def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e-7, atol=1e-9, max_steps=1_000_000):
+    """Integrate B runs of one model at once (operating points, seeds; `bctx`, `Y0` stacked along axis 0).
+
+    The vector field is `vmap`ped over the batch and the B states form one system with a shared adaptive step; the error
+    norm is the worst member's RMS norm, so each member is integrated at least as accurately as in its own `solve`. One
+    while loop drives all members, which is much cheaper on CPU than a `vmap` of B adaptive solves (each of which would
+    run its own control flow in lock-step). Same arguments as `solve`; `ys` of the result has shape (B, n, k).
+    """
+    bctx = jax.vmap(lambda c: prepare_context(model, c))(bctx)
+    idx = jnp.asarray(save_index)
+    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, Y, args: Y[:, idx])
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4, norm=_max_member_rms_norm)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_batched_vector_field),
+        _make_solver(solver),
+        t0=0.0,
+        t1=ts[-1],
+        dt0=None,
+        y0=Y0,
+        args=(model, bctx),
+        saveat=saveat,
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+        adjoint=diffrax.ForwardMode(),
+    )
+    return TransientSolution(
+        ts=sol.ts,
+        ys=jnp.moveaxis(sol.ys, 0, 1),  # (B, n, k)
+        result=sol.result,
+        num_steps=sol.stats["num_steps"],
+        num_rejected=sol.stats["num_rejected_steps"],
+    )
+
+
+solve_batch = eqx.filter_jit(_solve_batch_impl)
+
+
+def stack_contexts(contexts):
+    """Stack `TransientContext`s of one model structure (same record length) along a new batch axis."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *contexts)
+
+
 # --- the user-facing runs --------------------------------------------------------------------------------------------
 
 
