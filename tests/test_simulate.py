@@ -229,3 +229,20 @@ def test_bad_operating_point_is_input_error(rdu1):
         args = dict(motor_torque_Nm=T_IN, rotor_speed_rpm=RPM, duration_s=0.1) | kw
         with pytest.raises(tj.InputError):
             S.simulate(rdu1, **args)
+
+
+def test_batched_solve_matches_individual_solves(nonlinear):
+    """B operating points as one system (vmapped field, shared step, worst-member norm) = B separate solves."""
+    ts = jnp.arange(256) / 5120.0
+    ops = ((4.0, 1680.0, 0), (2.0, 2400.0, 5), (1.0, 1200.0, 9))
+    ctxs = [S.make_context(nonlinear, a, b, 0.05, seed=s) for a, b, s in ops]
+    y0s = [S.initial_state(nonlinear, a, b) for a, b, _ in ops]
+    kw = dict(solver="auto", rtol=jnp.asarray(1e-7), atol=jnp.asarray(1e-9))
+    bsol = S.solve_batch(nonlinear, S.stack_contexts(ctxs), jnp.stack(y0s), ts, (8, 13), **kw)
+    assert bsol.ok and bsol.ys.shape == (3, 256, 2)
+    for i, (c, y) in enumerate(zip(ctxs, y0s)):
+        one = S.solve(nonlinear, c, y, ts, (8, 13), **kw)
+        ref = np.asarray(one.ys)
+        fl = np.sqrt(np.mean((ref - ref.mean(axis=0)) ** 2, axis=0))
+        # both within their tolerance of the exact solution: far below the vibration level
+        assert np.max(np.abs(np.asarray(bsol.ys[i]) - ref) / fl) < 1e-3
