@@ -121,7 +121,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description="batched design sweep benchmark")
     ap.add_argument("--designs", type=int, default=100_000)
     ap.add_argument("--subset", type=int, default=2_000)
-    ap.add_argument("--chunk", type=int, default=8192)
+    ap.add_argument("--chunk", type=int, default=2048, help="designs per batch (2048 measured fastest on 2 CPU cores)")
     ap.add_argument("--repeats", type=int, default=3, help="timed repetitions of the batched run (best kept)")
     a = ap.parse_args(argv)
     tracemalloc.start()
@@ -154,7 +154,7 @@ def main(argv=None):
             fs.append(out["freq"][:, :n])  # the evaluator's outputs have the design axis last
             ss.append(out["sens"][..., :n])
             ms.append(out["min_margin"][:n])
-        return (np.concatenate(fs, axis=1).T, np.transpose(np.concatenate(ss, axis=2), (2, 0, 1)),
+        return (np.concatenate(fs, axis=1).T, np.transpose(np.concatenate(ss, axis=2), (2, 1, 0)),
                 np.concatenate(ms))
 
     t = time.perf_counter()

@@ -371,3 +371,36 @@ def test_sensitivity_report_study(tmp_path, rdu1):
     bad = subprocess.run([sys.executable, os.path.join(root, "studies", "sensitivity_report.py"), "rdu1", "--out",
                           str(tmp_path / "bad"), "--rpm", "3000:100"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--rpm" in bad.stderr and not (tmp_path / "bad").exists()
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    f=st.lists(st.floats(1.0, 1e4), min_size=1, max_size=6),
+    orders=st.lists(st.floats(0.05, 80.0), min_size=1, max_size=8),
+    lo_rpm=st.floats(60.0, 6000.0),
+    span=st.floats(0.0, 3.0),
+)
+def test_margins_property_against_loop_and_crossings(f, orders, lo_rpm, span):
+    """Both margin kernels (the public one and the evaluator's running minimum) equal the plain loop, and
+    min_margin is 0 exactly when some mode has a crossing speed in the range."""
+    hi_rpm = lo_rpm * (1.0 + span)
+    lo, hi = lo_rpm / 60.0, hi_rpm / 60.0
+    fa = np.array([f])
+    _, mode, nearest, mn, nc = (np.asarray(x) for x in sw.resonance_margins(fa, orders, lo, hi))
+    mode2, nearest2, mn2, nc2, crit2 = (np.asarray(x) for x in sw._margins_soa(fa.T, np.array(orders), lo, hi))
+    ords = [type("O", (), {"order": o})() for o in orders]
+    best, per_mode = _margin_loop(f, ords, (lo_rpm, hi_rpm))
+    np.testing.assert_allclose(mode[0], per_mode, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(mode2[:, 0], per_mode, rtol=1e-12, atol=1e-12)
+    assert nearest2[:, 0].tolist() == nearest[0].tolist() and int(nc2[0]) == int(nc[0])
+    assert mn[0] == pytest.approx(best, rel=1e-12, abs=1e-12)
+    assert mn2[0] == pytest.approx(best, rel=1e-12, abs=1e-12)
+    assert per_mode[int(crit2[0])] == pytest.approx(best, rel=1e-12, abs=1e-12)
+    crossing = [sw.crossing_speeds_rpm(fi, o, lo_rpm, hi_rpm) for fi in f for o in orders]
+    n_cross = sum(c is not None for c in crossing)
+    assert int(nc[0]) == n_cross
+    assert (mn[0] == 0.0) == (n_cross > 0)

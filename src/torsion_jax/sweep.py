@@ -305,8 +305,9 @@ def resonance_margins(freq_hz, orders, rotor_hz_lo, rotor_hz_hi):
 
 def crossing_speeds_rpm(freq_hz: float, order: float, rpm_lo: float, rpm_hi: float) -> float | None:
     """Rotor speed [rpm] at which mode `freq_hz` crosses `order`, or None outside [rpm_lo, rpm_hi]."""
-    rpm = 60.0 * freq_hz / order
-    return rpm if rpm_lo <= rpm <= rpm_hi else None
+    # the same comparison as `resonance_margins` (k n_lo <= f <= k n_hi with n = rpm/60), so both always agree
+    inside = order * (rpm_lo / 60.0) <= freq_hz <= order * (rpm_hi / 60.0)
+    return 60.0 * freq_hz / order if inside else None
 
 
 # --- modes of many designs -------------------------------------------------------------------------------------------
@@ -486,7 +487,7 @@ class DesignEvaluator:
         return cols
 
     def _modes_plain(self, values_t):
-        """8-DOF path on (P, B) values → freq (m, B), sens (m, S, B), y (N, m, B) or None (design axis last)."""
+        """8-DOF path on (P, B) values → freq (m, B), sens (S, m, B), y (N, m, B) or None (design axis last)."""
         model, names = self.model, self.config.names
         base = np.concatenate([
             [float(getattr(model.inertia, d)) for d in DOFS],
@@ -506,7 +507,7 @@ class DesignEvaluator:
         soa = _fast_batched_soa() if (self.config.fast and not track) else None
         if soa is not None:
             freq, sens, _, _ = soa(inertia, radius, stiff)  # (m, B), (S, m, B)
-            return freq, jnp.swapaxes(sens, 0, 1), None
+            return freq, sens, None
         if fast is not None and track:
             freq, sens, v = fast(inertia.T, radius.T, stiff.T)
             y = jnp.sqrt(inertia.T)[:, :, None] * v
@@ -518,7 +519,7 @@ class DesignEvaluator:
         else:
             freq, sens = modes_8dof(inertia.T, radius.T, stiff.T)
             y = None
-        return freq.T, jnp.transpose(sens, (1, 2, 0)), (None if y is None else jnp.transpose(y, (1, 2, 0)))
+        return freq.T, jnp.transpose(sens, (2, 1, 0)), (None if y is None else jnp.transpose(y, (1, 2, 0)))
 
     def _modes_general(self, values_t):
         from .modal import _sensitivity_closed_form, modes
@@ -534,7 +535,7 @@ class DesignEvaluator:
             return m.frequency_hz, s, y
 
         f, s, y = jax.vmap(one)(values_t.T)
-        return f.T, jnp.transpose(s, (1, 2, 0)), jnp.transpose(y, (1, 2, 0))
+        return f.T, jnp.transpose(s, (2, 1, 0)), jnp.transpose(y, (1, 2, 0))
 
     def _evaluate(self, values):
         """values (B, P) → dict of arrays with the design axis last."""
@@ -561,7 +562,7 @@ class DesignEvaluator:
 
     def raw(self, values) -> dict[str, Any]:
         """Run the compiled function on a (B, P) array (any placement/sharding); returns device arrays with the
-        design axis last: `freq` (m, B), `sens` (m, S, B), `mode_margin`, `nearest` (m, B), `min_margin`,
+        design axis last: `freq` (m, B), `sens` (S, m, B) (∂ln f_i/∂ln p_k at [k, i]), `mode_margin`, `nearest` (m, B), `min_margin`,
         `n_cross`, `critical_mode` (B,), `tracked_hz`, `tracked_mac` (m, B), `response_db` (n_op, 2, B)."""
         return self._fn(values)
 
@@ -596,7 +597,7 @@ class DesignEvaluator:
             sa = np.asarray(raw["sens"])
             for i in range(m):
                 for k, p in enumerate(self.sens_names):
-                    cols[f"dlnf{i + 1}/dln[{p}]"] = sa[i, k]
+                    cols[f"dlnf{i + 1}/dln[{p}]"] = sa[k, i]
         if cfg.operating_points:
             r = np.asarray(raw["response_db"])
             for k in range(len(cfg.operating_points)):
