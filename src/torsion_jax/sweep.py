@@ -562,8 +562,9 @@ class DesignEvaluator:
 
     def raw(self, values) -> dict[str, Any]:
         """Run the compiled function on a (B, P) array (any placement/sharding); returns device arrays with the
-        design axis last: `freq` (m, B), `sens` (S, m, B) (∂ln f_i/∂ln p_k at [k, i]), `mode_margin`, `nearest` (m, B), `min_margin`,
-        `n_cross`, `critical_mode` (B,), `tracked_hz`, `tracked_mac` (m, B), `response_db` (n_op, 2, B)."""
+        design axis last: `freq` (m, B), `sens` (S, m, B) (∂ln f_i/∂ln p_k at [k, i]), `mode_margin`,
+        `nearest` (m, B), `min_margin`, `n_cross`, `critical_mode` (B,), `tracked_hz`, `tracked_mac` (m, B),
+        `response_db` (n_op, 2, B)."""
         return self._fn(values)
 
     def table(self, values: np.ndarray, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
