@@ -1040,11 +1040,18 @@ class _Stats:
                 text = pa.types.is_dictionary(c.type) or pa.types.is_string(c.type)
                 cols[n] = np.asarray(c.to_pylist(), dtype=object) if text else c.to_numpy()
         else:
-            import pandas as pd
+            import csv
 
-            df = pd.read_csv(path)
-            cols = {k: (df[k].to_numpy(dtype=object) if df[k].dtype == object or str(df[k].dtype) in ("str", "string")
-                        else df[k].to_numpy()) for k in df.columns}
+            with open(path, newline="") as fh:
+                rows = list(csv.reader(fh))
+            header, body = rows[0], rows[1:]
+            cols = {}
+            for j, k in enumerate(header):
+                raw = [r[j] for r in body]
+                try:
+                    cols[k] = np.array([float(x) for x in raw])
+                except ValueError:  # order names
+                    cols[k] = np.array(raw, dtype=object)
         self.update(cols)
 
     def as_dict(self):
