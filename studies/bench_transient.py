@@ -67,9 +67,14 @@ def main():
     t_compile = time.perf_counter() - t
     t_dfx, sol = best_of(lambda: S.solve(m, ctx, y0, ts, idx, **kw))
     assert sol.ok, sol.message
-    print(f"model: RDU-1 + backlash, mesh variation, freewheel table, torque ripple; {dur:g} s at {FS:g} Hz, rtol {RTOL:g}, atol {ATOL:g}")
-    print(f"diffrax Dopri8 (PID, ForwardMode, SaveAt(ts, fn)): compile {t_compile:.2f} s, run {t_dfx:.4f} s, "
-          f"{int(sol.num_steps)} steps ({int(sol.num_rejected)} rejected)")
+    print(
+        f"model: RDU-1 + backlash, mesh variation, freewheel table, torque ripple; {dur:g} s at {FS:g} Hz, "
+        f"rtol {RTOL:g}, atol {ATOL:g}"
+    )
+    print(
+        f"diffrax Dopri8 (PID, ForwardMode, SaveAt(ts, fn)): compile {t_compile:.2f} s, run {t_dfx:.4f} s, "
+        f"{int(sol.num_steps)} steps ({int(sol.num_rejected)} rejected)"
+    )
 
     # scipy on the same (jitted) vector field; LSODA gets the exact jitted Jacobian (a stronger baseline)
     pctx = S.prepare_context(m, ctx)
@@ -83,8 +88,9 @@ def main():
     ref = None
     for meth, extra in (("LSODA", dict(jac=jn)), ("DOP853", {})):
         t = time.perf_counter()
-        r = scipy.integrate.solve_ivp(fn, (0.0, float(ts[-1])), np.asarray(y0), method=meth, t_eval=np.asarray(ts),
-                                      rtol=RTOL, atol=ATOL, **extra)
+        r = scipy.integrate.solve_ivp(
+            fn, (0.0, float(ts[-1])), np.asarray(y0), method=meth, t_eval=np.asarray(ts), rtol=RTOL, atol=ATOL, **extra
+        )
         times[meth] = time.perf_counter() - t
         assert r.success, r.message
         print(f"scipy {meth}: {times[meth]:.3f} s, nfev {r.nfev}")
@@ -101,8 +107,10 @@ def main():
     # batch: 16 operating points (torque, speed, seed) in one vmapped solve vs 16 sequential solves
     torques = np.linspace(1.0, 4.0, 16)
     speeds = np.linspace(1200.0, 2400.0, 16)
-    ctxs = [S.make_context(m, float(a), float(b), dur, seed=i) for i, (a, b) in enumerate(zip(torques, speeds))]
-    y0s = [S.initial_state(m, float(a), float(b)) for a, b in zip(torques, speeds)]
+    ctxs = [
+        S.make_context(m, float(a), float(b), dur, seed=i) for i, (a, b) in enumerate(zip(torques, speeds, strict=True))
+    ]
+    y0s = [S.initial_state(m, float(a), float(b)) for a, b in zip(torques, speeds, strict=True)]
     bctx = S.stack_contexts(ctxs)
     by0 = jnp.stack(y0s)
     t = time.perf_counter()
@@ -111,13 +119,17 @@ def main():
     t_batch, bsol = best_of(lambda: S.solve_batch(m, bctx, by0, ts, idx, **kw), n=2)
     assert bsol.ok, bsol.message
     t = time.perf_counter()
-    seq = [jax.block_until_ready(S.solve(m, c, y, ts, idx, **kw)) for c, y in zip(ctxs, y0s)]
+    seq = [jax.block_until_ready(S.solve(m, c, y, ts, idx, **kw)) for c, y in zip(ctxs, y0s, strict=True)]
     t_seq = time.perf_counter() - t
     dmax = max(float(jnp.max(jnp.abs(bsol.ys[i] - seq[i].ys))) for i in range(16))
-    print(f"batch of 16 operating points (vmapped vector field, shared adaptive step, worst-member error norm): "
-          f"{int(bsol.num_steps)} steps")
-    print(f"batch of 16 operating points: vmap {t_batch:.3f} s (compile {t_bcompile:.2f} s), sequential {t_seq:.3f} s, "
-          f"batch speed-up {t_seq / t_batch:.1f}x, max |vmap - sequential| = {dmax:.1e} rad/s")
+    print(
+        f"batch of 16 operating points (vmapped vector field, shared adaptive step, worst-member error norm): "
+        f"{int(bsol.num_steps)} steps"
+    )
+    print(
+        f"batch of 16 operating points: vmap {t_batch:.3f} s (compile {t_bcompile:.2f} s), sequential {t_seq:.3f} s, "
+        f"batch speed-up {t_seq / t_batch:.1f}x, max |vmap - sequential| = {dmax:.1e} rad/s"
+    )
     print(f"best scipy method: {best}")
     print(f"ratio: {ratio:.1f}")
 

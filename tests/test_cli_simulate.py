@@ -16,8 +16,24 @@ RPM = 2 * math.pi / 60
 @pytest.fixture(scope="module")
 def csv_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "run.json"
-    rc = main(["simulate", "rdu1", "--torque", "4", "--rpm", "1680", "--duration", "0.25", "--seed", "3",
-               "--sample-rate", "10240", "--out", str(out)])
+    rc = main(
+        [
+            "simulate",
+            "rdu1",
+            "--torque",
+            "4",
+            "--rpm",
+            "1680",
+            "--duration",
+            "0.25",
+            "--seed",
+            "3",
+            "--sample-rate",
+            "10240",
+            "--out",
+            str(out),
+        ]
+    )
     return rc, out
 
 
@@ -43,19 +59,73 @@ def test_same_seed_same_run_other_seed_other_run(csv_run, tmp_path):
     rc, out = csv_run
     a = read_measurement(out).data
     again = tmp_path / "again.json"
-    assert main(["simulate", "rdu1", "--torque", "4", "--rpm", "1680", "--duration", "0.25", "--seed", "3",
-                 "--sample-rate", "10240", "--out", str(again)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "rdu1",
+                "--torque",
+                "4",
+                "--rpm",
+                "1680",
+                "--duration",
+                "0.25",
+                "--seed",
+                "3",
+                "--sample-rate",
+                "10240",
+                "--out",
+                str(again),
+            ]
+        )
+        == 0
+    )
     np.testing.assert_array_equal(read_measurement(again).data, a)
     other = tmp_path / "other.json"
-    assert main(["simulate", "rdu1", "--torque", "4", "--rpm", "1680", "--duration", "0.25", "--seed", "4",
-                 "--sample-rate", "10240", "--out", str(other)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "rdu1",
+                "--torque",
+                "4",
+                "--rpm",
+                "1680",
+                "--duration",
+                "0.25",
+                "--seed",
+                "4",
+                "--sample-rate",
+                "10240",
+                "--out",
+                str(other),
+            ]
+        )
+        == 0
+    )
     assert np.max(np.abs(read_measurement(other).data - a)) > 1e-3
 
 
 def test_uff58_ramp_run(tmp_path, capsys):
     out = tmp_path / "ramp.json"
-    rc = main(["simulate", "rdu1", "--torque", "3", "--rpm", "1200:1500", "--duration", "0.25",
-               "--sample-rate", "10240", "--format", "uff58", "--out", str(out)])
+    rc = main(
+        [
+            "simulate",
+            "rdu1",
+            "--torque",
+            "3",
+            "--rpm",
+            "1200:1500",
+            "--duration",
+            "0.25",
+            "--sample-rate",
+            "10240",
+            "--format",
+            "uff58",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     assert "ramp 1200 -> 1500 rpm" in capsys.readouterr().out
     meas = read_measurement(out)
@@ -81,7 +151,7 @@ BAD = [
 @pytest.mark.parametrize("change,word", BAD)
 def test_bad_options_exit_2_without_output(tmp_path, capsys, change, word):
     args = {"--torque": "4", "--rpm": "1680", "--duration": "0.25", "--out": str(tmp_path / "r.json")}
-    for k, v in zip(change[::2], change[1::2]):
+    for k, v in zip(change[::2], change[1::2], strict=True):
         args[k] = v
     argv = ["simulate", "rdu1"] + [x for kv in args.items() for x in kv]
     assert main(argv) == 2
@@ -91,17 +161,62 @@ def test_bad_options_exit_2_without_output(tmp_path, capsys, change, word):
 
 
 def test_bad_design_and_out_exit_2(tmp_path, capsys):
-    assert main(["simulate", str(tmp_path / "none.toml"), "--torque", "4", "--rpm", "1680", "--duration", "0.1",
-                 "--out", str(tmp_path / "r.json")]) == 2
+    assert (
+        main(
+            [
+                "simulate",
+                str(tmp_path / "none.toml"),
+                "--torque",
+                "4",
+                "--rpm",
+                "1680",
+                "--duration",
+                "0.1",
+                "--out",
+                str(tmp_path / "r.json"),
+            ]
+        )
+        == 2
+    )
     assert "none.toml" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     text = tj.bundled_path("rdu1").read_text() + "\n[backlash]\nmesh1 = -2e-5\n"
     bad.write_text(text)
-    assert main(["simulate", str(bad), "--torque", "4", "--rpm", "1680", "--duration", "0.1",
-                 "--out", str(tmp_path / "r.json")]) == 2
+    assert (
+        main(
+            [
+                "simulate",
+                str(bad),
+                "--torque",
+                "4",
+                "--rpm",
+                "1680",
+                "--duration",
+                "0.1",
+                "--out",
+                str(tmp_path / "r.json"),
+            ]
+        )
+        == 2
+    )
     assert "backlash.mesh1" in capsys.readouterr().err
     assert bad.read_text() == text  # input never modified
-    assert main(["simulate", "rdu1", "--torque", "4", "--rpm", "1680", "--duration", "0.1",
-                 "--out", str(tmp_path / "r.csv")]) == 2
+    assert (
+        main(
+            [
+                "simulate",
+                "rdu1",
+                "--torque",
+                "4",
+                "--rpm",
+                "1680",
+                "--duration",
+                "0.1",
+                "--out",
+                str(tmp_path / "r.csv"),
+            ]
+        )
+        == 2
+    )
     assert ".json" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]

@@ -45,12 +45,12 @@ def test_backlash_converges_to_sharp_law():
         far = (jnp.abs(jnp.abs(delta) - B) > 10 * eps) & jnp.ones_like(vel, dtype=bool)
         errs.append(float(jnp.max(jnp.where(far, jnp.abs(smooth - sharp), 0.0))))
     scale = C * 2 * B
-    assert all(b < a for a, b in zip(errs, errs[1:]))
+    assert all(b < a for a, b in zip(errs[:-1], errs[1:], strict=True))
     assert errs[-1] < 1e-3 * scale
     # with δ̇ = 0 the sharp law is continuous: uniform convergence, error O(ε)
     s0 = el.backlash_force_sharp(delta, 0.0, C, D, B)
     e_small = float(jnp.max(jnp.abs(el.backlash_force(delta, 0.0, C, D, B, 1e-3 * B) - s0)))
-    assert e_small < 1.0 * C * 1e-3 * B  # ≤ c ε (ln 2 + tail) 
+    assert e_small < 1.0 * C * 1e-3 * B  # ≤ c ε (ln 2 + tail)
 
 
 def test_backlash_never_pulls_and_is_free_in_the_gap():
@@ -66,9 +66,7 @@ def test_backlash_never_pulls_and_is_free_in_the_gap():
     assert float(jnp.max(jnp.where(gap, jnp.abs(F), 0.0))) < 1e-12 * C * B
     # deep in contact: the linear spring–damper
     deep = delta[-1, 0]
-    np.testing.assert_allclose(
-        el.backlash_force(deep, 1e-3, C, D, B, eps), C * (deep - B) + D * 1e-3, rtol=1e-12
-    )
+    np.testing.assert_allclose(el.backlash_force(deep, 1e-3, C, D, B, eps), C * (deep - B) + D * 1e-3, rtol=1e-12)
 
 
 def test_mesh_tangent_matches_finite_difference(rdu1):
@@ -107,9 +105,7 @@ def test_mesh_variation_rectangle_mean_and_sharp_limit(rdu1):
     np.testing.assert_allclose([float(k.max()), float(k.min())], [1.08, 0.88], atol=1e-9)
     np.testing.assert_allclose(float(jnp.mean(k > 1.0)), 0.6, atol=2e-3)
     # the variation is periodic with the mesh cycle
-    np.testing.assert_allclose(
-        el.mesh_stiffness_factor(m, "mesh1", phi + 2 * math.pi / z), k, atol=1e-9
-    )
+    np.testing.assert_allclose(el.mesh_stiffness_factor(m, "mesh1", phi + 2 * math.pi / z), k, atol=1e-9)
 
 
 def test_mesh_variation_fourier_form(rdu1):
@@ -145,8 +141,12 @@ def test_pchip_equals_scipy():
     y2 = np.array([0.0, 0.01, 0.5, 0.55, 3.0, 3.1])
     q2 = np.linspace(0, 1, 501)
     np.testing.assert_allclose(
-        el.pchip_eval(jnp.asarray(x2), jnp.asarray(y2), el.pchip_slopes(jnp.asarray(x2), jnp.asarray(y2)), jnp.asarray(q2)),
-        PchipInterpolator(x2, y2)(q2), rtol=1e-12, atol=1e-13,
+        el.pchip_eval(
+            jnp.asarray(x2), jnp.asarray(y2), el.pchip_slopes(jnp.asarray(x2), jnp.asarray(y2)), jnp.asarray(q2)
+        ),
+        PchipInterpolator(x2, y2)(q2),
+        rtol=1e-12,
+        atol=1e-13,
     )
 
 
@@ -206,7 +206,9 @@ def test_static_inversion_of_nonlinear_laws(rdu1):
 
 
 def test_ripple_orders_and_table(design_dict, tmp_path):
-    d = with_sections(design_dict, torque_ripple={"orders": [24, 8], "amplitude_Nm": [0.02, 0.01], "phase_rad": [0.3, 0.0]})
+    d = with_sections(
+        design_dict, torque_ripple={"orders": [24, 8], "amplitude_Nm": [0.02, 0.01], "phase_rad": [0.3, 0.0]}
+    )
     m = design_from_dict(d, tmp_path / "d.toml")
     phi = jnp.linspace(0, 2 * math.pi, 1000)
     np.testing.assert_allclose(
@@ -217,7 +219,9 @@ def test_ripple_orders_and_table(design_dict, tmp_path):
     ang = [2 * math.pi * i / n for i in range(n)]
     rng = np.random.default_rng(3)
     tq = list(0.05 * rng.standard_normal(n) + 0.2)
-    m = design_from_dict(with_sections(design_dict, torque_ripple={"angle_rad": ang, "torque_Nm": tq}), tmp_path / "d.toml")
+    m = design_from_dict(
+        with_sections(design_dict, torque_ripple={"angle_rad": ang, "torque_Nm": tq}), tmp_path / "d.toml"
+    )
     np.testing.assert_allclose(el.ripple_torque(m, jnp.asarray(ang)), np.asarray(tq) - np.mean(tq), atol=1e-14)
 
 
@@ -257,7 +261,10 @@ BAD = [
     ({"freewheel_law": {"twist_rad": [0, 0.01], "torque_Nm": [0, 1]}}, r"at least 3"),
     ({"freewheel_law": {"law": "cubic"}}, r"freewheel_law.law.*cubic"),
     ({"freewheel_law": {"law": "power", "theta_ref_rad": 0.01}}, r"freewheel_law.exponent' is missing"),
-    ({"freewheel_law": {"law": "power", "theta_ref_rad": 0.01, "exponent": 1, "k0": -5}}, r"freewheel_law.k0.*positive"),
+    (
+        {"freewheel_law": {"law": "power", "theta_ref_rad": 0.01, "exponent": 1, "k0": -5}},
+        r"freewheel_law.k0.*positive",
+    ),
     ({"torque_ripple": {"orders": [24], "amplitude_Nm": [0.1, 0.2]}}, r"one amplitude per order"),
     ({"torque_ripple": {"orders": [-24], "amplitude_Nm": [0.1]}}, r"positive rotor orders|non-negative"),
     ({"torque_ripple": {"angle_rad": [0, 0.1, 0.5, 0.9], "torque_Nm": [0, 1, 0, 1]}}, r"equidistant"),

@@ -1,8 +1,6 @@
 """The transient simulator against independent references: scipy's DOP853, energy conservation, the frequency-domain
 PSD of the linear model, the static equilibrium, ramp tracking, no retrace, failure reporting."""
 
-import math
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -27,12 +25,23 @@ def _set(m, where, value):
 def nonlinear(rdu1):
     """RDU-1 with every nonlinear element on (moderate values)."""
     m = _set(rdu1, lambda m: m.backlash, el.Backlash(mesh1=2e-5, mesh2=1.5e-5, smoothing_rel=0.02))
-    m = _set(m, lambda m: m.mesh_variation, el.MeshVariation(mesh1_depth=0.15, mesh1_contact_ratio=1.6, mesh2_fourier_cos=[0.05, 0.01]))
     m = _set(
-        m, lambda m: m.freewheel_law,
-        el.FreewheelLaw(kind="table", twist_rad=[0.0, 0.002, 0.004, 0.008, 0.016], torque_Nm=[0.0, 1.5, 4.0, 11.0, 30.0]),
+        m,
+        lambda m: m.mesh_variation,
+        el.MeshVariation(mesh1_depth=0.15, mesh1_contact_ratio=1.6, mesh2_fourier_cos=[0.05, 0.01]),
     )
-    return _set(m, lambda m: m.torque_ripple, el.TorqueRipple(orders=[24.0, 8.0], amplitude_Nm=[0.02, 0.01], phase_rad=[0.0, 1.0]))
+    m = _set(
+        m,
+        lambda m: m.freewheel_law,
+        el.FreewheelLaw(
+            kind="table", twist_rad=[0.0, 0.002, 0.004, 0.008, 0.016], torque_Nm=[0.0, 1.5, 4.0, 11.0, 30.0]
+        ),
+    )
+    return _set(
+        m,
+        lambda m: m.torque_ripple,
+        el.TorqueRipple(orders=[24.0, 8.0], amplitude_Nm=[0.02, 0.01], phase_rad=[0.0, 1.0]),
+    )
 
 
 def test_transient_matches_scipy_dop853(nonlinear):
@@ -47,8 +56,13 @@ def test_transient_matches_scipy_dop853(nonlinear):
     assert sol.ok
     f = jax.jit(lambda t, y: S.vector_field(t, y, (m, ctx)))
     ref = scipy.integrate.solve_ivp(
-        lambda t, y: np.asarray(f(t, y)), (0.0, float(ts[-1])), np.asarray(y0), method="DOP853",
-        t_eval=np.asarray(ts), rtol=1e-10, atol=1e-12,
+        lambda t, y: np.asarray(f(t, y)),
+        (0.0, float(ts[-1])),
+        np.asarray(y0),
+        method="DOP853",
+        t_eval=np.asarray(ts),
+        rtol=1e-10,
+        atol=1e-12,
     )
     assert ref.success
     yr = ref.y.T
@@ -76,10 +90,19 @@ def test_undamped_unforced_run_conserves_energy(rdu1):
     m = tj.set_params(rdu1, {f"damping.{e}": 0.0 for e in tj.ELEMENTS})
     ex = m.excitation
     m = eqx.tree_at(
-        lambda m: (m.excitation.rotor_order1_torque_rel, m.excitation.transmission_error_mesh1_m,
-                   m.excitation.transmission_error_mesh2_m, m.excitation.chain_polygon_m),
-        m, (0.0 * ex.rotor_order1_torque_rel, 0.0 * ex.transmission_error_mesh1_m,
-            0.0 * ex.transmission_error_mesh2_m, 0.0 * ex.chain_polygon_m),
+        lambda m: (
+            m.excitation.rotor_order1_torque_rel,
+            m.excitation.transmission_error_mesh1_m,
+            m.excitation.transmission_error_mesh2_m,
+            m.excitation.chain_polygon_m,
+        ),
+        m,
+        (
+            0.0 * ex.rotor_order1_torque_rel,
+            0.0 * ex.transmission_error_mesh1_m,
+            0.0 * ex.transmission_error_mesh2_m,
+            0.0 * ex.chain_polygon_m,
+        ),
     )
     ctx = S.make_context(m, 0.0, RPM, 1.0, noise=False)  # T_in = 0: no load damping, no motor torque
     assert float(ctx.load_damping) == 0.0
@@ -100,10 +123,19 @@ def test_noise_psd_matches_frequency_domain(rdu1):
     """Linear model, broadband motor noise only: Welch PSD vs |iω H(ω)|² S_T with H from M, C, D, b (numpy)."""
     ex = rdu1.excitation
     m = eqx.tree_at(
-        lambda m: (m.excitation.rotor_order1_torque_rel, m.excitation.transmission_error_mesh1_m,
-                   m.excitation.transmission_error_mesh2_m, m.excitation.chain_polygon_m),
-        rdu1, (0.0 * ex.rotor_order1_torque_rel, 0.0 * ex.transmission_error_mesh1_m,
-               0.0 * ex.transmission_error_mesh2_m, 0.0 * ex.chain_polygon_m),
+        lambda m: (
+            m.excitation.rotor_order1_torque_rel,
+            m.excitation.transmission_error_mesh1_m,
+            m.excitation.transmission_error_mesh2_m,
+            m.excitation.chain_polygon_m,
+        ),
+        rdu1,
+        (
+            0.0 * ex.rotor_order1_torque_rel,
+            0.0 * ex.transmission_error_mesh1_m,
+            0.0 * ex.transmission_error_mesh2_m,
+            0.0 * ex.chain_polygon_m,
+        ),
     )
     fs, dur = 20480.0, 3.0
     meas = S.simulate(m, T_IN, RPM, dur, sample_rate_hz=fs, seed=7, rtol=1e-7)
@@ -117,7 +149,9 @@ def test_noise_psd_matches_frequency_domain(rdu1):
     e1 = np.zeros(8)
     e1[0] = 1.0
     for col, dof in ((0, 0), (1, 5)):
-        H = np.array([np.linalg.solve(C - (2 * np.pi * fk) ** 2 * M + 1j * 2 * np.pi * fk * D, e1)[dof] for fk in f[band]])
+        H = np.array(
+            [np.linalg.solve(C - (2 * np.pi * fk) ** 2 * M + 1j * 2 * np.pi * fk * D, e1)[dof] for fk in f[band]]
+        )
         S_model = np.abs(1j * 2 * np.pi * f[band] * H) ** 2 * rms**2 / bw
         ratio = P[band, col] / S_model
         med = float(np.median(ratio))
@@ -206,8 +240,16 @@ def test_compiled_once_across_parameter_values(nonlinear):
     n0 = eqx.debug.get_num_traces(S._solve_traced)
     S.simulate(nonlinear, 4.0, 1680.0, 0.05, sample_rate_hz=5120.0, settle_s=0.01, seed=1)
     n1 = eqx.debug.get_num_traces(S._solve_traced)
-    S.simulate(tj.set_params(nonlinear, {"stiffness.chain": 1.2e6}), 3.0, 2000.0, 0.05, sample_rate_hz=5120.0,
-               settle_s=0.01, seed=2, rtol=1e-6)
+    S.simulate(
+        tj.set_params(nonlinear, {"stiffness.chain": 1.2e6}),
+        3.0,
+        2000.0,
+        0.05,
+        sample_rate_hz=5120.0,
+        settle_s=0.01,
+        seed=2,
+        rtol=1e-6,
+    )
     assert eqx.debug.get_num_traces(S._solve_traced) == n1 and n1 <= n0 + 1
 
 
@@ -218,14 +260,21 @@ def test_solver_failure_is_reported_with_advice(rdu1):
 
 @pytest.mark.slow  # Kvaerno5's compile alone takes ~15 s
 def test_implicit_solver_agrees(rdu1):
-    a = S.simulate(rdu1, T_IN, RPM, 0.03, sample_rate_hz=5120.0, settle_s=0.0, solver="kvaerno5", rtol=1e-8, noise=False)
+    a = S.simulate(
+        rdu1, T_IN, RPM, 0.03, sample_rate_hz=5120.0, settle_s=0.0, solver="kvaerno5", rtol=1e-8, noise=False
+    )
     b = S.simulate(rdu1, T_IN, RPM, 0.03, sample_rate_hz=5120.0, settle_s=0.0, solver="dopri8", rtol=1e-10, noise=False)
     fl = b.data - b.data.mean(axis=0)
     assert np.max(np.abs(a.data - b.data)) < 1e-3 * np.max(np.abs(fl)) + 1e-9
 
 
 def test_bad_operating_point_is_input_error(rdu1):
-    for kw in (dict(motor_torque_Nm=-1.0), dict(rotor_speed_rpm=0.0), dict(duration_s=0.0), dict(rotor_speed_rpm=(1000.0, float("nan")))):
+    for kw in (
+        dict(motor_torque_Nm=-1.0),
+        dict(rotor_speed_rpm=0.0),
+        dict(duration_s=0.0),
+        dict(rotor_speed_rpm=(1000.0, float("nan"))),
+    ):
         args = dict(motor_torque_Nm=T_IN, rotor_speed_rpm=RPM, duration_s=0.1) | kw
         with pytest.raises(tj.InputError):
             S.simulate(rdu1, **args)
@@ -240,7 +289,7 @@ def test_batched_solve_matches_individual_solves(nonlinear):
     kw = dict(solver="auto", rtol=jnp.asarray(1e-7), atol=jnp.asarray(1e-9))
     bsol = S.solve_batch(nonlinear, S.stack_contexts(ctxs), jnp.stack(y0s), ts, (8, 13), **kw)
     assert bsol.ok and bsol.ys.shape == (3, 256, 2)
-    for i, (c, y) in enumerate(zip(ctxs, y0s)):
+    for i, (c, y) in enumerate(zip(ctxs, y0s, strict=True)):
         one = S.solve(nonlinear, c, y, ts, (8, 13), **kw)
         ref = np.asarray(one.ys)
         fl = np.sqrt(np.mean((ref - ref.mean(axis=0)) ** 2, axis=0))

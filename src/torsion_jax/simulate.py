@@ -32,7 +32,8 @@ Reference: the paper's §3.1 and §4.2 (dynamic-transient simulation); diffrax (
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import diffrax
 import equinox as eqx
@@ -48,9 +49,9 @@ from .model.drive_unit import (
     gear_ratio,
     load_damping,
     model_matrices,
-    rigid_mode as _rigid_mode_8,
     static_element_loads,
 )
+from .model.drive_unit import rigid_mode as _rigid_mode_8
 
 RPM = 2.0 * math.pi / 60.0
 RAMP_CONTROLLER_HZ = 2.0
@@ -292,7 +293,9 @@ def vector_field(t, y, args):
 def _invert_shaft(model, element, torque):
     k = getattr(model.stiffness, element)
     if element == "freewheel" and (model.freewheel_law is not None or not model.test_bench.freewheel_locked):
-        return elements.invert_monotone(lambda x: elements.freewheel_torque(model, x), torque, jnp.abs(torque) / k + 1e-9)
+        return elements.invert_monotone(
+            lambda x: elements.freewheel_torque(model, x), torque, jnp.abs(torque) / k + 1e-9
+        )
     return torque / k
 
 
@@ -445,7 +448,9 @@ def prepare_context(model, ctx):
     return ctx
 
 
-def _solve_impl(model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000):
+def _solve_impl(
+    model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000
+):
     """Integrate from t = 0 to ts[-1] and return the state components `save_index` at the times `ts`.
 
     The one solve entry point: compiled once per model structure, solver, `max_steps` and array shapes; parameter
@@ -560,7 +565,7 @@ def auto_settle_time(model, motor_torque_Nm, rotor_speed_rpm) -> float:
     taus = [float(_reflected_inertia(model)) / b] if b > 0 else [0.0]
     try:
         f, z = damped_modes(model, b)
-        for fi, zi in zip(np.asarray(f), np.asarray(z)):
+        for fi, zi in zip(np.asarray(f), np.asarray(z), strict=True):
             if zi > 0 and fi > 0:
                 taus.append(1.0 / (zi * 2 * math.pi * fi))
     except Exception:  # pragma: no cover - modal analysis of an exotic model
@@ -570,7 +575,10 @@ def auto_settle_time(model, motor_torque_Nm, rotor_speed_rpm) -> float:
 
 def _check_op(motor_torque_Nm, rotor_speed_rpm, duration_s, sample_rate_hz):
     if not (isinstance(motor_torque_Nm, (int, float)) and math.isfinite(motor_torque_Nm) and motor_torque_Nm > 0):
-        raise InputError(f"motor torque {motor_torque_Nm!r} N m; expected a positive finite torque (the bench load holds the operating point).")
+        raise InputError(
+            f"motor torque {motor_torque_Nm!r} N m; expected a positive finite torque "
+            "(the bench load holds the operating point)."
+        )
     speeds = rotor_speed_rpm if isinstance(rotor_speed_rpm, (tuple, list)) else (rotor_speed_rpm,)
     for s in speeds:
         if not (isinstance(s, (int, float)) and math.isfinite(s) and s > 0):
@@ -581,7 +589,8 @@ def _check_op(motor_torque_Nm, rotor_speed_rpm, duration_s, sample_rate_hz):
         raise InputError(f"sample rate {sample_rate_hz!r} Hz; expected a positive finite rate.")
     if duration_s * sample_rate_hz < 16:
         raise InputError(
-            f"duration {duration_s!r} s at {sample_rate_hz!r} Hz gives {int(duration_s * sample_rate_hz)} samples; expected at least 16."
+            f"duration {duration_s!r} s at {sample_rate_hz!r} Hz gives {int(duration_s * sample_rate_hz)} samples; "
+            "expected at least 16."
         )
 
 
@@ -651,8 +660,15 @@ def simulate(
     if max_steps is None:
         max_steps = int(max(10_000, 400_000 * (settle + n / fs)))
     sol = solve(
-        model, ctx, y0, ts, save, solver=solver, rtol=jnp.asarray(rtol, dtype=jnp.float64),
-        atol=jnp.asarray(atol, dtype=jnp.float64), max_steps=max_steps,
+        model,
+        ctx,
+        y0,
+        ts,
+        save,
+        solver=solver,
+        rtol=jnp.asarray(rtol, dtype=jnp.float64),
+        atol=jnp.asarray(atol, dtype=jnp.float64),
+        max_steps=max_steps,
     )
     if not sol.ok:
         raise SimulationError(f"transient at {motor_torque_Nm} N m, {rotor_speed_rpm} rpm: {sol.message}.")
@@ -674,8 +690,14 @@ def simulate(
         data=data,
         notes=f"torsion-jax transient simulation, seed {seed}, settling {settle:.3f} s discarded",
         provenance=dict(
-            simulator="torsion-jax", seed=int(seed), solver=solver, rtol=float(rtol), atol=float(atol),
-            settle_s=settle, num_steps=int(sol.num_steps), num_rejected=int(sol.num_rejected),
+            simulator="torsion-jax",
+            seed=int(seed),
+            solver=solver,
+            rtol=float(rtol),
+            atol=float(atol),
+            settle_s=settle,
+            num_steps=int(sol.num_steps),
+            num_rejected=int(sol.num_rejected),
         ),
     )
 
@@ -702,7 +724,9 @@ def _parse_rpm_arg(text: str):
     try:
         vals = [float(p) for p in parts]
     except ValueError:
-        raise InputError(f"--rpm {text!r}; expected a rotor speed RPM or a ramp START:END in rpm (positive numbers).") from None
+        raise InputError(
+            f"--rpm {text!r}; expected a rotor speed RPM or a ramp START:END in rpm (positive numbers)."
+        ) from None
     if len(vals) not in (1, 2) or not all(math.isfinite(v) and v > 0 for v in vals):
         raise InputError(f"--rpm {text!r}; expected a rotor speed RPM or a ramp START:END in rpm (positive numbers).")
     if len(vals) == 2 and vals[1] == vals[0]:
@@ -754,8 +778,11 @@ def run_simulate(args) -> str:
         f"{meas.provenance['settle_s']:.3f} s settling discarded)",
     ]
     if fs < 2 * bw:
-        lines.append(f"note: the sample rate {fs:g} Hz is below twice the noise bandwidth {bw:g} Hz (no anti-alias filter is applied).")
-    for c, m, s in zip(meas.channels, meas.data.mean(axis=0), rms):
+        lines.append(
+            f"note: the sample rate {fs:g} Hz is below twice the noise bandwidth {bw:g} Hz "
+            "(no anti-alias filter is applied)."
+        )
+    for c, m, s in zip(meas.channels, meas.data.mean(axis=0), rms, strict=True):
         lines.append(f"  {c.name:<20} mean {m:10.4f} {c.unit}  rms fluctuation {s:.4g} {c.unit}")
     lines.append(f"wrote {path}")
     return "\n".join(lines)

@@ -64,7 +64,7 @@ def _tangent(fun, x):
     return jax.jvp(fun, (x,), (jnp.ones_like(x),))[1]
 
 
-# --- backlash ----------------------------------------------------------------------------------------------------------
+# --- backlash ---------------------------------------------------------------------------------------------------------
 
 
 class Backlash(eqx.Module):
@@ -104,12 +104,16 @@ def backlash_force(delta, delta_dot, stiffness, damping, half_clearance, width):
 
 def backlash_force_sharp(delta, delta_dot, stiffness, damping, half_clearance):
     """The sharp ElastoBacklash law [N]: F = max(c(δ−b) + dδ̇, 0) for δ > b, min(c(δ+b) + dδ̇, 0) for δ < −b, else 0."""
-    fp = jnp.where(delta > half_clearance, jnp.maximum(stiffness * (delta - half_clearance) + damping * delta_dot, 0.0), 0.0)
-    fm = jnp.where(delta < -half_clearance, jnp.minimum(stiffness * (delta + half_clearance) + damping * delta_dot, 0.0), 0.0)
+    fp = jnp.where(
+        delta > half_clearance, jnp.maximum(stiffness * (delta - half_clearance) + damping * delta_dot, 0.0), 0.0
+    )
+    fm = jnp.where(
+        delta < -half_clearance, jnp.minimum(stiffness * (delta + half_clearance) + damping * delta_dot, 0.0), 0.0
+    )
     return fp + fm
 
 
-# --- mesh-stiffness variation -------------------------------------------------------------------------------------------
+# --- mesh-stiffness variation -----------------------------------------------------------------------------------------
 
 
 class MeshVariation(eqx.Module):
@@ -221,7 +225,7 @@ def mesh_tangent(model, mesh: str, delta, pinion_angle=0.0):
     return _tangent(lambda d: mesh_force(model, mesh, d, jnp.zeros_like(d), pinion_angle), delta)
 
 
-# --- freewheel ---------------------------------------------------------------------------------------------------------
+# --- freewheel --------------------------------------------------------------------------------------------------------
 
 
 class FreewheelLaw(eqx.Module):
@@ -384,7 +388,7 @@ def shaft_tangent(model, element: str, twist):
     return _tangent(lambda x: shaft_torque(model, element, x, jnp.zeros_like(x)), twist)
 
 
-# --- motor torque ripple -----------------------------------------------------------------------------------------------
+# --- motor torque ripple ----------------------------------------------------------------------------------------------
 
 
 class TorqueRipple(eqx.Module):
@@ -410,7 +414,7 @@ def ripple_torque(model, rotor_angle):
     return jnp.sum(tr.amplitude_Nm.reshape(shape) * jnp.sin(arg), axis=-1)
 
 
-# --- static inversion ---------------------------------------------------------------------------------------------------
+# --- static inversion -------------------------------------------------------------------------------------------------
 
 
 def invert_monotone(fun, target, scale, iters: int = 80):
@@ -443,7 +447,7 @@ def invert_monotone(fun, target, scale, iters: int = 80):
     return x
 
 
-# --- design-file section parsers ---------------------------------------------------------------------------------------
+# --- design-file section parsers --------------------------------------------------------------------------------------
 
 
 def _parse_backlash(table: dict, ctx, model) -> tuple[str, Any]:
@@ -453,7 +457,9 @@ def _parse_backlash(table: dict, ctx, model) -> tuple[str, Any]:
         if m in table:
             vals[m] = ctx.number(table, "backlash", m, positive=True)
     if not vals:
-        raise InputError(f"{ctx.path}: section [backlash] names no mesh; expected 'mesh1' and/or 'mesh2' = half clearance [m].")
+        raise InputError(
+            f"{ctx.path}: section [backlash] names no mesh; expected 'mesh1' and/or 'mesh2' = half clearance [m]."
+        )
     for m, b in vals.items():
         if b > 1e-3:
             raise ctx.fail(f"backlash.{m}", b, "a half clearance in metres below 1e-3 (typical 1e-5 to 4e-5)")
@@ -480,7 +486,9 @@ def _parse_mesh_variation(table: dict, ctx, model) -> tuple[str, Any]:
         if rect:
             for k in ("depth", "contact_ratio"):
                 if f"{m}_{k}" not in table:
-                    raise InputError(f"{ctx.path}: key 'mesh_variation.{m}_{k}' is missing; expected a number with {m}_{rect[0]}.")
+                    raise InputError(
+                        f"{ctx.path}: key 'mesh_variation.{m}_{k}' is missing; expected a number with {m}_{rect[0]}."
+                    )
             depth = ctx.number(table, "mesh_variation", f"{m}_depth", positive=True)
             if depth >= 1.0:
                 raise ctx.fail(f"mesh_variation.{m}_depth", depth, "a relative depth in (0, 1) (typical 0.05 to 0.3)")
@@ -491,15 +499,25 @@ def _parse_mesh_variation(table: dict, ctx, model) -> tuple[str, Any]:
                 raise ctx.fail(f"mesh_variation.{m}_depth", depth, "a depth that keeps the stiffness positive")
             vals[f"{m}_depth"], vals[f"{m}_contact_ratio"] = depth, eps
         if four:
-            a = ctx.number_list(table, "mesh_variation", f"{m}_fourier_cos", nonneg=False) if f"{m}_fourier_cos" in table else None
-            b = ctx.number_list(table, "mesh_variation", f"{m}_fourier_sin", nonneg=False) if f"{m}_fourier_sin" in table else None
+            a = (
+                ctx.number_list(table, "mesh_variation", f"{m}_fourier_cos", nonneg=False)
+                if f"{m}_fourier_cos" in table
+                else None
+            )
+            b = (
+                ctx.number_list(table, "mesh_variation", f"{m}_fourier_sin", nonneg=False)
+                if f"{m}_fourier_sin" in table
+                else None
+            )
             a = a if a is not None else [0.0] * len(b)
             b = b if b is not None else [0.0] * len(a)
             if len(a) != len(b):
                 raise ctx.fail(f"mesh_variation.{m}_fourier_sin", b, f"as many harmonics as {m}_fourier_cos ({len(a)})")
-            if sum(math.hypot(x, y) for x, y in zip(a, b)) >= 1.0:
+            if sum(math.hypot(x, y) for x, y in zip(a, b, strict=True)) >= 1.0:
                 raise ctx.fail(
-                    f"mesh_variation.{m}_fourier_cos", a, "relative amplitudes whose sum stays below 1 (stiffness positive)"
+                    f"mesh_variation.{m}_fourier_cos",
+                    a,
+                    "relative amplitudes whose sum stays below 1 (stiffness positive)",
                 )
             vals[f"{m}_fourier_cos"], vals[f"{m}_fourier_sin"] = a, b
     if not vals:
@@ -546,15 +564,19 @@ def _parse_freewheel_law(table: dict, ctx, model) -> tuple[str, Any]:
             raise ctx.fail("freewheel_law.twist_rad", x, "at least 3 points")
         if x[0] != 0.0 or y[0] != 0.0:
             raise ctx.fail("freewheel_law.twist_rad", x, "a table starting at twist 0 with torque 0")
-        if any(b <= a for a, b in zip(x, x[1:])):
+        if any(b <= a for a, b in zip(x[:-1], x[1:], strict=True)):
             raise ctx.fail("freewheel_law.twist_rad", x, "strictly increasing twists")
-        if any(b <= a for a, b in zip(y, y[1:])):
+        if any(b <= a for a, b in zip(y[:-1], y[1:], strict=True)):
             raise ctx.fail("freewheel_law.torque_Nm", y, "strictly increasing torques (a monotone characteristic)")
         kw.update(twist_rad=x, torque_Nm=y)
         if "smoothing_rad" not in kw:
             kw["smoothing_rad"] = 0.01 * x[1]
     else:
-        k0 = ctx.number(table, "freewheel_law", "k0", positive=True) if "k0" in table else float(model.stiffness.freewheel)
+        k0 = (
+            ctx.number(table, "freewheel_law", "k0", positive=True)
+            if "k0" in table
+            else float(model.stiffness.freewheel)
+        )
         kw["k0"] = k0
         if kind == "power":
             kw["theta_ref_rad"] = ctx.number(table, "freewheel_law", "theta_ref_rad", positive=True)
@@ -575,7 +597,9 @@ def _parse_torque_ripple(table: dict, ctx, model) -> tuple[str, Any]:
         ctx.check_keys(table, "torque_ripple", ("angle_rad", "torque_Nm"), ("period_rad",))
         ang = ctx.number_list(table, "torque_ripple", "angle_rad", nonneg=True)
         tq = ctx.number_list(table, "torque_ripple", "torque_Nm", nonneg=False)
-        period = ctx.number(table, "torque_ripple", "period_rad", positive=True) if "period_rad" in table else 2 * math.pi
+        period = (
+            ctx.number(table, "torque_ripple", "period_rad", positive=True) if "period_rad" in table else 2 * math.pi
+        )
         n = len(ang)
         if len(tq) != n:
             raise ctx.fail("torque_ripple.torque_Nm", tq, f"as many values as angle_rad ({n})")
@@ -585,7 +609,8 @@ def _parse_torque_ripple(table: dict, ctx, model) -> tuple[str, Any]:
         for i, a in enumerate(ang):
             if abs(a - i * step) > 1e-6 * period:
                 raise ctx.fail(
-                    "torque_ripple.angle_rad", ang,
+                    "torque_ripple.angle_rad",
+                    ang,
                     f"equidistant angles 0, {step:.6g}, … covering one period of {period:.6g} rad (end point excluded)",
                 )
         import numpy as np
@@ -609,7 +634,11 @@ def _parse_torque_ripple(table: dict, ctx, model) -> tuple[str, Any]:
     if any(o <= 0 for o in orders):
         raise ctx.fail("torque_ripple.orders", orders, "positive rotor orders")
     amps = ctx.number_list(table, "torque_ripple", "amplitude_Nm", nonneg=True)
-    phases = ctx.number_list(table, "torque_ripple", "phase_rad", nonneg=False) if "phase_rad" in table else [0.0] * len(orders)
+    phases = (
+        ctx.number_list(table, "torque_ripple", "phase_rad", nonneg=False)
+        if "phase_rad" in table
+        else [0.0] * len(orders)
+    )
     if len(amps) != len(orders):
         raise ctx.fail("torque_ripple.amplitude_Nm", amps, f"one amplitude per order ({len(orders)})")
     if len(phases) != len(orders):
