@@ -14,7 +14,7 @@ uniformly within ±25 % (`torsion_jax.sweep.sample_designs`, method random).
   chain referred to the rotor shaft (exact congruence: J_j u_j², k_e (r_a u_a)², u the rigid-body speed ratios),
   over the subset.
 
-Prints throughput [designs/s] of each, the agreement of the results, peak memory, and last `ratio: N` = batched
+Prints throughput [designs/s] of each, the agreement of the results, peak resident memory, and last `ratio: N` = batched
 throughput / SciPy-loop throughput.
 
     python studies/bench_sweep.py [--designs 100000] [--subset 2000] [--chunk 8192]
@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import resource
 import time
-import tracemalloc
 
 import numpy as np
 import scipy.linalg
@@ -124,7 +123,6 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=2048, help="designs per batch (2048 measured fastest on 2 CPU cores)")
     ap.add_argument("--repeats", type=int, default=3, help="timed repetitions of the batched run (best kept)")
     a = ap.parse_args(argv)
-    tracemalloc.start()
     model = tj.load_design("rdu1")
     rpm = sw.parse_rpm(None, model)
     lo, hi = rpm[0] / 60.0, rpm[1] / 60.0
@@ -136,6 +134,31 @@ def main(argv=None):
     sub = values[: a.subset]
     print(f"designs: {a.designs}, subset for the loops: {a.subset}, {len(orders)} orders, rotor "
           f"{rpm[0]:.0f}-{rpm[1]:.0f} rpm, chunk {a.chunk}")
+
+    # The baselines run first: after a JAX computation XLA's CPU worker threads keep spinning for a while, and on 2
+    # cores that slows a following single-threaded NumPy/SciPy loop by up to 10x (measured), which would flatter
+    # the ratio.
+    # --- SciPy loop -------------------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    fs_, ss_, ms_ = scipy_loop(sub, r, orders, lo, hi)
+    dt = time.perf_counter() - t
+    thr_s = a.subset / dt
+    print(f"SciPy loop (eigh(C, M)) : {thr_s:12,.0f} designs/s  ({dt:.3f} s for {a.subset}, extrapolated)")
+
+    # --- NumPy batched eigh -------------------------------------------------------------------------------------------
+    t = time.perf_counter()
+    fn_, sn_, mn_ = numpy_batched(values, r, orders, lo, hi, a.chunk)
+    dt = time.perf_counter() - t
+    thr_n = a.designs / dt
+    print(f"NumPy batched eigh      : {thr_n:12,.0f} designs/s  ({dt:.3f} s for {a.designs})")
+
+    # --- OpenTorsion --------------------------------------------------------------------------------------------------
+    n_ot = a.subset
+    t = time.perf_counter()
+    fo_ = opentorsion_loop(sub[:n_ot], r)
+    dt = time.perf_counter() - t
+    thr_o = n_ot / dt
+    print(f"OpenTorsion modal (f only): {thr_o:10,.0f} designs/s  ({dt:.3f} s for {n_ot})")
 
     # --- batched (jit + vmap) -------------------------------------------------------------------------------------
     import jax
@@ -169,28 +192,6 @@ def main(argv=None):
     print(f"batched jit+vmap        : {thr_b:12,.0f} designs/s  ({best:.3f} s for {a.designs}, compile "
           f"{t_compile:.2f} s)")
 
-    # --- SciPy loop -------------------------------------------------------------------------------------------------
-    t = time.perf_counter()
-    fs_, ss_, ms_ = scipy_loop(sub, r, orders, lo, hi)
-    dt = time.perf_counter() - t
-    thr_s = a.subset / dt
-    print(f"SciPy loop (eigh(C, M)) : {thr_s:12,.0f} designs/s  ({dt:.3f} s for {a.subset}, extrapolated)")
-
-    # --- NumPy batched eigh -------------------------------------------------------------------------------------------
-    t = time.perf_counter()
-    fn_, sn_, mn_ = numpy_batched(values, r, orders, lo, hi, a.chunk)
-    dt = time.perf_counter() - t
-    thr_n = a.designs / dt
-    print(f"NumPy batched eigh      : {thr_n:12,.0f} designs/s  ({dt:.3f} s for {a.designs})")
-
-    # --- OpenTorsion --------------------------------------------------------------------------------------------------
-    n_ot = a.subset
-    t = time.perf_counter()
-    fo_ = opentorsion_loop(sub[:n_ot], r)
-    dt = time.perf_counter() - t
-    thr_o = n_ot / dt
-    print(f"OpenTorsion modal (f only): {thr_o:10,.0f} designs/s  ({dt:.3f} s for {n_ot})")
-
     # --- agreement ----------------------------------------------------------------------------------------------------
     rel = lambda x, y: float(np.max(np.abs(x - y) / np.abs(y)))  # noqa: E731
     print(f"max rel. deviation of f, batched vs SciPy     : {rel(fb[:a.subset], fs_):.2e}")
@@ -201,10 +202,11 @@ def main(argv=None):
     dev_s = float(np.max(np.abs(sb[:a.subset] - ss_)))
     if rel(fb[:a.subset], fs_) > 1e-9 or dev_s > 1e-8:
         print("WARNING: the batched results disagree with the SciPy reference; the throughput below is not valid")
-    _, peak_py = tracemalloc.get_traced_memory()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print(f"peak memory: {rss:.0f} MiB resident (whole process, JAX runtime included), {peak_py / 2**20:.0f} MiB "
-          f"Python heap (tracemalloc); target < 2048 MiB")
+    # peak resident set size of the whole process (XLA buffers included). tracemalloc is not used: it traces every
+    # Python allocation and slows the Python-level baseline loops about tenfold (measured), flattering the ratio.
+    print(f"peak memory: {rss:.0f} MiB resident (whole process, JAX runtime and all arrays included); "
+          "target < 2048 MiB")
     print(f"ratios: batched/SciPy {thr_b / thr_s:.1f}, batched/NumPy {thr_b / thr_n:.1f}, "
           f"batched/OpenTorsion {thr_b / thr_o:.0f}; target 500,000 designs/s: "
           f"{'met' if thr_b >= 5e5 else 'NOT met'}")
