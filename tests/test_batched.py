@@ -141,3 +141,17 @@ def test_shape_errors():
         tb.batched_modes(np.ones((3, 7)), np.ones((3, 6)), np.ones((3, 7)))
     with pytest.raises(ValueError, match="same batch size"):
         tb.batched_modes(np.ones((3, 8)), np.ones((2, 6)), np.ones((3, 7)))
+
+
+def test_robust_path_when_qr_schedule_falls_short(random_designs, monkeypatch):
+    """With no QR sweeps at all every design is flagged, and the Sturm/Laguerre path must give the same answers."""
+    import jax
+
+    monkeypatch.setattr(tb, "_QR_SWEEPS", {m: 0 for m in range(1, 7)})
+    Jb, rb, kb = (np.ascontiguousarray(x[:64].T) for x in random_designs)
+    f, w, v, conv = jax.jit(lambda *z: tb._batched_fast_soa(*z))(Jb, rb, kb)  # a fresh trace sees the schedule
+    assert bool(np.all(np.asarray(conv)))
+    ref = np.array([np.sqrt(scipy_modes(*d)[0]) / (2 * np.pi) for d in zip(Jb.T, rb.T, kb.T)])
+    np.testing.assert_allclose(np.asarray(f).T, ref, rtol=1e-10)
+    xq, ok = tb._eigenvalues_qr(*tb._element_matrix_soa_scaled(Jb, rb, kb))
+    assert not bool(np.any(np.asarray(ok)))  # the flag really fired

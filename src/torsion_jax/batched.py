@@ -81,7 +81,7 @@ def _sensitivities(inertia, w, v):
 
 
 
-# --- the fast path: Sturm bisection + Laguerre on the tridiagonal form, design axis last ------------------------------
+# --- the robust path: Sturm bisection + Laguerre on the tridiagonal form, design axis last ------------------------------
 #
 # Layout: every array is (row, design) or (row, mode, design) with the design axis last and contiguous, so each step of
 # the 7-term recurrences is one vector operation over all modes of all designs (structure of arrays). The recurrences
@@ -92,9 +92,10 @@ def _sensitivities(inertia, w, v):
 # polynomial with real roots. B is scaled by its Gershgorin bound, so |p_i| ≤ 2^7: no overflow, no division in the
 # loop. Each eigenvalue keeps a bracket [lo, hi] with the Sturm counts at its ends; Laguerre steps are accepted only
 # in a bracket that isolates exactly that eigenvalue, otherwise the bracket is bisected (geometric mid-point, the
-# eigenvalues span several decades). Eigenvectors come from the twisted factorisation of B − λ I at the converged λ
-# (Dhillon & Parlett, "Orthogonal eigenvectors and relative gaps", SIAM J. Matrix Anal. Appl. 25, 2004), which also
-# gives the Rayleigh-quotient correction of λ.
+# eigenvalues span several decades). This path is the robust one, taken when the faster fixed-schedule QR below
+# leaves any design of the batch unconverged. Eigenvectors, on either path, are the best-conditioned column of the
+# adjugate of B − λ I (the twist of Dhillon & Parlett, "Orthogonal eigenvectors and relative gaps", SIAM J. Matrix
+# Anal. Appl. 25, 2004).
 
 _N_BISECT = 8  # plain bisections before Laguerre (a bracket factor of e^(30/256) ≈ 1.12)
 _MAX_ITER = 64  # Laguerre/bisection iterations at most; exact degeneracies end here and fall back to eigh
@@ -196,51 +197,112 @@ def _eigenvalues_soa(a, b2):
     return x, lo, hi, jnp.all(done, axis=0)
 
 
-def _twisted_vectors(a, b, x, lo, hi):
-    """Eigenvectors of the scaled tridiagonals (a (n,B), b (n−1,B)) at eigenvalues x (m,B), by the twisted
-    factorisation; returns unit vectors w (n, m, B) and the Rayleigh-quotient-corrected eigenvalues (m, B)."""
+# --- the first try: implicit QR sweeps with Wilkinson shifts on a fixed schedule ------------------------------------
+#
+# Golub & Van Loan, Matrix Computations, Alg. 8.3.2 (implicit symmetric tridiagonal QR step with Wilkinson shift),
+# on every design at once. The schedule is static: _QR_SWEEPS[m] sweeps on the leading block 0..m, then its last
+# diagonal entry is taken as an eigenvalue (deflation). Wilkinson's shift converges cubically, so three sweeps per
+# eigenvalue reach rounding level for almost every design; a design whose deflated off-diagonal is not negligible
+# (e² > _QR_TOL · gap · |λ|, i.e. a neglected eigenvalue perturbation above _QR_TOL relative) is flagged, and the
+# whole batch then goes through the Sturm/Laguerre path below, which always isolates every eigenvalue.
+
+_QR_SWEEPS = {6: 4, 5: 3, 4: 3, 3: 2, 2: 2, 1: 1}  # block 0..m; a 2×2 block is exact after one sweep
+_QR_TOL = 1e-14
+
+
+def _qr_sweep(d, e, m):
+    """One implicit Wilkinson-shifted QR sweep on the block 0..m of the tridiagonals (d, e) (lists of (B,) arrays)."""
+    d, e = list(d), list(e)
+    dl = 0.5 * (d[m - 1] - d[m])
+    em2 = e[m - 1] * e[m - 1]
+    den = dl + jnp.where(dl >= 0, 1.0, -1.0) * jnp.sqrt(dl * dl + em2)
+    mu = d[m] - em2 / jnp.where(den == 0, jnp.finfo(den.dtype).tiny, den)
+    x, z = d[0] - mu, e[0]
+    for k in range(m):
+        r = jnp.sqrt(x * x + z * z)  # Givens rotation in the plane (k, k+1) that zeroes z
+        inv = 1.0 / jnp.where(r == 0, 1.0, r)
+        c = jnp.where(r == 0, 1.0, x * inv)
+        s = -z * inv
+        if k > 0:
+            e[k - 1] = r
+        a_, b_, c_ = d[k], e[k], d[k + 1]
+        cs, c2, s2 = c * s, c * c, s * s
+        d[k] = c2 * a_ - 2.0 * cs * b_ + s2 * c_
+        d[k + 1] = s2 * a_ + 2.0 * cs * b_ + c2 * c_
+        e[k] = cs * (a_ - c_) + (c2 - s2) * b_
+        if k + 1 < m:
+            z = -s * e[k + 1]  # the bulge chased down the band
+            e[k + 1] = c * e[k + 1]
+            x = e[k]
+        # materialise the rotation's results: without it XLA's fusion duplicates the whole dependency chain
+        d[k], d[k + 1], e[k], x, z = jax.lax.optimization_barrier((d[k], d[k + 1], e[k], x, z))
+    return d, e
+
+
+def _eigenvalues_qr(a, b):
+    """Eigenvalues (n, B), ascending, of scaled tridiagonals a (n, B), b (n−1, B) and a converged flag (B,)."""
     n = a.shape[0]
-    tiny = jnp.finfo(x.dtype).tiny
-    a, b = a[:, None, :], b[:, None, :]  # (row, 1, B): broadcast over the mode axis
+    d = [a[i] for i in range(n)]
+    e = [b[i] for i in range(n - 1)]
+    ok = jnp.ones(a.shape[1:], bool)
+    for m in range(n - 1, 0, -1):
+
+        def body(_, c, m=m):
+            dd, ee = _qr_sweep(c[0], c[1], m)
+            return tuple(dd), tuple(ee)
+
+        dd, ee = jax.lax.fori_loop(0, _QR_SWEEPS.get(m, 3), body, (tuple(d[: m + 1]), tuple(e[:m])))
+        d[: m + 1], e[:m] = list(dd), list(ee)
+        ok = ok & (e[m - 1] * e[m - 1] <= _QR_TOL * jnp.abs(d[m - 1] - d[m]) * jnp.abs(d[m]))
+    x = jnp.sort(jnp.stack(d), axis=0)
+    return x, ok & jnp.all(x > 0, axis=0)
+
+
+def _adjugate_vectors(a, b, x):
+    """Unit eigenvectors (n, m, B) of the scaled tridiagonals (a (n,B), b (n−1,B)) at eigenvalues x (m, B), without
+    a division: a column of adj(B − x I), which for a simple eigenvalue is a multiple of its eigenvector.
+
+    With p_j the leading and q_j the trailing principal minors of B − x I (p_0 = q_{n+1} = 1), column k of the adjugate
+    is z_j = (−1)^{j+k} β_j…β_{k−1} p_{j−1} q_{k+1} for j ≤ k and (−1)^{j+k} β_k…β_{j−1} p_{k−1} q_{j+1} for j ≥ k.
+    The column with the largest diagonal |p_{k−1} q_{k+1}| is taken — the choice of the twisted factorisation
+    (Dhillon & Parlett 2004: it minimises |γ_k| = |det/adj_kk|), which keeps every component accurate.
+    """
+    n = a.shape[0]
+    a, b = a[:, None, :], b[:, None, :]
     b2 = b * b
-
-    def recip(d):  # 1/d with an exactly singular pivot nudged to the smallest normal number
-        return 1.0 / jnp.where(jnp.abs(d) < tiny, tiny, d)
-
-    ax = [a[i] - x for i in range(n)]
-    dp = [ax[0]]  # D⁺_i, top-down LDLᵀ pivots of B − x I, and their reciprocals
-    rp = [recip(dp[0])]
+    one = jnp.ones_like(x)
+    p = [one, a[0] - x]  # p[j] = det of the leading j×j block of B − x I
     for i in range(1, n):
-        dp.append(ax[i] - b2[i - 1] * rp[-1])
-        rp.append(recip(dp[-1]))
-    rm = [None] * n  # 1/D⁻_i, bottom-up UDUᵀ pivots
-    rm[n - 1] = recip(ax[n - 1])
-    for i in range(n - 2, -1, -1):
-        rm[i] = recip(ax[i] - b2[i] * rm[i + 1])
-    # twist index k = argmin |γ_k|, γ_k = D⁺_k + D⁻_k − (α_k − x) = D⁺_k − β_k² / D⁻_{k+1}, kept as a running minimum
-    gk = dp[n - 1]
-    k = jnp.full(x.shape, n - 1, jnp.int32)
-    for i in range(n - 2, -1, -1):
-        g = dp[i] - b2[i] * rm[i + 1]
-        better = jnp.abs(g) < jnp.abs(gk)
-        gk = jnp.where(better, g, gk)
+        p.append((a[i] - x) * p[-1] - b2[i - 1] * p[-2])
+    q = [None] * (n + 2)  # q[j] (1-based j) = det of the trailing block from row j
+    q[n + 1], q[n] = one, a[n - 1] - x
+    for j in range(n - 1, 0, -1):
+        q[j] = (a[j - 1] - x) * q[j + 1] - b2[j - 1] * q[j + 2]
+    # twist k (0-based row) = argmax |p_k q_{k+2}|, with the selected minors, as a running maximum
+    best = jnp.abs(p[0] * q[2])
+    k = jnp.zeros(x.shape, jnp.int32)
+    pk, qk = p[0], q[2]
+    for i in range(1, n):
+        cand = jnp.abs(p[i] * q[i + 2])
+        better = cand > best
+        best = jnp.where(better, cand, best)
         k = jnp.where(better, i, k)
-    # Near-ties of |γ| are common (any k with a small γ gives the same vector up to scale). XLA may recompute k in
-    # several fusions with different FMA contraction and so pick different k for z and for its norm: materialise it.
-    k, gk = jax.lax.optimization_barrier((k, gk))
-    z = [jnp.where(k == i, 1.0, 0.0).astype(x.dtype) for i in range(n)]
-    for i in range(n - 2, -1, -1):  # above the twist: z_i = −β_i z_{i+1} / D⁺_i
-        z[i] = jnp.where(i < k, -b[i] * rp[i] * z[i + 1], z[i])
-    for i in range(1, n):  # below the twist: z_i = −β_{i−1} z_{i−1} / D⁻_i
-        z[i] = jnp.where(i > k, -b[i - 1] * rm[i] * z[i - 1], z[i])
-    z = jnp.stack(z)
-    nrm2 = jnp.sum(z * z, axis=0)
-    x_rq = jnp.clip(x + gk / nrm2, lo, hi)
-    return z / jnp.sqrt(nrm2)[None], x_rq
+        pk = jnp.where(better, p[i], pk)
+        qk = jnp.where(better, q[i + 2], qk)
+    k, pk, qk = jax.lax.optimization_barrier((k, pk, qk))  # one twist for every component
+    t = [None] * n  # (−1)^{k−j} β_j…β_{k−1} above the twist, (−1)^{j−k} β_k…β_{j−1} below
+    t[n - 1] = jnp.where(k == n - 1, 1.0, 0.0)
+    for j in range(n - 2, -1, -1):
+        t[j] = jnp.where(j < k, -b[j] * t[j + 1], jnp.where(j == k, 1.0, 0.0))
+    for j in range(1, n):
+        t[j] = jnp.where(j > k, -b[j - 1] * t[j - 1], t[j])
+    z = jnp.stack([t[j] * jnp.where(j <= k, p[j] * qk, pk * q[j + 2]) for j in range(n)])
+    return z / jnp.sqrt(jnp.sum(z * z, axis=0))[None]
 
 
-def _batched_fast_soa(inertia, radius, stiffness):
-    """The fast path on (·, B) arrays: returns freq_hz (m, B), w (n, m, B), v (8, m, B), converged (B,)."""
+def _element_matrix_soa(inertia, radius, stiffness):
+    """B's diagonal a (7, B) and off-diagonal b (6, B) scaled by their Gershgorin bound `scale` (B,), plus the
+    coupling coefficients ga, gb (7, B) and √k (7, B); inputs in (·, B) layout."""
     one = jnp.ones_like(radius[0])
     r = radius
     ga = jnp.stack([one, r[0], one, r[2], one, one, r[4]])
@@ -251,16 +313,32 @@ def _batched_fast_soa(inertia, radius, stiffness):
     ab = jnp.abs(beta)
     zero = jnp.zeros_like(ab[:1])
     scale = jnp.max(alpha + jnp.concatenate([zero, ab]) + jnp.concatenate([ab, zero]), axis=0)
-    a = alpha / scale[None]
-    b = beta / scale[None]
-    x, lo, hi, converged = _eigenvalues_soa(a, b * b)
-    w, x = _twisted_vectors(a, b, x, lo, hi)  # w: (e, m, B)
-    lam = x * scale[None]
-    omega = jnp.sqrt(lam)
-    s = sk[:, None, :] * w
-    zrow = jnp.zeros_like(s[:1])
-    gtks = jnp.concatenate([ga[:, None, :] * s, zrow]) - jnp.concatenate([zrow, gb[:, None, :] * s])
-    v = gtks / inertia[:, None, :] / omega[None]
+    return alpha / scale[None], beta / scale[None], scale, ga, gb, sk
+
+
+def _element_matrix_soa_scaled(inertia, radius, stiffness):
+    a, b, *_ = _element_matrix_soa(inertia, radius, stiffness)
+    return a, b
+
+
+def _batched_fast_soa(inertia, radius, stiffness):
+    """The fast path on (·, B) arrays: returns freq_hz (m, B), w (n, m, B), v (8, m, B), converged (B,)."""
+    a, b, scale, ga, gb, sk = _element_matrix_soa(inertia, radius, stiffness)
+    xq, ok = _eigenvalues_qr(a, b)
+
+    def robust(_):  # some design's QR schedule fell short: bisection/Laguerre, which isolates every eigenvalue
+        x, _, _, conv = _eigenvalues_soa(a, b * b)
+        return x, conv
+
+    x, converged = jax.lax.cond(jnp.all(ok), lambda _: (xq, ok), robust, None)
+    w = _adjugate_vectors(a, b, x)  # w: (element, mode, B)
+    omega = jnp.sqrt(x * scale[None])
+    s = sk[:, None, :] * w  # K^½ w
+    inv_w = 1.0 / omega
+    rows = [ga[0][None] * s[0]]  # (Gᵀ K^½ w)_j: DOF j drives element j and is driven by element j − 1
+    rows += [ga[j][None] * s[j] - gb[j - 1][None] * s[j - 1] for j in range(1, s.shape[0])]
+    rows.append(-gb[-1][None] * s[-1])
+    v = jnp.stack([rj * (inv_w / inertia[j][None]) for j, rj in enumerate(rows)])
     # sign convention (as `modal.modes`): the largest-magnitude DOF entry of each mode is positive
     big = v[0]
     for j in range(1, v.shape[0]):  # running arg-max of |v| (a gather is slow on CPU)
