@@ -64,9 +64,11 @@ def test_backlash_never_pulls_and_is_free_in_the_gap():
     # in the middle of the gap no spring and no damping acts
     gap = jnp.abs(delta) < 0.5 * B
     assert float(jnp.max(jnp.where(gap, jnp.abs(F), 0.0))) < 1e-12 * C * B
-    # deep in contact: the linear spring–damper
-    deep = delta[-1, 0]
-    np.testing.assert_allclose(el.backlash_force(deep, 1e-3, C, D, B, eps), C * (deep - B) + D * 1e-3, rtol=1e-12)
+    # deep in contact: the linear spring–damper, up to the smooth max's s²/(4y) (s = c ε)
+    deep, v = delta[-1, 0], 1e-3
+    y = C * (deep - B) + D * v
+    F_deep = el.backlash_force(deep, v, C, D, B, eps)
+    assert 0.0 <= float(F_deep - y) <= 1.001 * (C * eps) ** 2 / (4 * float(y))
 
 
 def test_mesh_tangent_matches_finite_difference(rdu1):
@@ -75,7 +77,10 @@ def test_mesh_tangent_matches_finite_difference(rdu1):
         h = 1e-4 * B
         fd = (el.mesh_force(m, "mesh1", d + h, 0.0) - el.mesh_force(m, "mesh1", d - h, 0.0)) / (2 * h)
         np.testing.assert_allclose(el.mesh_tangent(m, "mesh1", d), fd, rtol=1e-6, atol=1e-6 * C)
-    np.testing.assert_allclose(el.mesh_tangent(m, "mesh1", 5 * B), C, rtol=1e-12)
+    # deep in contact the tangent is the mesh stiffness, up to the smooth max: c ½(1 + y/√(y² + s²)), y = 4 c b
+    y, s = C * 4 * B, C * 0.02 * B
+    np.testing.assert_allclose(el.mesh_tangent(m, "mesh1", 5 * B), C * 0.5 * (1 + y / math.hypot(y, s)), rtol=1e-9)
+    assert abs(float(el.mesh_tangent(m, "mesh1", 5 * B)) / C - 1) < 1e-5
     np.testing.assert_allclose(el.mesh_tangent(m, "mesh2", 1e-6), rdu1.stiffness.mesh2, rtol=1e-14)  # linear mesh
 
 
@@ -90,21 +95,26 @@ def test_mesh_variation_rectangle_mean_and_sharp_limit(rdu1):
     z = rdu1.teeth.pinion1
     phi = jnp.linspace(0.0, 2 * math.pi / z, 20001)[:-1]  # one mesh cycle
     errs = []
-    for sm in (0.04, 0.01, 0.0025):
+    for sm in (0.04, 0.02, 0.005):
         m = _mv(rdu1, mesh1_depth=0.2, mesh1_contact_ratio=1.6, smoothing=sm)
         k = el.mesh_stiffness_factor(m, "mesh1", phi)
-        np.testing.assert_allclose(jnp.mean(k), 1.0, atol=1e-12)  # the mean stiffness is the design value
+        np.testing.assert_allclose(jnp.mean(k), 1.0, atol=1e-10)  # the mean stiffness is the design value
         sharp = el.mesh_stiffness_factor_sharp(m, "mesh1", phi)
         errs.append(float(jnp.mean(jnp.abs(k - sharp))))
-    # L1 distance to the sharp rectangle ∝ edge width: 2 edges × depth × w × ln2-ish; it shrinks ~linearly
+    # L1 distance to the sharp rectangle ∝ edge width
     assert errs[0] > errs[1] > errs[2]
     np.testing.assert_allclose(errs[1] / errs[2], 4.0, rtol=0.05)
-    # double contact (stiff) fraction ε_α − 1 = 0.6 of the cycle: c_max = 1 + 0.2·0.4, c_min = 1 − 0.2·0.6
-    m = _mv(rdu1, mesh1_depth=0.2, mesh1_contact_ratio=1.6, smoothing=1e-3)
+    # double contact (stiff) over the fraction ε_α − 1 = 0.6 of the cycle, single contact elsewhere:
+    # c_max = 1 + depth (1 − w̄), c_min = 1 − depth w̄ with w̄ → 0.6
+    m = _mv(rdu1, mesh1_depth=0.2, mesh1_contact_ratio=1.6, smoothing=0.005)
     k = el.mesh_stiffness_factor(m, "mesh1", phi)
-    np.testing.assert_allclose([float(k.max()), float(k.min())], [1.08, 0.88], atol=1e-9)
-    np.testing.assert_allclose(float(jnp.mean(k > 1.0)), 0.6, atol=2e-3)
-    # the variation is periodic with the mesh cycle
+    wbar = float(el.smoothed_pulse_mean(0.6, 0.005))
+    np.testing.assert_allclose(wbar, 0.6, atol=1e-4)
+    np.testing.assert_allclose([float(k.max()), float(k.min())], [1 + 0.2 * (1 - wbar), 1 - 0.2 * wbar], atol=1e-12)
+    np.testing.assert_allclose(float(jnp.mean(k > 1 + 0.2 * (0.5 - wbar))), 0.6, atol=1e-4)  # w > ½: double contact
+    # exactly halfway at both contact-ratio edges, periodic with the mesh cycle
+    edges = jnp.array([0.0, 0.6]) * 2 * math.pi / z
+    np.testing.assert_allclose(el.mesh_stiffness_factor(m, "mesh1", edges), 1 + 0.2 * (0.5 - wbar), atol=1e-12)
     np.testing.assert_allclose(el.mesh_stiffness_factor(m, "mesh1", phi + 2 * math.pi / z), k, atol=1e-9)
 
 
@@ -256,6 +266,7 @@ BAD = [
     ({"mesh_variation": {"mesh1_depth": 0.1, "mesh1_contact_ratio": 2.3}}, r"contact_ratio.*between 1 and 2"),
     ({"mesh_variation": {"mesh1_depth": 1.2, "mesh1_contact_ratio": 1.5}}, r"mesh1_depth.*\(0, 1\)"),
     ({"mesh_variation": {"mesh1_fourier_cos": [0.5, 0.6]}}, r"stays below 1"),
+    ({"mesh_variation": {"mesh1_depth": 0.1, "mesh1_contact_ratio": 1.5, "smoothing": 0.001}}, r"smoothing.*0.005"),
     ({"freewheel_law": {"twist_rad": [0, 0.01, 0.005], "torque_Nm": [0, 1, 2]}}, r"strictly increasing twists"),
     ({"freewheel_law": {"twist_rad": [0, 0.01, 0.02], "torque_Nm": [0, 3, 2]}}, r"monotone"),
     ({"freewheel_law": {"twist_rad": [0, 0.01], "torque_Nm": [0, 1]}}, r"at least 3"),

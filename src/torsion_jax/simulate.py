@@ -92,6 +92,7 @@ class TransientContext(eqx.Module):
     load_dof: int = eqx.field(static=True, default=7)
     ramp: bool = eqx.field(static=True, default=False)
     fw_slopes: jax.Array | None = None  # PCHIP knot slopes of a freewheel table, computed once per solve
+    mv_means: dict | None = None  # means of the mesh-variation pulses, computed once per solve
 
 
 def output_dof_index(model, name: str) -> int:
@@ -195,19 +196,20 @@ def make_context(
 # --- forces --------------------------------------------------------------------------------------------------------
 
 
-def _drive_unit_forces(model: DriveUnit, t, q, qd, fw_slopes=None):
+def _drive_unit_forces(model: DriveUnit, t, q, qd, fw_slopes=None, mv_means=None):
     """The 8-DOF element chain: generalised forces on the DOFs [N m] (M q̈ = this + external torques)."""
     r = model.radius
     T_rs = elements.shaft_torque(model, "rotorshaft", q[0] - q[1], qd[0] - qd[1])
     e1, de1 = excitation.transmission_error_and_rate(model, "mesh1", q[1], qd[1])
     d1 = r.pinion1 * q[1] - r.wheel1 * q[2] - e1
     dd1 = r.pinion1 * qd[1] - r.wheel1 * qd[2] - de1
-    F1 = elements.mesh_force(model, "mesh1", d1, dd1, q[1])
+    mv = mv_means or {}
+    F1 = elements.mesh_force(model, "mesh1", d1, dd1, q[1], mv.get("mesh1"))
     T_is = elements.shaft_torque(model, "intermediate_shaft", q[2] - q[3], qd[2] - qd[3])
     e2, de2 = excitation.transmission_error_and_rate(model, "mesh2", q[3], qd[3])
     d2 = r.pinion2 * q[3] - r.wheel2 * q[4] - e2
     dd2 = r.pinion2 * qd[3] - r.wheel2 * qd[4] - de2
-    F2 = elements.mesh_force(model, "mesh2", d2, dd2, q[3])
+    F2 = elements.mesh_force(model, "mesh2", d2, dd2, q[3], mv.get("mesh2"))
     T_fw = elements.shaft_torque(model, "freewheel", q[4] - q[5], qd[4] - qd[5], fw_slopes)
     T_ds = elements.shaft_torque(model, "driveshaft", q[5] - q[6], qd[5] - qd[6])
     ec, dec = excitation.transmission_error_and_rate(model, "chain", q[6], qd[6])
@@ -234,7 +236,7 @@ def internal_forces(model, t, q, qd, ctx):
     A `DriveUnit` uses the built-in element chain; any other model supplies `model.internal_forces(t, q, qd, ctx)`.
     """
     if isinstance(model, DriveUnit):
-        return _drive_unit_forces(model, t, q, qd, getattr(ctx, "fw_slopes", None))
+        return _drive_unit_forces(model, t, q, qd, getattr(ctx, "fw_slopes", None), getattr(ctx, "mv_means", None))
     return model.internal_forces(t, q, qd, ctx)
 
 
@@ -445,6 +447,10 @@ def prepare_context(model, ctx):
         ctx = eqx.tree_at(
             lambda c: c.fw_slopes, ctx, elements.pchip_slopes(law.twist_rad, law.torque_Nm), is_leaf=lambda x: x is None
         )
+    if isinstance(model, DriveUnit) and model.mesh_variation is not None:
+        means = elements.mesh_variation_means(model)
+        if means:
+            ctx = eqx.tree_at(lambda c: c.mv_means, ctx, means, is_leaf=lambda x: x is None)
     return ctx
 
 

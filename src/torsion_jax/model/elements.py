@@ -80,15 +80,22 @@ class Backlash(eqx.Module):
     smoothing_rel: Float[Array, ""] = eqx.field(default=DEFAULT_BACKLASH_SMOOTHING_REL, **_f64)
 
 
+def smooth_max0(y, s):
+    """½(y + √(y² + s²)): a smooth max(y, 0) of width s (error ≤ s/2, and s²/(4|y|) far from 0). Algebraic, so
+    cheaper inside an ODE right-hand side than softplus."""
+    return 0.5 * (y + jnp.sqrt(y * y + s * s))
+
+
 def backlash_force(delta, delta_dot, stiffness, damping, half_clearance, width):
     """Smooth backlash force with contact-only damping and no pulling [N].
 
     Per flank, with x₊ = δ − b (drive flank) and x₋ = −δ − b (back flank), s = c ε:
 
-        F = σ(x₊/ε) · s · softplus((c x₊ + d δ̇)/s) − σ(x₋/ε) · s · softplus((c x₋ − d δ̇)/s)
+        F = σ(x₊/ε) · m_s(c x₊ + d δ̇) − σ(x₋/ε) · m_s(c x₋ − d δ̇),     m_s(y) = ½(y + √(y² + s²))
 
-    As ε → 0 this is the sharp ElastoBacklash law `backlash_force_sharp`: zero in the gap |δ| ≤ b, and in contact the
-    spring–damper force c(δ ∓ b) + d δ̇ clipped so that the flank never pulls.
+    σ the logistic function (contact indicator, exponentially small in the gap) and m_s a smooth max(·, 0) (the flank
+    never pulls: both factors are ≥ 0). As ε → 0 this is the sharp ElastoBacklash law `backlash_force_sharp`: zero in
+    the gap |δ| ≤ b, and in contact the spring–damper force c(δ ∓ b) + d δ̇ clipped so that the flank never pulls.
 
     **Arguments:**
     - `delta`: mesh deflection δ along the line of action [m]; `delta_dot`: its rate [m/s].
@@ -97,8 +104,8 @@ def backlash_force(delta, delta_dot, stiffness, damping, half_clearance, width):
     s = stiffness * width
     xp = delta - half_clearance
     xm = -delta - half_clearance
-    fp = _sigmoid(xp / width) * s * _softplus((stiffness * xp + damping * delta_dot) / s)
-    fm = _sigmoid(xm / width) * s * _softplus((stiffness * xm - damping * delta_dot) / s)
+    fp = _sigmoid(xp / width) * smooth_max0(stiffness * xp + damping * delta_dot, s)
+    fm = _sigmoid(xm / width) * smooth_max0(stiffness * xm - damping * delta_dot, s)
     return fp - fm
 
 
@@ -121,8 +128,8 @@ class MeshVariation(eqx.Module):
 
     c(φ_p) = c̄ (1 + v(θ)), θ = z_p φ_p the mesh phase (z_p pinion teeth, φ_p pinion angle). Per mesh either
     - a smoothed rectangle: `<mesh>_depth` = (c_max − c_min)/c̄ and `<mesh>_contact_ratio` ε_α ∈ (1, 2): double
-      contact over the fraction ε_α − 1 of each mesh cycle, starting at θ = 0; edges smoothed by tanh of width
-      `smoothing` (fraction of a mesh cycle); v has zero mean exactly;
+      contact over the fraction ε_α − 1 of each mesh cycle, starting at θ = 0; edges smoothed by a tanh of width
+      `smoothing` (fraction of a mesh cycle, ≥ 0.005); v has zero mean (to ~1e-11);
     - or a Fourier series: `<mesh>_fourier_cos`, `<mesh>_fourier_sin` (relative amplitudes a_h, b_h of harmonic h),
       v(θ) = Σ a_h cos(hθ) + b_h sin(hθ).
     Absent fields are `None`.
@@ -147,17 +154,38 @@ class MeshVariation(eqx.Module):
         return None
 
 
-def smoothed_rectangle(u, duty, width):
-    """Periodic smoothed rectangle of period 1: ≈ 1 on [0, duty), 0 elsewhere, edges tanh of width `width` [-].
+MESH_MEAN_QUADRATURE = 512  # points of the trapezoidal mean over a mesh cycle (spectrally exact for smoothing ≥ 0.005)
+MIN_MESH_SMOOTHING = 0.005
 
-    w(u) = Σ_{k=-1,0,1} ½[tanh((u' − k)/w) − tanh((u' − k − duty)/w)], u' = u mod 1. Its mean over a period is `duty`
-    (to e^(−2/w)), and it tends to the sharp rectangle as w → 0.
+
+def smoothed_pulse(cos_theta, sin_theta, duty, width):
+    """Periodic smoothed rectangle over the mesh cycle θ ∈ [0, 2π): ≈ 1 on [0, 2π·duty) (double contact), 0 elsewhere.
+
+    w = ½[1 + tanh((cos(θ − π·duty) − cos(π·duty)) / σ)], σ = 2π sin(π·duty) · width: smooth and periodic by
+    construction, exactly ½ at both edges, edge width `width` [mesh cycles]; it tends to the sharp rectangle as
+    width → 0. Takes cos θ and sin θ (shared with the transmission error inside the vector field).
     """
-    up = u - jnp.floor(u)
-    # the six edges as one stacked tanh: one fused kernel inside the ODE right-hand side
-    shifts = jnp.stack([jnp.asarray(-1.0), jnp.asarray(0.0), jnp.asarray(1.0), -1.0 + duty, duty, 1.0 + duty])
-    th = jnp.tanh((up[..., None] - shifts.reshape((1,) * jnp.ndim(up) + (6,))) / width)
-    return 0.5 * (th[..., 0] + th[..., 1] + th[..., 2] - th[..., 3] - th[..., 4] - th[..., 5])
+    ca, sa = jnp.cos(jnp.pi * duty), jnp.sin(jnp.pi * duty)
+    arg = cos_theta * ca + sin_theta * sa - ca
+    return 0.5 * (1.0 + jnp.tanh(arg / (2.0 * jnp.pi * sa * width)))
+
+
+def smoothed_pulse_mean(duty, width):
+    """Mean of `smoothed_pulse` over a cycle (trapezoidal rule, exact to ~1e-11 for width ≥ 0.005)."""
+    th = jnp.arange(MESH_MEAN_QUADRATURE) * (2.0 * jnp.pi / MESH_MEAN_QUADRATURE)
+    return jnp.mean(smoothed_pulse(jnp.cos(th), jnp.sin(th), duty, width))
+
+
+def mesh_variation_means(model):
+    """{mesh: mean of its smoothed pulse} for the rectangle forms (parameter-only: computed once per solve)."""
+    mv = model.mesh_variation
+    if mv is None:
+        return {}
+    return {
+        m: smoothed_pulse_mean(getattr(mv, f"{m}_contact_ratio") - 1.0, mv.smoothing)
+        for m in MESHES
+        if mv.form(m) == "rectangle"
+    }
 
 
 def _cos_sin_series(theta, a, b):
@@ -171,8 +199,12 @@ def _cos_sin_series(theta, a, b):
     return out
 
 
-def mesh_stiffness_factor(model, mesh: str, pinion_angle):
-    """1 + v(θ), θ = z_p φ_p: the instantaneous mesh stiffness over its mean [-] (1 without `[mesh_variation]`)."""
+def mesh_stiffness_factor(model, mesh: str, pinion_angle, pulse_mean=None):
+    """1 + v(θ), θ = z_p φ_p: the instantaneous mesh stiffness over its mean [-] (1 without `[mesh_variation]`).
+
+    Rectangle form: v = depth · (w(θ) − w̄), w = `smoothed_pulse`, w̄ its mean over a cycle (so v has zero mean and the
+    mean stiffness is the design value); `pulse_mean` may pass w̄ precomputed (`mesh_variation_means`).
+    """
     mv = model.mesh_variation
     if mesh == "chain" or mv is None or mv.form(mesh) is None:
         return jnp.ones_like(jnp.asarray(pinion_angle, dtype=jnp.float64))
@@ -180,8 +212,9 @@ def mesh_stiffness_factor(model, mesh: str, pinion_angle):
     theta = z * pinion_angle
     if mv.form(mesh) == "rectangle":
         duty = getattr(mv, f"{mesh}_contact_ratio") - 1.0
-        w = smoothed_rectangle(theta / (2.0 * math.pi), duty, mv.smoothing)
-        return 1.0 + getattr(mv, f"{mesh}_depth") * (w - duty)
+        w = smoothed_pulse(jnp.cos(theta), jnp.sin(theta), duty, mv.smoothing)
+        wbar = smoothed_pulse_mean(duty, mv.smoothing) if pulse_mean is None else pulse_mean
+        return 1.0 + getattr(mv, f"{mesh}_depth") * (w - wbar)
     a, b = getattr(mv, f"{mesh}_fourier_cos"), getattr(mv, f"{mesh}_fourier_sin")
     a = jnp.zeros_like(b) if a is None else a
     b = jnp.zeros_like(a) if b is None else b
@@ -198,20 +231,21 @@ def mesh_stiffness_factor_sharp(model, mesh: str, pinion_angle):
     return 1.0 + getattr(mv, f"{mesh}_depth") * (jnp.where(u < duty, 1.0, 0.0) - duty)
 
 
-def mesh_stiffness(model, mesh: str, pinion_angle):
+def mesh_stiffness(model, mesh: str, pinion_angle, pulse_mean=None):
     """Instantaneous mesh (or chain) stiffness c(φ_p) [N/m]."""
-    return getattr(model.stiffness, mesh) * mesh_stiffness_factor(model, mesh, pinion_angle)
+    return getattr(model.stiffness, mesh) * mesh_stiffness_factor(model, mesh, pinion_angle, pulse_mean)
 
 
-def mesh_force(model, mesh: str, delta, delta_dot, pinion_angle=0.0):
+def mesh_force(model, mesh: str, delta, delta_dot, pinion_angle=0.0, pulse_mean=None):
     """Line-of-action force of `mesh` ∈ {mesh1, mesh2, chain} [N].
 
     F = c(φ_p) δ + d δ̇ (linear), or `backlash_force(δ, δ̇, c(φ_p), d, b, ε b)` with `[backlash]` for that mesh.
 
     **Arguments:**
-    - `delta`: δ = r_p φ_p − r_g φ_g − e(φ_p) [m]; `delta_dot`: its rate [m/s]; `pinion_angle`: φ_p [rad].
+    - `delta`: δ = r_p φ_p − r_g φ_g − e(φ_p) [m]; `delta_dot`: its rate [m/s]; `pinion_angle`: φ_p [rad];
+      `pulse_mean`: optional precomputed mean of the mesh-variation pulse (see `mesh_stiffness_factor`).
     """
-    c = mesh_stiffness(model, mesh, pinion_angle)
+    c = mesh_stiffness(model, mesh, pinion_angle, pulse_mean)
     d = getattr(model.damping, mesh)
     bl = model.backlash
     b = None if (bl is None or mesh == "chain") else getattr(bl, mesh)
@@ -528,8 +562,8 @@ def _parse_mesh_variation(table: dict, ctx, model) -> tuple[str, Any]:
     sm = DEFAULT_MESH_SMOOTHING
     if "smoothing" in table:
         sm = ctx.number(table, "mesh_variation", "smoothing", positive=True)
-        if sm > 0.2:
-            raise ctx.fail("mesh_variation.smoothing", sm, "an edge width in (0, 0.2] mesh cycles")
+        if not MIN_MESH_SMOOTHING <= sm <= 0.2:
+            raise ctx.fail("mesh_variation.smoothing", sm, f"an edge width in [{MIN_MESH_SMOOTHING}, 0.2] mesh cycles")
     return "mesh_variation", MeshVariation(**vals, smoothing=sm)
 
 
