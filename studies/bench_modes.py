@@ -3,8 +3,10 @@
 Every inertia and stiffness of RDU-1 is drawn ±30 % uniform. Compared in the same process:
   (a) a plain SciPy loop: `scipy.linalg.eigh(C, M)` per design + vectorised closed-form sensitivities,
   (b) NumPy's batched `np.linalg.eigh` of M^-1/2 C M^-1/2 over all designs at once + the same sensitivities,
-  (c) `torsion_jax.batched.batched_modes` (Sturm bisection + Laguerre on the 7×7 tridiagonal element-space form,
-      design axis last), after compilation; its compile time is printed apart.
+  (c) `torsion_jax.batched.batched_modes` (fixed-schedule Wilkinson-shifted QR sweeps on the 7×7 tridiagonal
+      element-space form, design axis last, adjugate-column eigenvectors, closed-form sensitivities), after
+      compilation; its compile time is printed apart. Also shown, for orientation: the dense batched
+      `jnp.linalg.eigh` of the same 7×7 form (`batched_modes_eigh`).
 All three return the same (B, 7) frequencies and (B, 7, 15) normalised sensitivities; the script checks that they agree.
 
     .venv/bin/python studies/bench_modes.py [--designs N] [--repeat R]
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
@@ -107,6 +110,9 @@ def main():
 
     t_jax, (f_j, s_j) = best_of(run_jax, args.repeat)
     t_np, (f_n, s_n) = best_of(lambda: numpy_batched(J, r, k), args.repeat)
+    Jj, rj, kj = (jnp.asarray(x) for x in (J, r, k))
+    tb.batched_modes_eigh(Jj, rj, kj)[1].block_until_ready()
+    t_eigh, _ = best_of(lambda: tb.batched_modes_eigh(Jj, rj, kj)[1].block_until_ready(), args.repeat)
     t_sp, (f_s, s_s) = best_of(lambda: scipy_loop(J, r, k), max(1, min(3, args.repeat)))
 
     ef = np.max(np.abs(f_j / f_s - 1))
@@ -120,6 +126,7 @@ def main():
     print(f"max |f/f_scipy - 1| = {ef:.2e}, max |sens - sens_scipy| = {es:.2e}")
     print(f"scipy loop (eigh(C, M) per design):   {t_sp * us:8.3f} us/design  ({t_sp:.3f} s)")
     print(f"numpy batched eigh:                   {t_np * us:8.3f} us/design  ({t_np:.3f} s)")
+    print(f"jnp.linalg.eigh batched (7x7 form):   {t_eigh * us:8.3f} us/design  ({t_eigh:.4f} s)")
     print(f"torsion_jax batched_modes (compiled): {t_jax * us:8.3f} us/design  ({t_jax:.4f} s)")
     print(f"compile + first call: {compile_s:.2f} s")
     print(f"ratio vs numpy batched: {t_np / t_jax:.1f}")

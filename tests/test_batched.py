@@ -16,7 +16,7 @@ _TOPO = [(0, 1, None, None), (1, 2, 0, 1), (2, 3, None, None), (3, 4, 2, 3), (4,
 def np_matrices(J, r, k):
     """M and C of one chain by the element rule of PHYSICS.md §1, in NumPy."""
     C = np.zeros((8, 8))
-    for (a, b, ia, ib), ke in zip(_TOPO, k):
+    for (a, b, ia, ib), ke in zip(_TOPO, k, strict=True):
         g = np.zeros(8)
         g[a] = 1.0 if ia is None else r[ia]
         g[b] = -(1.0 if ib is None else r[ib])
@@ -56,7 +56,7 @@ def batched_result(random_designs):
 
 def test_frequencies_against_scipy_eigh(random_designs, batched_result):
     f, _, _ = batched_result
-    ref = np.array([np.sqrt(scipy_modes(*d)[0]) / (2 * np.pi) for d in zip(*random_designs)])
+    ref = np.array([np.sqrt(scipy_modes(*d)[0]) / (2 * np.pi) for d in zip(*random_designs, strict=True)])
     assert f.shape == (256, 7)
     np.testing.assert_allclose(f, ref, rtol=1e-10, atol=0)
 
@@ -151,7 +151,7 @@ def test_robust_path_when_qr_schedule_falls_short(random_designs, monkeypatch):
     Jb, rb, kb = (np.ascontiguousarray(x[:64].T) for x in random_designs)
     f, w, v, conv = jax.jit(lambda *z: tb._batched_fast_soa(*z))(Jb, rb, kb)  # a fresh trace sees the schedule
     assert bool(np.all(np.asarray(conv)))
-    ref = np.array([np.sqrt(scipy_modes(*d)[0]) / (2 * np.pi) for d in zip(Jb.T, rb.T, kb.T)])
+    ref = np.array([np.sqrt(scipy_modes(*d)[0]) / (2 * np.pi) for d in zip(Jb.T, rb.T, kb.T, strict=True)])
     np.testing.assert_allclose(np.asarray(f).T, ref, rtol=1e-10)
     xq, ok = tb._eigenvalues_qr(*tb._element_matrix_soa_scaled(Jb, rb, kb))
     assert not bool(np.any(np.asarray(ok)))  # the flag really fired

@@ -6,11 +6,10 @@ import json
 import numpy as np
 import pytest
 import scipy.linalg as sl
+from test_design import BAD_CASES, write_bad
 
 import torsion_jax as tj
 from torsion_jax.cli import main
-
-from test_design import BAD_CASES, write_bad
 
 
 @pytest.fixture(scope="session")

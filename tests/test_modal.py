@@ -14,6 +14,7 @@ import scipy.linalg as sl
 import torsion_jax as tj
 from torsion_jax import modal
 
+
 @pytest.fixture(scope="session")
 def names(rdu1):
     return tj.param_names(rdu1, ("inertia", "stiffness"))
@@ -110,20 +111,20 @@ def test_jit_and_vmap_give_the_same_numbers(rdu1, names):
     P = p0 * rng.uniform(0.8, 1.2, (5, len(names)))
 
     def freqs(p):
-        return tj.frequencies_hz(tj.set_params(rdu1, dict(zip(names, p))))
+        return tj.frequencies_hz(tj.set_params(rdu1, dict(zip(names, p, strict=True))))
 
     def sens(p):
-        return tj.sensitivity_closed_form(tj.set_params(rdu1, dict(zip(names, p))), names)
+        return tj.sensitivity_closed_form(tj.set_params(rdu1, dict(zip(names, p, strict=True))), names)
 
     loop_f = np.stack([np.asarray(freqs(p)) for p in P])
     loop_s = np.stack([np.asarray(sens(p)) for p in P])
     np.testing.assert_allclose(np.asarray(jax.vmap(freqs)(jnp.asarray(P))), loop_f, rtol=1e-13)
     np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(freqs))(jnp.asarray(P))), loop_f, rtol=1e-13)
     np.testing.assert_allclose(np.asarray(jax.vmap(sens)(jnp.asarray(P))), loop_s, atol=1e-13)
-    jit_ad = jax.jit(lambda p: tj.sensitivity_autodiff(tj.set_params(rdu1, dict(zip(names, p))), names))
+    jit_ad = jax.jit(lambda p: tj.sensitivity_autodiff(tj.set_params(rdu1, dict(zip(names, p, strict=True))), names))
     np.testing.assert_allclose(np.asarray(jit_ad(jnp.asarray(P[0]))), loop_s[0], rtol=1e-8, atol=1e-12)
-    for p, f in zip(P, loop_f):  # and against SciPy for each perturbed design
-        np.testing.assert_allclose(f, scipy_freqs(tj.set_params(rdu1, dict(zip(names, p)))), rtol=1e-10)
+    for p, f in zip(P, loop_f, strict=True):  # and against SciPy for each perturbed design
+        np.testing.assert_allclose(f, scipy_freqs(tj.set_params(rdu1, dict(zip(names, p, strict=True)))), rtol=1e-10)
 
 
 def test_no_retrace_when_only_values_change(rdu1, names):
@@ -158,13 +159,13 @@ def test_gradient_is_nan_free_at_the_rigid_mode(rdu1, names):
     p0 = jnp.array([float(tj.get_param(rdu1, n)) for n in names])
 
     def total(p):
-        m = tj.modes(tj.set_params(rdu1, dict(zip(names, p))))
+        m = tj.modes(tj.set_params(rdu1, dict(zip(names, p, strict=True))))
         return jnp.sum(m.frequency_hz) + jnp.sum(m.rigid_omega2)  # the rigid eigenvalue, rounded near 0, included
 
     g = jax.grad(total)(p0)
     assert np.all(np.isfinite(np.asarray(g)))
-    gr = jax.jacrev(lambda p: tj.frequencies_hz(tj.set_params(rdu1, dict(zip(names, p)))))(p0)
-    gf = jax.jacfwd(lambda p: tj.frequencies_hz(tj.set_params(rdu1, dict(zip(names, p)))))(p0)
+    gr = jax.jacrev(lambda p: tj.frequencies_hz(tj.set_params(rdu1, dict(zip(names, p, strict=True)))))(p0)
+    gf = jax.jacfwd(lambda p: tj.frequencies_hz(tj.set_params(rdu1, dict(zip(names, p, strict=True)))))(p0)
     assert np.all(np.isfinite(np.asarray(gr)))
     np.testing.assert_allclose(np.asarray(gr), np.asarray(gf), rtol=1e-9, atol=1e-12 * np.abs(np.asarray(gf)).max())
 

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 import torsion_jax as tj
-from torsion_jax.model.drive_unit import DOFS, ELEMENTS
+from torsion_jax.model.drive_unit import DOFS, ELEMENTS, RADII
 
 ot = pytest.importorskip("opentorsion")
 
 
 def opentorsion_assembly(model):
     J = {d: float(getattr(model.inertia, d)) for d in DOFS}
-    r = {k: float(getattr(model.radius, k)) for k in ("pinion1", "wheel1", "pinion2", "wheel2", "chainring", "sprocket")}
+    r = {k: float(getattr(model.radius, k)) for k in RADII}
     k = {e: float(getattr(model.stiffness, e)) for e in ELEMENTS}
     node = {d: i for i, d in enumerate(DOFS)}
     disks = [ot.Disk(node[d], I=J[d]) for d in DOFS]

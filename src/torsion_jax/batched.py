@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -32,7 +31,8 @@ def _element_matrix(inertia, radius, stiffness):
     """Diagonal α (B,7) and off-diagonal β (B,6) of B = K^½ G M⁻¹ Gᵀ K^½, plus the coupling entries.
 
     Row e of G has g_a at its driving DOF a = e and −g_b at its driven DOF b = e + 1 (the radius for a line-of-action
-    element, 1 for a shaft), so B_ee = k_e (g_a²/J_e + g_b²/J_{e+1}) and B_e,e+1 = −√(k_e k_{e+1}) g_b,e g_a,e+1 / J_{e+1}.
+    element, 1 for a shaft), so B_ee = k_e (g_a²/J_e + g_b²/J_{e+1}) and
+    B_e,e+1 = −√(k_e k_{e+1}) g_b,e g_a,e+1 / J_{e+1}.
     """
     one = jnp.ones_like(radius[:, 0])
     r = radius
@@ -81,7 +81,7 @@ def _sensitivities(inertia, w, v):
 
 
 
-# --- the robust path: Sturm bisection + Laguerre on the tridiagonal form, design axis last ------------------------------
+# --- the robust path: Sturm bisection + Laguerre on the tridiagonal form, design axis last ---------------------------
 #
 # Layout: every array is (row, design) or (row, mode, design) with the design axis last and contiguous, so each step of
 # the 7-term recurrences is one vector operation over all modes of all designs (structure of arrays). The recurrences
