@@ -232,7 +232,9 @@ def feistel_permutation(idx: np.ndarray, n: int, key: int, rounds: int = 6) -> n
 def _uniforms(seed: int, idx: np.ndarray, n_params: int, stream: int) -> np.ndarray:
     """Counter-based uniforms in [0, 1): row i depends only on (seed, stream, idx[i])."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), stream)
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(idx, dtype=jnp.uint32))
+    idx = np.asarray(idx, dtype=np.int64)
+    hi, lo = (idx >> 32).astype(np.uint32), (idx & 0xFFFFFFFF).astype(np.uint32)  # fold_in takes 32-bit data
+    keys = jax.vmap(lambda h, i: jax.random.fold_in(jax.random.fold_in(key, h), i))(jnp.asarray(hi), jnp.asarray(lo))
     u = jax.vmap(lambda k: jax.random.uniform(k, (n_params,), dtype=jnp.float64))(keys)
     return np.asarray(u)
 
