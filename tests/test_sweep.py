@@ -404,3 +404,13 @@ def test_margins_property_against_loop_and_crossings(f, orders, lo_rpm, span):
     n_cross = sum(c is not None for c in crossing)
     assert int(nc[0]) == n_cross
     assert (mn[0] == 0.0) == (n_cross > 0)
+
+
+def test_compiled_once_per_configuration(rdu1, ranges):
+    """All chunks (the last one padded) and a second sweep over other ranges reuse one compiled function."""
+    cfg = sw.SweepConfig(tuple(r.name for r in ranges), (1000.0, 2000.0))
+    sw.sweep(rdu1, ranges, 50, method="random", seed=9, rpm=(1000.0, 2000.0), chunk=16)
+    other = [sw.ParamRange(r.name, r.lo, 0.5 * (r.lo + r.hi), r.log) for r in ranges]
+    sw.sweep(rdu1, other, 40, method="lhs", seed=1, rpm=(1000.0, 2000.0), chunk=16)
+    ev = sw.get_evaluator(rdu1, cfg)
+    assert ev._fn._cache_size() == 1
