@@ -1,0 +1,973 @@
+"""Fit model parameters to measured spectra (issue 4): spectral losses, robust start, optax loop, uncertainty.
+
+**Forward model.** For every steady run and channel the model PSD is the frequency-domain response of the
+linear(ised) model at the run's operating point (`freqresp.psd_from_plan`): motor-noise response plus the known order
+lines, shaped as a Hann-window Welch estimate sees them (Hann leakage of the lines, kernel smoothing of resonances
+narrower than a few bins). The measured PSD is the Welch estimate of the record (`spectra.welch`, Hann, 50 % overlap,
+an explicit segment length).
+
+**Loss.** With a per-channel noise floor P_f (default 40 dB below the channel's median over the band) the log
+residual of bin k is
+
+    r_k = ln(P̂_k + P_f) − ln(S_k + P_f) − β_K,       β_K = ψ(K_eff) − ln K_eff,
+
+where β_K is the known bias of the log of a K_eff-average Welch estimate (χ²_{2K}/2K statistics). The default loss is
+mean r_k² over all bands, channels and runs (a campaign shares one parameter set); `loss="whittle"` uses the Whittle
+(Gamma) likelihood mean[ln S + P̂/S] instead. The misfit is reported in dB: RMS of 10·log10 of the ratio over the band.
+
+**Parameters.** Any subset of the model by `section.key` name or shell pattern (`stiffness.*`, `damping.mesh1`,
+`inertia.rotor`, extension sections such as `freewheel_law.*`), expanded with `fnmatch` over `param_names`. They are
+optimised as θ = ln p (positive by construction). Choice: a flat name → value vector applied with `set_params`
+(`eqx.tree_at`) rather than an `eqx.partition` filter spec, because (i) a fit selects single scalars inside a section
+by name, (ii) the Laplace covariance, the correlation matrix and the scipy baseline need one flat vector, and (iii) a
+multi-start is then a plain `vmap` over a (S, P) array. An optional Gaussian prior pulls θ toward the initial (design)
+values with a stated relative tolerance τ: + (σ₀²/n_eff) Σ ((θ − θ₀)/ln(1+τ))², scaled so that it is the MAP term of
+the same likelihood (σ₀² = trigamma(K_eff), the Welch log-variance).
+
+**Robust start** (a spectral loss has little gradient when peaks do not overlap, PHYSICS.md §5): (1) peaks are picked
+in the measured spectra and in the initial model's spectra; each model peak is assigned to the tangent mode it belongs
+to (nearest eigenfrequency), modes are matched to measured peaks per channel by an order-preserving assignment; (2) a
+few Levenberg–Marquardt steps move the model eigenfrequencies onto the matched peaks; (3) an adam phase (with
+`clip_by_global_norm`) on the spectral loss plus an annealed peak-frequency term and, optionally, a 1-D Wasserstein
+distance between normalised spectra, run as a `vmap` over several initial guesses (the peak-matched start, the
+initial model, and log-normal perturbations); (4) L-BFGS (`optax.lbfgs`, zoom line search) from the best start, on
+the spectral loss alone, until the relative loss change and the gradient are small.
+
+**Uncertainty.** Gauss–Newton (Laplace) covariance at the optimum, Cov(θ) = σ² c (JᵀJ)⁻¹ with J the Jacobian of the
+residual vector, σ² estimated from the residuals and c = 1 + 2Σρ_k the Hann correlation of neighbouring bins. A
+parameter is `identifiable: false` when its relative standard error exceeds `rel_se_max` (default 0.2) or its
+correlation with another exceeds `corr_max` (0.95; the partner is named). The prior is left out of this judgement:
+identifiability is a statement about the data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import scipy.special as _sps
+
+from . import freqresp as fr
+from .errors import InputError
+from .model.drive_unit import dof_names, get_param, param_names, set_params
+
+TWO_PI = 2.0 * math.pi
+DEFAULT_PARAMS = ("stiffness.*", "damping.*")
+_LN10_10 = 10.0 / math.log(10.0)
+
+
+# --- options ---------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of `fit` (defaults are generic choices, stated; none is tuned to a data set).
+
+    **Arguments:**
+    - `loss`: `"log"` (mean squared log-PSD residual) or `"whittle"`.
+    - `bands`: frequency bands [(lo, hi), …] [Hz]; default one band from 2 bins up to min(noise bandwidth, 0.45 fs).
+    - `floor_db`: noise floor, dB below the channel's median PSD over the band.
+    - `nperseg`: Welch segment length; default the largest power of two ≤ n/4 (≥ 7 averages at 50 % overlap).
+    - `include_tones`: model the known order lines.
+    - `prior_tolerance`: relative 1-σ tolerance of a prior toward the initial values (None: no prior).
+    - `n_starts`: initial guesses of the vmapped adam phase; `start_spread`: their log-normal spread [-].
+    - `adam_steps`, `adam_lr`, `clip_norm`: the first-order phase; `peak_weight`, `wasserstein_weight`: its extra
+      terms (annealed to zero over the phase).
+    - `lbfgs_steps`, `ftol`, `gtol`: L-BFGS phase and its convergence criteria (relative loss change over 3 steps,
+      gradient infinity norm).
+    - `rel_se_max`, `corr_max`: identifiability thresholds.
+    - `peak_prominence_db`: prominence of a picked peak.
+    - `progress`: tqdm progress bar on stderr; `seed`: seed of the start perturbations.
+    """
+
+    loss: str = "log"
+    bands: tuple[tuple[float, float], ...] | None = None
+    floor_db: float = 40.0
+    nperseg: int | None = None
+    include_tones: bool = True
+    prior_tolerance: float | None = None
+    n_starts: int = 4
+    start_spread: float = 0.1
+    adam_steps: int = 120
+    adam_lr: float = 0.02
+    clip_norm: float = 1.0
+    peak_weight: float = 1.0
+    wasserstein_weight: float = 0.0
+    lbfgs_steps: int = 150
+    ftol: float = 1e-9
+    gtol: float = 1e-6
+    rel_se_max: float = 0.2
+    corr_max: float = 0.95
+    peak_prominence_db: float = 6.0
+    progress: bool = True
+    seed: int = 0
+
+
+# --- measured spectra ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunSpectra:
+    """One steady run prepared for the loss: measured Welch PSD on the band bins and the model evaluation plan.
+
+    **Fields:** `name`; `motor_torque_Nm`, `rotor_speed_rpm`; `channels`, `dofs`, `quantities` (static);
+    `freqs_hz` (n_b,); `psd` (n_b, n_ch) measured; `floor` (n_ch,); `plan` (`freqresp.PsdPlan`); `df_hz`;
+    `n_segments` K and `k_eff` (effective averages, Welch 1967 for Hann at 50 % overlap); `full_f`, `full_psd` the
+    whole measured spectrum (plots).
+    """
+
+    name: str
+    motor_torque_Nm: float
+    rotor_speed_rpm: float
+    channels: tuple[str, ...]
+    dofs: tuple[str, ...]
+    quantities: tuple[str, ...]
+    freqs_hz: np.ndarray
+    psd: np.ndarray
+    floor: np.ndarray
+    plan: Any
+    df_hz: float
+    n_segments: int
+    k_eff: float
+    full_f: np.ndarray = field(repr=False, default=None)
+    full_psd: np.ndarray = field(repr=False, default=None)
+
+
+def default_nperseg(n_samples: int) -> int:
+    """Largest power of two ≤ n/4: at least 7 Hann segments at 50 % overlap (bin fs/nperseg)."""
+    if n_samples < 64:
+        raise ValueError("record too short")
+    return 1 << int(math.floor(math.log2(n_samples / 4.0)))
+
+
+def _welch(x: np.ndarray, fs: float, nperseg: int):
+    """One-sided Welch PSD (Hann, 50 % overlap, mean detrend): the package's JAX Welch when available, else scipy."""
+    try:
+        from .spectra import welch as jwelch
+
+        f, P = jwelch(jnp.asarray(x).T, fs, nperseg)
+        return np.asarray(f), np.asarray(P).T
+    except ImportError:
+        from scipy.signal import welch
+
+        return welch(x, fs=fs, window="hann", nperseg=nperseg, noverlap=nperseg // 2, axis=0)
+
+
+def _k_eff(n_samples: int, nperseg: int) -> tuple[int, float]:
+    K = 1 + (n_samples - nperseg) // (nperseg // 2)
+    # Welch (1967): variance reduction with 50 % overlapped Hann segments; ρ(50 %) = 1/6 for the Hann window.
+    rho2 = (1.0 / 6.0) ** 2
+    k_eff = K / (1.0 + 2.0 * rho2 * (K - 1) / K) if K > 1 else 1.0
+    return K, k_eff
+
+
+def _band_mask(f: np.ndarray, bands) -> np.ndarray:
+    mask = np.zeros(f.shape, bool)
+    for lo, hi in bands:
+        mask |= (f >= lo) & (f <= hi)
+    return mask
+
+
+def _narrow_mode_region(model, runs_op, df_hz: float) -> tuple[float, int]:
+    """Frequency below which resonances are narrower than 4 bins (half-power half-width ζf < 4 df) and the oversampling
+    that resolves the narrowest of them with spacing ≤ ζf/2 (so a halved damping is still resolved). From the initial
+    model's tangent modes at each operating point (modal damping estimate vᵀDv/2ω)."""
+    f_fine, hw_min = 0.0, math.inf
+    for T, rpm in runs_op:
+        M, C, D = fr.linearized(model, T, rpm)
+        fhz, V = fr.tangent_modes(model, T)
+        w = np.asarray(fhz) * TWO_PI
+        V = np.asarray(V)
+        zeta = np.einsum("im,ij,jm->m", V, np.asarray(D), V) / (2.0 * w)
+        hw = zeta * np.asarray(fhz)
+        narrow = hw < 4.0 * df_hz
+        if narrow.any():
+            f_fine = max(f_fine, 1.6 * float(np.asarray(fhz)[narrow].max()) + 6.0 * df_hz)
+            hw_min = min(hw_min, float(hw[narrow].min()))
+    if f_fine == 0.0:
+        return 0.0, 1
+    over = int(np.clip(math.ceil(2.0 * df_hz / max(hw_min, 1e-9)), 4, 64))
+    return f_fine, over
+
+
+def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tuple[list[RunSpectra], list[str]]:
+    """Measured spectra of the steady runs and their model evaluation plans.
+
+    **Returns:** `(runs, skipped)`: the prepared steady runs and, for each run left out, a sentence saying why
+    (ramp runs: their speed, hence the order lines and the load damping, change over the record).
+
+    **Raises:** `InputError` when no steady run is left, a channel names a DOF the model lacks, or a record is too
+    short for the band.
+    """
+    runs, skipped, ops = [], [], []
+    names = tuple(dof_names(model))
+    for meas in measurements:
+        where = meas.path or meas.name
+        if meas.run != "steady":
+            skipped.append(f"{where}: run '{meas.run}' skipped: the fit uses steady runs (constant operating point).")
+            continue
+        for ch in meas.channels:
+            if ch.dof not in names:
+                raise InputError(f"{where}: channel '{ch.name}' has dof {ch.dof!r}; expected one of {', '.join(names)}.")
+            if ch.quantity not in fr.QUANTITIES:
+                raise InputError(
+                    f"{where}: channel '{ch.name}' has quantity {ch.quantity!r}; expected one of {', '.join(fr.QUANTITIES)}."
+                )
+        ops.append((float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm)))
+    if not ops:
+        first = measurements[0].path if measurements else "<no measurement>"
+        raise InputError(f"{first}: no steady run among the measurements; expected at least one run = 'steady'.")
+    steady = [m for m in measurements if m.run == "steady"]
+    for meas in steady:
+        fs = float(meas.sample_rate_hz)
+        n = meas.n_samples
+        nperseg = options.nperseg or default_nperseg(n)
+        if nperseg > n:
+            raise InputError(
+                f"{meas.path or meas.name}: record has {n} samples; expected at least nperseg = {nperseg} for the fit."
+            )
+        df = fs / nperseg
+        f, P = _welch(meas.data, fs, nperseg)
+        bands = options.bands or ((2.0 * df, min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)),)
+        mask = _band_mask(f, bands) & (f > 0)
+        if mask.sum() < 8:
+            raise InputError(
+                f"{meas.path or meas.name}: the bands {list(bands)} hold {int(mask.sum())} bins at df = {df:.3g} Hz; "
+                "expected at least 8 (a longer record or wider bands)."
+            )
+        K, k_eff = _k_eff(n, nperseg)
+        Pb = P[mask]
+        floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
+        f_fine, over = _narrow_mode_region(model, [(float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm))], df)
+        plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over)
+        runs.append(
+            RunSpectra(
+                name=meas.name,
+                motor_torque_Nm=float(meas.motor_torque_Nm),
+                rotor_speed_rpm=float(meas.mean_rotor_speed_rpm),
+                channels=tuple(c.name for c in meas.channels),
+                dofs=tuple(c.dof for c in meas.channels),
+                quantities=tuple(c.quantity for c in meas.channels),
+                freqs_hz=f[mask],
+                psd=Pb,
+                floor=floor,
+                plan=plan,
+                df_hz=df,
+                n_segments=K,
+                k_eff=k_eff,
+                full_f=f,
+                full_psd=P,
+            )
+        )
+    return runs, skipped
+
+
+# --- parameters ----------------------------------------------------------------------------------------------------
+
+
+def parameter_sections(model) -> tuple[str, ...]:
+    """All sections of `model` that hold scalar parameters (design sections and present extension sections)."""
+    secs = []
+    for f in dataclasses.fields(model):
+        v = getattr(model, f.name, None)
+        if v is not None and dataclasses.is_dataclass(v) and not isinstance(v, type):
+            if param_names(model, (f.name,)):
+                secs.append(f.name)
+    return tuple(secs)
+
+
+def expand_params(model, patterns: Sequence[str] | None, *, source: str = "--params") -> list[str]:
+    """Parameter names selected by names or shell patterns, in model order, without duplicates.
+
+    **Raises:** `InputError` naming an unknown parameter or a pattern that matches nothing.
+    """
+    patterns = list(DEFAULT_PARAMS if not patterns else patterns)
+    allp = param_names(model, parameter_sections(model))
+    out: list[str] = []
+    for pat in patterns:
+        if any(ch in pat for ch in "*?["):
+            hit = [n for n in allp if fnmatch.fnmatchcase(n, pat)]
+            if not hit:
+                raise InputError(
+                    f"{source}: pattern {pat!r} matches no parameter of design {getattr(model, 'name', '?')}; "
+                    f"expected a pattern over section.key names such as 'stiffness.*'."
+                )
+        else:
+            if pat not in allp:
+                raise InputError(
+                    f"{source}: {pat!r} is not a parameter of design {getattr(model, 'name', '?')}; expected one of "
+                    f"{', '.join(allp)}."
+                )
+            hit = [pat]
+        for n in hit:
+            if n not in out:
+                out.append(n)
+    order = {n: i for i, n in enumerate(allp)}
+    return sorted(out, key=order.__getitem__)
+
+
+def _theta0(model, names) -> np.ndarray:
+    vals = np.asarray([float(get_param(model, n)) for n in names])
+    bad = [n for n, v in zip(names, vals) if not v > 0]
+    if bad:
+        raise InputError(
+            f"parameter {bad[0]!r} has initial value {vals[names.index(bad[0])]!r}; expected a positive value (fitted "
+            "in log space)."
+        )
+    return np.log(vals)
+
+
+def model_with(model, names, theta):
+    """`model` with the parameters `names` set to exp(θ) (θ = ln p)."""
+    return set_params(model, {n: jnp.exp(theta[i]) for i, n in enumerate(names)})
+
+
+# --- the loss ----------------------------------------------------------------------------------------------------------
+
+
+def _model_psd(model, run: RunSpectra, include_tones: bool, forward=None):
+    if forward is not None:
+        return forward(model, run)
+    return fr.psd_from_plan(
+        model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs, run.quantities, include_tones
+    )
+
+
+def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = True, forward=None):
+    """Vector of log-PSD residuals r = ln(P̂ + P_f) − ln(S + P_f) − β_K over all runs, channels and band bins."""
+    out = []
+    for run in runs:
+        S = _model_psd(model, run, include_tones, forward)
+        fl = jnp.asarray(run.floor)[None, :]
+        beta = float(_sps.digamma(run.k_eff)) - math.log(run.k_eff)
+        out.append((jnp.log(jnp.asarray(run.psd) + fl) - jnp.log(S + fl) - beta).reshape(-1))
+    return jnp.concatenate(out)
+
+
+def _whittle(model, runs, include_tones, forward):
+    tot, n = 0.0, 0
+    for run in runs:
+        S = _model_psd(model, run, include_tones, forward) + jnp.asarray(run.floor)[None, :]
+        Ph = jnp.asarray(run.psd) + jnp.asarray(run.floor)[None, :]
+        tot = tot + jnp.sum(jnp.log(S) + Ph / S - jnp.log(Ph) - 1.0)
+        n += run.psd.size
+    return tot / n
+
+
+def _misfit_from_residuals(runs, r) -> tuple[float, dict]:
+    r = np.asarray(r)
+    total = _LN10_10 * float(np.sqrt(np.mean(r**2)))
+    detail, i = {}, 0
+    for run in runs:
+        nb, nc = run.psd.shape
+        rr = r[i : i + nb * nc].reshape(nb, nc)
+        i += nb * nc
+        detail[run.name] = {ch: _LN10_10 * float(np.sqrt(np.mean(rr[:, c] ** 2))) for c, ch in enumerate(run.channels)}
+    return total, detail
+
+
+def misfit_db(model, runs_or_measurements, *, options: FitOptions = FitOptions(), forward=None, per_run=False):
+    """Misfit [dB]: RMS over all band bins, channels and runs of 10·log10((S + P_f)/(P̂ + P_f)) (bias-corrected).
+
+    `runs_or_measurements`: prepared `RunSpectra` or `Measurement`s (prepared with `options`). With `per_run`, also a
+    dict `{run: {channel: dB}}`.
+    """
+    runs = _as_runs(model, runs_or_measurements, options)
+    res = eqx.filter_jit(lambda mdl: log_residuals(mdl, runs, include_tones=options.include_tones, forward=forward))
+    total, detail = _misfit_from_residuals(runs, res(model))
+    return (total, detail) if per_run else total
+
+
+def _as_runs(model, items, options):
+    items = list(items)
+    if items and isinstance(items[0], RunSpectra):
+        return items
+    return prepare_runs(model, items, options)[0]
+
+
+@dataclass
+class Objective:
+    """The fit's objective in θ = ln p: `residuals(θ)`, `spectral(θ)` (the loss without prior), `total(θ)`."""
+
+    model: Any
+    names: list[str]
+    runs: list[RunSpectra]
+    theta0: np.ndarray
+    options: FitOptions
+    forward: Callable | None = None
+
+    def __post_init__(self):
+        self.n_res = int(sum(r.psd.size for r in self.runs))
+        k = float(np.mean([r.k_eff for r in self.runs]))
+        self.sigma0_sq = float(_sps.polygamma(1, k))  # Welch log-variance trigamma(K_eff)
+        self.n_eff = self.n_res / fr.HANN_BIN_CORRELATION
+
+    def residuals(self, theta):
+        return log_residuals(
+            model_with(self.model, self.names, theta), self.runs, include_tones=self.options.include_tones,
+            forward=self.forward,
+        )
+
+    def spectral(self, theta):
+        if self.options.loss == "whittle":
+            return _whittle(model_with(self.model, self.names, theta), self.runs, self.options.include_tones, self.forward)
+        r = self.residuals(theta)
+        return jnp.mean(r**2)
+
+    def prior(self, theta):
+        tol = self.options.prior_tolerance
+        if tol is None:
+            return jnp.zeros(())
+        s = math.log1p(tol)
+        return (self.sigma0_sq / self.n_eff) * jnp.sum(((theta - jnp.asarray(self.theta0)) / s) ** 2)
+
+    def total(self, theta):
+        return self.spectral(theta) + self.prior(theta)
+
+
+# --- robust start: peaks, matching, Wasserstein ---------------------------------------------------------------------
+
+
+def pick_peaks(f, P, prominence_db: float = 6.0):
+    """Peaks of a PSD: (frequency [Hz], level [dB], prominence [dB]) with parabolic interpolation in dB."""
+    from scipy.signal import find_peaks
+
+    L = 10.0 * np.log10(np.maximum(np.asarray(P, float), 1e-300))
+    idx, props = find_peaks(L, prominence=prominence_db)
+    out = []
+    for i, prom in zip(idx, props["prominences"]):
+        if 0 < i < len(L) - 1:
+            a, b, c = L[i - 1], L[i], L[i + 1]
+            den = a - 2 * b + c
+            p = 0.5 * (a - c) / den if den != 0 else 0.0
+            fi = f[i] + p * (f[i + 1] - f[i])
+            out.append((float(fi), float(b - 0.25 * (a - c) * p), float(prom)))
+    return out
+
+
+def _monotone_match(fm: Sequence[float], fp: Sequence[float], max_log: float) -> list[tuple[int, int]]:
+    """Order-preserving matching of sorted model frequencies to sorted peak frequencies (DP maximising
+    Σ 1 − (ln ratio / max_log)² over matched pairs; pairs beyond max_log are not allowed)."""
+    n, m = len(fm), len(fp)
+    S = np.zeros((n + 1, m + 1))
+    back = np.zeros((n + 1, m + 1), int)
+    for i in range(1, n + 1):
+        for j in range(1, m + 1):
+            best, arg = S[i - 1, j], 1
+            if S[i, j - 1] > best:
+                best, arg = S[i, j - 1], 2
+            lr = abs(math.log(fm[i - 1] / fp[j - 1]))
+            if lr < max_log:
+                s = S[i - 1, j - 1] + 1.0 - (lr / max_log) ** 2
+                if s > best:
+                    best, arg = s, 3
+            S[i, j], back[i, j] = best, arg
+    pairs, i, j = [], n, m
+    while i > 0 and j > 0:
+        if back[i, j] == 3:
+            pairs.append((i - 1, j - 1))
+            i, j = i - 1, j - 1
+        elif back[i, j] == 1:
+            i -= 1
+        else:
+            j -= 1
+    return pairs[::-1]
+
+
+def match_modes_to_peaks(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions()):
+    """Match the initial model's visible modes to picked measured peaks.
+
+    A mode is visible in a channel when the model PSD (broadband part, no lines) has a peak of at least
+    `peak_prominence_db`/2 within 15 % of its eigenfrequency. Measured peaks within 2 bins of a known order line are
+    left out (they are the lines, not modes). Per channel and run, modes and peaks are matched in frequency order
+    (ratio within 1.6); a mode's target is the prominence-weighted log-mean of its matched peaks.
+
+    **Returns:** dict `{mode index: target frequency [Hz]}` and the visibility table `{run: {channel: [modes]}}`.
+    """
+    targets: dict[int, list[tuple[float, float]]] = {}
+    visible: dict[str, dict[str, list[int]]] = {}
+    broadband = eqx.filter_jit(lambda mdl: [_model_psd(mdl, run, False, None) for run in runs])(model)
+    modes_j = eqx.filter_jit(lambda mdl, T: fr.tangent_modes(mdl, T)[0])
+    for run, S in zip(runs, broadband):
+        fm = np.asarray(modes_j(model, run.motor_torque_Nm))
+        S = np.asarray(S)
+        tones = fr.tone_frequencies_hz(model, run.rotor_speed_rpm)
+        visible[run.name] = {}
+        for c, ch in enumerate(run.channels):
+            mpk = pick_peaks(run.freqs_hz, S[:, c], options.peak_prominence_db / 2)
+            vis = set()
+            for fpk, _, _ in mpk:
+                i = int(np.argmin(np.abs(np.log(fm / fpk))))
+                if abs(math.log(fm[i] / fpk)) < math.log(1.15):
+                    vis.add(i)
+            vis = sorted(vis)
+            visible[run.name][ch] = vis
+            meas_pk = [
+                p
+                for p in pick_peaks(run.freqs_hz, run.psd[:, c], options.peak_prominence_db)
+                if tones.size == 0 or np.min(np.abs(tones - p[0])) > 2.0 * run.df_hz
+            ]
+            if not vis or not meas_pk:
+                continue
+            pairs = _monotone_match([fm[i] for i in vis], [p[0] for p in meas_pk], math.log(1.6))
+            for a, b in pairs:
+                targets.setdefault(vis[a], []).append((meas_pk[b][0], meas_pk[b][2]))
+    out = {}
+    for i, lst in targets.items():
+        w = np.asarray([p for _, p in lst])
+        out[i] = float(np.exp(np.sum(w * np.log([f for f, _ in lst])) / np.sum(w)))
+    return out, visible
+
+
+def _wasserstein(model, runs, include_tones, forward):
+    """Mean over runs and channels of the 1-D Wasserstein-1 distance between the normalised model and measured
+    spectra on the band (∫ |CDF_S − CDF_P̂| df, in units of the band width)."""
+    tot, n = 0.0, 0
+    for run in runs:
+        S = _model_psd(model, run, include_tones, forward)
+        P = jnp.asarray(run.psd)
+        cs = jnp.cumsum(S / jnp.sum(S, axis=0), axis=0)
+        cp = jnp.cumsum(P / jnp.sum(P, axis=0), axis=0)
+        tot = tot + jnp.sum(jnp.mean(jnp.abs(cs - cp), axis=0))
+        n += P.shape[1]
+    return tot / n
+
+
+# --- results ---------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FitResult:
+    """Outcome of `fit`.
+
+    **Fields:** `model` (fitted), `initial_model`, `names`, `initial`, `fitted`, `ratio`, `std_error` (parameter
+    units, Laplace), `rel_std_error` (std of ln p), `identifiable`, `correlated_with` (name or None), `correlation`
+    (P, P), `misfit_before_db`, `misfit_after_db`, per-run/channel misfits, `n_loss_evals`, `wall_s`, `converged`,
+    `history` (loss per iteration), `skipped` (runs left out and why), `peak_targets`, `visibility`, `runs`.
+    """
+
+    model: Any
+    initial_model: Any
+    names: list[str]
+    initial: np.ndarray
+    fitted: np.ndarray
+    std_error: np.ndarray
+    rel_std_error: np.ndarray
+    identifiable: list[bool]
+    correlated_with: list[str | None]
+    correlation: np.ndarray
+    misfit_before_db: float
+    misfit_after_db: float
+    misfit_before_runs: dict
+    misfit_after_runs: dict
+    n_loss_evals: int
+    wall_s: float
+    converged: bool
+    history: list[float]
+    skipped: list[str]
+    peak_targets: dict
+    visibility: dict
+    runs: list[RunSpectra] = field(repr=False, default_factory=list)
+    sigma2: float = float("nan")
+
+    @property
+    def ratio(self) -> np.ndarray:
+        return self.fitted / self.initial
+
+    def table(self) -> list[dict]:
+        """One row per parameter: name, design, fitted, ratio, std_error, rel_std_error, identifiable, correlated_with."""
+        rows = []
+        for i, n in enumerate(self.names):
+            rows.append(
+                dict(
+                    name=n,
+                    design=float(self.initial[i]),
+                    fitted=float(self.fitted[i]),
+                    ratio=float(self.ratio[i]),
+                    std_error=float(self.std_error[i]),
+                    rel_std_error=float(self.rel_std_error[i]),
+                    identifiable=bool(self.identifiable[i]),
+                    correlated_with=self.correlated_with[i],
+                )
+            )
+        return rows
+
+    def to_json(self) -> dict:
+        """The `torsion-jax/fit/1` object of CONTRACT §3 (plus informative extra keys)."""
+        params = {}
+        for row in self.table():
+            entry = {k: row[k] for k in ("design", "fitted", "ratio", "std_error", "identifiable")}
+            entry["rel_std_error"] = row["rel_std_error"]
+            if row["correlated_with"] is not None:
+                entry["correlated_with"] = row["correlated_with"]
+            params[row["name"]] = entry
+        return {
+            "schema": "torsion-jax/fit/1",
+            "parameters": params,
+            "misfit_before_db": float(self.misfit_before_db),
+            "misfit_after_db": float(self.misfit_after_db),
+            "runs": [
+                {
+                    "measurement": r.name,
+                    "motor_torque_Nm": r.motor_torque_Nm,
+                    "rotor_speed_rpm": r.rotor_speed_rpm,
+                    "df_hz": r.df_hz,
+                    "band_hz": [float(r.freqs_hz[0]), float(r.freqs_hz[-1])],
+                    "misfit_before_db": self.misfit_before_runs.get(r.name, {}),
+                    "misfit_after_db": self.misfit_after_runs.get(r.name, {}),
+                }
+                for r in self.runs
+            ],
+            "skipped": list(self.skipped),
+            "loss_evaluations": int(self.n_loss_evals),
+            "converged": bool(self.converged),
+        }
+
+    def format_table(self) -> str:
+        """Printed table: parameter, design, fitted, ratio, std error, identifiable."""
+        lines = [f"{'parameter':<28} {'design':>11} {'fitted':>11} {'ratio':>7} {'std error':>10}  identifiable"]
+        for r in self.table():
+            ident = "yes" if r["identifiable"] else (
+                f"no (corr. with {r['correlated_with']})" if r["correlated_with"] else "no"
+            )
+            lines.append(
+                f"{r['name']:<28} {r['design']:>11.4g} {r['fitted']:>11.4g} {r['ratio']:>7.3f} {r['std_error']:>10.3g}  {ident}"
+            )
+        lines.append(f"misfit: {self.misfit_before_db:.2f} dB before, {self.misfit_after_db:.2f} dB after "
+                     f"({self.n_loss_evals} loss evaluations, {self.wall_s:.1f} s)")
+        for s in self.skipped:
+            lines.append(s)
+        return "\n".join(lines)
+
+
+# --- uncertainty -------------------------------------------------------------------------------------------------------
+
+
+def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions()):
+    """Gauss–Newton (Laplace) uncertainty of θ = ln p from the residual Jacobian at `theta` (data only, no prior).
+
+    **Returns:** `(se_log (P,), corr (P, P), sigma2)`: standard errors of ln p (≈ relative errors), the correlation
+    matrix and the residual variance σ² = Σr²/(n − P). Directions without information get a standard error of
+    ~1e6 (log units) through an eigenvalue floor, rather than an inverse of a singular matrix.
+    """
+    theta = jnp.asarray(theta)
+    J = np.asarray(jax.jacfwd(obj.residuals)(theta))
+    r = np.asarray(obj.residuals(theta))
+    n, P = J.shape
+    sigma2 = float(np.sum(r**2) / max(n - P, 1))
+    F = (J.T @ J) / (sigma2 * fr.HANN_BIN_CORRELATION)
+    lam, U = np.linalg.eigh(0.5 * (F + F.T))
+    lam = np.maximum(lam, max(lam.max(), 1.0) * 1e-14 + 1e-12)
+    cov = (U / lam) @ U.T
+    se = np.sqrt(np.diag(cov))
+    corr = cov / np.outer(se, se)
+    return se, corr, sigma2
+
+
+# --- the fit -----------------------------------------------------------------------------------------------------------
+
+
+class _Progress:
+    def __init__(self, total, enabled, desc):
+        self.bar = None
+        if enabled:
+            try:
+                from tqdm.auto import tqdm
+
+                self.bar = tqdm(total=total, desc=desc, file=sys.stderr, leave=False, dynamic_ncols=True)
+            except ImportError:  # pragma: no cover
+                self.bar = None
+
+    def update(self, n, **post):
+        if self.bar is not None:
+            self.bar.update(n)
+            if post:
+                self.bar.set_postfix(**{k: f"{v:.4g}" for k, v in post.items()})
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _peak_term_fn(model, names, targets: dict[int, float], T0: float):
+    if not targets:
+        return lambda theta: jnp.zeros(())
+    idx = np.asarray(sorted(targets))
+    logt = jnp.log(jnp.asarray([targets[i] for i in idx]))
+
+    def term(theta):
+        f = fr.tangent_modes(model_with(model, names, theta), T0)[0]
+        return jnp.mean((jnp.log(f[idx]) - logt) ** 2)
+
+    return term
+
+
+def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
+    """A few Levenberg–Marquardt steps of the eigenfrequencies onto the matched peaks (damped toward θ₀)."""
+    if not targets:
+        return np.asarray(theta0), 0
+    idx = np.asarray(sorted(targets))
+    logt = np.log([targets[i] for i in idx])
+
+    def logf(theta):
+        return jnp.log(fr.tangent_modes(model_with(model, names, theta), T0)[0][idx])
+
+    jac = jax.jit(jax.jacfwd(logf))
+    logf_j = jax.jit(logf)
+    theta = np.asarray(theta0, float)
+    mu = 1e-2
+    for _ in range(iters):
+        r = np.asarray(logf_j(theta)) - logt
+        J = np.asarray(jac(theta))
+        A = J.T @ J + mu * np.eye(len(theta))
+        step = -np.linalg.solve(A, J.T @ r + mu * (theta - theta0) * 0.0)
+        step = np.clip(step, -0.5, 0.5)  # at most a factor e^0.5 per step
+        theta = theta + step
+    return theta, iters
+
+
+def fit(
+    model,
+    measurements,
+    params: Sequence[str] | None = None,
+    options: FitOptions | None = None,
+    *,
+    forward: Callable | None = None,
+    runs: Sequence[RunSpectra] | None = None,
+) -> FitResult:
+    """Fit the parameters `params` of `model` to the spectra of `measurements` (one shared parameter set).
+
+    **Arguments:**
+    - `model`: initial model (`DriveUnit` or any model of the protocol); its values are the start and the prior mean.
+    - `measurements`: `Measurement`s (steady runs are used, ramps are skipped with a reason).
+    - `params`: names or shell patterns (`stiffness.*`, `damping.mesh1`, `freewheel_law.*`); default
+      `stiffness.*`, `damping.*`.
+    - `options`: `FitOptions`.
+    - `forward`: optional model PSD `forward(model, run: RunSpectra) -> (n_b, n_ch)` replacing the frequency-domain
+      model (e.g. per-run linearisations of an extended model); must be a pure JAX function of the model.
+    - `runs`: already prepared `RunSpectra` (then `measurements` is not read).
+
+    **Returns:** `FitResult`.
+
+    **Raises:** `InputError` for unknown parameter names or patterns, no steady run, unusable channels.
+    """
+    options = options or FitOptions()
+    if options.loss not in ("log", "whittle"):
+        raise InputError(f"fit option 'loss' is {options.loss!r}; expected 'log' or 'whittle'.")
+    t_start = time.perf_counter()
+    names = expand_params(model, params, source="params")
+    skipped: list[str] = []
+    if runs is None:
+        runs, skipped = prepare_runs(model, measurements, options)
+    runs = list(runs)
+    theta0 = _theta0(model, names)
+    obj = Objective(model, names, runs, theta0, options, forward)
+    n_evals = 0
+
+    spectral = jax.jit(obj.spectral)
+    res_j = jax.jit(obj.residuals)
+    before_total, before_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(theta0)))
+
+    # (1)–(2) peak matching and Levenberg–Marquardt on the eigenfrequencies
+    T0 = runs[0].motor_torque_Nm
+    targets, visibility = match_modes_to_peaks(model, runs, options)
+    theta_pk, n_pk = _peak_levenberg(model, names, theta0, targets, T0)
+
+    # (3) vmapped adam over starts
+    S = max(1, int(options.n_starts))
+    rng = np.random.default_rng(options.seed)
+    starts = [theta_pk, theta0][:S]
+    while len(starts) < S:
+        starts.append(theta_pk + options.start_spread * rng.standard_normal(theta0.shape))
+    starts = jnp.asarray(np.stack(starts))
+    peak_term = _peak_term_fn(model, names, targets, T0)
+    n_adam = int(options.adam_steps)
+
+    def start_loss(theta, frac):
+        w = 1.0 - frac  # anneal the robust-start terms to zero over the phase
+        out = obj.total(theta) + w * options.peak_weight * peak_term(theta)
+        if options.wasserstein_weight:
+            out = out + w * options.wasserstein_weight * _wasserstein(
+                model_with(model, names, theta), runs, options.include_tones, forward
+            )
+        return out
+
+    adam = optax.chain(optax.clip_by_global_norm(options.clip_norm), optax.adam(options.adam_lr))
+    chunk = max(1, min(20, n_adam))
+
+    @jax.jit
+    def adam_chunk(thetas, states, k0):
+        def one(theta, state, k0):
+            def body(carry, k):
+                th, st = carry
+                val, g = jax.value_and_grad(start_loss)(th, (k0 + k) / max(n_adam, 1))
+                upd, st = adam.update(g, st, th)
+                return (optax.apply_updates(th, upd), st), val
+
+            (theta, state), vals = jax.lax.scan(body, (theta, state), jnp.arange(chunk))
+            return theta, state, vals[-1]
+
+        return jax.vmap(one, in_axes=(0, 0, None))(thetas, states, k0)
+
+    history: list[float] = []
+    thetas = starts
+    if n_adam > 0:
+        states = jax.vmap(adam.init)(thetas)
+        bar = _Progress(n_adam, options.progress, "fit: adam")
+        done = 0
+        while done < n_adam:
+            thetas, states, vals = adam_chunk(thetas, states, done)
+            done += chunk
+            n_evals += chunk * S
+            history.append(float(jnp.min(vals)))
+            bar.update(chunk, loss=history[-1])
+        bar.close()
+    final = np.asarray(jax.vmap(spectral)(thetas)) + np.asarray(jax.vmap(obj.prior)(thetas))
+    n_evals += S
+    final = np.where(np.isfinite(final), final, np.inf)
+    theta = thetas[int(np.argmin(final))]
+
+    # (4) L-BFGS on the spectral loss (+ prior), in jit-compiled chunks of steps (a while_loop with the convergence
+    # test on device); the host loop only drives the progress bar.
+    lbfgs = optax.lbfgs()
+    f_total = obj.total
+    vg = optax.value_and_grad_from_state(f_total)
+    lchunk = 10
+    ftol, gtol = float(options.ftol), float(options.gtol)
+
+    @jax.jit
+    def lbfgs_chunk(carry):
+        def cond(c):
+            k, _, _, _, small, gnorm, _, _ = c
+            return (k < lchunk) & (small < 3) & (gnorm > gtol)
+
+        def body(c):
+            k, theta, state, prev, small, _, evals, bad = c
+            val, g = vg(theta, state=state)
+            upd, state_new = lbfgs.update(g, state, theta, value=val, grad=g, value_fn=f_total)
+            theta_new = optax.apply_updates(theta, upd)
+            ok = jnp.all(jnp.isfinite(theta_new))
+            theta = jnp.where(ok, theta_new, theta)
+            rel = jnp.abs(prev - val) <= ftol * jnp.maximum(1.0, jnp.abs(val))
+            small = jnp.where(ok, jnp.where(rel, small + 1, 0), 3)
+            evals = evals + 1 + optax.tree_utils.tree_get(state_new, "num_linesearch_steps")
+            return (k + 1, theta, state_new, val, small, jnp.max(jnp.abs(g)), evals, bad | ~ok)
+
+        return jax.lax.while_loop(cond, body, carry)
+
+    carry = (
+        jnp.asarray(0), theta, lbfgs.init(theta), jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf),
+        jnp.asarray(0), jnp.asarray(False),
+    )
+    bar = _Progress(options.lbfgs_steps, options.progress, "fit: L-BFGS")
+    converged, steps = False, 0
+    while steps < int(options.lbfgs_steps):
+        carry = lbfgs_chunk((jnp.asarray(0),) + carry[1:])
+        k = int(carry[0])
+        steps += k
+        n_evals += int(carry[6])
+        carry = carry[:6] + (jnp.asarray(0), carry[7])
+        history.append(float(carry[3]))
+        bar.update(k, loss=history[-1])
+        if int(carry[4]) >= 3 or float(carry[5]) <= gtol:
+            converged = not bool(carry[7])
+            break
+        if k < lchunk:
+            break
+    bar.close()
+    theta = carry[1]
+
+    theta = np.asarray(theta)
+    fitted_model = model_with(model, names, theta)
+    after_total, after_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(theta)))
+    se, corr, sigma2 = laplace_uncertainty(obj, theta, options)
+    P = len(names)
+    ident, partner = [], []
+    for i in range(P):
+        c = np.abs(corr[i]).copy()
+        c[i] = 0.0
+        j = int(np.argmax(c)) if P > 1 else i
+        corr_bad = P > 1 and c[j] > options.corr_max
+        ident.append(bool(se[i] <= options.rel_se_max and not corr_bad))
+        partner.append(names[j] if corr_bad else None)
+    fitted = np.exp(theta)
+    return FitResult(
+        model=fitted_model,
+        initial_model=model,
+        names=names,
+        initial=np.exp(theta0),
+        fitted=fitted,
+        std_error=fitted * se,
+        rel_std_error=se,
+        identifiable=ident,
+        correlated_with=partner,
+        correlation=corr,
+        misfit_before_db=before_total,
+        misfit_after_db=after_total,
+        misfit_before_runs=before_runs,
+        misfit_after_runs=after_runs,
+        n_loss_evals=int(n_evals),
+        wall_s=time.perf_counter() - t_start,
+        converged=converged,
+        history=history,
+        skipped=skipped,
+        peak_targets=targets,
+        visibility=visibility,
+        runs=runs,
+        sigma2=sigma2,
+    )
+
+
+# --- command line --------------------------------------------------------------------------------------------------------
+
+
+def _load_measurements(paths, model_dofs=None):
+    from .measurement import read_measurement
+
+    return [read_measurement(p, dofs=model_dofs) for p in paths]
+
+
+def run_fit(args) -> str:
+    """`torsion-jax fit [--design D] MEAS.json… [--params …] --out DIR`: fit, write `DIR/fit.json` and PNG overlays,
+    return the printed table. Validates everything before computing; writes atomically."""
+    from .measurement import resolve_design_for
+    from .outputs import atomic_dir, to_json
+
+    paths = list(args.measurements)
+    design_arg = getattr(args, "design", None)
+    meas = _load_measurements(paths, None)
+    if design_arg is None:
+        units = {m.unit_under_test for m in meas}
+        if len(units) > 1:
+            first = meas[0]
+            other = next(m for m in meas if m.unit_under_test != first.unit_under_test)
+            raise InputError(
+                f"{other.path}: key 'unit_under_test' is {other.unit_under_test!r} but {first.path} is "
+                f"{first.unit_under_test!r}; expected one unit per campaign, or --design to fit them to one design."
+            )
+    model = resolve_design_for(meas, design_arg)
+    names = expand_params(model, getattr(args, "params", None))
+    opts = FitOptions(progress=sys.stderr.isatty())
+    runs, skipped = prepare_runs(model, meas, opts)
+    res = fit(model, None, names, opts, runs=runs)
+    res.skipped = skipped
+    out = Path(args.out)
+    with atomic_dir(out) as tmp:
+        (tmp / "fit.json").write_text(to_json(res.to_json()))
+        from .report.fit import plot_fit
+
+        pngs = plot_fit(res, tmp)
+    text = res.format_table()
+    text += f"\nwrote {out / 'fit.json'} and {len(pngs)} overlay plot(s) in {out}"
+    return text

@@ -1,0 +1,535 @@
+"""Frequency-domain model of the drive unit: the steady-state response PSD of the linear(ised) model.
+
+For a linear model M q̈ + D q̇ + C q = b T(t), driven by broadband motor-torque noise of one-sided PSD S_T, the
+steady-state response is exact in the frequency domain (PHYSICS.md §5):
+
+    H(ω) = (C − ω² M + iω D)⁻¹ b,        S_y(f) = |s(ω) H_j(ω)|² S_T(f),
+
+with s = iω for an angular-velocity channel and s = 1 for an angle channel, and S_T = RMS² / bandwidth below the
+noise bandwidth (zero above). The known order excitations (`tonal_forcing`) add lines: a force phasor F at f₀ gives
+the response phasor Y = s H̃(ω₀) F (H̃ the full receptance), a sinusoid of power |Y|²/2.
+
+**How a Welch estimate sees this.** A Welch PSD with a Hann window of segment length N (bin df = fs/N) is, in
+expectation, the true PSD convolved with the window's spectral kernel
+
+    K(u) = (8/3) [½ sinc(u) + ¼ sinc(u − 1) + ¼ sinc(u + 1)]²,      u = (f − ν)/df,   ∫ K du = 1,
+
+(the large-N form of |W(f)|² / (fs Σw²); `sinc` normalised). A tone of power A²/2 therefore shows as the line
+(A²/2) K((f − f₀)/df)/df — its bins sum to the tone's power for any f₀ (Poisson summation: K is band-limited), which a
+"power/df in the nearest bin" line only does when f₀ sits on a bin. Broadband resonances narrower than a few bins
+(2ζf ≲ df) are smoothed by the same kernel: `PsdPlan` integrates S_y against K on a fine grid for those bins, so the
+model matches a Welch estimate in expectation — the level of an unresolved peak still carries its damping (its area
+scales with 1/ζ). `response_psd(..., df_hz=None)` gives the plain PSD at `freqs_hz` and puts each tone in its
+nearest bin (power/spacing).
+
+Linearisation (`linearized`): a model without nonlinear sections uses its M, C, D; with `[freewheel_law]`,
+`[backlash]` or `[mesh_variation]` the tangent stiffness and damping of each element are taken at its static load
+(freewheel law tangent at the static twist, backlash contact state, mesh stiffness averaged over a mesh cycle) from
+the element laws of `model/elements.py`. The bench load damping b (`load_damping`) of the operating point acts on
+the sprocket.
+
+Everything here is pure JAX, float64, jit-able and differentiable in every array of the model; frequencies are
+batched (no Python loop over frequencies). Works on any model of the protocol (`model_matrices`, `dof_names`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .model.drive_unit import (
+    DOFS,
+    ELEMENTS,
+    DriveUnit,
+    coupling_matrix,
+    dof_names,
+    load_damping,
+    model_matrices,
+    static_element_loads,
+)
+
+TWO_PI = 2.0 * math.pi
+QUANTITIES = ("angular_velocity", "angle")
+# Hann kernel: adjacent-bin correlation of Welch |X|² estimates, ρ_k = |Σ w² e^{-2πikn/N}|² / (Σ w²)²:
+# ρ_1 = (1/4 / 3/8)² = 4/9, ρ_2 = (1/16 / 3/8)² = 1/36. Effective bins per independent observation 1 + 2Σρ_k.
+HANN_BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
+# Pinion of each line-of-action element: (DOF index, teeth key) — the mesh order is z_p × pinion speed.
+_PINION = {"mesh1": (1, "pinion1"), "mesh2": (3, "pinion2"), "chain": (6, "chainring")}
+_N_CYCLE = 32  # samples per mesh cycle for the harmonics of the mesh force (up to harmonic 15)
+
+
+# --- the Hann kernel -----------------------------------------------------------------------------------------------
+
+
+def hann_kernel(u):
+    """Welch's spectral kernel of the Hann window in bin units, K(u), with ∫ K du = 1 and Σ_k K(k − u) = 1."""
+    u = jnp.asarray(u, dtype=jnp.float64)
+    w = 0.5 * jnp.sinc(u) + 0.25 * jnp.sinc(u - 1.0) + 0.25 * jnp.sinc(u + 1.0)
+    return (8.0 / 3.0) * w * w
+
+
+def _hann_kernel_np(u):
+    u = np.asarray(u, dtype=float)
+    w = 0.5 * np.sinc(u) + 0.25 * np.sinc(u - 1.0) + 0.25 * np.sinc(u + 1.0)
+    return (8.0 / 3.0) * w * w
+
+
+# --- linearisation ---------------------------------------------------------------------------------------------------
+
+
+def _has_nonlinear_sections(model) -> bool:
+    return isinstance(model, DriveUnit) and any(
+        getattr(model, f, None) is not None for f in ("backlash", "mesh_variation", "freewheel_law")
+    )
+
+
+def _dof_index(model, name: str) -> int:
+    if isinstance(model, DriveUnit):
+        return DOFS.index(name)
+    if hasattr(model, "output_dof_index"):
+        return int(model.output_dof_index(name))
+    return tuple(dof_names(model)).index(name)
+
+
+def _cycle_angles(model, mesh: str):
+    """Pinion angles spanning one mesh cycle (tooth pitch 2π/z_p) [rad], shape (_N_CYCLE,)."""
+    z = getattr(model.teeth, _PINION[mesh][1])
+    return jnp.arange(_N_CYCLE, dtype=jnp.float64) * (TWO_PI / z / _N_CYCLE)
+
+
+def static_deflections(model: DriveUnit, motor_torque_Nm) -> Float[Array, " 7"]:
+    """Static deflection of each element under the mean motor torque [rad or m], element order.
+
+    Each element's load follows from the torque balance of the chain (`static_element_loads`); its law is inverted
+    (cycle-averaged force for a mesh with `[mesh_variation]`). Linear elements: load / stiffness.
+    """
+    from .model import elements as el
+
+    loads = static_element_loads(model, motor_torque_Nm)
+    out = []
+    for k, name in enumerate(ELEMENTS):
+        stiff = getattr(model.stiffness, name)
+        scale = jnp.abs(loads[k]) / stiff + 1e-12
+        if name in _PINION:
+            th = _cycle_angles(model, name)
+
+            def fmean(d, name=name, th=th):
+                return jnp.mean(el.mesh_force(model, name, d, 0.0, th))
+
+            if model.backlash is None and model.mesh_variation is None:
+                out.append(loads[k] / stiff)
+            else:
+                out.append(el.invert_monotone(fmean, loads[k], scale))
+        else:
+            if name == "freewheel" and model.freewheel_law is not None:
+                out.append(el.invert_monotone(lambda x: el.shaft_torque(model, "freewheel", x, 0.0), loads[k], scale))
+            else:
+                out.append(loads[k] / stiff)
+    return jnp.stack(out)
+
+
+def element_tangents(model: DriveUnit, motor_torque_Nm) -> tuple[Float[Array, " 7"], Float[Array, " 7"]]:
+    """Tangent stiffness ∂F/∂δ and tangent damping ∂F/∂δ̇ of each element at its static load, element order.
+
+    Meshes: averaged over one mesh cycle (mean stiffness of a varying mesh; contact state of a backlash mesh).
+    """
+    from .model import elements as el
+
+    delta0 = static_deflections(model, motor_torque_Nm)
+    ks, ds = [], []
+    for k, name in enumerate(ELEMENTS):
+        d0 = delta0[k]
+        if name in _PINION:
+            th = _cycle_angles(model, name)
+            kf = jax.grad(lambda d: jnp.mean(el.mesh_force(model, name, d, 0.0, th)))(d0)
+            df = jax.grad(lambda v: jnp.mean(el.mesh_force(model, name, d0, v, th)))(jnp.zeros(()))
+        else:
+            kf = jax.grad(lambda x: el.shaft_torque(model, name, x, 0.0))(d0)
+            df = jax.grad(lambda v: el.shaft_torque(model, name, d0, v))(jnp.zeros(()))
+        ks.append(kf)
+        ds.append(df)
+    return jnp.stack(ks), jnp.stack(ds)
+
+
+def linearized(model, motor_torque_Nm, rotor_speed_rpm=None):
+    """Tangent matrices (M, C_t, D_t) of `model` at the static load of the motor torque.
+
+    **Arguments:**
+    - `model`: a `DriveUnit` or any model of the protocol (`model_matrices`).
+    - `motor_torque_Nm`: mean motor torque T_in [N m].
+    - `rotor_speed_rpm`: mean rotor speed [rpm]; when given, the bench load damping b = T_in G²/ω₁ of that operating
+      point is added on the sprocket (`load_damping`), so D_t is the damping of the run.
+
+    **Returns:** `(M, C_t, D_t)`, each (N, N) [SI]. Without nonlinear sections these are the model's M, C, D; with
+    `[freewheel_law]`, `[backlash]` or `[mesh_variation]`, C_t = Gᵀ diag(∂F/∂δ) G and D_t = Gᵀ diag(∂F/∂δ̇) G at the
+    static deflections (PHYSICS.md §2). An extended model may define `model.linearized(motor_torque_Nm)`.
+    """
+    if hasattr(model, "linearized") and not isinstance(model, DriveUnit):
+        M, C, D = model.linearized(motor_torque_Nm)
+    elif _has_nonlinear_sections(model):
+        G = coupling_matrix(model)
+        k_t, d_t = element_tangents(model, motor_torque_Nm)
+        M = jnp.diag(jnp.diag(model_matrices(model)[0]))
+        C = G.T @ (k_t[:, None] * G)
+        D = G.T @ (d_t[:, None] * G)
+    else:
+        M, C, D = model_matrices(model)
+    if rotor_speed_rpm is not None:
+        omega1 = jnp.asarray(rotor_speed_rpm, dtype=jnp.float64) * (TWO_PI / 60.0)
+        b = load_damping(model, motor_torque_Nm, omega1)
+        j = _dof_index(model, "sprocket")
+        D = D.at[j, j].add(b)
+    return M, C, D
+
+
+# --- known tonal excitations ------------------------------------------------------------------------------------------
+
+
+def _coupling_vector(model, element: str) -> Float[Array, " N"]:
+    """g_e with δ_e = g_eᵀ q (a method `coupling_vector(name)` of an extended model, else the 8-DOF row)."""
+    if hasattr(model, "coupling_vector"):
+        return model.coupling_vector(element)
+    return coupling_matrix(model)[ELEMENTS.index(element)]
+
+
+def _pinion_speeds(model, rotor_speed) -> dict[str, Float[Array, ""]]:
+    t = model.teeth
+    s1 = t.pinion1 / t.wheel1
+    s2 = s1 * t.pinion2 / t.wheel2
+    return {"mesh1": rotor_speed, "mesh2": rotor_speed * s1, "chain": rotor_speed * s2}
+
+
+def _mesh_force_harmonics(model, mesh: str, delta0, pinion_speed, n_harm: int):
+    """Phasors F_h (h = 1..n_harm) of the line-of-action force under rigid rotation at the static deflection.
+
+    F(θ) = mesh_force(δ₀ − e(φ_p), −ė(φ_p), φ_p) over one mesh cycle θ = z φ_p: transmission error (c e + d ė),
+    mesh-stiffness variation (Δc(θ) δ₀) and backlash act coherently. Phasor convention x(t) = Re(X e^{iωt}).
+    """
+    from .model import elements as el
+    from .model import excitation as ex
+
+    z = getattr(model.teeth, _PINION[mesh][1])
+    phi = jnp.arange(_N_CYCLE, dtype=jnp.float64) * (TWO_PI / z / _N_CYCLE)
+    e = ex.transmission_error(model, mesh, phi)
+    edot = ex.transmission_error_rate(model, mesh, phi, pinion_speed)
+    F = el.mesh_force(model, mesh, delta0 - e, -edot, phi)
+    h = jnp.arange(1, n_harm + 1, dtype=jnp.float64)
+    theta = z * phi
+    basis = jnp.exp(-1j * jnp.multiply.outer(h, theta))  # (H, K)
+    return 2.0 * (basis @ F.astype(jnp.complex128)) / _N_CYCLE
+
+
+def _analytic_te_phasors(model, mesh: str, pinion_speed, n_harm: int):
+    """Transmission-error forcing (c + iωd) a_h of a linear mesh, e = Σ a_h sin(h z φ_p): phasor −i a_h."""
+    if mesh == "chain":
+        amps = jnp.atleast_1d(model.excitation.chain_polygon_m)
+    else:
+        amps = getattr(model.excitation, f"transmission_error_{mesh}_m")
+    z = getattr(model.teeth, _PINION[mesh][1])
+    c = getattr(model.stiffness, mesh)
+    d = getattr(model.damping, mesh)
+    out = []
+    for h in range(n_harm):
+        a = amps[h] if h < amps.shape[0] else 0.0
+        w = (h + 1) * z * pinion_speed
+        # restoring force −g(c δ + d δ̇) with δ = gᵀq − e: the forcing phasor on the DOFs is +g (c + iωd)(−i a).
+        out.append(-(c + 1j * w * d) * (-1j) * a)
+    return jnp.stack(out)
+
+
+def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics: int | None = None):
+    """Known order excitations as complex force phasors on the DOFs (convention f(t) = Re(F e^{i2πft})).
+
+    - rotor order 1: torque T_in · `rotor_order1_torque_rel` on the rotor;
+    - per mesh (mesh1, mesh2) and harmonic h of its tooth order: the periodic part of the line-of-action force under
+      rigid rotation, F_h, acting as −g F_h along the mesh coupling vector g — the transmission error c·e + d·ė, and,
+      with `[mesh_variation]`, Δc(t)·δ_static; with `[backlash]` the contact law itself;
+    - chain polygon at the chainring tooth order likewise;
+    - `[torque_ripple]`: each ripple order A_k on the rotor.
+
+    **Arguments:**
+    - `motor_torque_Nm`: mean motor torque [N m]; `rotor_speed_rad_s`: mean rotor speed ω₁ [rad/s].
+    - `n_mesh_harmonics`: harmonics per mesh (default: as many as the design lists transmission-error amplitudes,
+      at least 2 with `[mesh_variation]`).
+
+    **Returns:** list of `(name, frequency_hz, F (N,) complex)`; its length is static (jit-safe).
+    """
+    w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
+    T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+    N = len(dof_names(model))
+    rotor = _dof_index(model, "rotor")
+    out = []
+    e_rot = jnp.zeros(N, dtype=jnp.complex128).at[rotor].set(1.0)
+    out.append(("rotor order 1", w1 / TWO_PI, e_rot * (T * model.excitation.rotor_order1_torque_rel * -1j)))
+    speeds = _pinion_speeds(model, w1)
+    nonlinear = _has_nonlinear_sections(model)
+    delta0 = static_deflections(model, T) if nonlinear else None
+    for mesh in ("mesh1", "mesh2", "chain"):
+        z = getattr(model.teeth, _PINION[mesh][1])
+        if mesh == "chain":
+            n_h = 1
+        else:
+            n_h = getattr(model.excitation, f"transmission_error_{mesh}_m").shape[0]
+            if nonlinear and model.mesh_variation is not None:
+                n_h = max(n_h, 2)
+        if n_mesh_harmonics is not None and mesh != "chain":
+            n_h = n_mesh_harmonics
+        g = _coupling_vector(model, mesh).astype(jnp.complex128)
+        if nonlinear:
+            Fh = _mesh_force_harmonics(model, mesh, delta0[ELEMENTS.index(mesh)], speeds[mesh], n_h)
+            Fh = -Fh  # restoring force −g F on the DOFs
+        else:
+            Fh = _analytic_te_phasors(model, mesh, speeds[mesh], n_h)
+        label = "chain x" if mesh == "chain" else f"{mesh} x"
+        for h in range(n_h):
+            out.append((f"{label}{h + 1}", (h + 1) * z * speeds[mesh] / TWO_PI, g * Fh[h]))
+    tr = getattr(model, "torque_ripple", None)
+    if tr is not None:
+        for k in range(tr.orders.shape[0]):
+            amp = tr.amplitude_Nm[k] * jnp.exp(1j * tr.phase_rad[k]) * -1j  # A sin(nφ + ψ)
+            out.append((f"ripple order {k}", tr.orders[k] * w1 / TWO_PI, e_rot * amp))
+    return out
+
+
+# --- the response PSD -------------------------------------------------------------------------------------------------
+
+
+def _receptance(M, C, D, omega, rhs):
+    """X(ω) = (C − ω²M + iωD)⁻¹ rhs for a batch of ω (n,) and rhs (n, N) or (N,): returns (n, N) complex."""
+    A = (C[None] - (omega**2)[:, None, None] * M[None]).astype(jnp.complex128) + 1j * omega[:, None, None] * D[None]
+    rhs = jnp.broadcast_to(rhs.astype(jnp.complex128), (omega.shape[0], A.shape[-1]))
+    return jnp.linalg.solve(A, rhs[..., None])[..., 0]
+
+
+def _quantity_factor(quantities: tuple[str, ...], omega):
+    """(n, n_ch) complex factor: iω for angular velocity, 1 for angle."""
+    cols = []
+    for q in quantities:
+        if q == "angular_velocity":
+            cols.append(1j * omega)
+        elif q == "angle":
+            cols.append(jnp.ones_like(omega) + 0j)
+        else:
+            raise ValueError(f"quantity {q!r} is not supported; expected one of {QUANTITIES}")
+    return jnp.stack(cols, axis=-1)
+
+
+def _noise_psd(model, f):
+    """One-sided motor-torque noise PSD S_T(f) [N² m²/Hz]: RMS²/bandwidth below the bandwidth, 0 above."""
+    ex = model.excitation
+    level = ex.motor_torque_noise_Nm**2 / ex.noise_bandwidth_hz
+    return jnp.where((f >= 0.0) & (f <= ex.noise_bandwidth_hz), level, 0.0)
+
+
+@dataclass(frozen=True)
+class PsdPlan:
+    """Static evaluation plan of a Welch-consistent model PSD on a grid of bins (built once, outside jit).
+
+    **Fields:**
+    - `freqs_hz` (n_b,): bin frequencies; `df_hz`: Welch bin width fs/nperseg (None: no window smoothing).
+    - `nodes_hz` (n_n,): frequencies where H is evaluated (all > 0).
+    - `index` (n_b, J), `weight` (n_b, J): bin b is Σ_j weight[b, j] S(nodes[index[b, j]]) (weights sum to 1).
+    - `line_shape`: `"hann"` (Welch leakage of a tone) or `"bin"` (power/df in the nearest bin).
+    """
+
+    freqs_hz: np.ndarray
+    df_hz: float | None
+    nodes_hz: np.ndarray
+    index: np.ndarray
+    weight: np.ndarray
+    line_shape: str = "hann"
+
+
+def make_plan(
+    freqs_hz,
+    df_hz: float | None = None,
+    *,
+    fine_below_hz: float = 0.0,
+    oversample: int = 8,
+    half_width_bins: int = 4,
+    line_shape: str = "hann",
+) -> PsdPlan:
+    """Build a `PsdPlan`: bins below `fine_below_hz` integrate S against the Hann kernel K on a grid of spacing
+    df/`oversample` over ±`half_width_bins` bins (for resonances narrower than a few bins); other bins take S at the
+    bin frequency (S smooth on the bin scale: the kernel's effect is second order).
+
+    **Arguments:**
+    - `freqs_hz`: bin frequencies (Welch grid, k·df) [Hz], concrete; `df_hz`: Welch bin width [Hz] or None.
+    - `fine_below_hz` [Hz], `oversample` [-], `half_width_bins` [-]: the smoothing quadrature.
+    - `line_shape`: `"hann"` or `"bin"`.
+    """
+    f = np.asarray(freqs_hz, dtype=float)
+    if f.ndim != 1 or f.size == 0:
+        raise ValueError("freqs_hz must be a non-empty 1-D array")
+    if line_shape not in ("hann", "bin"):
+        raise ValueError(f"line_shape {line_shape!r}; expected 'hann' or 'bin'")
+    if df_hz is None or fine_below_hz <= 0.0:
+        return PsdPlan(f, df_hz, f.copy(), np.arange(f.size)[:, None], np.ones((f.size, 1)), line_shape)
+    fine = f < fine_below_hz
+    n_fine = int(fine.sum())
+    u = np.arange(-half_width_bins * oversample, half_width_bins * oversample + 1) / oversample
+    J = u.size
+    nodes = [f[~fine]]
+    index = np.zeros((f.size, J), dtype=np.int64)
+    weight = np.zeros((f.size, J))
+    coarse_idx = np.flatnonzero(~fine)
+    index[coarse_idx, 0] = np.arange(coarse_idx.size)
+    weight[coarse_idx, 0] = 1.0
+    if n_fine:
+        lo = f[fine].min() - half_width_bins * df_hz
+        hi = f[fine].max() + half_width_bins * df_hz
+        step = df_hz / oversample
+        k0 = int(np.floor(lo / step))
+        k1 = int(np.ceil(hi / step))
+        grid = np.arange(k0, k1 + 1) * step
+        base = coarse_idx.size
+        nodes.append(np.where(grid > 0.0, grid, step * 1e-3))
+        for b in np.flatnonzero(fine):
+            kc = int(round(f[b] / step))
+            ks = kc + np.round(u * oversample).astype(int)
+            w = _hann_kernel_np(u) * (grid[ks - k0] > 0.0)
+            index[b] = base + ks - k0
+            weight[b] = w / w.sum()
+    return PsdPlan(f, df_hz, np.concatenate(nodes), index, weight, line_shape)
+
+
+def psd_from_plan(
+    model,
+    motor_torque_Nm,
+    rotor_speed_rpm,
+    plan: PsdPlan,
+    dofs=("rotor", "driveshaft"),
+    quantity="angular_velocity",
+    include_tones: bool = True,
+    *,
+    matrices=None,
+):
+    """Model PSD on the bins of `plan` (see `response_psd`), shape (n_b, n_ch) [(rad/s)²/Hz or rad²/Hz].
+
+    `matrices`: optional `(M, C_t, D_t)` of the run (default `linearized(model, T, rpm)`), for per-run linearisations.
+    """
+    quantities = (quantity,) * len(dofs) if isinstance(quantity, str) else tuple(quantity)
+    if len(quantities) != len(dofs):
+        raise ValueError("quantity must be one string or one per DOF")
+    idx = jnp.asarray([_dof_index(model, d) for d in dofs])
+    T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+    rpm = jnp.asarray(rotor_speed_rpm, dtype=jnp.float64)
+    M, C, D = linearized(model, T, rpm) if matrices is None else matrices
+    N = M.shape[0]
+    b = jnp.zeros(N).at[_dof_index(model, "rotor")].set(1.0)
+    fn = jnp.asarray(plan.nodes_hz)
+    wn = TWO_PI * fn
+    X = _receptance(M, C, D, wn, b)[:, idx] * _quantity_factor(quantities, wn)  # (n_n, n_ch)
+    Sn = (jnp.abs(X) ** 2) * _noise_psd(model, fn)[:, None]
+    S = jnp.einsum("bj,bjc->bc", jnp.asarray(plan.weight), Sn[jnp.asarray(plan.index)])
+    if include_tones:
+        S = S + _tone_psd(model, T, rpm, plan, idx, quantities, M, C, D)
+    return S
+
+
+def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D):
+    f = jnp.asarray(plan.freqs_hz)
+    lines = tonal_forcing(model, T, rpm * (TWO_PI / 60.0))
+    if not lines:
+        return jnp.zeros((f.shape[0], idx.shape[0]))
+    f0 = jnp.stack([jnp.asarray(fl, dtype=jnp.float64) for _, fl, _ in lines])  # (L,)
+    F = jnp.stack([Fl for _, _, Fl in lines])  # (L, N)
+    w0 = TWO_PI * f0
+    A = (C[None] - (w0**2)[:, None, None] * M[None]).astype(jnp.complex128) + 1j * w0[:, None, None] * D[None]
+    Y = jnp.linalg.solve(A, F[..., None])[..., 0][:, idx] * _quantity_factor(quantities, w0)  # (L, n_ch)
+    power = 0.5 * jnp.abs(Y) ** 2  # mean square of each sinusoid
+    if plan.df_hz is not None:
+        df = plan.df_hz
+    else:
+        df = float(np.median(np.diff(plan.freqs_hz))) if plan.freqs_hz.size > 1 else 1.0
+    if plan.line_shape == "hann" and plan.df_hz is not None:
+        u = (f[:, None] - f0[None, :]) / df
+        ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
+        shape = (hann_kernel(u) + hann_kernel(ui)) / df  # (n_b, L)
+    else:
+        nearest = jnp.argmin(jnp.abs(f[:, None] - f0[None, :]), axis=0)  # (L,)
+        inside = (f0 >= f[0] - 0.5 * df) & (f0 <= f[-1] + 0.5 * df)
+        shape = (jnp.arange(f.shape[0])[:, None] == nearest[None, :]) * inside[None, :] / df
+    return shape @ power
+
+
+def response_psd(
+    model,
+    motor_torque_Nm,
+    rotor_speed_rpm,
+    freqs_hz,
+    dofs=("rotor", "driveshaft"),
+    quantity="angular_velocity",
+    df_hz=None,
+    include_tones: bool = True,
+    *,
+    fine_below_hz: float | None = None,
+    oversample: int = 8,
+    line_shape: str = "hann",
+):
+    """One-sided PSD of the linear(ised) model response to the known excitations.
+
+    S_y = |s H|² S_T for the broadband motor-torque noise (H = (C − ω²M + iωD)⁻¹ b, b on the rotor) plus the tonal
+    lines of `tonal_forcing`. With `df_hz` (a Welch bin width) the result is what a Hann-window Welch estimate of the
+    response gives in expectation: tones as Hann-leakage lines (A²/2)·K((f − f₀)/df)/df, and bins below
+    `fine_below_hz` smoothed by the kernel (module docstring). Without `df_hz`: plain S_y at `freqs_hz`, tones as
+    power/spacing in the nearest bin.
+
+    **Arguments:**
+    - `model`: a `DriveUnit` or any model of the protocol.
+    - `motor_torque_Nm` [N m], `rotor_speed_rpm` [rpm]: the operating point (mean values).
+    - `freqs_hz`: frequencies [Hz], shape (n_f,), concrete (a NumPy array or list).
+    - `dofs`: DOF names of the output channels; `quantity`: `"angular_velocity"` or `"angle"`, or one per DOF.
+    - `df_hz`: Welch bin width fs/nperseg [Hz] or None; `include_tones`: add the order lines.
+    - `fine_below_hz`: bins below this are kernel-smoothed (default: 0 — no broadband smoothing).
+    - `oversample`, `line_shape`: see `make_plan`.
+
+    **Returns:** array (n_f, n_ch) [(rad/s)²/Hz or rad²/Hz]. Pure JAX in the model (jit, grad, vmap over models).
+    """
+    plan = make_plan(
+        freqs_hz, df_hz, fine_below_hz=fine_below_hz or 0.0, oversample=oversample, line_shape=line_shape
+    )
+    return psd_from_plan(model, motor_torque_Nm, rotor_speed_rpm, plan, tuple(dofs), quantity, include_tones)
+
+
+def tone_frequencies_hz(model, rotor_speed_rpm) -> np.ndarray:
+    """Frequencies of the known order lines at a rotor speed [Hz] (concrete), in `tonal_forcing` order."""
+    lines = tonal_forcing(model, 0.0, float(rotor_speed_rpm) * TWO_PI / 60.0)
+    return np.asarray([float(fl) for _, fl, _ in lines])
+
+
+def tangent_modes(model, motor_torque_Nm=0.0, rotor_speed_rpm=None):
+    """Undamped elastic eigenfrequencies [Hz] of the tangent system (M, C_t) at the static load, ascending.
+
+    Cholesky reduction as in `modal.modes`; the rigid-body modes (`n_rigid_modes`) are dropped before the square root.
+    """
+    from .model.drive_unit import n_rigid_modes
+
+    M, C, _ = linearized(model, motor_torque_Nm, None)
+    L = jnp.linalg.cholesky(M)
+    Li = jax.scipy.linalg.solve_triangular(L, jnp.eye(M.shape[0]), lower=True)
+    A = Li @ C @ Li.T
+    lam, Y = jnp.linalg.eigh(0.5 * (A + A.T))
+    r = n_rigid_modes(model)
+    return jnp.sqrt(jnp.maximum(lam[r:], 1e-30)) / TWO_PI, Li.T @ Y[:, r:]
+
+
+__all__ = [
+    "HANN_BIN_CORRELATION",
+    "PsdPlan",
+    "element_tangents",
+    "hann_kernel",
+    "linearized",
+    "make_plan",
+    "psd_from_plan",
+    "response_psd",
+    "static_deflections",
+    "tangent_modes",
+    "tonal_forcing",
+    "tone_frequencies_hz",
+]
