@@ -74,7 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("lhs", "random", "grid"), default="lhs")
     p.add_argument("--rpm", default=None, help="speed range RPM_LO:RPM_HI for the resonance margins")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk", type=int, default=8192, help="designs per batch")
+    p.add_argument("--chunk", type=int, default=2048, help="designs per batch (larger suits GPUs)")
+    p.add_argument(
+        "--op", action="append", default=None, dest="op",
+        help="operating point TORQUE@RPM for the steady-state response level, repeatable",
+    )
     p.add_argument("--out", required=True, help="output folder")
     return ap
 
