@@ -155,3 +155,51 @@ def test_robust_path_when_qr_schedule_falls_short(random_designs, monkeypatch):
     np.testing.assert_allclose(np.asarray(f).T, ref, rtol=1e-10)
     xq, ok = tb._eigenvalues_qr(*tb._element_matrix_soa_scaled(Jb, rb, kb))
     assert not bool(np.any(np.asarray(ok)))  # the flag really fired
+
+
+def _reference_frequencies_60_digits(J, r, k):
+    """Eigenfrequencies of the element-space tridiagonal by Sturm bisection in 60-digit decimal arithmetic."""
+    from decimal import Decimal, getcontext
+
+    getcontext().prec = 60
+    Jd, rd, kd = ([Decimal(float(x)) for x in v] for v in (J, r, k))
+    one = Decimal(1)
+    ga = [one, rd[0], one, rd[2], one, one, rd[4]]
+    gb = [one, rd[1], one, rd[3], one, one, rd[5]]
+    A = [kd[e] * (ga[e] ** 2 / Jd[e] + gb[e] ** 2 / Jd[e + 1]) for e in range(7)]
+    B2 = [kd[e] * kd[e + 1] * gb[e] ** 2 * ga[e + 1] ** 2 / Jd[e + 1] ** 2 for e in range(6)]
+
+    def count(x):
+        d = A[0] - x
+        c = int(d < 0)
+        for i in range(1, 7):
+            d = A[i] - x - B2[i - 1] / (d if d != 0 else Decimal("1e-300"))
+            c += int(d < 0)
+        return c
+
+    out = []
+    for i in range(7):
+        lo, hi = Decimal(0), 3 * max(A)
+        for _ in range(120):
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if count(mid) > i else (mid, hi)
+        out.append(float(lo))
+    return np.sqrt(np.array(out)) / (2 * np.pi)
+
+
+def test_ill_conditioned_designs_against_high_precision(rdu1_arrays):
+    """Parameters spread ×/÷ 10–100: the lowest mode is 1e-4…1e-6 of the highest. Against a 60-digit reference the
+    element-space solver stays within 1e-9 relative (a generalised 8×8 eigh loses up to 1e-5 here)."""
+    J, r, k = rdu1_arrays
+    rng = np.random.default_rng(11)
+    designs = []
+    for spread in (10.0, 100.0):
+        Jb = J * np.exp(rng.uniform(-1, 1, (40, 8)) * np.log(spread))
+        kb = k * np.exp(rng.uniform(-1, 1, (40, 7)) * np.log(spread))
+        rb = r * np.exp(rng.uniform(-1, 1, (40, 6)) * np.log(2.0))
+        f = np.asarray(tb.batched_modes(Jb, rb, kb)[0])
+        worst = np.argsort(f[:, 0] / f[:, 6])[:2]  # the worst-conditioned designs of the draw
+        designs += [(Jb[i], rb[i], kb[i], f[i]) for i in worst]
+    assert min(d[3][0] / d[3][6] for d in designs) < 1e-5
+    for Ji, ri, ki, fi in designs:
+        np.testing.assert_allclose(fi, _reference_frequencies_60_digits(Ji, ri, ki), rtol=1e-9)
