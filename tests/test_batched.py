@@ -131,9 +131,9 @@ def test_agrees_with_eigh_reference_and_no_retrace(random_designs):
     fe, se, _ = tb.batched_modes_eigh(Jb, rb, kb)
     np.testing.assert_allclose(np.asarray(f1), np.asarray(fe), rtol=1e-10)
     np.testing.assert_allclose(np.asarray(s1), np.asarray(se), atol=1e-9)
-    n0 = tb._batched_modes_aos._cache_size()
+    n0 = tb._batched_modes_aos_fs._cache_size()
     tb.batched_modes(Jb * 1.01, rb, kb * 0.99)  # new values, same shapes: no new compilation
-    assert tb._batched_modes_aos._cache_size() == n0
+    assert tb._batched_modes_aos_fs._cache_size() == n0
 
 
 def test_shape_errors():

@@ -382,6 +382,12 @@ def _batched_modes_aos(inertia, radius, stiffness):
     return f.T, jnp.transpose(s, (2, 1, 0)), jnp.transpose(v, (2, 0, 1))
 
 
+@jax.jit
+def _batched_modes_aos_fs(inertia, radius, stiffness):  # no mode shapes out: saves their transpose
+    f, s, _, _ = batched_modes_soa(inertia.T, radius.T, stiffness.T)
+    return f.T, jnp.transpose(s, (2, 1, 0))
+
+
 def batched_modes(
     inertia: Float[Array, "B 8"], radius: Float[Array, "B 6"], stiffness: Float[Array, "B 7"]
 ) -> tuple[Float[Array, "B 7"], Float[Array, "B 7 15"]]:
@@ -396,8 +402,7 @@ def batched_modes(
     sens[b, i, p] = ∂ln f_i/∂ln p over the 8 inertias then the 7 stiffnesses (the order of
     `param_names(model, ("inertia", "stiffness"))`), shape (B, 7, 15).
     """
-    f, s, _ = _batched_modes_aos(*_as_batch(inertia, radius, stiffness))
-    return f, s
+    return _batched_modes_aos_fs(*_as_batch(inertia, radius, stiffness))
 
 
 def batched_modes_with_shapes(inertia, radius, stiffness):
