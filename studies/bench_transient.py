@@ -60,7 +60,7 @@ def main():
     ctx = S.make_context(m, T, rpm, dur, seed=0)
     y0 = S.initial_state(m, T, rpm)
     idx = (8, 13)  # rotor and driveshaft speed
-    kw = dict(solver="dopri8", rtol=jnp.asarray(RTOL), atol=jnp.asarray(ATOL), max_steps=2_000_000)
+    kw = dict(solver="auto", rtol=jnp.asarray(RTOL), atol=jnp.asarray(ATOL), max_steps=2_000_000)
 
     t = time.perf_counter()
     sol = jax.block_until_ready(S.solve(m, ctx, y0, ts, idx, **kw))
@@ -72,7 +72,8 @@ def main():
         f"rtol {RTOL:g}, atol {ATOL:g}"
     )
     print(
-        f"diffrax Dopri8 (PID, ForwardMode, SaveAt(ts, fn)): compile {t_compile:.2f} s, run {t_dfx:.4f} s, "
+        f"diffrax FusedDopri8 (unrolled Dopri8, PID, ForwardMode, SaveAt(ts, fn)): "
+        f"compile {t_compile:.2f} s, run {t_dfx:.4f} s, "
         f"{int(sol.num_steps)} steps ({int(sol.num_rejected)} rejected)"
     )
 
@@ -87,11 +88,20 @@ def main():
     times = {}
     ref = None
     for meth, extra in (("LSODA", dict(jac=jn)), ("DOP853", {})):
-        t = time.perf_counter()
-        r = scipy.integrate.solve_ivp(
-            fn, (0.0, float(ts[-1])), np.asarray(y0), method=meth, t_eval=np.asarray(ts), rtol=RTOL, atol=ATOL, **extra
-        )
-        times[meth] = time.perf_counter() - t
+        times[meth] = float("inf")
+        for _ in range(2):  # best of 2, like the best of 3 for diffrax (the machine may be shared)
+            t = time.perf_counter()
+            r = scipy.integrate.solve_ivp(
+                fn,
+                (0.0, float(ts[-1])),
+                np.asarray(y0),
+                method=meth,
+                t_eval=np.asarray(ts),
+                rtol=RTOL,
+                atol=ATOL,
+                **extra,
+            )
+            times[meth] = min(times[meth], time.perf_counter() - t)
         assert r.success, r.message
         print(f"scipy {meth}: {times[meth]:.3f} s, nfev {r.nfev}")
         if meth == "DOP853":

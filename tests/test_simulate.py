@@ -52,7 +52,7 @@ def test_transient_matches_scipy_dop853(nonlinear):
     y0 = S.initial_state(m, T_IN, RPM)
     ts = jnp.arange(int(dur * fs)) / fs
     idx = tuple(range(16))
-    sol = S.solve(m, ctx, y0, ts, idx, solver="dopri8", rtol=jnp.asarray(1e-11), atol=jnp.asarray(1e-13))
+    sol = S.solve(m, ctx, y0, ts, idx, solver="auto", rtol=jnp.asarray(1e-11), atol=jnp.asarray(1e-13))
     assert sol.ok
     f = jax.jit(lambda t, y: S.vector_field(t, y, (m, ctx)))
     ref = scipy.integrate.solve_ivp(

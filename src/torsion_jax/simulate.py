@@ -22,7 +22,8 @@ with the slowest damped mode, so `settle_s="auto"` simulates 3 time constants 1/
 mode under the load included) before the record starts, and discards them.
 
 Integration: diffrax, one jitted entry point `solve` (compiled once per model structure, parameter values are traced);
-explicit adaptive Dopri8 or Tsit5 with a PID controller by default, implicit Kvaerno5 for stiff cases; output at the
+explicit adaptive Dopri8 (`FusedDopri8`: diffrax's Dopri8 tableau with the stages unrolled) with a PID controller by
+default, Tsit5/Dopri5/Dopri8 selectable, implicit Kvaerno5 for stiff cases; output at the
 sample rate through `SaveAt(ts=…, fn=…)` so only the requested channels are stored. Failures come back as a result code
 with advice (`TransientSolution.ok`, `.message`), and `simulate` raises `SimulationError` rather than return NaNs.
 
@@ -33,13 +34,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+try:  # diffrax's own Dopri8 coefficients and dense output, for the unrolled variant (private module: guarded)
+    from diffrax._solver.dopri8 import _dopri8_tableau as _DOPRI8_TABLEAU
+    from diffrax._solver.dopri8 import _Dopri8Interpolation
+except ImportError:  # pragma: no cover - another diffrax layout: "auto" falls back to diffrax.Dopri8
+    _DOPRI8_TABLEAU = _Dopri8Interpolation = None
 
 from .errors import InputError
 from .model import elements, excitation
@@ -430,9 +437,52 @@ class TransientSolution(eqx.Module):
         )
 
 
+class FusedDopri8(diffrax.AbstractAdaptiveSolver):
+    """Dormand–Prince 8(7) with its 14 stages unrolled (diffrax's tableau and 8th-order dense output).
+
+    Mathematically diffrax's `Dopri8` (same coefficients, same FSAL stage, same error estimate and interpolation),
+    but the stages are written out in Python instead of a stage loop, and zero tableau entries are skipped, so XLA
+    fuses the stage combinations into the vector field's kernels. On CPU, for a small state, the stage loop's own
+    overhead is comparable with the vector field; unrolled, a step costs about a third less. Used by `solver="auto"`.
+    """
+
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar = _Dopri8Interpolation
+
+    def order(self, terms):
+        return 8
+
+    def init(self, terms, t0, t1, y0, args):
+        return terms.vf(t0, y0, args)
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        tab = _DOPRI8_TABLEAU
+        h = t1 - t0
+        f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state)
+        fs = [f0]
+        for i, a in enumerate(tab.a_lower):
+            inc = None
+            for j, aj in enumerate(a):
+                if aj != 0.0:
+                    term = float(aj) * fs[j]
+                    inc = term if inc is None else inc + term
+            fs.append(terms.vf(t0 + float(tab.c[i]) * h, y0 + h * inc, args))
+        # FSAL: the last stage is f(t1, y1), with weights b_sol
+        y1 = y0 + h * sum(float(b) * f for b, f in zip(tab.b_sol, fs, strict=True) if b != 0.0)
+        y_error = h * sum(float(b) * f for b, f in zip(tab.b_error, fs, strict=True) if b != 0.0)
+        k = h * jnp.stack(fs)
+        dense_info = dict(y0=y0, y1=y1, k=k)
+        return y1, y_error, dense_info, fs[-1], diffrax.RESULTS.successful
+
+
 def _make_solver(name: str):
-    name = {"auto": "dopri8"}.get(name, name)
+    if name == "auto" and _DOPRI8_TABLEAU is None:  # pragma: no cover
+        name = "dopri8"
     return {
+        "auto": FusedDopri8,
         "dopri8": diffrax.Dopri8,
         "tsit5": diffrax.Tsit5,
         "dopri5": diffrax.Dopri5,
