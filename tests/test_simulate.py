@@ -233,7 +233,7 @@ def test_compiled_once_across_parameter_values(nonlinear):
         m = eqx.tree_at(lambda m: m.backlash.mesh1, m, jnp.asarray(2e-5 * k_scale))
         ctx = S.make_context(m, torque, rpm, 0.05, seed=seed)
         y0 = S.initial_state(m, torque, rpm)
-        sol = fn(m, ctx, y0, ts, (8, 13), solver="auto", rtol=jnp.asarray(rtol), atol=jnp.asarray(rtol * 1e-2))
+        sol = fn(m, ctx, y0, ts, (8, 13), solver="dopri8", rtol=jnp.asarray(rtol), atol=jnp.asarray(rtol * 1e-2))
         assert sol.ok
     assert eqx.debug.get_num_traces(fn) == 1
     # and the library's own entry point: simulate twice with other values, one trace
@@ -286,7 +286,7 @@ def test_batched_solve_matches_individual_solves(nonlinear):
     ops = ((4.0, 1680.0, 0), (2.0, 2400.0, 5), (1.0, 1200.0, 9))
     ctxs = [S.make_context(nonlinear, a, b, 0.05, seed=s) for a, b, s in ops]
     y0s = [S.initial_state(nonlinear, a, b) for a, b, _ in ops]
-    kw = dict(solver="auto", rtol=jnp.asarray(1e-7), atol=jnp.asarray(1e-9))
+    kw = dict(solver="dopri8", rtol=jnp.asarray(1e-7), atol=jnp.asarray(1e-9))
     bsol = S.solve_batch(nonlinear, S.stack_contexts(ctxs), jnp.stack(y0s), ts, (8, 13), **kw)
     assert bsol.ok and bsol.ys.shape == (3, 256, 2)
     for i, (c, y) in enumerate(zip(ctxs, y0s, strict=True)):
