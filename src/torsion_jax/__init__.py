@@ -31,4 +31,46 @@ from .model.drive_unit import param_names as param_names  # noqa: E402
 from .model.drive_unit import set_params as set_params  # noqa: E402
 from .model.drive_unit import stiffness_matrix as stiffness_matrix  # noqa: E402
 
+from .batched import batched_modes as batched_modes  # noqa: E402
+from .batched import batched_modes_with_shapes as batched_modes_with_shapes  # noqa: E402
+from .craig_bampton import CraigBamptonBody as CraigBamptonBody  # noqa: E402
+from .craig_bampton import craig_bampton as craig_bampton  # noqa: E402
+from .measurement import Channel as Channel  # noqa: E402
+from .measurement import Measurement as Measurement  # noqa: E402
+from .measurement import read_measurement as read_measurement  # noqa: E402
+from .measurement import resolve_design_for as resolve_design_for  # noqa: E402
+from .measurement import sidecar_design as sidecar_design  # noqa: E402
+from .measurement import write_measurement as write_measurement  # noqa: E402
+from .model.embd import ExtendedDriveUnit as ExtendedDriveUnit  # noqa: E402
+from .model.embd import bearing_compliance_model as bearing_compliance_model  # noqa: E402
+from .model.embd import build_extended as build_extended  # noqa: E402
+from .model.orders import excitation_orders as excitation_orders  # noqa: E402
+from .simulate import SimulationError as SimulationError  # noqa: E402
+from .simulate import simulate as simulate  # noqa: E402
+from .simulate import simulate_like as simulate_like  # noqa: E402
+from .simulate import solve as solve  # noqa: E402
+from .simulate import solve_batch as solve_batch  # noqa: E402
+from .simulate import static_equilibrium as static_equilibrium  # noqa: E402
+from .spectra import Peak as Peak  # noqa: E402
+from .spectra import campbell as campbell  # noqa: E402
+from .spectra import default_nperseg as default_nperseg  # noqa: E402
+from .spectra import designate as designate  # noqa: E402
+from .spectra import find_peaks as find_peaks  # noqa: E402
+from .spectra import model_lines as model_lines  # noqa: E402
+from .spectra import order_spectrum as order_spectrum  # noqa: E402
+from .spectra import pick_peaks as pick_peaks  # noqa: E402
+from .spectra import spectrogram as spectrogram  # noqa: E402
+from .spectra import table7 as table7  # noqa: E402
+from .spectra import welch as welch  # noqa: E402
+from .sweep import ParamRange as ParamRange  # noqa: E402
+from .sweep import margin_improvements as margin_improvements  # noqa: E402
+from .sweep import parse_param_ranges as parse_param_ranges  # noqa: E402
+from .sweep import read_table as read_sweep  # noqa: E402
+from .sweep import resonance_margins as resonance_margins  # noqa: E402
+from .sweep import sweep as design_sweep  # noqa: E402
+from .tolerance import Distribution as Distribution  # noqa: E402
+from .tolerance import load_tolerances as load_tolerances  # noqa: E402
+from .tolerance import sobol_indices as sobol_indices  # noqa: E402
+from .tolerance import tolerance_study as tolerance_study  # noqa: E402
+
 __version__ = "0.1.0"
