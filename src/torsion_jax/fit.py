@@ -580,6 +580,7 @@ class FitResult:
     visibility: dict
     runs: list[RunSpectra] = field(repr=False, default_factory=list)
     sigma2: float = float("nan")
+    phases: dict = field(default_factory=dict)
 
     @property
     def ratio(self) -> np.ndarray:
@@ -766,6 +767,11 @@ def fit(
     if options.loss not in ("log", "whittle"):
         raise InputError(f"fit option 'loss' is {options.loss!r}; expected 'log' or 'whittle'.")
     t_start = time.perf_counter()
+    phases: dict[str, float] = {}
+
+    def mark(name):
+        phases[name] = time.perf_counter() - t_start - sum(phases.values())
+
     names = expand_params(model, params, source="params")
     skipped: list[str] = []
     if runs is None:
@@ -782,7 +788,9 @@ def fit(
     # (1)–(2) peak matching and Levenberg–Marquardt on the eigenfrequencies
     T0 = runs[0].motor_torque_Nm
     targets, visibility = match_modes_to_peaks(model, runs, options)
+    mark("prepare")
     theta_pk, n_pk = _peak_levenberg(model, names, theta0, targets, T0)
+    mark("peaks")
 
     # (3) vmapped adam over starts
     S = max(1, int(options.n_starts))
@@ -837,6 +845,7 @@ def fit(
     n_evals += S
     final = np.where(np.isfinite(final), final, np.inf)
     theta = thetas[int(np.argmin(final))]
+    mark("adam")
 
     # (4) L-BFGS on the spectral loss (+ prior), in jit-compiled chunks of steps (a while_loop with the convergence
     # test on device); the host loop only drives the progress bar.
@@ -887,11 +896,13 @@ def fit(
             break
     bar.close()
     theta = carry[1]
+    mark("lbfgs")
 
     theta = np.asarray(theta)
     fitted_model = model_with(model, names, theta)
     after_total, after_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(theta)))
     se, corr, sigma2 = laplace_uncertainty(obj, theta, options)
+    mark("uncertainty")
     P = len(names)
     ident, partner = [], []
     for i in range(P):
@@ -926,6 +937,7 @@ def fit(
         visibility=visibility,
         runs=runs,
         sigma2=sigma2,
+        phases=phases,
     )
 
 

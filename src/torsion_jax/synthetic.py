@@ -66,7 +66,7 @@ def perturbed_design(model, seed: int, spread: float = 0.15):
             v = float(getattr(getattr(model, sec), k))
             vals[f"{sec}.{k}"] = v * _loguniform(rng, 1 / (1 + spread), 1 + spread)
     out = set_params(model, vals)
-    return eqx.tree_at(lambda m: m.name, out, f"{model.name}-perturbed-{seed}") if False else out
+    return out
 
 
 def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4.0):
@@ -129,11 +129,7 @@ def _with_bearings(model, location: str, kb: float):
     """The eMBD extended model with compliant bearings of the stage `location` (all others rigid)."""
     from .model import embd
 
-    builder = getattr(embd, "with_compliant_bearings", None)
-    if builder is None:
-        raise InputError("the eMBD extension offers no `with_compliant_bearings(model, stage, stiffness)`; "
-                         "expected it for the bearing_compliance hidden effect.")
-    return builder(model, location, kb)
+    return embd.bearing_compliance_model(model, location, kb, directions=1)
 
 
 def design_toml(model, name: str | None = None) -> str:
@@ -142,7 +138,7 @@ def design_toml(model, name: str | None = None) -> str:
         return repr(float(x))
 
     ex = model.excitation
-    lines = ["[meta]", f'name = "{name or model.name}"', f'description = "{model.description or "synthetic unit"}"',
+    lines = ["[meta]", f'name = "{name or model.name}"', f'description = "{"synthetic unit" if name else model.description}"',
              'units = "SI"', "", "[inertia]"]
     lines += [f"{k} = {f(getattr(model.inertia, k))}" for k in DOFS]
     lines += ["", "[radius]"] + [f"{k} = {f(getattr(model.radius, k))}" for k in RADII]
@@ -189,7 +185,9 @@ def make_campaign(
     out.mkdir(parents=True, exist_ok=True)
     design = load_design(base)
     design = perturbed_design(design, seed, perturb) if perturb > 0 else design
-    name = f"{design.name}-synthetic-{seed}"
+    # one name for every synthetic unit: the name is static in the model pytree, so campaigns of the same shape
+    # share their compiled programs; the seed is recorded in truth.json and in the sidecars' unit_under_test
+    name = f"{design.name}-synthetic"
     design_text = design_toml(design, name=name)
     write_text_atomic(out / "design.toml", design_text)
     rng = np.random.default_rng(10_000 + seed)
@@ -202,7 +200,7 @@ def make_campaign(
     for k, (run, torque) in enumerate(runs):
         meas = simulate(truth_model, float(torque), float(rotor_speed_rpm), float(duration_s),
                         sample_rate_hz=float(sample_rate_hz), seed=seed * 100 + k, name=run,
-                        unit_under_test=f"{name} (synthetic, hidden effects)")
+                        unit_under_test=f"{name} seed {seed} (synthetic, hidden effects)")
         meas.design = out / "design.toml"
         meas.notes = f"synthetic steady run at {torque} N m"
         p = write_measurement(meas, out / f"{run}.json", data_format=data_format)

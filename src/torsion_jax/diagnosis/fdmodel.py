@@ -26,7 +26,7 @@ that one compiled likelihood serves every candidate and every test case of the s
 The bearing model is the lumped eMBD extension (PHYSICS.md §3) reduced to the line of action: pinion and wheel
 centres move along n on bearings k_b with lateral masses m = 2J/r² (a disc's mass from its inertia and pitch radius,
 or the design's bearing masses); eliminating the two lateral DOFs exactly gives the frequency-dependent mesh stiffness
-c_eff(ω) = 1 / (1/(c + iωd) + 1/z_p(ω) + 1/z_g(ω)), z = k_b − ω² m + iω d_b. With rigid bearings c_eff = c + iωd and
+c_eff(ω) = 1 / (1/(c + iωd) + 1/z_p(ω) + 1/z_g(ω)), z = k_b − ω² m + iω d_b, d_b = 2 ζ_b √(k_b m). With rigid bearings c_eff = c + iωd and
 the model is exactly the 8-DOF oscillator.
 """
 
@@ -63,9 +63,12 @@ MESH_DOFS = {"mesh1": (1, 2), "mesh2": (3, 4)}  # (pinion, wheel)
 MESH_RADII = {"mesh1": ("pinion1", "wheel1"), "mesh2": ("pinion2", "wheel2")}
 N_MSV_HARMONICS = 3
 FREEWHEEL_EXPONENT = 2.0 / 3.0
-# the bearing damping of the condensed lateral DOFs: a loss factor of the bearing stiffness [-]; bearings are
-# lightly damped (rolling contact), 2 % is a generic structural value, not fitted to any data.
-BEARING_LOSS_FACTOR = 0.02
+# the bearing damping of the condensed lateral DOFs: viscous, d_b = 2 ζ_b √(k_b m) with the eMBD extension's generic
+# ratio (rolling-element bearings are lightly damped; not fitted to any data)
+try:
+    from ..model.embd import DEFAULT_BEARING_DAMPING_RATIO as BEARING_DAMPING_RATIO
+except ImportError:  # pragma: no cover
+    BEARING_DAMPING_RATIO = 0.02
 
 
 # --- parameters -----------------------------------------------------------------------------------------------------
@@ -265,7 +268,7 @@ def _backlash_kappa(b, f_static_over_c, sigma):
     κ = E[g'] = Φ((δ̄ − b)/σ) + Φ((−δ̄ − b)/σ). κ → 1 for b → 0 or for σ ≪ δ̄ − b (the teeth never separate)."""
     sigma = jnp.maximum(sigma, 1e-12)
     dbar = b + f_static_over_c  # the no-separation solution as the start
-    for _ in range(6):
+    for _ in range(4):
         Eg = _gauss_pos_mean(dbar - b, sigma) - _gauss_pos_mean(-dbar - b, sigma)
         dEg = norm.cdf((dbar - b) / sigma) + norm.cdf((-dbar - b) / sigma)
         dbar = dbar - (Eg - f_static_over_c) / jnp.maximum(dEg, 1e-6)
@@ -290,8 +293,8 @@ def _element_dyn_stiffness(theta, ctx, c, d, kappa, fw_factor, omega):
         e = MESH_ELEMENT[mesh]
         kb = jnp.exp(theta.log_bearing[s])
         mp, mg = ctx.lat_mass[2 * s], ctx.lat_mass[2 * s + 1]
-        zp = kb * (1.0 + 1j * BEARING_LOSS_FACTOR) - omega**2 * mp
-        zg = kb * (1.0 + 1j * BEARING_LOSS_FACTOR) - omega**2 * mg
+        zp = kb - omega**2 * mp + 1j * omega * 2.0 * BEARING_DAMPING_RATIO * jnp.sqrt(kb * mp)
+        zg = kb - omega**2 * mg + 1j * omega * 2.0 * BEARING_DAMPING_RATIO * jnp.sqrt(kb * mg)
         cm = c_t[e] + 1j * omega * d[e]
         ceff = 1.0 / (1.0 / cm + 1.0 / zp + 1.0 / zg)
         # back to the (c_eff − iωd) form so that _receptance adds iωd again
@@ -418,8 +421,11 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
         ])
         return jnp.where(on > 0, jnp.clip(k_new, 0.02, 1.0), 1.0)
 
-    # a fixed-point iteration: σ depends on κ through the response; three sweeps settle it (contraction)
-    kappa = jax.lax.cond(jnp.any(on > 0), lambda k: jax.lax.fori_loop(0, 3, kappa_step, k), lambda k: k, kappa)
+    # σ of the mesh deflection from the response with the teeth in contact (κ = 1): one pass of the fixed-point
+    # iteration σ(κ) → κ(σ). A single pass keeps the compiled program small; it is exact where the teeth do not
+    # separate and underestimates σ (so overestimates κ) where they do, which the fitted clearance absorbs.
+    kappa = jax.lax.stop_gradient(kappa)
+    kappa = kappa_step(0, kappa)
 
     # --- broadband response ---
     freqs = run.freqs

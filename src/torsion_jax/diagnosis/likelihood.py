@@ -98,7 +98,15 @@ def run_terms(z, prob: Problem, i: int):
 
 
 def nll(z, prob: Problem, weights: tuple):
-    """Σ_runs Σ_bins w · K_eff (log S + P̂/S): the negative Whittle log-likelihood on the weighted bins."""
+    """Negative log-likelihood of the log-periodogram: Σ w (log P̂ − log S − β_K)² / (2 ψ₁(K)).
+
+    For a Welch estimate P̂ = S χ²_{2K}/2K, log P̂ − log S has mean β_K = ψ(K) − log K and variance ψ₁(K) (digamma,
+    trigamma). The Gaussian likelihood of the logs is the Whittle likelihood's robust companion: quadratic in the
+    log error, so a handful of bins where the model has no line (a line smeared by speed wander, a leak) cannot
+    dominate it the way the P̂/S term of the exact χ² likelihood does.
+    """
+    from jax.scipy.special import digamma, polygamma
+
     total = 0.0
     for g, idx in enumerate(prob.group_index):
         grp = prob.groups[g]
@@ -106,21 +114,45 @@ def nll(z, prob: Problem, weights: tuple):
         w = jnp.stack([weights[i] for i in idx])[:, :, None]
         S = _group_psd(z, prob, g) + fl
         P = grp.P + fl
-        t = grp.k_eff[:, None, None] * (jnp.log(S) + P / S)
+        K = grp.k_eff[:, None, None]
+        beta = digamma(K) - jnp.log(K)
+        var = polygamma(1, K)
+        t = (jnp.log(P) - jnp.log(S) - beta) ** 2 / (2.0 * var)
         total = total + jnp.sum(w * t)
     return total
 
 
-@eqx.filter_jit
+def nll_terms(z, prob: Problem):
+    """Per-bin terms of `nll` (unweighted): a tuple over runs of (n_f, n_ch) arrays."""
+    from jax.scipy.special import digamma, polygamma
+
+    out = [None] * len(prob.runs)
+    for g, idx in enumerate(prob.group_index):
+        grp = prob.groups[g]
+        fl = jnp.stack([prob.floors[i] for i in idx])[:, None, :]
+        S = _group_psd(z, prob, g) + fl
+        P = grp.P + fl
+        K = grp.k_eff[:, None, None]
+        t = (jnp.log(P) - jnp.log(S) - (digamma(K) - jnp.log(K))) ** 2 / (2.0 * polygamma(1, K))
+        for k, i in enumerate(idx):
+            out[i] = t[k]
+    return tuple(out)
+
+
+nll_terms_jit = eqx.filter_jit(nll_terms)
+nll_jit = eqx.filter_jit(nll)
+
+
 def nll_batch(zs, prob: Problem, weights: tuple):
-    """`nll` for a batch of parameter vectors (n, P) → (n,), in chunks to bound memory."""
-    return jax.lax.map(lambda z: nll(z, prob, weights), zs, batch_size=8)
+    """`nll` for a batch of parameter vectors (n, P) → (n,) (one compiled `nll`, called per vector: on a few CPU
+    cores a batched program compiles far longer than it saves)."""
+    return np.asarray([float(nll_jit(jnp.asarray(z), prob, weights)) for z in np.asarray(zs)])
 
 
-@eqx.filter_jit
 def nll_batch_w(zs, prob: Problem, weights_batch: tuple):
-    """`nll` for paired batches of parameter vectors and bin weights."""
-    return jax.vmap(lambda z, w: nll(z, prob, w))(zs, weights_batch)
+    """`nll` for paired parameter vectors and bin weights."""
+    zs = np.asarray(zs)
+    return np.asarray([float(nll_jit(jnp.asarray(zs[k]), prob, tuple(w[k] for w in weights_batch))) for k in range(len(zs))])
 
 
 def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
@@ -154,13 +186,21 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
     return z, ref + best_v * scale
 
 
-@eqx.filter_jit
+fit_one = eqx.filter_jit(_fit_one)
+
+
 def fit_batch(z0s, masks, prob: Problem, weights_batch: tuple, steps: int = LBFGS_STEPS):
-    """Adam (optax) of each z0 over its masked entries, on its own bin weights; vmapped.
+    """Adam (optax) of each z0 over its masked entries, on its own bin weights (one compiled fit, called per start).
 
     **Returns:** `(z, nll)` of shapes (n, P) and (n,).
     """
-    return jax.vmap(lambda z0, m, w: _fit_one(z0, m, prob, w, steps))(z0s, masks, weights_batch)
+    z0s, masks = np.asarray(z0s), np.asarray(masks)
+    zs, vs = [], []
+    for k in range(len(z0s)):
+        z, v = fit_one(jnp.asarray(z0s[k]), jnp.asarray(masks[k]), prob, tuple(w[k] for w in weights_batch), steps)
+        zs.append(np.asarray(z))
+        vs.append(float(v))
+    return np.stack(zs), np.asarray(vs)
 
 
 @eqx.filter_jit

@@ -78,6 +78,49 @@ class SearchResult:
     log: list[str] = field(default_factory=list)
 
 
+FIT_BATCH = 1  # fits run one by one through one compiled program (no padding needed)
+EVAL_CHUNK = 1
+
+
+def _fit(prob, Z0, M, Ws):
+    """`likelihood.fit_batch` padded to FIT_BATCH (so the compiled program is shared by every call)."""
+    n = len(Z0)
+    Z0, M, Ws = list(Z0), list(M), list(Ws)
+    while len(Z0) % FIT_BATCH:
+        Z0.append(Z0[-1])
+        M.append(M[-1])
+        Ws.append(Ws[-1])
+    outz, outv = [], []
+    for k in range(0, len(Z0), FIT_BATCH):
+        z, v = lk.fit_batch(jnp.asarray(np.stack(Z0[k:k + FIT_BATCH])), jnp.asarray(np.stack(M[k:k + FIT_BATCH])),
+                            prob, lk.stack_weights(Ws[k:k + FIT_BATCH]))
+        outz.append(np.asarray(z))
+        outv.append(np.asarray(v))
+    return np.concatenate(outz)[:n], np.concatenate(outv)[:n]
+
+
+def _eval(prob, Z, W):
+    """`likelihood.nll_batch` padded to a multiple of EVAL_CHUNK."""
+    n = len(Z)
+    Z = list(Z)
+    while len(Z) % EVAL_CHUNK:
+        Z.append(Z[-1])
+    out = [np.asarray(lk.nll_batch(jnp.asarray(np.stack(Z[k:k + EVAL_CHUNK])), prob, W)) for k in range(0, len(Z), EVAL_CHUNK)]
+    return np.concatenate(out)[:n]
+
+
+def _eval_w(prob, Z, Ws):
+    """`likelihood.nll_batch_w` (paired weights) padded to FIT_BATCH."""
+    n = len(Z)
+    Z, Ws = list(Z), list(Ws)
+    while len(Z) % FIT_BATCH:
+        Z.append(Z[-1])
+        Ws.append(Ws[-1])
+    out = [np.asarray(lk.nll_batch_w(jnp.asarray(np.stack(Z[k:k + FIT_BATCH])), prob, lk.stack_weights(Ws[k:k + FIT_BATCH])))
+           for k in range(0, len(Z), FIT_BATCH)]
+    return np.concatenate(out)[:n]
+
+
 def _start_vector(z_cur: np.ndarray, cand: Candidate, start: dict) -> np.ndarray:
     z = np.array(z_cur, dtype=np.float64)
     for i, v in cand.switches.items():
@@ -92,6 +135,37 @@ def _mask(n: int, cand: Candidate, i_noise: int) -> np.ndarray:
     m[cand.free] = 1.0
     m[i_noise] = 1.0
     return m
+
+
+def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int) -> tuple[float, float]:
+    """Diebold–Mariano test of equal held-out predictive loss, with a Newey–West (Bartlett) long-run variance.
+
+    r_k = ℓ_current,k − ℓ_candidate,k per held-out bin (fold B bins scored by the fold-A fits and vice versa), in
+    frequency order per run and channel. The statistic is (Σ r − p) / √(Σ_runs,channels n · σ²_HAC) with the
+    candidate's parameter count p as an AIC penalty on the held-out gain; σ²_HAC = γ₀ + 2 Σ_{m≤M} (1 − m/(M+1)) γ_m
+    with M = ⌊√n⌋ bins, so that a gain made of smooth, correlated residual structure (model error spread over many
+    neighbouring bins) counts as the few independent observations it is. Under H0 it is ≈ N(0, 1).
+
+    **Returns:** (z statistic, held-out gain Σ r [nats]).
+    """
+    tA_cur, tB_cur = lk.nll_terms_jit(jnp.asarray(z_cur_B), prob), lk.nll_terms_jit(jnp.asarray(z_cur_A), prob)
+    tA_c, tB_c = lk.nll_terms_jit(jnp.asarray(z_c_B), prob), lk.nll_terms_jit(jnp.asarray(z_c_A), prob)
+    total, var = 0.0, 0.0
+    for i in range(len(prob.runs)):
+        wa = np.asarray(WA[i]) > 0  # fold-A bins: scored by the fold-B fits
+        wb = np.asarray(WB[i]) > 0
+        r = np.where(wa[:, None], np.asarray(tA_cur[i]) - np.asarray(tA_c[i]), 0.0) + np.where(
+            wb[:, None], np.asarray(tB_cur[i]) - np.asarray(tB_c[i]), 0.0)
+        for c in range(r.shape[1]):
+            x = r[:, c]
+            n = len(x)
+            total += float(np.sum(x))
+            xc = x - x.mean()
+            M = int(math.sqrt(n))
+            g0 = float(np.dot(xc, xc) / n)
+            lrv = g0 + 2.0 * sum((1.0 - m / (M + 1)) * float(np.dot(xc[m:], xc[:-m]) / n) for m in range(1, M + 1))
+            var += n * max(lrv, g0 / n)
+    return (total - n_params) / math.sqrt(max(var, 1e-300)), total
 
 
 def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
@@ -167,9 +241,10 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     t0 = time.time()
     noise_mask = np.zeros(n)
     noise_mask[i_noise] = 1.0
-    zs, _ = lk.fit_batch(jnp.asarray(z0[None]), jnp.asarray(noise_mask[None]), prob, lk.stack_weights([W_all]))
+    zs, _ = _fit(prob, [z0], [noise_mask], [W_all])
     z_cur = np.asarray(zs[0])
     timing["baseline"] = time.time() - t0
+    say(f"baseline (design model, noise level refitted) in {timing['baseline']:.1f} s")
     accepted: list[Finding] = []
     findings: list[Finding] = []
     accepted_keys: set = set()
@@ -183,9 +258,10 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             for st in c.starts:
                 starts.append(_start_vector(z_cur, c, st))
                 owner.append(ci)
-        vals = np.asarray(lk.nll_batch(jnp.asarray(np.stack(starts)), prob, W_all))
+        vals = _eval(prob, starts + [z_cur], W_all)
+        nll_cur = float(vals[-1])
+        vals = vals[:-1]
         owner = np.asarray(owner)
-        nll_cur = float(lk.nll_batch(jnp.asarray(z_cur[None]), prob, W_all)[0])
         best_start, best_val = {}, {}
         for ci in range(len(cands)):
             sel = np.where(owner == ci)[0]
@@ -195,6 +271,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             best_start[ci] = starts[j]
             best_val[ci] = float(vals[j])
         timing[f"step{step}_screen"] = time.time() - t0
+        say(f"step {step}: screened {len(starts)} starts of {len(cands)} candidates in {timing[f'step{step}_screen']:.1f} s")
         order = sorted(range(len(cands)), key=lambda ci: best_val[ci] - nll_cur)
         # keep the best candidate of each cause in the shortlist first, so one cause cannot crowd out the others
         short, seen = [], set()
@@ -228,8 +305,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             Z0.append(z_cur)
             M.append(noise_mask)
             Wfit.append(w)
-        zf, _ = lk.fit_batch(jnp.asarray(np.stack(Z0)), jnp.asarray(np.stack(M)), prob, lk.stack_weights(Wfit))
-        zf = np.asarray(zf)
+        zf, _ = _fit(prob, Z0, M, Wfit)
         z_cur_A, z_cur_B = zf[-2], zf[-1]
         # held-out scores
         Zs, Ws = [], []
@@ -238,7 +314,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             Ws += [WB, WA]
         Zs += [z_cur_A, z_cur_B]
         Ws += [WB, WA]
-        held = np.asarray(lk.nll_batch_w(jnp.asarray(np.stack(Zs)), prob, lk.stack_weights(Ws)))
+        held = _eval_w(prob, Zs, Ws)
         cur_held = held[-2] + held[-1]
         mis_cur = 0.5 * (lk.misfit_db(z_cur_A, prob, WB) + lk.misfit_db(z_cur_B, prob, WA))
         m_tests = len(short)
@@ -247,22 +323,25 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             c = cands[ci]
             cand_held = held[2 * k] + held[2 * k + 1]
             phi = 0.5 * (_dispersion(zf[3 * k], prob, WB) + _dispersion(zf[3 * k + 1], prob, WA))
-            lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
-            thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
+            lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
+            zstat, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params)
+            zstat = zstat / math.sqrt(phi)
+            thr = float(scipy.stats.norm.ppf(1.0 - ALPHA / m_tests))
             mis_c = 0.5 * (lk.misfit_db(zf[3 * k], prob, WB) + lk.misfit_db(zf[3 * k + 1], prob, WA))
             gain = mis_cur - mis_c
             z_full = zf[3 * k + 2]
             f = Finding(
-                cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(lam), threshold=thr,
-                n_params=c.n_params, significant=bool(lam > thr and gain > 0), z=z_full, step=step,
+                cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(zstat), threshold=thr,
+                n_params=c.n_params, significant=bool(zstat > thr and gain > 0), z=z_full, step=step,
                 parameters=parameters_of(c, z_full, L, design_model, ctx.emag),
                 evidence=(
-                    f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; likelihood-ratio statistic "
-                    f"{lam:.1f} vs χ²_{c.n_params} threshold {thr:.1f} (α = {ALPHA:g}/{m_tests}, dispersion {phi:.2f})"
+                    f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; Diebold–Mariano z = {zstat:.1f} "
+                    f"(HAC, {c.n_params} parameter(s) penalised) vs {thr:.2f} (α = {ALPHA:g}/{m_tests}); "
+                    f"likelihood ratio {lam:.0f}, dispersion {phi:.2f}"
                 ),
             )
             step_findings.append(f)
-            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f})")
+            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, z = {zstat:.2f} (threshold {thr:.2f}), Λ = {lam:.0f}")
         timing[f"step{step}_crossval"] = time.time() - t0
         findings += step_findings
         sig = [f for f in step_findings if f.significant]
