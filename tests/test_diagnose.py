@@ -78,3 +78,73 @@ def test_frequency_domain_model_matches_the_transient(rdu1, linear_run):
         med = np.median(10 * np.log10(P[sel] / S[sel]), axis=0)
         # the median of log χ²_{2K}/2K is slightly below 0 dB (−0.2 dB at K ≈ 15)
         assert np.all(np.abs(med) < 1.5), (lo, hi, med)
+
+
+# --- bad input → exit 2 ----------------------------------------------------------------------------------------------
+
+
+def test_cli_bad_inputs_exit_2(tmp_path, capsys):
+    from torsion_jax.cli import main
+
+    src = tj.bundled_path("rdu1/campaign/ramp_up.json")
+    assert main(["diagnose", "--design", "rdu1", str(src), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "expected at least one steady run" in err[0]
+    assert not (tmp_path / "o").exists()
+    assert main(["diagnose", "--design", "rdu1", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()
+    bad = tmp_path / "bad.json"
+    bad.write_text(src.read_text().replace('"steady"', '"steady"').replace('"ramp"', '"sideways"'))
+    assert main(["diagnose", "--design", "rdu1", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()
+
+
+# --- the hidden-effect campaigns ----------------------------------------------------------------------------------
+
+CASES = {
+    "no_effect": [],
+    "parameter_error": [("parameter_error", "stiffness.chain")],
+    "motor_torque_ripple": [("motor_torque_ripple", "motor")],
+    "gear_backlash": [("gear_backlash", "mesh1")],
+    "mesh_stiffness_variation": [("mesh_stiffness_variation", "mesh1")],
+    "freewheel_nonlinear_stiffness": [("freewheel_nonlinear_stiffness", "freewheel")],
+    "bearing_compliance": [("bearing_compliance", "mesh1")],
+}
+SEED = 7
+
+
+@pytest.fixture(scope="session")
+def hidden_campaigns(tmp_path_factory):
+    """The campaigns are made lazily, once per session, by the project's transient simulator."""
+    from torsion_jax.synthetic import make_campaign
+
+    root = tmp_path_factory.mktemp("hidden")
+    made = {}
+
+    def get(name):
+        if name not in made:
+            made[name] = make_campaign(root / name, CASES[name], seed=SEED, duration_s=2.0)
+        return made[name]
+
+    return get
+
+
+def _diagnose_case(truth):
+    from torsion_jax.diagnose import diagnose
+    from torsion_jax.measurement import read_measurement, resolve_design_for
+
+    # the code under test sees only the measurement files and the design (without the effect)
+    meas = [read_measurement(p) for p in truth["sidecars"]]
+    model = resolve_design_for(meas, None)
+    return diagnose(model, meas)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(CASES))
+def test_hidden_effect_is_found(hidden_campaigns, name):
+    truth = hidden_campaigns(name)
+    d = _diagnose_case(truth)
+    got = [(f.cause, f.location) for f in d.search.accepted]
+    assert got == [tuple(e) for e in CASES[name]], (got, [f.as_json() for f in d.search.findings])
+    if got:
+        assert d.final_misfit_db < d.baseline_misfit_db

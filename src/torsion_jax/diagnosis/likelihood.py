@@ -17,8 +17,8 @@ import optax
 
 from . import fdmodel as fd
 
-LBFGS_STEPS = 60
-ADAM_LR = 0.05
+LBFGS_STEPS = 100
+ADAM_LR = 0.03
 
 
 def theta_sizes(n_emag: int) -> list[tuple[str, tuple[int, ...]]]:

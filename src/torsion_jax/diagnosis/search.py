@@ -31,7 +31,8 @@ import scipy.stats
 from . import likelihood as lk
 from .candidates import Candidate, build_candidates
 
-ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop
+ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop (likelihood-ratio test)
+ALPHA_DM = 0.01  # level of the model-error-robust guard (Diebold–Mariano with HAC variance)
 N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
 MAX_STEPS = 4
 
@@ -169,6 +170,38 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int) -
 
 
 def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
+    """φ ≥ 1: the dispersion of the model's residuals on the weighted bins, φ = c_res · mean(d²)/ψ₁(K), with
+    d = log P̂ − log S − β_K and c_res = 1 + 2 Σ_{m≤8} (1 − m/9) ρ_m / c_window, the Bartlett-weighted
+    autocorrelation of d over neighbouring bins relative to what the window alone causes: a model whose errors are
+    smooth across bins has fewer independent residuals than bins (quasi-likelihood with a HAC correction)."""
+    from scipy.special import digamma, polygamma
+
+    terms = lk.nll_terms_jit(jnp.asarray(z), prob)
+    num, den, rho_sum, nrc = 0.0, 0.0, 0.0, 0
+    for i, r in enumerate(prob.runs):
+        w = np.asarray(weights[i]) > 0
+        t = np.asarray(terms[i])  # d²/(2ψ₁)
+        num += float(np.sum(2.0 * t[w]))
+        den += float(np.sum(w) * t.shape[1])
+        S = np.asarray(lk.psd_all(jnp.asarray(z), prob)[i]) if False else None
+    # residual autocorrelation (all bins: the fold pattern is 2 bins, the lags of interest are longer)
+    S_all = lk.psd_all(jnp.asarray(z), prob)
+    c_res = []
+    for i, r in enumerate(prob.runs):
+        K = float(r.k_eff)
+        fl = np.asarray(prob.floors[i])
+        d = np.log((np.asarray(r.P) + fl) / (np.asarray(S_all[i]) + fl)) - (digamma(K) - np.log(K))
+        for c in range(d.shape[1]):
+            x = d[:, c] - d[:, c].mean()
+            g0 = float(np.dot(x, x))
+            rho = [float(np.dot(x[m:], x[:-m])) / g0 for m in range(1, 9)]
+            c_res.append(1.0 + 2.0 * sum((1 - m / 9) * rh for m, rh in zip(range(1, 9), rho)))
+    c_window = 1.0 + 2.0 * sum((1 - m / 9) * rh for m, rh in zip(range(1, 9), [4 / 9 * 0.5, 1 / 36 * 0.5]))
+    phi = (num / max(den, 1.0)) * max(1.0, float(np.mean(c_res)) / c_window)
+    return max(1.0, phi)
+
+
+def _dispersion_mad(z, prob: lk.Problem, weights: tuple) -> float:
     """φ ≥ 1: robust spread of log(P̂/S) on the weighted bins over that of a perfect model."""
     S = lk.psd_all(jnp.asarray(z), prob)
     devs, ref = [], []
@@ -324,24 +357,25 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             cand_held = held[2 * k] + held[2 * k + 1]
             phi = 0.5 * (_dispersion(zf[3 * k], prob, WB) + _dispersion(zf[3 * k + 1], prob, WA))
             lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
-            zstat, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params)
-            zstat = zstat / math.sqrt(phi)
-            thr = float(scipy.stats.norm.ppf(1.0 - ALPHA / m_tests))
+            zdm, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params)
+            zstat = lam
+            thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
+            thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
             mis_c = 0.5 * (lk.misfit_db(zf[3 * k], prob, WB) + lk.misfit_db(zf[3 * k + 1], prob, WA))
             gain = mis_cur - mis_c
             z_full = zf[3 * k + 2]
             f = Finding(
                 cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(zstat), threshold=thr,
-                n_params=c.n_params, significant=bool(zstat > thr and gain > 0), z=z_full, step=step,
+                n_params=c.n_params, significant=bool(zstat > thr and zdm > thr_dm and gain > 0), z=z_full, step=step,
                 parameters=parameters_of(c, z_full, L, design_model, ctx.emag),
                 evidence=(
-                    f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; Diebold–Mariano z = {zstat:.1f} "
-                    f"(HAC, {c.n_params} parameter(s) penalised) vs {thr:.2f} (α = {ALPHA:g}/{m_tests}); "
-                    f"likelihood ratio {lam:.0f}, dispersion {phi:.2f}"
+                    f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
+                    f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
+                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g})"
                 ),
             )
             step_findings.append(f)
-            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, z = {zstat:.2f} (threshold {thr:.2f}), Λ = {lam:.0f}")
+            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f}")
         timing[f"step{step}_crossval"] = time.time() - t0
         findings += step_findings
         sig = [f for f in step_findings if f.significant]
