@@ -1,7 +1,7 @@
 """Write the hidden-effect campaigns of the diagnosis tests to a folder (default `tests/data/synthetic/`).
 
 Each case is a folder with `design.toml` (the perturbed unit, without the effect), three steady runs (rated 4 N m,
-part load 1 N m, light load 0.03 N m at 1680 rpm; rotor_speed and driveshaft_speed) and `truth.json`. The test
+part load 1 N m, light load 0.03 N m at 1680 rpm; rotor_speed and driveshaft_speed) and `truth.txt`. The test
 suite makes the same campaigns itself (session fixture); this script is for inspection and for running
 `torsion-jax diagnose` on them by hand:
 

@@ -86,6 +86,6 @@ def test_ripple_effect_puts_lines_at_its_orders(tmp_path):
         k = int(np.argmin(np.abs(fa - o * f_rot)))
         sl = slice(k - 2, k + 3)
         assert 10 * np.log10(Pb[sl].max() / Pa[sl].max()) > 10.0
-    assert json.loads((tmp_path / "rip" / "truth.json").read_text())["effects"][0]["cause"] == "motor_torque_ripple"
+    assert json.loads((tmp_path / "rip" / "truth.txt").read_text())["effects"][0]["cause"] == "motor_torque_ripple"
     # the design handed to the diagnosis carries no trace of the effect
     assert "torque_ripple" not in (tmp_path / "rip" / "design.toml").read_text()

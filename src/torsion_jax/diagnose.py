@@ -72,7 +72,7 @@ def _plain(f) -> str:
         if r < 1:
             word = "softer" if f.location.startswith("stiffness") else "less damped"
         what = f.location.split(".")[1].replace("_", " ")
-        pct = abs(r - 1) * 100 if r >= 1 else abs(1 / r - 1) * 100
+        pct = abs(r - 1) * 100
         return f"the {what} is {pct:.0f} % {word} than designed ({f.location} × {r:.2f})"
     if f.cause == "motor_torque_ripple":
         amps = ", ".join(f"order {o:g}: {a * 1000:.1f} mN m" for o, a in zip(p["orders"], p["amplitude_Nm"]) if a > 1e-4)

@@ -7,7 +7,8 @@ transient simulator (`simulate.simulate`, diffrax, nonlinear element laws of `mo
 
 - `design.toml`: the (perturbed) design **without** the hidden effects — what the diagnosis is given;
 - one `drive-unit-measurement/1` sidecar + data file per run;
-- `truth.json`: the hidden effects and their drawn sizes (the diagnosis never reads it).
+- `truth.txt` (JSON): the hidden effects and their drawn sizes (the diagnosis never reads it; not named `*.json`, so
+  that `torsion-jax diagnose FOLDER` does not take it for a sidecar).
 
 Realistic ranges (PHYSICS.md §2–3, drawn log-uniformly unless stated):
 
@@ -35,6 +36,7 @@ from .errors import InputError
 from .model.drive_unit import DOFS, ELEMENTS, RADII, gear_ratio, static_element_loads
 from .outputs import to_json, write_text_atomic
 
+TRUTH_FILE = "truth.txt"
 RUNS = (("rated", 4.0), ("part_load", 1.0), ("light_load", 0.03))
 CAUSES = (
     "parameter_error", "motor_torque_ripple", "gear_backlash", "mesh_stiffness_variation",
@@ -176,7 +178,7 @@ def make_campaign(
     - `base`: the design to start from (path or bundled name); `perturb`: the spread of the perturbation (0: none).
     - `duration_s`, `sample_rate_hz`, `rotor_speed_rpm`, `runs` ((name, motor torque [N m]) pairs), `data_format`.
 
-    **Returns:** the truth dict (also written to `truth.json`): design path, sidecars, effects and their sizes.
+    **Returns:** the truth dict (also written to `truth.txt`): design path, sidecars, effects and their sizes.
     """
     from .measurement import write_measurement
     from .simulate import simulate
@@ -186,7 +188,7 @@ def make_campaign(
     design = load_design(base)
     design = perturbed_design(design, seed, perturb) if perturb > 0 else design
     # one name for every synthetic unit: the name is static in the model pytree, so campaigns of the same shape
-    # share their compiled programs; the seed is recorded in truth.json and in the sidecars' unit_under_test
+    # share their compiled programs; the seed is recorded in truth.txt and in the sidecars' unit_under_test
     name = f"{design.name}-synthetic"
     design_text = design_toml(design, name=name)
     write_text_atomic(out / "design.toml", design_text)
@@ -207,5 +209,5 @@ def make_campaign(
         sidecars.append(str(p))
     truth = dict(design=str(out / "design.toml"), sidecars=sidecars, effects=truths, seed=seed, perturb=perturb,
                  duration_s=duration_s, sample_rate_hz=sample_rate_hz)
-    write_text_atomic(out / "truth.json", to_json(truth))
+    write_text_atomic(out / TRUTH_FILE, to_json(truth))
     return truth

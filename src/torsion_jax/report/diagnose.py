@@ -95,7 +95,7 @@ def write_report(d, obj: dict, out: Path) -> None:
           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for f in obj["findings"]:
         par = ", ".join(f"{k}={_fmt(v, '.3g') if isinstance(v, float) else v}" for k, v in f["parameters"].items()
-                        if not isinstance(v, list))
+                        if not isinstance(v, list)).replace("|", "\\|")
         L.append(f"| {f['cause']} | {f['location']} | {f['gain_db']:.2f} | {f['statistic']:.1f} | {f['threshold']:.1f} | "
                  f"{f['n_params']} | {'yes' if f['significant'] else 'no'} | {par} |")
     L += ["", "## Accepted causes, in order", ""]
