@@ -20,7 +20,7 @@ that one compiled likelihood serves every candidate and every test case of the s
 | `motor_torque_ripple` | complex torque amplitude on the rotor at each EMAG order [N m] |
 | `mesh_stiffness_variation` | complex relative stiffness depth per mesh harmonic: tonal force α_h · F_mesh at h·z·f_pinion |
 | `gear_backlash` | half clearance b [m]: Gaussian (statistical) linearisation of the dead zone, κ = P(|δ| > b) |
-| `freewheel_nonlinear_stiffness` | tangent stiffness k(T) = k0 (1 + |T|/T_s)^(2/3) at the run's freewheel torque |
+| `freewheel_nonlinear_stiffness` | tangent stiffness k(T) = k0 (1 + |T|/T_s) at the run's freewheel torque (the `exponential` law of model.elements) |
 | `bearing_compliance` | lateral bearing stiffness k_b per gear of the stage, condensed exactly into the mesh |
 
 The bearing model is the lumped eMBD extension (PHYSICS.md §3) reduced to the line of action: pinion and wheel
@@ -62,7 +62,8 @@ MESH_ELEMENT = {"mesh1": 1, "mesh2": 3}
 MESH_DOFS = {"mesh1": (1, 2), "mesh2": (3, 4)}  # (pinion, wheel)
 MESH_RADII = {"mesh1": ("pinion1", "wheel1"), "mesh2": ("pinion2", "wheel2")}
 N_MSV_HARMONICS = 3
-FREEWHEEL_EXPONENT = 2.0 / 3.0
+# the tangent law of the project's `exponential` freewheel characteristic (model.elements.FreewheelLaw): k(T) = k0 (1 + T/T_ref)
+FREEWHEEL_EXPONENT = 1.0
 # the bearing damping of the condensed lateral DOFs: viscous, d_b = 2 ζ_b √(k_b m) with the eMBD extension's generic
 # ratio (rolling-element bearings are lightly damped; not fitted to any data)
 try:
@@ -250,7 +251,7 @@ def make_context(model) -> Context:
 
 
 def _freewheel_factor(theta: Theta, t_fw):
-    """Tangent freewheel stiffness over its small-twist value: (1 + |T|/T_s)^(2/3), 1 where the law is off."""
+    """Tangent freewheel stiffness over its small-twist value: (1 + |T|/T_s)^γ (γ = FREEWHEEL_EXPONENT), 1 where the law is off."""
     ts = jnp.exp(theta.log_fw_ts)
     f = (1.0 + jnp.abs(t_fw) / ts) ** FREEWHEEL_EXPONENT
     return jnp.where(theta.fw_on > 0, f, 1.0)

@@ -243,7 +243,7 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
 
         k0 = float(design_model.stiffness.freewheel) * math.exp(float(z[L["log_stiffness"][ELEMENTS.index("freewheel")]]))
         return {"k0_Nm_per_rad": k0, "torque_ref_Nm": math.exp(float(z[L["log_fw_ts"]])),
-                "law": "tangent stiffness k(T) = k0 (1 + |T|/T_ref)^(2/3)"}
+                "law": "tangent stiffness k(T) = k0 (1 + |T|/T_ref)"}
     if cand.cause == "bearing_compliance":
         s = 0 if cand.location == "mesh1" else 1
         return {"bearing_stiffness_N_per_m": math.exp(float(z[L["log_bearing"][s]]))}
