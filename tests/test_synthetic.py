@@ -72,20 +72,21 @@ def test_effect_sizes_lie_in_the_documented_ranges(rdu1, cause, location):
 
 def test_ripple_effect_puts_lines_at_its_orders(tmp_path):
     """The transient with hidden ripple has lines at the ripple orders that the same unit without it lacks."""
-    t0 = syn.make_campaign(tmp_path / "none", [], seed=5, duration_s=0.5, runs=(("rated", 4.0),))
-    t1 = syn.make_campaign(tmp_path / "rip", [("motor_torque_ripple", "motor")], seed=5, duration_s=0.5,
+    t0 = syn.make_campaign(tmp_path / "none", [], seed=5, duration_s=1.0, runs=(("rated", 4.0),))
+    t1 = syn.make_campaign(tmp_path / "rip", [("motor_torque_ripple", "motor")], seed=5, duration_s=1.0,
                            runs=(("rated", 4.0),))
     from torsion_jax.measurement import read_measurement
 
     a = read_measurement(t0["sidecars"][0])
     b = read_measurement(t1["sidecars"][0])
     f_rot = np.mean(a.channel("rotor_speed")) / (2 * math.pi)
-    fa, Pa = scipy.signal.welch(a.channel("rotor_speed"), fs=a.sample_rate_hz, nperseg=2048)
-    fb, Pb = scipy.signal.welch(b.channel("rotor_speed"), fs=b.sample_rate_hz, nperseg=2048)
+    fa, Pa = scipy.signal.welch(a.channel("rotor_speed"), fs=a.sample_rate_hz, nperseg=8192)
+    fb, Pb = scipy.signal.welch(b.channel("rotor_speed"), fs=b.sample_rate_hz, nperseg=8192)
     for o in t1["effects"][0]["parameters"]["orders"]:
         k = int(np.argmin(np.abs(fa - o * f_rot)))
         sl = slice(k - 2, k + 3)
-        assert 10 * np.log10(Pb[sl].max() / Pa[sl].max()) > 10.0
+        # 2.5 Hz bins: a ripple line of ≥ 16 mN m stands ≥ 6 dB above the broadband level of the unit without it
+        assert 10 * np.log10(Pb[sl].max() / Pa[sl].max()) > 6.0
     assert json.loads((tmp_path / "rip" / "truth.txt").read_text())["effects"][0]["cause"] == "motor_torque_ripple"
     # the design handed to the diagnosis carries no trace of the effect
     assert "torque_ripple" not in (tmp_path / "rip" / "design.toml").read_text()
