@@ -167,6 +167,8 @@ def test_hidden_effect_is_found(hidden_campaigns, name):
 
 @pytest.mark.slow
 def test_two_hidden_effects_are_both_found(tmp_path):
+    """Bearing compliance at mesh1 and motor torque ripple together (seed 11): both accepted, nothing else
+    (passes, 110 s on this machine)."""
     from torsion_jax.synthetic import make_campaign
 
     effects = [("bearing_compliance", "mesh1"), ("motor_torque_ripple", "motor")]
