@@ -138,33 +138,72 @@ def _mask(n: int, cand: Candidate, i_noise: int) -> np.ndarray:
     return m
 
 
+def _held_out_residuals(z, prob: lk.Problem):
+    """log(P̂ + floor) − log(S + floor) − β_K per run, (n_f, n_ch): the standardised-mean residual of a model."""
+    from scipy.special import digamma
+
+    S = lk.psd_all(jnp.asarray(z), prob)
+    out = []
+    for i, r in enumerate(prob.runs):
+        K = float(r.k_eff)
+        fl = np.asarray(prob.floors[i])
+        out.append(np.log(np.asarray(r.P) + fl) - np.log(np.asarray(S[i]) + fl) - (digamma(K) - np.log(K)))
+    return out
+
+
 def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int) -> tuple[float, float]:
     """Diebold–Mariano test of equal held-out predictive loss, with a Newey–West (Bartlett) long-run variance.
 
     r_k = ℓ_current,k − ℓ_candidate,k per held-out bin (fold B bins scored by the fold-A fits and vice versa), in
-    frequency order per run and channel. The statistic is (Σ r − p) / √(Σ_runs,channels n · σ²_HAC) with the
-    candidate's parameter count p as an AIC penalty on the held-out gain; σ²_HAC = γ₀ + 2 Σ_{m≤M} (1 − m/(M+1)) γ_m
+    frequency order per run and channel. With the residuals e = log P̂ − log S − β_K of both models and
+    Δ_k = e_current,k − e_candidate,k (the log change the candidate makes), r_k = (2 e_candidate,k Δ_k + Δ_k²)/(2ψ₁)
+    exactly: a deterministic part Δ²/(2ψ₁) (the gain) and a fluctuating part a_k = e_candidate,k Δ_k/ψ₁. The
+    statistic is (Σ r − p) / √(Σ_runs,channels n · σ²_HAC(a)) with the candidate's parameter count p as an AIC
+    penalty; σ²_HAC = γ₀ + 2 Σ_{m≤M} (1 − m/(M+1)) γ_m of a (Wald form: the candidate's residuals carry the noise)
     with M = ⌊√n⌋ bins, so that a gain made of smooth, correlated residual structure (model error spread over many
     neighbouring bins) counts as the few independent observations it is. Under H0 it is ≈ N(0, 1).
 
+    The variance is that of a, not of r demeaned over all bins: a true effect's gain sits at a few resonances, and
+    the demeaned r then carries the gain itself into its own variance, which caps the statistic near
+    √(number of runs × channels) however large the gain (the freewheel case failed so with Λ ≈ 585).
+
     **Returns:** (z statistic, held-out gain Σ r [nats]).
     """
-    tA_cur, tB_cur = lk.nll_terms_jit(jnp.asarray(z_cur_B), prob), lk.nll_terms_jit(jnp.asarray(z_cur_A), prob)
-    tA_c, tB_c = lk.nll_terms_jit(jnp.asarray(z_c_B), prob), lk.nll_terms_jit(jnp.asarray(z_c_A), prob)
+    from scipy.special import polygamma
+
+    # fold-A bins are scored by the fold-B fits and vice versa
+    e_cur_A, e_cur_B = _held_out_residuals(z_cur_B, prob), _held_out_residuals(z_cur_A, prob)
+    e_c_A, e_c_B = _held_out_residuals(z_c_B, prob), _held_out_residuals(z_c_A, prob)
+    e_cur_all, e_c_all, psi1s = [], [], []
+    for i, run in enumerate(prob.runs):
+        psi1s.append(float(polygamma(1, float(run.k_eff))))
+        wa = (np.asarray(WA[i]) > 0)[:, None]
+        wb = (np.asarray(WB[i]) > 0)[:, None]
+        e_cur_all.append(np.where(wa, e_cur_A[i], np.where(wb, e_cur_B[i], 0.0)))
+        e_c_all.append(np.where(wa, e_c_A[i], np.where(wb, e_c_B[i], 0.0)))
+    return dm_statistic(e_cur_all, e_c_all, psi1s, n_params)
+
+
+def dm_statistic(e_cur, e_c, psi1, n_params: int) -> tuple[float, float]:
+    """The Diebold–Mariano statistic of `hac_statistic` from the held-out residuals: `e_cur`, `e_c` sequences of
+    (n_f, n_ch) arrays (current model, candidate) in frequency order, `psi1` the ψ₁(K) of each run.
+
+    **Returns:** (z statistic, held-out gain Σ r [nats]).
+    """
     total, var = 0.0, 0.0
-    for i in range(len(prob.runs)):
-        wa = np.asarray(WA[i]) > 0  # fold-A bins: scored by the fold-B fits
-        wb = np.asarray(WB[i]) > 0
-        r = np.where(wa[:, None], np.asarray(tA_cur[i]) - np.asarray(tA_c[i]), 0.0) + np.where(
-            wb[:, None], np.asarray(tB_cur[i]) - np.asarray(tB_c[i]), 0.0)
+    for ecur, ec, p1 in zip(e_cur, e_c, psi1):
+        ecur, ec = np.asarray(ecur, dtype=np.float64), np.asarray(ec, dtype=np.float64)
+        if ecur.ndim == 1:
+            ecur, ec = ecur[:, None], ec[:, None]
+        r = (ecur**2 - ec**2) / (2.0 * p1)
+        a = ec * (ecur - ec) / p1
         for c in range(r.shape[1]):
-            x = r[:, c]
+            x = a[:, c]
             n = len(x)
-            total += float(np.sum(x))
-            xc = x - x.mean()
+            total += float(np.sum(r[:, c]))
             M = int(math.sqrt(n))
-            g0 = float(np.dot(xc, xc) / n)
-            lrv = g0 + 2.0 * sum((1.0 - m / (M + 1)) * float(np.dot(xc[m:], xc[:-m]) / n) for m in range(1, M + 1))
+            g0 = float(np.dot(x, x) / n)
+            lrv = g0 + 2.0 * sum((1.0 - m / (M + 1)) * float(np.dot(x[m:], x[:-m]) / n) for m in range(1, M + 1))
             var += n * max(lrv, g0 / n)
     return (total - n_params) / math.sqrt(max(var, 1e-300)), total
 
