@@ -79,7 +79,7 @@ def test_dm_statistic_is_calibrated_under_equal_loss():
         for _ in range(3):
             u = rng.standard_normal((n, 2)) * 0.15
             e_cur.append(_log_chi2_residuals(rng, K, (n, 2)) + scipy.signal.lfilter([1.0], [1.0, -0.9], u, axis=0))
-        z, _ = dm_statistic(e_cur, [x - delta for x in e_cur], [psi1] * 3, 0)
+        z, _ = dm_statistic(e_cur, [x - delta for x in e_cur], [psi1] * 3, 0, "wald")
         zs.append(z)
     zs = np.asarray(zs)
     assert abs(np.mean(zs)) < 0.25 and 0.8 < np.std(zs) < 1.25, (np.mean(zs), np.std(zs))
@@ -102,8 +102,9 @@ def test_dm_statistic_has_power_for_a_gain_at_one_resonance():
     delta[400:412] = np.log(10 ** 0.3)
     e_c = [_log_chi2_residuals(rng, K, (n, 2)) for _ in range(3)]
     e_cur = [e + delta for e in e_c]
-    z, gain = dm_statistic(e_cur, e_c, [psi1] * 3, 2)
+    z, gain = dm_statistic(e_cur, e_c, [psi1] * 3, 2, "wald")
     assert gain > 100 and z > 8, (z, gain)
+    z_dm, _ = dm_statistic(e_cur, e_c, [psi1] * 3, 2, "demeaned")
     # the demeaned-differential form, for the record of the defect it replaces
     var = 0.0
     for a, b in zip(e_cur, e_c):
@@ -114,6 +115,7 @@ def test_dm_statistic_has_power_for_a_gain_at_one_resonance():
             lrv = x @ x / n + 2 * sum((1 - m / (M + 1)) * (x[m:] @ x[:-m]) / n for m in range(1, M + 1))
             var += n * lrv
     assert (gain - 2) / math.sqrt(var) < 3.0
+    assert abs(z_dm - (gain - 2) / math.sqrt(var)) < 1e-9
 
 
 # --- the frequency-domain model against the transient simulator ------------------------------------------------------
@@ -203,12 +205,15 @@ def _diagnose_case(truth):
 # Measured on this machine (seed 7): no_effect, parameter_error, motor_torque_ripple and bearing_compliance are
 # diagnosed exactly; the backlash (statistical linearisation too weak), mesh-stiffness-variation (the linear
 # forcing α·F0 misses the parametric effect) and freewheel cases are not yet: they are strict xfails, so that a fix
-# turns them into failures to be promoted. All cases take 60–90 s each on 2 loaded cores: `slow` to keep the CI set
-# within its budget (run with `-m slow`).
+# turns them into failures to be promoted. They run in the default set: 33–95 s each, 445 s for the seven on 2
+# loaded cores (measured 20:00–20:08 with the Wald-form guard).
 KNOWN_MISSES = {
     "gear_backlash": "one-pass Gaussian linearisation of the dead zone does not reproduce light-load rattle",
     "mesh_stiffness_variation": "tonal forcing α·F0 misses the parametric (sideband, stiffness-modulation) effect",
-    "freewheel_nonlinear_stiffness": "likelihood-ratio test passes, the model-error guard (DM z) does not",
+    "freewheel_nonlinear_stiffness": (
+        "likelihood-ratio test passes, the demeaned Diebold–Mariano guard caps z near √(runs × channels) for a gain "
+        "at one resonance (the Wald form passes it, but then accepts second-step damping corrections in the "
+        "parameter_error and bearing_compliance cases)"),
 }
 
 

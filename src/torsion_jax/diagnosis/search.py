@@ -33,6 +33,7 @@ from .candidates import Candidate, build_candidates
 
 ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop (likelihood-ratio test)
 ALPHA_DM = 0.01  # level of the model-error-robust guard (Diebold–Mariano with HAC variance)
+DM_FORM = "demeaned"  # the variance form the accept decision uses (see `hac_statistic`)
 N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
 MAX_STEPS = 4
 
@@ -151,7 +152,7 @@ def _held_out_residuals(z, prob: lk.Problem):
     return out
 
 
-def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int) -> tuple[float, float]:
+def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, form: str = "wald") -> tuple[float, float]:
     """Diebold–Mariano test of equal held-out predictive loss, with a Newey–West (Bartlett) long-run variance.
 
     r_k = ℓ_current,k − ℓ_candidate,k per held-out bin (fold B bins scored by the fold-A fits and vice versa), in
@@ -166,6 +167,10 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int) -
     The variance is that of a, not of r demeaned over all bins: a true effect's gain sits at a few resonances, and
     the demeaned r then carries the gain itself into its own variance, which caps the statistic near
     √(number of runs × channels) however large the gain (the freewheel case failed so with Λ ≈ 585).
+    **The accept decision still uses the demeaned form** (`DM_FORM`): measured on the seed-7 hidden-effect cases, the
+    Wald form finds the freewheel effect but then also accepts a second-step damping correction in the
+    parameter_error and bearing_compliance cases (model error of the frequency-domain surrogate, φ ≈ 4), which the
+    demeaned form's conservatism suppresses. Both z are recorded in each finding's evidence.
 
     **Returns:** (z statistic, held-out gain Σ r [nats]).
     """
@@ -181,12 +186,16 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int) -
         wb = (np.asarray(WB[i]) > 0)[:, None]
         e_cur_all.append(np.where(wa, e_cur_A[i], np.where(wb, e_cur_B[i], 0.0)))
         e_c_all.append(np.where(wa, e_c_A[i], np.where(wb, e_c_B[i], 0.0)))
-    return dm_statistic(e_cur_all, e_c_all, psi1s, n_params)
+    return dm_statistic(e_cur_all, e_c_all, psi1s, n_params, form)
 
 
-def dm_statistic(e_cur, e_c, psi1, n_params: int) -> tuple[float, float]:
+def dm_statistic(e_cur, e_c, psi1, n_params: int, form: str = "wald") -> tuple[float, float]:
     """The Diebold–Mariano statistic of `hac_statistic` from the held-out residuals: `e_cur`, `e_c` sequences of
     (n_f, n_ch) arrays (current model, candidate) in frequency order, `psi1` the ψ₁(K) of each run.
+
+    `form`: `"wald"` — the HAC variance of the fluctuating part a = e_candidate Δ/ψ₁; `"demeaned"` — the HAC
+    variance of the differential r demeaned over all bins (classical Diebold–Mariano; its variance contains the
+    gain itself when the gain is concentrated at a few resonances, which caps z near √(runs × channels)).
 
     **Returns:** (z statistic, held-out gain Σ r [nats]).
     """
@@ -198,7 +207,7 @@ def dm_statistic(e_cur, e_c, psi1, n_params: int) -> tuple[float, float]:
         r = (ecur**2 - ec**2) / (2.0 * p1)
         a = ec * (ecur - ec) / p1
         for c in range(r.shape[1]):
-            x = a[:, c]
+            x = a[:, c] if form == "wald" else r[:, c] - r[:, c].mean()
             n = len(x)
             total += float(np.sum(r[:, c]))
             M = int(math.sqrt(n))
@@ -396,7 +405,8 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             cand_held = held[2 * k] + held[2 * k + 1]
             phi = 0.5 * (_dispersion(zf[3 * k], prob, WB) + _dispersion(zf[3 * k + 1], prob, WA))
             lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
-            zdm, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params)
+            zdm, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params, DM_FORM)
+            zdm_w, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params, "wald")
             zstat = lam
             thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
             thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
@@ -410,11 +420,11 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
                 evidence=(
                     f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
                     f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
-                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g})"
+                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}; Wald-form z = {zdm_w:.1f})"
                 ),
             )
             step_findings.append(f)
-            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f}")
+            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (Wald form {zdm_w:.2f})")
         timing[f"step{step}_crossval"] = time.time() - t0
         findings += step_findings
         sig = [f for f in step_findings if f.significant]
