@@ -663,8 +663,8 @@ def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions(
     ~1e6 (log units) through an eigenvalue floor, rather than an inverse of a singular matrix.
     """
     theta = jnp.asarray(theta)
-    J = np.asarray(jax.jacfwd(obj.residuals)(theta))
-    r = np.asarray(obj.residuals(theta))
+    J = np.asarray(_AOT(jax.jacfwd(obj.residuals))(theta))
+    r = np.asarray(_AOT(obj.residuals)(theta))
     n, P = J.shape
     sigma2 = float(np.sum(r**2) / max(n - P, 1))
     F = (J.T @ J) / (sigma2 * fr.HANN_BIN_CORRELATION)
@@ -677,6 +677,21 @@ def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions(
 
 
 # --- the fit -----------------------------------------------------------------------------------------------------------
+
+
+class _AOT:
+    """`jax.jit(fn)`, compiled ahead of time on the first call's shapes (`lower(...).compile()`) and then called
+    directly. (On the jax 0.10 CPU runtime, calling the plain jitted multi-run, multi-start functions was seen to stall
+    in the dispatch path while the AOT-compiled executable of the same function runs normally.)"""
+
+    def __init__(self, fn):
+        self.jitted = jax.jit(fn)
+        self.compiled = None
+
+    def __call__(self, *args):
+        if self.compiled is None:
+            self.compiled = self.jitted.lower(*args).compile()
+        return self.compiled(*args)
 
 
 class _Progress:
@@ -724,8 +739,8 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
     def logf(theta):
         return jnp.log(fr.tangent_modes(model_with(model, names, theta), T0)[0][idx])
 
-    jac = jax.jit(jax.jacfwd(logf))
-    logf_j = jax.jit(logf)
+    jac = _AOT(jax.jacfwd(logf))
+    logf_j = _AOT(logf)
     theta = np.asarray(theta0, float)
     mu = 1e-2
     for _ in range(iters):
@@ -781,8 +796,8 @@ def fit(
     obj = Objective(model, names, runs, theta0, options, forward)
     n_evals = 0
 
-    spectral = jax.jit(obj.spectral)
-    res_j = jax.jit(obj.residuals)
+    spectral = _AOT(obj.spectral)
+    res_j = _AOT(obj.residuals)
     before_total, before_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(theta0)))
 
     # (1)–(2) peak matching and Levenberg–Marquardt on the eigenfrequencies
@@ -814,7 +829,7 @@ def fit(
     adam = optax.chain(optax.clip_by_global_norm(options.clip_norm), optax.adam(options.adam_lr))
     chunk = max(1, min(20, n_adam))
 
-    @jax.jit
+    @_AOT
     def adam_chunk(thetas, states, k0):
         def one(theta, state, k0):
             def body(carry, k):
@@ -835,13 +850,13 @@ def fit(
         bar = _Progress(n_adam, options.progress, "fit: adam")
         done = 0
         while done < n_adam:
-            thetas, states, vals = adam_chunk(thetas, states, done)
+            thetas, states, vals = adam_chunk(thetas, states, jnp.asarray(done))
             done += chunk
             n_evals += chunk * S
             history.append(float(jnp.min(vals)))
             bar.update(chunk, loss=history[-1])
         bar.close()
-    final = np.asarray(jax.vmap(spectral)(thetas)) + np.asarray(jax.vmap(obj.prior)(thetas))
+    final = np.asarray(_AOT(jax.vmap(obj.total))(thetas))
     n_evals += S
     final = np.where(np.isfinite(final), final, np.inf)
     theta = thetas[int(np.argmin(final))]
@@ -855,7 +870,7 @@ def fit(
     lchunk = 10
     ftol, gtol = float(options.ftol), float(options.gtol)
 
-    @jax.jit
+    @_AOT
     def lbfgs_chunk(carry):
         def cond(c):
             k, _, _, _, small, gnorm, _, _ = c
