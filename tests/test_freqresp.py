@@ -149,11 +149,11 @@ def test_broadband_psd_matches_transient_simulator(rdu1, sims):
 def test_kernel_smoothing_against_brute_force(rdu1):
     """The plan's fine quadrature of a narrow resonance equals a brute-force convolution with the Hann kernel."""
     T, rpm = 0.03, 1680.0  # light load: the freewheel mode near 20 Hz is narrow (ζf ≈ 0.35 Hz ≪ df)
-    fb = np.arange(4, 30) * DF
+    fb = np.arange(5, 30) * DF  # bins whose ±4-bin kernel stays above 0 Hz (the plan drops the negative-frequency image)
     S = np.asarray(fr.response_psd(rdu1, T, rpm, fb, df_hz=DF, fine_below_hz=80.0, oversample=32, include_tones=False))
     nu = np.arange(0.01, 100.0, 0.005)
     Sn = np.asarray(fr.response_psd(rdu1, T, rpm, nu, include_tones=False))
-    ref = np.array([np.trapezoid(Sn * fr._hann_kernel_np((fk - nu) / DF), nu) / DF for fk in fb])
+    ref = np.array([np.trapezoid(Sn * fr._hann_kernel_np((fk - nu) / DF)[:, None], nu, axis=0) / DF for fk in fb])
     np.testing.assert_allclose(S, ref, rtol=2e-2)
 
 
