@@ -34,7 +34,6 @@ from .model.drive_unit import stiffness_matrix as stiffness_matrix  # noqa: E402
 from .batched import batched_modes as batched_modes  # noqa: E402
 from .batched import batched_modes_with_shapes as batched_modes_with_shapes  # noqa: E402
 from .craig_bampton import CraigBamptonBody as CraigBamptonBody  # noqa: E402
-from .craig_bampton import craig_bampton as craig_bampton  # noqa: E402
 from .measurement import Channel as Channel  # noqa: E402
 from .measurement import Measurement as Measurement  # noqa: E402
 from .measurement import read_measurement as read_measurement  # noqa: E402
@@ -46,7 +45,6 @@ from .model.embd import bearing_compliance_model as bearing_compliance_model  # 
 from .model.embd import build_extended as build_extended  # noqa: E402
 from .model.orders import excitation_orders as excitation_orders  # noqa: E402
 from .simulate import SimulationError as SimulationError  # noqa: E402
-from .simulate import simulate as simulate  # noqa: E402
 from .simulate import simulate_like as simulate_like  # noqa: E402
 from .simulate import solve as solve  # noqa: E402
 from .simulate import solve_batch as solve_batch  # noqa: E402
