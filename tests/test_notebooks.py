@@ -26,13 +26,10 @@ def test_stored_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, f"{path.name} has stored outputs"
 
 
-# The fit notebook spends most of its time compiling the fit's objective (tens of seconds on a loaded 2-core
-# machine), so it runs with the slow set: `pytest -m slow tests/test_notebooks.py`.
-_FAST = [p for p in NOTEBOOKS if "fit" not in p.stem]
-_SLOW = [pytest.param(p, marks=pytest.mark.slow) for p in NOTEBOOKS if "fit" in p.stem]
+# Every notebook runs in the default set, on its small sizes (the fit notebook fits one run: ~20 s).
 
 
-@pytest.mark.parametrize("path", _FAST + _SLOW, ids=lambda p: getattr(p, "stem", str(p)))
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: getattr(p, "stem", str(p)))
 def test_notebook_executes(path, tmp_path, monkeypatch):
     from nbclient import NotebookClient
 
