@@ -185,7 +185,12 @@ def main(argv: list[str] | None = None) -> int:
         if hasattr(args, "measurements"):
             args.measurements = expand_measurement_args(args.measurements)
         if hasattr(args, "measurement"):
-            (args.measurement,) = expand_measurement_args([args.measurement])[:1]
+            found = expand_measurement_args([args.measurement])
+            if len(found) != 1:
+                raise InputError(
+                    f"{args.measurement}: names {len(found)} measurement sidecars; expected exactly one MEAS.json."
+                )
+            (args.measurement,) = found
         return int(handler(args) or 0)
     except InputError as exc:
         print(f"torsion-jax {args.command}: {exc}", file=sys.stderr)
