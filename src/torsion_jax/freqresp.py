@@ -42,6 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import linalg as _la
+
 from .model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -303,7 +305,7 @@ def _receptance(M, C, D, omega, rhs):
     """X(ω) = (C − ω²M + iωD)⁻¹ rhs for a batch of ω (n,) and rhs (n, N) or (N,): returns (n, N) complex."""
     A = (C[None] - (omega**2)[:, None, None] * M[None]).astype(jnp.complex128) + 1j * omega[:, None, None] * D[None]
     rhs = jnp.broadcast_to(rhs.astype(jnp.complex128), (omega.shape[0], A.shape[-1]))
-    return jnp.linalg.solve(A, rhs[..., None])[..., 0]
+    return _la.solve(A, rhs)
 
 
 def _quantity_factor(quantities: tuple[str, ...], omega):
@@ -441,7 +443,7 @@ def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D):
     F = jnp.stack([Fl for _, _, Fl in lines])  # (L, N)
     w0 = TWO_PI * f0
     A = (C[None] - (w0**2)[:, None, None] * M[None]).astype(jnp.complex128) + 1j * w0[:, None, None] * D[None]
-    Y = jnp.linalg.solve(A, F[..., None])[..., 0][:, idx] * _quantity_factor(quantities, w0)  # (L, n_ch)
+    Y = _la.solve(A, F.astype(jnp.complex128))[:, idx] * _quantity_factor(quantities, w0)  # (L, n_ch)
     power = 0.5 * jnp.abs(Y) ** 2  # mean square of each sinusoid
     if plan.df_hz is not None:
         df = plan.df_hz

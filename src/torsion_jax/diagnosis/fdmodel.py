@@ -43,6 +43,8 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jax.scipy.stats import norm
 
+from .. import linalg as _la
+
 from ..model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -399,7 +401,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
     def mesh_sigma(kappa):
         def one(f):
             Z = receptance_at(TWO_PI * f, kappa)
-            h = jnp.linalg.solve(Z, jnp.zeros(8).at[0].set(1.0) + 0j)
+            h = _la.solve(Z, jnp.zeros(8).at[0].set(1.0) + 0j)
             return jnp.stack([G[1] @ h, G[3] @ h])
 
         Hd = jax.vmap(one)(fgrid)  # (n, 2) deflection per unit torque
@@ -408,7 +410,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
         w = line_orders(ctx, orders) * w1
 
         def tone(wk, Ak, Bk, tek):
-            x = jnp.linalg.solve(receptance_at(wk, kappa), Ak + 1j * wk * Bk)
+            x = _la.solve(receptance_at(wk, kappa), Ak + 1j * wk * Bk)
             return jnp.stack([G[1] @ x, G[3] @ x]) - tek
 
         dx = jax.vmap(tone)(w, A, B, te)
@@ -435,7 +437,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
     def bb(f):
         omega = TWO_PI * f
         Z = receptance_at(omega, kappa)
-        h = jnp.linalg.solve(Z, jnp.zeros(8).at[0].set(1.0) + 0j)
+        h = _la.solve(Z, jnp.zeros(8).at[0].set(1.0) + 0j)
         return h[out_dofs], omega
 
     h, omega = jax.vmap(bb)(freqs)
@@ -448,7 +450,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
     wk = line_orders(ctx, orders) * w1
 
     def tone(w, Ak, Bk):
-        return jnp.linalg.solve(receptance_at(w, kappa), Ak + 1j * w * Bk)[out_dofs]
+        return _la.solve(receptance_at(w, kappa), Ak + 1j * w * Bk)[out_dofs]
 
     x = jax.vmap(tone)(wk, A, B)  # (n_k, n_ch)
     amp2 = jnp.abs(x) ** 2 * (q[None, :] * wk[:, None] ** 2 + (1.0 - q[None, :]))
