@@ -1,0 +1,115 @@
+"""Benchmark (issue 4): fit all 7 stiffnesses and 7 dampings of RDU-1 to the bundled 4-run campaign.
+
+The bundled `rdu1/campaign` holds 4 steady runs and a ramp-up; the ramp is skipped by `prepare_runs` with its
+stated reason, so one parameter set (14 values, fitted as θ = ln p) is fitted to the 4 steady runs at once.
+Compared in the same process, on the same prepared runs, the same residual vector and the same start
+θ₀ = ln(design values):
+  (a) `torsion_jax.fit.fit` with default `FitOptions` (peak matching, Levenberg–Marquardt on the
+      eigenfrequencies, vmapped adam over 4 starts, L-BFGS), wall time *including* all compilation;
+  (b) `scipy.optimize.least_squares(method="trf", jac="2-point")` on the residual vector
+      `Objective.residuals`, which is jit-compiled once with `jax.jit` (AOT: `lower().compile()`, as `fit` does).
+      So the baseline gets a compiled residual; only its Jacobian is finite-difference (P + 1 residual calls per
+      Jacobian). Default ftol/xtol/gtol 1e-8, `max_nfev` capped so that it ends; residual calls are counted
+      exactly by a wrapper.
+The ratio is conservative: the baseline's time excludes the one-off compile of its residual (printed apart),
+ours includes every compile.
+
+    .venv/bin/python studies/bench_fit.py [--max-nfev N] [--quick]
+
+`--quick`: only the first 2 steady runs and `max_nfev` 300 (a smoke run; not the issue's setup).
+Last line: `ratio: N` = scipy wall time / torsion-jax fit wall time.
+
+Uses `torsion_jax.fit` internals (`_theta0`, `_misfit_from_residuals`, `Objective`) because the baseline must see
+exactly the loss the fit sees; the public API does not expose the residual vector in θ.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize as so
+
+from torsion_jax import fit as tf
+from torsion_jax.cli import expand_measurement_args
+from torsion_jax.measurement import read_measurement, resolve_design_for
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--max-nfev", type=int, default=3000, help="cap on least_squares residual evaluations")
+    ap.add_argument("--quick", action="store_true", help="2 runs, max_nfev 300 (smoke run)")
+    args = ap.parse_args()
+    max_nfev = 300 if args.quick else args.max_nfev
+
+    paths = expand_measurement_args(["rdu1/campaign"])
+    meas = [read_measurement(p) for p in paths]
+    model = resolve_design_for(meas, "rdu1")
+    opts = tf.FitOptions(progress=False)
+    t = time.perf_counter()
+    runs, skipped = tf.prepare_runs(model, meas, opts)
+    prep_s = time.perf_counter() - t
+    if args.quick:
+        runs = runs[:2]
+    names = tf.expand_params(model, ["stiffness.*", "damping.*"])
+    P = len(names)
+    n_res = int(sum(r.psd.size for r in runs))
+    print(f"runs: {len(runs)} steady ({', '.join(r.name for r in runs)}); skipped: {len(skipped)}")
+    for s in skipped:
+        print(f"  skipped: {s}")
+    print(f"parameters: {P} ({', '.join(names)})")
+    print(f"residuals: {n_res}; prepare_runs (Welch of the records, not in either time): {prep_s:.2f} s")
+
+    # (a) torsion-jax fit, compile-inclusive
+    t = time.perf_counter()
+    res = tf.fit(model, None, names, opts, runs=runs)
+    wall_ours = time.perf_counter() - t
+    print(f"torsion-jax fit: {wall_ours:.1f} s wall (FitResult.wall_s {res.wall_s:.1f} s), "
+          f"{res.n_loss_evals} loss(+gradient) evaluations, converged: {res.converged}")
+    print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res.phases.items()))
+
+    # (b) scipy least_squares, 2-point finite-difference Jacobian, on the jit-compiled residual
+    theta0 = tf._theta0(model, names)
+    obj = tf.Objective(model, names, runs, theta0, opts)
+    t = time.perf_counter()
+    res_c = jax.jit(obj.residuals).lower(jnp.asarray(theta0)).compile()
+    r0 = np.asarray(res_c(jnp.asarray(theta0)))
+    compile_sp = time.perf_counter() - t
+    calls = [0]
+
+    def fun(theta):
+        calls[0] += 1
+        return np.asarray(res_c(jnp.asarray(theta)))
+
+    t = time.perf_counter()
+    sp = so.least_squares(fun, theta0, method="trf", jac="2-point", ftol=1e-8, xtol=1e-8, gtol=1e-8,
+                          max_nfev=max_nfev)
+    wall_sp = time.perf_counter() - t
+    sp_before = tf._misfit_from_residuals(runs, r0)[0]
+    sp_after = tf._misfit_from_residuals(runs, sp.fun)[0]
+    print(f"scipy least_squares (trf, 2-point FD Jacobian, jit-compiled residual): {wall_sp:.1f} s wall "
+          f"(+ {compile_sp:.1f} s one-off residual compile, not counted), {calls[0]} residual evaluations "
+          f"(nfev {sp.nfev}, njev {sp.njev}), status {sp.status}: {sp.message}")
+
+    # agreement of the two optima (ln p)
+    d = np.abs(np.log(res.fitted) - sp.x)
+    print(f"max |ln p_torsion-jax - ln p_scipy| = {d.max():.3f} ({names[int(np.argmax(d))]}); "
+          f"loss mean r^2: torsion-jax {float(np.mean(np.asarray(res_c(jnp.log(jnp.asarray(res.fitted))))**2)):.5f}, "
+          f"scipy {float(np.mean(sp.fun**2)):.5f}")
+
+    print()
+    print(f"{'method':<44} {'wall s':>8} {'evals':>8}   misfit before -> after [dB]")
+    print(f"{'torsion-jax fit (compile incl.)':<44} {wall_ours:8.1f} {res.n_loss_evals:8d}   "
+          f"{res.misfit_before_db:.3f} -> {res.misfit_after_db:.3f}")
+    print(f"{'scipy least_squares trf 2-point (jit resid.)':<44} {wall_sp:8.1f} {calls[0]:8d}   "
+          f"{sp_before:.3f} -> {sp_after:.3f}")
+    print(f"target: torsion-jax fit under 60 s on this 2-core machine: "
+          f"{'met' if wall_ours < 60 else 'NOT met'} ({wall_ours:.1f} s)")
+    print(f"ratio: {wall_sp / wall_ours:.1f}")
+
+
+if __name__ == "__main__":
+    main()
