@@ -250,7 +250,7 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
         Pb = P[mask]
         floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
         f_fine, over = _narrow_mode_region(model, [(float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm))], df)
-        plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over)
+        plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
         runs.append(
             RunSpectra(
                 name=meas.name,

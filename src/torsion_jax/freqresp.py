@@ -337,6 +337,9 @@ class PsdPlan:
     - `nodes_hz` (n_n,): frequencies where H is evaluated (all > 0).
     - `index` (n_b, J), `weight` (n_b, J): bin b is Σ_j weight[b, j] S(nodes[index[b, j]]) (weights sum to 1).
     - `line_shape`: `"hann"` (Welch leakage of a tone) or `"bin"` (power/df in the nearest bin).
+    - `phase_noise`, `record_s`: with a record length [s] (and `line_shape="hann"`), the order lines are spread as the
+      rotor-speed fluctuation of the linearised model spreads them (`_wandering_line_shapes`); None: fixed-frequency
+      lines.
     """
 
     freqs_hz: np.ndarray
@@ -345,6 +348,78 @@ class PsdPlan:
     index: np.ndarray
     weight: np.ndarray
     line_shape: str = "hann"
+    phase_noise: bool = True
+    record_s: float | None = None
+
+
+# --- order lines under speed fluctuation ----------------------------------------------------------------------------
+
+_TAU_PER_SEGMENT = 64  # lag samples per Welch segment length: the line shape is exact to ±32 bins around the line
+_N_WANDER_GRID = 600  # log-spaced frequencies for the rotor-angle structure function
+
+
+def _hann_autocorrelation(m: int) -> np.ndarray:
+    """Normalised autocorrelation c(s) of a Hann window at the lags s = j/m of its length, j = 0 … m (c(0) = 1):
+    the lag-domain form of `hann_kernel` (K(u) = ∫ c(s) e^{−2πius} ds)."""
+    n = 256 * m
+    w = np.sin(np.pi * (np.arange(n) + 0.5) / n) ** 2
+    c = np.asarray([np.dot(w[: n - j * 256], w[j * 256 :]) for j in range(m + 1)])
+    return c / c[0]
+
+
+_HANN_AC = _hann_autocorrelation(_TAU_PER_SEGMENT)
+
+
+def rotor_angle_structure(model, M, C, D, tau, *, record_s=None, f_lo=None):
+    """Structure function D_θ(τ) = E[(θ̃(t+τ) − θ̃(t))²] of the rotor-angle fluctuation θ̃ driven by the motor-torque
+    noise [rad²], for lags `tau` (n,) [s]: ∫ S_θ(f) · 2(1 − cos 2πfτ) df with S_θ = |H_rotor(ω)|² S_T / ω² the
+    one-sided angle PSD of the linearised model (the rigid-body mode held by the bench load makes S_θ ∝ 1/f² at low
+    frequency: the speed wanders and the phase of every order line diffuses). Speed components slower than the record
+    (`record_s`) are part of the measured mean speed, which places the lines, so S_θ is high-passed at 1/record_s
+    (first order, (f/f_r)²/(1 + (f/f_r)²)); this also stands for a record that starts from a steady speed. Trapezoid on
+    a log grid."""
+    ex = model.excitation
+    B = ex.noise_bandwidth_hz
+    lo = f_lo if f_lo is not None else 1e-5 * B
+    fg = jnp.exp(jnp.linspace(jnp.log(lo), jnp.log(B), _N_WANDER_GRID))
+    wg = TWO_PI * fg
+    N = M.shape[0]
+    r = _dof_index(model, "rotor")
+    b = jnp.zeros(N).at[r].set(1.0)
+    h = _receptance(M, C, D, wg, b)[:, r]  # angle per unit torque
+    S = jnp.abs(h) ** 2 * _noise_psd(model, fg)  # one-sided angle PSD [rad²/Hz]
+    if record_s is not None:
+        x2 = (fg * record_s) ** 2
+        S = S * x2 / (1.0 + x2)
+    integrand = S[None, :] * 2.0 * (1.0 - jnp.cos(wg[None, :] * tau[:, None]))  # (n, n_g)
+    dfg = jnp.diff(fg)
+    return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
+
+
+def _wandering_line_shapes(model, M, C, D, f, f0, order, df, record_s=None):
+    """(n_b, L) Welch-expected PSD shape [1/Hz] of unit-power order lines whose phase follows o·θ̃(t).
+
+    For a line A cos(2πf₀t + o θ̃(t)) with Gaussian θ̃ the autocorrelation is (A²/2) cos(2πf₀τ) exp(−o² D_θ(τ)/2);
+    a Welch (Hann) estimate sees it multiplied by the window autocorrelation c(τ/T), T = 1/df, so the expected line is
+    (A²/2) ∫ c(τ/T) exp(−o² D_θ(τ)/2) cos(2π(f − f₀)τ) dτ (+ its negative-frequency image). Without speed
+    fluctuation (D_θ = 0) this is exactly the Hann kernel K((f − f₀)/df)/df; with it, the line keeps its power and
+    spreads into skirts whose width grows with the order and with the speed wander (light bench load)."""
+    m = _TAU_PER_SEGMENT
+    T = 1.0 / df
+    tau = jnp.arange(m + 1) * (T / m)  # 0 … T
+    Dth = rotor_angle_structure(model, M, C, D, tau[1:], record_s=record_s)
+    Dth = jnp.concatenate([jnp.zeros(1), Dth])
+    g = jnp.asarray(_HANN_AC)[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
+    wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)  # even function: τ = 0 once, ±τ_j twice
+    # lag sampling T/m aliases the shape with period m·df: only ±m/2 bins around each line are computed
+    def shape_at(nu):  # nu (n_b, L) offset from the line [Hz]
+        ph = TWO_PI * nu[..., None] * tau  # (n_b, L, m+1)
+        val = jnp.sum(g[None] * wts * jnp.cos(ph), axis=-1)
+        return jnp.where(jnp.abs(nu) < 0.5 * m * df, val, 0.0)
+
+    nu = f[:, None] - f0[None, :]
+    nui = f[:, None] + f0[None, :]
+    return shape_at(nu) + shape_at(nui)
 
 
 def make_plan(
@@ -355,6 +430,7 @@ def make_plan(
     oversample: int = 8,
     half_width_bins: int = 4,
     line_shape: str = "hann",
+    record_s: float | None = None,
 ) -> PsdPlan:
     """Build a `PsdPlan`: bins below `fine_below_hz` integrate S against the Hann kernel K on a grid of spacing
     df/`oversample` over ±`half_width_bins` bins (for resonances narrower than a few bins); other bins take S at the
@@ -371,7 +447,8 @@ def make_plan(
     if line_shape not in ("hann", "bin"):
         raise ValueError(f"line_shape {line_shape!r}; expected 'hann' or 'bin'")
     if df_hz is None or fine_below_hz <= 0.0:
-        return PsdPlan(f, df_hz, f.copy(), np.arange(f.size)[:, None], np.ones((f.size, 1)), line_shape)
+        return PsdPlan(f, df_hz, f.copy(), np.arange(f.size)[:, None], np.ones((f.size, 1)), line_shape,
+                       record_s=record_s)
     fine = f < fine_below_hz
     n_fine = int(fine.sum())
     u = np.arange(-half_width_bins * oversample, half_width_bins * oversample + 1) / oversample
@@ -397,7 +474,7 @@ def make_plan(
             w = _hann_kernel_np(u) * (grid[ks - k0] > 0.0)
             index[b] = base + ks - k0
             weight[b] = w / w.sum()
-    return PsdPlan(f, df_hz, np.concatenate(nodes), index, weight, line_shape)
+    return PsdPlan(f, df_hz, np.concatenate(nodes), index, weight, line_shape, record_s=record_s)
 
 
 def psd_from_plan(
@@ -450,9 +527,13 @@ def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D):
     else:
         df = float(np.median(np.diff(plan.freqs_hz))) if plan.freqs_hz.size > 1 else 1.0
     if plan.line_shape == "hann" and plan.df_hz is not None:
-        u = (f[:, None] - f0[None, :]) / df
-        ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
-        shape = (hann_kernel(u) + hann_kernel(ui)) / df  # (n_b, L)
+        if plan.phase_noise and plan.record_s is not None:
+            order = f0 / (rpm / 60.0)  # every known line is an order of the rotor speed
+            shape = _wandering_line_shapes(model, M, C, D, f, f0, order, df, plan.record_s)
+        else:
+            u = (f[:, None] - f0[None, :]) / df
+            ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
+            shape = (hann_kernel(u) + hann_kernel(ui)) / df  # (n_b, L)
     else:
         nearest = jnp.argmin(jnp.abs(f[:, None] - f0[None, :]), axis=0)  # (L,)
         inside = (f0 >= f[0] - 0.5 * df) & (f0 <= f[-1] + 0.5 * df)
@@ -473,6 +554,7 @@ def response_psd(
     fine_below_hz: float | None = None,
     oversample: int = 8,
     line_shape: str = "hann",
+    record_s: float | None = None,
 ):
     """One-sided PSD of the linear(ised) model response to the known excitations.
 
@@ -489,12 +571,14 @@ def response_psd(
     - `dofs`: DOF names of the output channels; `quantity`: `"angular_velocity"` or `"angle"`, or one per DOF.
     - `df_hz`: Welch bin width fs/nperseg [Hz] or None; `include_tones`: add the order lines.
     - `fine_below_hz`: bins below this are kernel-smoothed (default: 0 — no broadband smoothing).
-    - `oversample`, `line_shape`: see `make_plan`.
+    - `oversample`, `line_shape`, `record_s`: see `make_plan` (`record_s`, the record length [s], turns on the
+      speed-fluctuation broadening of the lines).
 
     **Returns:** array (n_f, n_ch) [(rad/s)²/Hz or rad²/Hz]. Pure JAX in the model (jit, grad, vmap over models).
     """
     plan = make_plan(
-        freqs_hz, df_hz, fine_below_hz=fine_below_hz or 0.0, oversample=oversample, line_shape=line_shape
+        freqs_hz, df_hz, fine_below_hz=fine_below_hz or 0.0, oversample=oversample, line_shape=line_shape,
+        record_s=record_s,
     )
     return psd_from_plan(model, motor_torque_Nm, rotor_speed_rpm, plan, tuple(dofs), quantity, include_tones)
 
