@@ -33,7 +33,8 @@ def lu_factor(A):
     """
     N = A.shape[-1]
     batch = A.shape[:-2]
-    rows = jnp.arange(N)
+    lead = (1,) * len(batch)
+    rows = jnp.arange(N).reshape(lead + (N,))  # (1…, N): explicit ranks (works under rank_promotion="raise")
     perm0 = jnp.broadcast_to(rows, batch + (N,))
     tiny = jnp.finfo(jnp.abs(A).dtype).tiny
 
@@ -41,23 +42,23 @@ def lu_factor(A):
         LU, perm = carry
         colk = jnp.take(LU, k, axis=-1)  # (..., N)
         p = jnp.argmax(jnp.where(rows >= k, jnp.abs(colk), -1.0), axis=-1)  # (...,)
-        sel_p = rows == p[..., None]
-        sel_k = rows == k
+        sel_p = rows == p[..., None]  # (..., N) one-hot of the pivot row
+        sel_k = rows == k  # (1…, N)
         row_k = jnp.take(LU, k, axis=-2)
         row_p = jnp.sum(jnp.where(sel_p[..., :, None], LU, 0), axis=-2)
         LU = jnp.where(sel_p[..., :, None], row_k[..., None, :], LU)
-        LU = jnp.where(sel_k[:, None], row_p[..., None, :], LU)
+        LU = jnp.where(sel_k[..., :, None], row_p[..., None, :], LU)
         perm_k = jnp.take(perm, k, axis=-1)
         perm_p = jnp.sum(jnp.where(sel_p, perm, 0), axis=-1)
         perm = jnp.where(sel_p, perm_k[..., None], perm)
         perm = jnp.where(sel_k, perm_p[..., None], perm)
         piv = jnp.take(row_p, k, axis=-1)
         piv = jnp.where(piv == 0, tiny, piv)
-        below = rows > k
+        below = rows > k  # (1…, N)
         l = jnp.where(below, jnp.take(LU, k, axis=-1) / piv[..., None], 0)  # (..., N) multipliers
-        urow = jnp.where(rows > k, row_p, 0)  # (..., N) pivot row right of the pivot
+        urow = jnp.where(below, row_p, 0)  # (..., N) pivot row right of the pivot
         LU = LU - l[..., :, None] * urow[..., None, :]
-        LU = jnp.where(below[:, None] & sel_k[None, :], l[..., :, None], LU)
+        LU = jnp.where(below[..., :, None] & sel_k[..., None, :], l[..., :, None], LU)
         return LU, perm
 
     LU, perm = jax.lax.fori_loop(0, N - 1, step, (A, perm0))
@@ -72,7 +73,8 @@ def _apply_perm(perm, b):
 def _forward(LU, y, unit: bool, lower: bool):
     """Triangular solve with the packed factors: lower (unit diagonal) or upper, rhs y (..., N, K)."""
     N = LU.shape[-1]
-    cols = jnp.arange(N)
+    cols = jnp.arange(N).reshape((1,) * (LU.ndim - 2) + (N,))
+    rows_k = jnp.arange(N).reshape((1,) * (LU.ndim - 2) + (N, 1))
 
     def step(t, x):
         i = t if lower else N - 1 - t
@@ -81,7 +83,7 @@ def _forward(LU, y, unit: bool, lower: bool):
         acc = jnp.take(y, i, axis=-2) - jnp.einsum("...j,...jk->...k", jnp.where(mask, row, 0), x)
         if not unit:
             acc = acc / jnp.take(row, i, axis=-1)[..., None]
-        return jnp.where((cols == i)[:, None], acc[..., None, :], x)
+        return jnp.where(rows_k == i, acc[..., None, :], x)
 
     return jax.lax.fori_loop(0, N, step, jnp.zeros_like(y))
 
