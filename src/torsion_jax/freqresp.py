@@ -413,7 +413,7 @@ def _wandering_line_shapes(model, M, C, D, f, f0, order, df, record_s=None):
     wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)  # even function: τ = 0 once, ±τ_j twice
     # lag sampling T/m aliases the shape with period m·df: only ±m/2 bins around each line are computed
     def shape_at(nu):  # nu (n_b, L) offset from the line [Hz]
-        ph = TWO_PI * nu[..., None] * tau  # (n_b, L, m+1)
+        ph = TWO_PI * nu[..., None] * tau[None, None, :]  # (n_b, L, m+1)
         val = jnp.sum(g[None] * wts[None, None, :] * jnp.cos(ph), axis=-1)
         return jnp.where(jnp.abs(nu) < 0.5 * m * df, val, 0.0)
 
