@@ -221,3 +221,26 @@ def test_linearized_nonlinear_freewheel_uses_tangent():
         np.testing.assert_allclose(np.asarray(C), G.T @ (np.asarray(k_t)[:, None] * G), rtol=1e-12)
     # the tangent stiffens with load
     assert float(fr.element_tangents(model, 4.0)[0][4]) > float(fr.element_tangents(model, 0.5)[0][4])
+
+
+# --- order lines under rotor-speed fluctuation --------------------------------------------------------------------
+
+
+def test_wandering_lines_reduce_to_hann_lines_without_noise_and_keep_line_power(rdu1):
+    """Without motor noise the speed does not wander: the lag-domain line shape equals the Hann-kernel line bin for
+    bin. With noise (light load: weak bench damping, strong wander) every line keeps its power and spreads."""
+    f = np.arange(1, 1200) * 2.5
+    quiet = tj.set_params(rdu1, {"excitation.motor_torque_noise_Nm": 1e-12})
+    fixed = fr.psd_from_plan(quiet, 0.03, 1680.0, fr.make_plan(f, 2.5))
+    wander = fr.psd_from_plan(quiet, 0.03, 1680.0, fr.make_plan(f, 2.5, record_s=2.0))
+    # (the lag-domain shape is computed within ±32 bins of a line; the Hann tails beyond are < 1e-8 of its peak)
+    np.testing.assert_allclose(np.asarray(wander), np.asarray(fixed), rtol=1e-6, atol=1e-8 * float(np.max(fixed)))
+    bb = fr.psd_from_plan(rdu1, 0.03, 1680.0, fr.make_plan(f, 2.5), include_tones=False)
+    fixed = fr.psd_from_plan(rdu1, 0.03, 1680.0, fr.make_plan(f, 2.5)) - bb
+    wander = fr.psd_from_plan(rdu1, 0.03, 1680.0, fr.make_plan(f, 2.5, record_s=2.0)) - bb
+    np.testing.assert_allclose(np.sum(wander, 0), np.sum(fixed, 0), rtol=1e-3)
+    # the mesh1 fundamental (a high order of the rotor) loses peak height to its skirts
+    f_mesh = float(rdu1.teeth.pinion1) * 1680.0 / 60.0
+    k = int(np.argmin(np.abs(f - f_mesh)))
+    assert float(wander[k, 1]) < 0.9 * float(fixed[k, 1])
+    assert float(wander[k + 6, 1]) > 10.0 * float(fixed[k + 6, 1])

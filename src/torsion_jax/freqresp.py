@@ -396,14 +396,18 @@ def rotor_angle_structure(model, M, C, D, tau, *, record_s=None, f_lo=None):
     return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
 
 
-def _wandering_line_shapes(model, M, C, D, f, f0, order, df, record_s=None):
-    """(n_b, L) Welch-expected PSD shape [1/Hz] of unit-power order lines whose phase follows o·θ̃(t).
+def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
+    """(n_b, n_ch) Welch-expected PSD of order lines of mean-square `power` (L, n_ch) whose phase follows o·θ̃(t).
 
     For a line A cos(2πf₀t + o θ̃(t)) with Gaussian θ̃ the autocorrelation is (A²/2) cos(2πf₀τ) exp(−o² D_θ(τ)/2);
     a Welch (Hann) estimate sees it multiplied by the window autocorrelation c(τ/T), T = 1/df, so the expected line is
     (A²/2) ∫ c(τ/T) exp(−o² D_θ(τ)/2) cos(2π(f − f₀)τ) dτ (+ its negative-frequency image). Without speed
     fluctuation (D_θ = 0) this is exactly the Hann kernel K((f − f₀)/df)/df; with it, the line keeps its power and
-    spreads into skirts whose width grows with the order and with the speed wander (light bench load)."""
+    spreads into skirts whose width grows with the order and with the speed wander (light bench load).
+
+    The lags are sampled at T/m, which makes the computed shape periodic in m·df: it is evaluated only on the bins
+    within ±m/2 bins of each line (and of its image), found by `searchsorted`, and scattered into the bins.
+    """
     m = _TAU_PER_SEGMENT
     T = 1.0 / df
     tau = jnp.arange(m + 1) * (T / m)  # 0 … T
@@ -411,15 +415,22 @@ def _wandering_line_shapes(model, M, C, D, f, f0, order, df, record_s=None):
     Dth = jnp.concatenate([jnp.zeros(1), Dth])
     g = jnp.asarray(_HANN_AC)[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
     wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)  # even function: τ = 0 once, ±τ_j twice
-    # lag sampling T/m aliases the shape with period m·df: only ±m/2 bins around each line are computed
-    def shape_at(nu):  # nu (n_b, L) offset from the line [Hz]
-        ph = TWO_PI * nu[..., None] * tau[None, None, :]  # (n_b, L, m+1)
-        val = jnp.sum(g[None] * wts[None, None, :] * jnp.cos(ph), axis=-1)
-        return jnp.where(jnp.abs(nu) < 0.5 * m * df, val, 0.0)
-
-    nu = f[:, None] - f0[None, :]
-    nui = f[:, None] + f0[None, :]
-    return shape_at(nu) + shape_at(nui)
+    half = 0.5 * m * df
+    n_b = f.shape[0]
+    win = jnp.arange(m + 1)[None, :]
+    out = jnp.zeros((n_b, power.shape[1]))
+    for centre in (f0, -f0):  # the line and its negative-frequency image
+        start = jnp.searchsorted(f, centre - half)  # (L,)
+        ib = start[:, None] + win  # (L, m+1): covers every bin in [centre − half, centre + half]
+        ok = ib < n_b
+        ibc = jnp.where(ok, ib, n_b - 1)
+        nu = f[ibc] - centre[:, None]  # (L, m+1)
+        ph = TWO_PI * nu[..., None] * tau[None, None, :]  # (L, m+1, m+1)
+        val = jnp.sum(g[:, None, :] * wts[None, None, :] * jnp.cos(ph), axis=-1)
+        val = jnp.where(ok & (jnp.abs(nu) < half), val, 0.0)  # (L, m+1)
+        contrib = val[:, :, None] * power[:, None, :]  # (L, m+1, n_ch)
+        out = out.at[ibc.reshape(-1)].add(contrib.reshape(-1, power.shape[1]))
+    return out
 
 
 def make_plan(
@@ -529,7 +540,7 @@ def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D):
     if plan.line_shape == "hann" and plan.df_hz is not None:
         if plan.phase_noise and plan.record_s is not None:
             order = f0 / (rpm / 60.0)  # every known line is an order of the rotor speed
-            shape = _wandering_line_shapes(model, M, C, D, f, f0, order, df, plan.record_s)
+            return _wandering_lines(model, M, C, D, f, f0, order, df, power, plan.record_s)
         else:
             u = (f[:, None] - f0[None, :]) / df
             ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
