@@ -99,7 +99,7 @@ class FitOptions:
     prior_tolerance: float | None = None
     n_starts: int = 4
     start_spread: float = 0.1
-    adam_steps: int = 120
+    adam_steps: int = 40
     adam_lr: float = 0.02
     clip_norm: float = 1.0
     peak_weight: float = 1.0
