@@ -681,8 +681,8 @@ def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions(
 
 class _AOT:
     """`jax.jit(fn)`, compiled ahead of time on the first call's shapes (`lower(...).compile()`) and then called
-    directly. (On the jax 0.10 CPU runtime, calling the plain jitted multi-run, multi-start functions was seen to stall
-    in the dispatch path while the AOT-compiled executable of the same function runs normally.)"""
+    directly (one compile per fit function, no retrace on later calls). The stalls once seen in multi-run fits were a
+    deadlock of jaxlib's batched LAPACK kernels, removed by `torsion_jax.linalg.solve` (see that module)."""
 
     def __init__(self, fn):
         self.jitted = jax.jit(fn)
