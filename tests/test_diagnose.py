@@ -33,6 +33,78 @@ def test_hann_kernel_equals_scipy_welch_of_a_sinusoid():
     assert abs(np.sum(model) * fs / L / (0.5 * a**2) - 1) < 1e-3
 
 
+def test_wandering_line_kernel_without_wander_is_the_hann_kernel():
+    """D_θ = 0: the lag-domain line shape (freqresp's Hann autocorrelation) is the DTFT Hann kernel over ±m/2 bins."""
+    from torsion_jax.freqresp import _TAU_PER_SEGMENT as m
+
+    fs, L = 10240.0, 2048
+    T = L / fs
+    fk = jnp.asarray([1234.567, 300.3, 37.0])
+    f = jnp.arange(0.0, 4000.0, fs / L)
+    o = jnp.asarray([1.0, 11.0, 66.0])
+    zero = jnp.zeros(m + 1)
+    k_w = fd.wandering_line_kernel(f[:, None] - fk[None, :], o, zero, T) + fd.wandering_line_kernel(
+        f[:, None] + fk[None, :], o, zero, T)
+    k_h = fd.hann_kernel(f[:, None] - fk[None, :], L, fs) + fd.hann_kernel(f[:, None] + fk[None, :], L, fs)
+    peak = float(jnp.max(k_h))
+    # measured 6.8e-12 of the peak (the Hann tail beyond ±32 bins, cut off, is below 1e-11 of the peak)
+    assert float(jnp.max(jnp.abs(k_w - k_h))) < 1e-9 * peak
+
+
+def test_wandering_line_kernel_of_a_wandering_speed_matches_welch():
+    """A sinusoid whose frequency wanders as an Ornstein–Uhlenbeck process (the rigid-body mode driven by white torque
+    noise and held by a viscous load), D(τ) = 2σ²τ_c²(τ/τ_c − 1 + e^{−τ/τ_c}): the Welch average of a long record
+    against the kernel, and its power. (Measured over seeds 5–7: bin ratios within 13 %, their mean within 1.7 %; a
+    Wiener phase, D ∝ |τ|, would show the lag sampling's aliasing, +6–10 % at ±12 bins, but is not the model's case.)"""
+    from torsion_jax.freqresp import _TAU_PER_SEGMENT as m
+
+    rng = np.random.default_rng(5)
+    fs, L, f0, a, sw, tc = 2048.0, 512, 400.3, 1.0, 40.0, 0.05
+    n = 600 * L
+    rho = math.exp(-1.0 / (fs * tc))
+    w = scipy.signal.lfilter([1.0], [1.0, -rho], rng.normal(0.0, sw * math.sqrt(1 - rho**2), n))
+    x = a * np.cos(2 * np.pi * f0 * np.arange(n) / fs + np.cumsum(w) / fs)
+    f, P = scipy.signal.welch(x, fs=fs, window="hann", nperseg=L, noverlap=L // 2, detrend=False)
+    T = L / fs
+    tau = np.arange(m + 1) * (T / m)
+    Dth = jnp.asarray(2 * sw**2 * tc**2 * (tau / tc - 1 + np.exp(-tau / tc)))
+    one = jnp.ones(1)
+    model = 0.5 * a**2 * np.asarray(fd.wandering_line_kernel(jnp.asarray(f - f0)[:, None], one, Dth, T)
+                                    + fd.wandering_line_kernel(jnp.asarray(f + f0)[:, None], one, Dth, T))[:, 0]
+    near = np.abs(f - f0) < 12 * fs / L
+    r = model[near] / P[near]
+    assert abs(r.mean() - 1) < 0.05 and np.abs(r - 1).max() < 0.25, r
+    assert abs(np.sum(model) * fs / L / (0.5 * a**2) - 1) < 2e-3
+    # broader than the fixed line: the peak bin is well below the Hann kernel's (0.40 of it here)
+    hann = 0.5 * a**2 * np.asarray(fd.hann_kernel(jnp.asarray(f - f0), L, fs))
+    assert model.max() < 0.6 * hann.max()
+
+
+def test_rotor_angle_structure_matches_freqresp(rdu1):
+    """fdmodel's D_θ from its own receptance at the design parameters equals freqresp's from the linearised model."""
+    from torsion_jax import freqresp as fr
+    from torsion_jax.linalg import solve
+
+    ctx = fd.make_context(rdu1)
+    th = fd.neutral_theta(len(ctx.emag))
+    J, c, d = fd.apply_base(rdu1, th)
+    T_seg, rec = 0.2, 2.0
+    tau = jnp.arange(fr._TAU_PER_SEGMENT + 1) * (T_seg / fr._TAU_PER_SEGMENT)
+    for T_in, rpm in ((1.0, 1680.0), (12.0, 3000.0)):
+        b_load = T_in * ctx.ratio**2 / (rpm * math.pi / 30.0)
+
+        def rotor_h(om):
+            kel = fd._element_dyn_stiffness(th, ctx, c, d, jnp.ones(2), 1.0, om)
+            return solve(fd._receptance(J, kel, d, ctx.G, b_load, om), jnp.zeros(8).at[0].set(1.0) + 0j)[0]
+
+        D_fd = fd.rotor_angle_structure(rotor_h, ctx.noise_rms**2 / ctx.noise_bw, ctx.noise_bw, rec, tau)
+        M, C, D = fr.linearized(rdu1, T_in, rpm)
+        D_fr = fr.rotor_angle_structure(rdu1, M, C, D, tau[1:], record_s=rec)
+        assert float(D_fd[0]) == 0.0
+        # measured 3e-9 relative
+        np.testing.assert_allclose(np.asarray(D_fd[1:]), np.asarray(D_fr), rtol=1e-6)
+
+
 def test_window_statistics_match_monte_carlo_and_closed_form():
     L, n = 256, 256 * 16
     k_eff, c_bins, K = cp.window_statistics(L, n)

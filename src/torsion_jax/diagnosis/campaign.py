@@ -158,6 +158,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
         motor_torque=jnp.asarray(float(meas.motor_torque_Nm)),
         rotor_speed=jnp.asarray(w1),
         fs=jnp.asarray(fs),
+        record_s=jnp.asarray(n / fs),
         nperseg=L,
         out_dofs=tuple(DOFS.index(d) for d in dofs),
         velocity=tuple(q == "angular_velocity" for q in qs),
