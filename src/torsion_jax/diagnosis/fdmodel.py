@@ -11,7 +11,7 @@ with H(ω) = (C_t(ω) − ω² M + iω D_t)⁻¹ the receptance of the tangent m
 F_k the complex force amplitude of the tonal line k (an order of the rotor speed) and W the DTFT of the Welch window,
 so that a line is spread over the bins exactly as Welch spreads a sinusoid. Lines of the same order add coherently.
 
-Every line is an order o of the rotor speed, and the rotor speed wanders (the motor-torque noise drives the rigid-body
+With `LINE_WANDER` (off by default, see there): every line is an order o of the rotor speed, and the rotor speed wanders (the motor-torque noise drives the rigid-body
 mode, held only by the viscous bench load — weakly at light load), so each line is phase-modulated by o·θ̃(t). Its
 Welch-expected shape replaces |W|²: Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2π(f − f_k)τ_j) (+ image), with c the
 Hann window autocorrelation, T = nperseg/f_s and D_θ the rotor-angle structure function of the same tangent model
@@ -231,6 +231,14 @@ def rotor_angle_structure(rotor_receptance, S_T, noise_bw, record_s, tau):
     integrand = S[None, :] * 2.0 * (1.0 - jnp.cos(wg[None, :] * tau[:, None]))  # (n, n_g)
     dfg = jnp.diff(fg)
     return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
+
+
+# Lines spread by the rotor-speed wander (as the fit's forward model does). OFF in the diagnosis for now, measured
+# on the hidden-effect tests (tests/test_diagnose.py) with it on: freewheel_nonlinear_stiffness becomes found (its
+# strict xfail passes), but bearing_compliance then also accepts a spurious parameter_error damping.mesh1, and the
+# diagnosis is about 2× slower (the dense n_f × n_k × 65 lag sum; freqresp evaluates only ±32 bins per line).
+# Static: read when the likelihood is traced. See docs/diagnose.md.
+LINE_WANDER = False
 
 
 # --- the model ------------------------------------------------------------------------------------------------------
@@ -502,6 +510,11 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
     x = jax.vmap(tone)(wk, A, B)  # (n_k, n_ch)
     amp2 = jnp.abs(x) ** 2 * (q[None, :] * wk[:, None] ** 2 + (1.0 - q[None, :]))
     fk = wk / TWO_PI
+    if not LINE_WANDER:
+        L = run.nperseg
+        nu = freqs[:, None] - fk[None, :]
+        kern = hann_kernel(nu, L, run.fs) + hann_kernel(freqs[:, None] + fk[None, :], L, run.fs)  # (n_f, n_k)
+        return S + 0.5 * kern @ amp2
     # every line is an order of the rotor speed, so its phase wanders with o·θ̃ (the rotor-speed fluctuation of the
     # tangent model, held only by the bench load): the Welch-expected line shape (freqresp._wandering_line_shapes)
     T_seg = run.nperseg / run.fs
