@@ -338,7 +338,7 @@ class PsdPlan:
     - `index` (n_b, J), `weight` (n_b, J): bin b is Σ_j weight[b, j] S(nodes[index[b, j]]) (weights sum to 1).
     - `line_shape`: `"hann"` (Welch leakage of a tone) or `"bin"` (power/df in the nearest bin).
     - `phase_noise`, `record_s`: with a record length [s] (and `line_shape="hann"`), the order lines are spread as the
-      rotor-speed fluctuation of the linearised model spreads them (`_wandering_line_shapes`); None: fixed-frequency
+      rotor-speed fluctuation of the linearised model spreads them (`_wandering_lines`); None: fixed-frequency
       lines.
     """
 
@@ -370,30 +370,50 @@ def _hann_autocorrelation(m: int) -> np.ndarray:
 _HANN_AC = _hann_autocorrelation(_TAU_PER_SEGMENT)
 
 
-def rotor_angle_structure(model, M, C, D, tau, *, record_s=None, f_lo=None):
+def wander_grid(noise_bandwidth_hz):
+    """Log-spaced frequencies 10⁻⁵ B … B [Hz] on which the rotor-angle structure function is integrated."""
+    B = noise_bandwidth_hz
+    return jnp.exp(jnp.linspace(jnp.log(1e-5 * B), jnp.log(B), _N_WANDER_GRID))
+
+
+def structure_from_angle_psd(fg, S, tau, record_s=None):
+    """D_θ(τ) = ∫ S_θ(f) · 2(1 − cos 2πfτ) df [rad²] at the lags `tau` (n,) [s] from a one-sided angle PSD `S` on the
+    grid `fg` (`wander_grid`), trapezoid. Speed components slower than the record (`record_s`) are part of the
+    measured mean speed, which places the lines, so S_θ is high-passed at 1/record_s (first order,
+    (f/f_r)²/(1 + (f/f_r)²)); this also stands for a record that starts from a steady speed."""
+    if record_s is not None:
+        x2 = (fg * record_s) ** 2
+        S = S * x2 / (1.0 + x2)
+    wg = TWO_PI * fg
+    integrand = S[None, :] * 2.0 * (1.0 - jnp.cos(wg[None, :] * tau[:, None]))  # (n, n_g)
+    dfg = jnp.diff(fg)
+    return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
+
+
+def lag_line_weights(order, Dth, T):
+    """Lags τ_j = j T/m (j = 0 … m, T the Welch segment length [s]) and the (L, m+1) weights of the Welch-expected
+    wandering line, w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) (trapezoid: τ = 0 once, ±τ_j twice), so that the line shape at
+    an offset ν is Σ_j weight_j cos(2πντ_j). `Dth` (m+1,) is D_θ at those lags, `order` (L,) the line orders."""
+    m = _TAU_PER_SEGMENT
+    tau = jnp.arange(m + 1) * (T / m)
+    wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)
+    g = jnp.asarray(_HANN_AC)[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
+    return tau, g * wts[None, :]
+
+
+def rotor_angle_structure(model, M, C, D, tau, *, record_s=None):
     """Structure function D_θ(τ) = E[(θ̃(t+τ) − θ̃(t))²] of the rotor-angle fluctuation θ̃ driven by the motor-torque
-    noise [rad²], for lags `tau` (n,) [s]: ∫ S_θ(f) · 2(1 − cos 2πfτ) df with S_θ = |H_rotor(ω)|² S_T / ω² the
-    one-sided angle PSD of the linearised model (the rigid-body mode held by the bench load makes S_θ ∝ 1/f² at low
-    frequency: the speed wanders and the phase of every order line diffuses). Speed components slower than the record
-    (`record_s`) are part of the measured mean speed, which places the lines, so S_θ is high-passed at 1/record_s
-    (first order, (f/f_r)²/(1 + (f/f_r)²)); this also stands for a record that starts from a steady speed. Trapezoid on
-    a log grid."""
-    ex = model.excitation
-    B = ex.noise_bandwidth_hz
-    lo = f_lo if f_lo is not None else 1e-5 * B
-    fg = jnp.exp(jnp.linspace(jnp.log(lo), jnp.log(B), _N_WANDER_GRID))
+    noise [rad²], for lags `tau` (n,) [s], with S_θ = |H_rotor(ω)|² S_T the one-sided angle PSD of the linearised
+    model (H the rotor angle per unit rotor torque; the rigid-body mode held by the bench load makes S_θ ∝ 1/f² at
+    low frequency: the speed wanders and the phase of every order line diffuses). See `structure_from_angle_psd`."""
+    fg = wander_grid(model.excitation.noise_bandwidth_hz)
     wg = TWO_PI * fg
     N = M.shape[0]
     r = _dof_index(model, "rotor")
     b = jnp.zeros(N).at[r].set(1.0)
     h = _receptance(M, C, D, wg, b)[:, r]  # angle per unit torque
     S = jnp.abs(h) ** 2 * _noise_psd(model, fg)  # one-sided angle PSD [rad²/Hz]
-    if record_s is not None:
-        x2 = (fg * record_s) ** 2
-        S = S * x2 / (1.0 + x2)
-    integrand = S[None, :] * 2.0 * (1.0 - jnp.cos(wg[None, :] * tau[:, None]))  # (n, n_g)
-    dfg = jnp.diff(fg)
-    return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
+    return structure_from_angle_psd(fg, S, tau, record_s)
 
 
 def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
@@ -413,8 +433,7 @@ def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
     tau = jnp.arange(m + 1) * (T / m)  # 0 … T
     Dth = rotor_angle_structure(model, M, C, D, tau[1:], record_s=record_s)
     Dth = jnp.concatenate([jnp.zeros(1), Dth])
-    g = jnp.asarray(_HANN_AC)[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
-    wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)  # even function: τ = 0 once, ±τ_j twice
+    tau, gw = lag_line_weights(order, Dth, T)  # (L, m+1)
     half = 0.5 * m * df
     n_b = f.shape[0]
     win = jnp.arange(m + 1)[None, :]
@@ -426,7 +445,7 @@ def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
         ibc = jnp.where(ok, ib, n_b - 1)
         nu = f[ibc] - centre[:, None]  # (L, m+1)
         ph = TWO_PI * nu[..., None] * tau[None, None, :]  # (L, m+1, m+1)
-        val = jnp.sum(g[:, None, :] * wts[None, None, :] * jnp.cos(ph), axis=-1)
+        val = jnp.sum(gw[:, None, :] * jnp.cos(ph), axis=-1)
         val = jnp.where(ok & (jnp.abs(nu) < half), val, 0.0)  # (L, m+1)
         contrib = val[:, :, None] * power[:, None, :]  # (L, m+1, n_ch)
         out = out.at[ibc.reshape(-1)].add(contrib.reshape(-1, power.shape[1]))

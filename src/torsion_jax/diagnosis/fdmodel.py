@@ -11,8 +11,9 @@ with H(ω) = (C_t(ω) − ω² M + iω D_t)⁻¹ the receptance of the tangent m
 F_k the complex force amplitude of the tonal line k (an order of the rotor speed) and W the DTFT of the Welch window,
 so that a line is spread over the bins exactly as Welch spreads a sinusoid. Lines of the same order add coherently.
 
-With `LINE_WANDER` (off by default, see there): every line is an order o of the rotor speed, and the rotor speed wanders (the motor-torque noise drives the rigid-body
-mode, held only by the viscous bench load — weakly at light load), so each line is phase-modulated by o·θ̃(t). Its
+With `LINE_WANDER` (off by default, see there): every line is an order o of the rotor speed, and the rotor speed
+wanders (the motor-torque noise drives the rigid-body mode, held only by the viscous bench load — weakly at light
+load), so each line is phase-modulated by o·θ̃(t). Its
 Welch-expected shape replaces |W|²: Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2π(f − f_k)τ_j) (+ image), with c the
 Hann window autocorrelation, T = nperseg/f_s and D_θ the rotor-angle structure function of the same tangent model
 (`rotor_angle_structure`, high-passed at 1/record length); D_θ = 0 gives |W|²/(f_s Σw²) back (freqresp does the same
@@ -51,7 +52,7 @@ from jax.flatten_util import ravel_pytree
 from jax.scipy.stats import norm
 
 from .. import linalg as _la
-from ..freqresp import _HANN_AC, _N_WANDER_GRID, _TAU_PER_SEGMENT
+from ..freqresp import _TAU_PER_SEGMENT, lag_line_weights, structure_from_angle_psd, wander_grid
 
 from ..model.drive_unit import (
     DOFS,
@@ -200,37 +201,29 @@ def wandering_line_kernel(nu, order, Dth, T):
     """Welch-expected PSD shape [1/Hz] of a unit-power line whose phase follows o·θ̃(t), at offsets `nu` (n_f, n_k)
     [Hz] from the line, for orders `order` (n_k,) relative to the rotor and the rotor-angle structure function `Dth`
     (m+1,) at the lags τ_j = j T/m, j = 0 … m, T = nperseg/f_s the segment length [s] (m = freqresp's
-    `_TAU_PER_SEGMENT`).
+    `_TAU_PER_SEGMENT`; the weights are `freqresp.lag_line_weights`).
 
     For a line A cos(2πf₀t + o θ̃(t)) with Gaussian θ̃ the autocorrelation is (A²/2) cos(2πf₀τ) exp(−o² D_θ(τ)/2);
-    a Welch (Hann) estimate sees it multiplied by the window autocorrelation c(τ/T) (freqresp's `_HANN_AC`), so the
-    expected line is Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2πντ_j) (trapezoid, τ = 0 once, ±τ_j twice). With
-    D_θ = 0 this is the Hann kernel (`hann_kernel` of a length-L window, to the window's discreteness); the lag
-    sampling T/m aliases the shape with period m/T, so it is computed over ±m/2 bins around the line, 0 outside.
-    The negative-frequency image is the caller's (call again with f + f₀)."""
+    a Welch (Hann) estimate sees it multiplied by the window autocorrelation c(τ/T), so the expected line is
+    Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2πντ_j). With D_θ = 0 this is the Hann kernel (`hann_kernel` of a
+    length-L window, to the window's discreteness); the lag sampling T/m aliases the shape with period m/T, so it is
+    computed over ±m/2 bins around the line, 0 outside. The negative-frequency image is the caller's (call again with
+    f + f₀)."""
     m = _TAU_PER_SEGMENT
-    tau = jnp.arange(m + 1) * (T / m)  # (m+1,)
-    g = jnp.asarray(_HANN_AC)[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (n_k, m+1)
-    wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)
+    tau, gw = lag_line_weights(order, Dth, T)  # (n_k, m+1)
     ph = TWO_PI * nu[..., None] * tau[None, None, :]  # (n_f, n_k, m+1)
-    val = jnp.sum((g * wts[None, :])[None, :, :] * jnp.cos(ph), axis=-1)
+    val = jnp.sum(gw[None, :, :] * jnp.cos(ph), axis=-1)
     return jnp.where(jnp.abs(nu) * T < 0.5 * m, val, 0.0)
 
 
 def rotor_angle_structure(rotor_receptance, S_T, noise_bw, record_s, tau):
     """D_θ(τ) = E[(θ̃(t+τ) − θ̃(t))²] [rad²] of the rotor-angle fluctuation driven by the motor-torque noise, at the
-    lags `tau` (n,) [s]: ∫ S_θ(f) 2(1 − cos 2πfτ) df with S_θ = |H_rotor(ω)|² S_T the one-sided angle PSD
-    (`rotor_receptance(omega)`: rotor angle per unit rotor torque, vmappable), S_T constant below `noise_bw`.
-    Speed components slower than the record are part of the measured mean speed, so S_θ is high-passed at
-    1/`record_s` (first order, as freqresp.rotor_angle_structure). Trapezoid on a log grid 10⁻⁵ B … B."""
-    fg = jnp.exp(jnp.linspace(jnp.log(1e-5 * noise_bw), jnp.log(noise_bw), _N_WANDER_GRID))
-    wg = TWO_PI * fg
-    h = jax.vmap(rotor_receptance)(wg)
-    x2 = (fg * record_s) ** 2
-    S = jnp.abs(h) ** 2 * S_T * x2 / (1.0 + x2)
-    integrand = S[None, :] * 2.0 * (1.0 - jnp.cos(wg[None, :] * tau[:, None]))  # (n, n_g)
-    dfg = jnp.diff(fg)
-    return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
+    lags `tau` (n,) [s], with S_θ = |H_rotor(ω)|² S_T the one-sided angle PSD (`rotor_receptance(omega)`: rotor angle
+    per unit rotor torque, vmappable; S_T constant below `noise_bw`), high-passed at 1/`record_s` and integrated as in
+    freqresp (`wander_grid`, `structure_from_angle_psd`)."""
+    fg = wander_grid(noise_bw)
+    h = jax.vmap(rotor_receptance)(TWO_PI * fg)
+    return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T, tau, record_s)
 
 
 # Lines spread by the rotor-speed wander (as the fit's forward model does). OFF in the diagnosis for now, measured
@@ -516,7 +509,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
         kern = hann_kernel(nu, L, run.fs) + hann_kernel(freqs[:, None] + fk[None, :], L, run.fs)  # (n_f, n_k)
         return S + 0.5 * kern @ amp2
     # every line is an order of the rotor speed, so its phase wanders with o·θ̃ (the rotor-speed fluctuation of the
-    # tangent model, held only by the bench load): the Welch-expected line shape (freqresp._wandering_line_shapes)
+    # tangent model, held only by the bench load): the Welch-expected line shape (as freqresp._wandering_lines)
     T_seg = run.nperseg / run.fs
     tau = jnp.arange(_TAU_PER_SEGMENT + 1) * (T_seg / _TAU_PER_SEGMENT)
     e_rot = jnp.zeros(8).at[0].set(1.0) + 0j
