@@ -81,8 +81,8 @@ def test_fit_recovers_visible_stiffness_and_damping(campaign, fitted):
     res = fitted
     k_vis, d_vis, _ = _visible(truth)
     assert len(k_vis) >= 5 and len(d_vis) >= 2, (k_vis, d_vis)  # the check is not vacuous
-    got = dict(zip(res.names, res.fitted))
-    ident = dict(zip(res.names, res.identifiable))
+    got = dict(zip(res.names, res.fitted, strict=True))
+    ident = dict(zip(res.names, res.identifiable, strict=True))
     report = {n: (truth_vals[n], got[n], got[n] / truth_vals[n] - 1, ident[n]) for n in NAMES}
     for e in k_vis:
         n = f"stiffness.{e}"
@@ -112,7 +112,7 @@ def test_parameter_of_a_mode_above_the_band_is_not_identifiable(campaign, fitted
     _, truth, _, _ = campaign
     _, _, k_hidden = _visible(truth)
     assert k_hidden, "the unit has a mode above the excitation band (mesh2 in RDU-1 derivatives)"
-    ident = dict(zip(fitted.names, fitted.identifiable))
+    ident = dict(zip(fitted.names, fitted.identifiable, strict=True))
     for e in k_hidden:
         assert not ident[f"stiffness.{e}"], (e, fitted.format_table())
     js = fitted.to_json()

@@ -43,7 +43,6 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import linalg as _la
-
 from .model.drive_unit import (
     DOFS,
     ELEMENTS,

@@ -53,7 +53,6 @@ from jax.scipy.stats import norm
 
 from .. import linalg as _la
 from ..freqresp import _TAU_PER_SEGMENT, lag_line_weights, structure_from_angle_psd, wander_grid
-
 from ..model.drive_unit import (
     DOFS,
     ELEMENTS,
