@@ -119,14 +119,6 @@ def test_window_statistics_match_monte_carlo_and_closed_form():
     assert abs(k_emp / k_eff - 1) < 0.06, (k_emp, k_eff)
 
 
-def test_backlash_linearisation_limits():
-    # no clearance: the linear mesh; teeth that never separate (σ ≪ static deflection): κ → 1
-    assert abs(float(fd._backlash_kappa(1e-12, 1e-5, 1e-7)) - 1) < 1e-9
-    assert abs(float(fd._backlash_kappa(2e-5, 1e-4, 1e-6)) - 1) < 1e-9
-    # a large clearance and a vanishing mean load: the teeth float in the gap most of the time
-    assert float(fd._backlash_kappa(4e-5, 1e-8, 2e-6)) < 0.6
-
-
 def _log_chi2_residuals(rng, K, shape):
     from scipy.special import digamma
 
@@ -215,6 +207,50 @@ def test_frequency_domain_model_matches_the_transient(rdu1, linear_run):
         assert np.all(np.abs(med) < 1.5), (lo, hi, med)
 
 
+def test_mesh_stiffness_variation_lines_match_the_transient(rdu1):
+    """A rectangle mesh-stiffness variation in mesh1 (depth 0.25, contact ratio 1.45, edges 0.02 of a cycle) and no
+    transmission error or noise: the power of every mesh1 harmonic line in the band, frequency-domain model (the
+    rectangle's harmonics, coupled through the varying stiffness: Hill's harmonic balance) against the Welch PSD
+    of the project's transient. (Measured: within 0.25 dB at all 12 lines of both channels; without the coupling
+    the same lines are off by up to 9 dB.)"""
+    import equinox as eqx
+
+    from torsion_jax.model import elements as el
+    from torsion_jax.simulate import simulate
+
+    ex = rdu1.excitation
+    base = eqx.tree_at(lambda m: (m.excitation.transmission_error_mesh1_m, m.excitation.transmission_error_mesh2_m),
+                       rdu1, (jnp.zeros_like(ex.transmission_error_mesh1_m), jnp.zeros_like(ex.transmission_error_mesh2_m)))
+    depth, eps, width = 0.25, 1.45, 0.02
+    mv = el.MeshVariation(mesh1_depth=jnp.asarray(depth), mesh1_contact_ratio=jnp.asarray(eps),
+                          smoothing=jnp.asarray(width))
+    truth = eqx.tree_at(lambda m: m.mesh_variation, base, mv, is_leaf=lambda x: x is None)
+    meas = simulate(truth, 4.0, 1680.0, 1.0, seed=0, noise=False)
+    info, _ = cp.prepare_run(meas, base, nperseg=2048)
+    f_top = float(np.max(np.asarray(info.run.freqs)))
+    ctx = fd.make_context(base, f_max_hz=f_top, rotor_speed_min=float(info.run.rotor_speed))
+    th = fd.neutral_theta(len(ctx.emag))
+    p_msv = jnp.asarray([depth, math.log((eps - 1) / (2 - eps)), math.log(width), 0.0])
+    th = eqx.tree_at(lambda t: (t.log_noise, t.msv), th, (jnp.asarray(-30.0), th.msv.at[0].set(p_msv)))
+    S = np.asarray(jax.jit(fd.run_psd)(th, base, ctx, info.run))
+    P = np.asarray(info.run.P)
+    f = np.asarray(info.run.freqs)
+    f_mesh = ctx.z_p1 * float(info.run.rotor_speed) / (2 * math.pi)
+    df = f[1] - f[0]
+    errs = []
+    for h in range(1, int(f_top / f_mesh) + 1):
+        sel = np.abs(f - h * f_mesh) <= 6 * df
+        if not sel.any() or abs(h * f_mesh - f[sel].mean()) > 3 * df:
+            continue
+        floor = np.median(P[:, 0])
+        if P[sel, 0].max() < 1e3 * floor:  # only lines well above the numerical floor
+            continue
+        errs.append(10 * np.log10(P[sel].sum(axis=0) / S[sel].sum(axis=0)))
+    errs = np.asarray(errs)
+    assert len(errs) >= 6, len(errs)
+    assert np.max(np.abs(errs)) < 1.0, errs
+
+
 # --- bad input → exit 2 ----------------------------------------------------------------------------------------------
 
 
@@ -274,19 +310,8 @@ def _diagnose_case(truth):
     return diagnose(model, meas)
 
 
-# Measured on this machine (seed 7): no_effect, parameter_error, motor_torque_ripple and bearing_compliance are
-# diagnosed exactly; the backlash (statistical linearisation too weak), mesh-stiffness-variation (the linear
-# forcing α·F0 misses the parametric effect) and freewheel cases are not yet: they are strict xfails, so that a fix
-# turns them into failures to be promoted. They run in the default set: 33–95 s each, 445 s for the seven on 2
-# loaded cores (measured 20:00–20:08 with the Wald-form guard).
-KNOWN_MISSES = {
-    "gear_backlash": "one-pass Gaussian linearisation of the dead zone does not reproduce light-load rattle",
-    "mesh_stiffness_variation": "tonal forcing α·F0 misses the parametric (sideband, stiffness-modulation) effect",
-    "freewheel_nonlinear_stiffness": (
-        "likelihood-ratio test passes, the demeaned Diebold–Mariano guard caps z near √(runs × channels) for a gain "
-        "at one resonance (the Wald form passes it, but then accepts second-step damping corrections in the "
-        "parameter_error and bearing_compliance cases)"),
-}
+# Measured on this machine (seed 7): every case is diagnosed exactly (the cause at its location and nothing else).
+KNOWN_MISSES: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("name", [

@@ -389,14 +389,25 @@ def structure_from_angle_psd(fg, S, tau, record_s=None):
     return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
 
 
+_HANN_AC_BY_M = {_TAU_PER_SEGMENT: _HANN_AC}
+
+
+def hann_autocorrelation(m: int) -> np.ndarray:
+    """`_hann_autocorrelation(m)`, cached per m."""
+    if m not in _HANN_AC_BY_M:
+        _HANN_AC_BY_M[m] = _hann_autocorrelation(m)
+    return _HANN_AC_BY_M[m]
+
+
 def lag_line_weights(order, Dth, T):
     """Lags τ_j = j T/m (j = 0 … m, T the Welch segment length [s]) and the (L, m+1) weights of the Welch-expected
     wandering line, w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) (trapezoid: τ = 0 once, ±τ_j twice), so that the line shape at
-    an offset ν is Σ_j weight_j cos(2πντ_j). `Dth` (m+1,) is D_θ at those lags, `order` (L,) the line orders."""
-    m = _TAU_PER_SEGMENT
+    an offset ν is Σ_j weight_j cos(2πντ_j). `Dth` (m+1,) is D_θ at those lags (m = len(Dth) − 1, by default
+    `_TAU_PER_SEGMENT`), `order` (L,) the line orders."""
+    m = Dth.shape[0] - 1
     tau = jnp.arange(m + 1) * (T / m)
     wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)
-    g = jnp.asarray(_HANN_AC)[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
+    g = jnp.asarray(hann_autocorrelation(m))[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
     return tau, g * wts[None, :]
 
 
@@ -432,11 +443,21 @@ def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
     tau = jnp.arange(m + 1) * (T / m)  # 0 … T
     Dth = rotor_angle_structure(model, M, C, D, tau[1:], record_s=record_s)
     Dth = jnp.concatenate([jnp.zeros(1), Dth])
+    return windowed_line_psd(f, f0, order, Dth, T, power)
+
+
+def windowed_line_psd(f, f0, order, Dth, T, power):
+    """(n_b, n_ch) sum over the L lines at `f0` (L,) [Hz], of orders `order` (L,) and mean-square `power` (L, n_ch),
+    of their Welch-expected wandering shapes (`lag_line_weights` with the structure function `Dth` (m+1,) at the
+    lags j T/m, T the segment length [s]) on the sorted bin frequencies `f` (n_b,). Each line (and its
+    negative-frequency image) is evaluated only on the bins within ±m/2 bins of it (the lag sampling makes the
+    shape periodic beyond), found by `searchsorted`, and scattered into the bins: O(L m²) whatever n_b."""
+    m = _TAU_PER_SEGMENT
     tau, gw = lag_line_weights(order, Dth, T)  # (L, m+1)
-    half = 0.5 * m * df
+    half = 0.5 * m / T
     n_b = f.shape[0]
     win = jnp.arange(m + 1)[None, :]
-    out = jnp.zeros((n_b, power.shape[1]))
+    out = jnp.zeros((n_b, power.shape[1]), dtype=power.dtype)
     for centre in (f0, -f0):  # the line and its negative-frequency image
         start = jnp.searchsorted(f, centre - half)  # (L,)
         ib = start[:, None] + win  # (L, m+1): covers every bin in [centre − half, centre + half]
@@ -447,6 +468,34 @@ def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
         val = jnp.sum(gw[:, None, :] * jnp.cos(ph), axis=-1)
         val = jnp.where(ok & (jnp.abs(nu) < half), val, 0.0)  # (L, m+1)
         contrib = val[:, :, None] * power[:, None, :]  # (L, m+1, n_ch)
+        out = out.at[ibc.reshape(-1)].add(contrib.reshape(-1, power.shape[1]))
+    return out
+
+
+def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power):
+    """`windowed_line_psd` on the uniform grid f_k = f_first + k/T, k = 0 … n_b − 1 (Welch bins of a segment T
+    long): the lag sum becomes two matrix products. With the line at bin position p = (f₀ − f_first)T, the m+1 bins
+    k = k₀ + i around it (k₀ = ⌈p − m/2⌉) sit at ν_i = (i − δ)/T, δ = p − k₀, and 2πν_iτ_j = 2π(i − δ)j/m, so
+    Σ_j w_j cos(2πν_iτ_j) = Σ_j (w_j cos 2πδj/m) cos 2πij/m + (w_j sin 2πδj/m) sin 2πij/m: O(L m) transcendental
+    functions instead of O(L m²). `Dth` (m+1,) fixes m (any even m; the support is ±m/2 bins)."""
+    m = Dth.shape[0] - 1
+    tau, gw = lag_line_weights(order, Dth, T)  # (L, m+1)
+    j = jnp.arange(m + 1, dtype=jnp.float64)
+    ii = jnp.arange(m + 1)
+    Cm = jnp.cos(TWO_PI * jnp.outer(j, j) / m)  # (i, j)
+    Sm = jnp.sin(TWO_PI * jnp.outer(j, j) / m)
+    out = jnp.zeros((n_b, power.shape[1]), dtype=power.dtype)
+    for centre in (f0, -f0):  # the line and its negative-frequency image
+        p = (centre - f_first) * T
+        k0 = jax.lax.stop_gradient(jnp.ceil(p - 0.5 * m))
+        delta = p - k0  # (L,)
+        ph = TWO_PI * delta[:, None] * j[None, :] / m
+        val = (gw * jnp.cos(ph)) @ Cm.T + (gw * jnp.sin(ph)) @ Sm.T  # (L, m+1) over i
+        ib = k0.astype(jnp.int32)[:, None] + ii[None, :]
+        ok = (ib >= 0) & (ib < n_b) & (jnp.abs(ii[None, :] - delta[:, None]) < 0.5 * m)
+        ibc = jnp.clip(ib, 0, n_b - 1)
+        val = jnp.where(ok, val, 0.0)
+        contrib = val[:, :, None] * power[:, None, :]
         out = out.at[ibc.reshape(-1)].add(contrib.reshape(-1, power.shape[1]))
     return out
 

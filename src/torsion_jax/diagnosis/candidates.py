@@ -17,12 +17,13 @@ from .likelihood import layout
 # candidate parameter ranges of the start grids (not fitted to any data: generic physical ranges)
 STIFFNESS_LOG_GRID = np.linspace(math.log(0.4), math.log(2.5), 13)
 DAMPING_LOG_GRID = np.linspace(math.log(0.2), math.log(5.0), 9)
-BACKLASH_GRID_M = np.geomspace(2e-6, 2e-4, 9)  # half clearances from fine-pitch to worn gears
 FREEWHEEL_TS_GRID = np.geomspace(1.0, 1000.0, 7)  # stiffening torque of the freewheel law [N m]
 FREEWHEEL_K0_LOG = np.log([0.5, 0.7, 1.0, 1.4])
 BEARING_GRID = np.geomspace(3e6, 3e9, 10)  # lateral bearing stiffness [N/m] (ball bearings 1e7–1e8, PHYSICS §3)
 RIPPLE_LEVELS = np.array([0.03, 0.1, 0.3, 1.0])  # start amplitudes relative to the noise RMS
-MSV_LEVELS = np.array([0.03, 0.1, 0.3])
+MSV_LEVELS = np.array([0.03, 0.1, 0.3])  # rectangle depth (c_max − c_min)/c̄ (spur gears 0.1–0.4)
+MSV_CONTACT_RATIOS = np.array([1.3, 1.5, 1.7])  # spur-gear profile contact ratios
+MSV_EDGE_WIDTH = 0.02  # start edge width of the rectangle [mesh cycles] (fitted)
 MSV_PHASES = np.array([0.0, 0.5, 1.0, 1.5]) * math.pi
 
 
@@ -64,26 +65,18 @@ def build_candidates(n_emag: int, emag_orders: tuple[float, ...], *, accepted: s
         starts.append({int(L["ripple"][k, 0]): float(lv) for k in range(n_emag)} | {int(L["ripple"][k, 1]): 0.0 for k in range(n_emag)})
     out.append(Candidate("motor_torque_ripple", "motor", rip, starts=starts, n_params=len(rip),
                          describe="torque ripple at EMAG orders " + ", ".join(f"{o:g}" for o in emag_orders)))
-    # mesh stiffness variation: complex depth per harmonic
+    # mesh stiffness variation: the smoothed rectangle of single/double tooth contact (depth, contact ratio, edge
+    # width, phase), every harmonic of the mesh frequency in the band
     for s, mesh in enumerate(fd.MESHES):
-        idx = [int(x) for x in L["msv"][s].ravel()]
+        idx = [int(x) for x in L["msv"][s]]
         starts = []
         for lv in MSV_LEVELS:
-            for ph in MSV_PHASES:
-                st = {}
-                for h in range(fd.N_MSV_HARMONICS):
-                    a = lv / (h + 1)
-                    st[int(L["msv"][s, h, 0])] = a * math.cos(ph)
-                    st[int(L["msv"][s, h, 1])] = a * math.sin(ph)
-                starts.append(st)
+            for eps in MSV_CONTACT_RATIOS:
+                for ph in MSV_PHASES:
+                    starts.append({idx[0]: float(lv), idx[1]: math.log((eps - 1.0) / (2.0 - eps)),
+                                   idx[2]: math.log(MSV_EDGE_WIDTH), idx[3]: float(ph)})
         out.append(Candidate("mesh_stiffness_variation", mesh, idx, starts=starts, n_params=len(idx),
-                             describe=f"{mesh} stiffness varies over the mesh cycle"))
-    # backlash per mesh
-    for s, mesh in enumerate(fd.MESHES):
-        i = int(L["log_backlash"][s])
-        out.append(Candidate("gear_backlash", mesh, [i], switches={int(L["backlash_on"][s]): 1.0},
-                             starts=[{i: math.log(b)} for b in BACKLASH_GRID_M], n_params=1,
-                             describe=f"clearance in {mesh}: contact loss at light load"))
+                             describe=f"{mesh} stiffness varies over the mesh cycle (single/double tooth contact)"))
     # freewheel stiffening: T_s and the small-twist stiffness
     i_ts = int(L["log_fw_ts"])
     i_k = int(L["log_stiffness"][ELEMENTS.index("freewheel")])
@@ -93,9 +86,11 @@ def build_candidates(n_emag: int, emag_orders: tuple[float, ...], *, accepted: s
     # bearing compliance per stage
     for s, mesh in enumerate(fd.MESHES):
         i = int(L["log_bearing"][s])
-        out.append(Candidate("bearing_compliance", mesh, [i], switches={int(L["bearing_on"][s]): 1.0},
-                             starts=[{i: math.log(k)} for k in BEARING_GRID], n_params=1,
-                             describe=f"the bearings of the {mesh} stage are compliant"))
+        iz = int(L["log_bearing_zeta"][s])
+        # stiffness and damping ratio of the stage's bearings (the ratio starts at the eMBD default)
+        out.append(Candidate("bearing_compliance", mesh, [i, iz], switches={int(L["bearing_on"][s]): 1.0},
+                             starts=[{i: math.log(k), iz: math.log(fd.BEARING_DAMPING_RATIO)} for k in BEARING_GRID],
+                             n_params=2, describe=f"the bearings of the {mesh} stage are compliant"))
     out = [c for c in out if c.key not in accepted]
     # a parameter already freed by an accepted extension (the freewheel law frees stiffness.freewheel) stays a
     # candidate; it is then refitted from its current value

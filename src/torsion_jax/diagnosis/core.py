@@ -46,7 +46,11 @@ def build_problem(model, measurements, *, nperseg=None):
             skipped.append((m.name, "no channel the torsional model can predict"))
             continue
         infos.append(info)
-    ctx = fd.make_context(model)
+    if infos:
+        ctx = fd.make_context(model, f_max_hz=max(float(np.max(np.asarray(i.run.freqs))) for i in infos),
+                              rotor_speed_min=min(float(i.run.rotor_speed) for i in infos))
+    else:
+        ctx = fd.make_context(model)
     floors = []
     for info in infos:
         floors.append(jnp.asarray(FLOOR_REL * np.median(np.asarray(info.run.P), axis=0)))
@@ -63,9 +67,9 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
 
         raise InputError("no steady run with a usable channel among the measurements; expected at least one steady run.")
     c_bins = float(np.mean([i.c_bins for i in infos]))
-    res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log)
+    res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos)
     base = lk.misfit_db(jnp.asarray(res.z_design), prob)
-    final = lk.misfit_db(jnp.asarray(res.z_final), prob)
+    final = lk.misfit_db(jnp.asarray(res.z_final), res.problem)
     d = Diagnosis(design_model=model, infos=infos, skipped=skipped, problem=prob, search=res,
                   baseline_misfit_db=base, final_misfit_db=final)
     d.timing = dict(res.timing) | {"total": time.time() - t0}

@@ -11,7 +11,7 @@ with H(ω) = (C_t(ω) − ω² M + iω D_t)⁻¹ the receptance of the tangent m
 F_k the complex force amplitude of the tonal line k (an order of the rotor speed) and W the DTFT of the Welch window,
 so that a line is spread over the bins exactly as Welch spreads a sinusoid. Lines of the same order add coherently.
 
-With `LINE_WANDER` (off by default, see there): every line is an order o of the rotor speed, and the rotor speed
+With `LINE_WANDER` (on): every line is an order o of the rotor speed, and the rotor speed
 wanders (the motor-torque noise drives the rigid-body mode, held only by the viscous bench load — weakly at light
 load), so each line is phase-modulated by o·θ̃(t). Its
 Welch-expected shape replaces |W|²: Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2π(f − f_k)τ_j) (+ image), with c the
@@ -26,15 +26,16 @@ that one compiled likelihood serves every candidate and every test case of the s
 | --- | --- |
 | `parameter_error` | log factors on the inertias, stiffnesses, dampings |
 | `motor_torque_ripple` | complex torque amplitude on the rotor at each EMAG order [N m] |
-| `mesh_stiffness_variation` | complex relative stiffness depth per mesh harmonic: tonal force α_h · F_mesh at h·z·f_pinion |
-| `gear_backlash` | half clearance b [m]: Gaussian (statistical) linearisation of the dead zone, κ = P(|δ| > b) |
+| `mesh_stiffness_variation` | a smoothed rectangle c̄(1 + v(θ)) per mesh (depth, contact ratio, edge width, phase): tonal force α_h · F_mesh at every harmonic h·z·f_pinion in the band |
+| `gear_backlash` | not here: contact loss and impacts are strongly nonlinear, so this candidate runs the transient simulator with the clearance (`diagnosis.simulated`) and enters as a per-bin factor `RunData.mult` |
 | `freewheel_nonlinear_stiffness` | tangent stiffness k(T) = k0 (1 + |T|/T_s) at the run's freewheel torque (the `exponential` law of model.elements) |
 | `bearing_compliance` | lateral bearing stiffness k_b per gear of the stage, condensed exactly into the mesh |
 
 The bearing model is the lumped eMBD extension (PHYSICS.md §3) reduced to the line of action: pinion and wheel
 centres move along n on bearings k_b with lateral masses m = 2J/r² (a disc's mass from its inertia and pitch radius,
 or the design's bearing masses); eliminating the two lateral DOFs exactly gives the frequency-dependent mesh stiffness
-c_eff(ω) = 1 / (1/(c + iωd) + 1/z_p(ω) + 1/z_g(ω)), z = k_b − ω² m + iω d_b, d_b = 2 ζ_b √(k_b m). With rigid bearings c_eff = c + iωd and
+c_eff(ω) = 1 / (1/(c + iωd) + 1/z_p(ω) + 1/z_g(ω)), z = k_b − ω² m + iω d_b, d_b = 2 ζ_b √(k_b m) (k_b and ζ_b
+fitted; ζ_b starts at the eMBD extension's default). With rigid bearings c_eff = c + iωd and
 the model is exactly the 8-DOF oscillator.
 """
 
@@ -49,10 +50,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
-from jax.scipy.stats import norm
 
 from .. import linalg as _la
-from ..freqresp import _TAU_PER_SEGMENT, lag_line_weights, structure_from_angle_psd, wander_grid
+from ..freqresp import lag_line_weights, structure_from_angle_psd, wander_grid, windowed_line_psd_uniform
 from ..model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -71,7 +71,11 @@ MESHES = ("mesh1", "mesh2")
 MESH_ELEMENT = {"mesh1": 1, "mesh2": 3}
 MESH_DOFS = {"mesh1": (1, 2), "mesh2": (3, 4)}  # (pinion, wheel)
 MESH_RADII = {"mesh1": ("pinion1", "wheel1"), "mesh2": ("pinion2", "wheel2")}
-N_MSV_HARMONICS = 3
+# the mesh-stiffness variation of a candidate: a smoothed rectangle (single/double tooth contact alternating over the
+# mesh cycle), 4 parameters per mesh: depth (c_max − c_min)/c̄, logit of the double-contact fraction ε_α − 1, log of
+# the edge width [mesh cycles], and the phase of the pattern [rad]; all its harmonics inside the band are lines
+N_MSV_PARAMS = 4
+MAX_MESH_HARMONICS = 48  # a bound on the mesh harmonics modelled per mesh (the band decides, see `make_context`)
 # the tangent law of the project's `exponential` freewheel characteristic (model.elements.FreewheelLaw): k(T) = k0 (1 + T/T_ref)
 FREEWHEEL_EXPONENT = 1.0
 # the bearing damping of the condensed lateral DOFs: viscous, d_b = 2 ζ_b √(k_b m) with the eMBD extension's generic
@@ -92,11 +96,12 @@ class Theta(eqx.Module):
     - `log_inertia` (8,), `log_stiffness` (7,), `log_damping` (7,): log factors on the design values [-].
     - `log_noise`: log factor on the broadband motor-torque noise RMS (a nuisance parameter, always fitted) [-].
     - `ripple` (n_e, 2): real and imaginary torque amplitude at each EMAG order [N m].
-    - `msv` (2, H, 2): complex relative mesh-stiffness depth per mesh and harmonic [-].
-    - `log_backlash` (2,): log of the half clearance [log m]; used where `backlash_on` is 1.
+    - `msv` (2, 4): per mesh the rectangle mesh-stiffness variation (`msv_harmonics`): depth [-], logit of the
+      double-contact fraction [-], log edge width [log mesh cycles], phase [rad]; no effect at depth 0.
     - `log_fw_ts`: log of the freewheel stiffening torque T_s [log N m]; used where `fw_on` is 1.
     - `log_bearing` (2,): log of the lateral bearing stiffness per stage [log N/m]; used where `bearing_on` is 1.
-    - `backlash_on` (2,), `fw_on` (), `bearing_on` (2,): 0/1 switches (never fitted).
+    - `log_bearing_zeta` (2,): log of the bearings' damping ratio per stage (d_b = 2ζ√(k_b m)) [-].
+    - `fw_on` (), `bearing_on` (2,): 0/1 switches (never fitted).
     """
 
     log_inertia: Any
@@ -105,10 +110,9 @@ class Theta(eqx.Module):
     log_noise: Any
     ripple: Any
     msv: Any
-    log_backlash: Any
     log_fw_ts: Any
     log_bearing: Any
-    backlash_on: Any
+    log_bearing_zeta: Any
     fw_on: Any
     bearing_on: Any
 
@@ -121,17 +125,16 @@ def neutral_theta(n_emag: int) -> Theta:
         log_damping=z(7),
         log_noise=z(),
         ripple=z(n_emag, 2),
-        msv=z(2, N_MSV_HARMONICS, 2),
-        log_backlash=jnp.full((2,), math.log(20e-6)),
+        msv=z(2, N_MSV_PARAMS),
         log_fw_ts=jnp.asarray(math.log(2.0)),
         log_bearing=jnp.full((2,), math.log(5e7)),
-        backlash_on=z(2),
+        log_bearing_zeta=jnp.full((2,), math.log(BEARING_DAMPING_RATIO)),
         fw_on=z(),
         bearing_on=z(2),
     )
 
 
-SWITCHES = ("backlash_on", "fw_on", "bearing_on")
+SWITCHES = ("fw_on", "bearing_on")
 
 
 def flat_index(theta: Theta) -> dict[str, np.ndarray]:
@@ -158,6 +161,8 @@ class RunData(eqx.Module):
     - `motor_torque`: mean motor torque T_in [N m]; `rotor_speed`: mean rotor speed ω1 [rad/s].
     - `fs`: sample rate [Hz]; `record_s`: record length n/f_s [s] (the slowest speed fluctuation that is not part
       of the measured mean speed, see `rotor_angle_structure`); `nperseg`: Welch segment length (static).
+    - `mult` (n_f, n_ch): factor on the model PSD from accepted simulated extensions (`diagnosis.simulated`),
+      ones otherwise.
     - `out_dofs`, `velocity`: static channel DOF indices and whether each channel is an angular velocity.
     """
 
@@ -168,6 +173,7 @@ class RunData(eqx.Module):
     rotor_speed: Any
     fs: Any
     record_s: Any
+    mult: Any
     nperseg: int = eqx.field(static=True)
     out_dofs: tuple[int, ...] = eqx.field(static=True)
     velocity: tuple[bool, ...] = eqx.field(static=True)
@@ -208,7 +214,7 @@ def wandering_line_kernel(nu, order, Dth, T):
     length-L window, to the window's discreteness); the lag sampling T/m aliases the shape with period m/T, so it is
     computed over ±m/2 bins around the line, 0 outside. The negative-frequency image is the caller's (call again with
     f + f₀)."""
-    m = _TAU_PER_SEGMENT
+    m = Dth.shape[0] - 1
     tau, gw = lag_line_weights(order, Dth, T)  # (n_k, m+1)
     ph = TWO_PI * nu[..., None] * tau[None, None, :]  # (n_f, n_k, m+1)
     val = jnp.sum(gw[None, :, :] * jnp.cos(ph), axis=-1)
@@ -225,12 +231,13 @@ def rotor_angle_structure(rotor_receptance, S_T, noise_bw, record_s, tau):
     return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T, tau, record_s)
 
 
-# Lines spread by the rotor-speed wander (as the fit's forward model does). OFF in the diagnosis for now, measured
-# on the hidden-effect tests (tests/test_diagnose.py) with it on: freewheel_nonlinear_stiffness becomes found (its
-# strict xfail passes), but bearing_compliance then also accepts a spurious parameter_error damping.mesh1, and the
-# diagnosis is about 2× slower (the dense n_f × n_k × 65 lag sum; freqresp evaluates only ±32 bins per line).
-# Static: read when the likelihood is traced. See docs/diagnose.md.
-LINE_WANDER = False
+# Lines spread by the rotor-speed wander (as the fit's forward model does), each over ±LINE_LAGS/2 bins
+# (`freqresp.windowed_line_psd_uniform`). Static: read when the likelihood is traced. Off gives the fixed Hann line
+# (session 2 measured that the freewheel effect is then missed; mesh-harmonic lines far above the floor need it).
+LINE_WANDER = True
+# lag samples per Welch segment of the diagnosis's line shapes: each line is modelled over ±LINE_LAGS/2 bins (high
+# mesh harmonics at light load spread over more than freqresp's ±32)
+LINE_LAGS = 128
 
 
 # --- the model ------------------------------------------------------------------------------------------------------
@@ -273,13 +280,24 @@ class Context(eqx.Module):
     z_p2: int = eqx.field(static=True)
     z_chain: int = eqx.field(static=True)
     emag: tuple[float, ...] = eqx.field(static=True)
+    n_mesh_harmonics: tuple[int, int] = eqx.field(static=True, default=(3, 3))
 
 
-def make_context(model) -> Context:
+def make_context(model, *, f_max_hz: float | None = None, rotor_speed_min: float | None = None) -> Context:
+    """The static context of `model`. `f_max_hz` (the top of the analysis band) and `rotor_speed_min` (the slowest
+    run's rotor speed [rad/s]) set how many harmonics of each mesh frequency are modelled: all that fall in the band
+    (at most `MAX_MESH_HARMONICS`); without them 3, or as many as the design lists transmission-error amplitudes."""
     t = model.teeth
     ex = model.excitation
     s_inter = t.pinion1 / t.wheel1
     s_drive = s_inter * t.pinion2 / t.wheel2
+    n_te = tuple(int(np.atleast_1d(np.asarray(getattr(ex, f"transmission_error_{m}_m"))).shape[0]) for m in MESHES)
+    if f_max_hz is not None and rotor_speed_min is not None:
+        f_mesh = (int(t.pinion1) * rotor_speed_min / TWO_PI, int(t.pinion2) * float(s_inter) * rotor_speed_min / TWO_PI)
+        n_h = tuple(int(min(MAX_MESH_HARMONICS, max(1, math.ceil(f_max_hz / fm)))) for fm in f_mesh)
+    else:
+        n_h = (3, 3)
+    n_h = tuple(max(a, b) for a, b in zip(n_h, n_te, strict=True))
     return Context(
         G=coupling_matrix(model),
         te1=jnp.asarray(ex.transmission_error_mesh1_m),
@@ -296,7 +314,27 @@ def make_context(model) -> Context:
         z_p2=int(t.pinion2),
         z_chain=int(t.chainring),
         emag=tuple(float(o.order) for o in emag_orders(model)),
+        n_mesh_harmonics=n_h,
     )
+
+
+def msv_harmonics(p, n_harm: int):
+    """Complex relative amplitudes α_h (h = 1 … n_harm) of the mesh-stiffness variation v(θ) = Re Σ α_h e^{ihθ}, θ
+    the mesh phase, of the candidate's smoothed rectangle with parameters `p` (4,) (see `N_MSV_PARAMS`):
+
+        v = depth · (w(θ − θ₀) − ε₁),  w = 1 on the double-contact fraction ε₁ = ε_α − 1 of the cycle, 0 elsewhere,
+
+    with tanh edges of width s [cycles] (the `smoothed_pulse` of model.elements, whose edge is ½(1 + tanh(Δθ/2πs))).
+    The sharp rectangle's coefficient 2·depth·(1 − e^{−i2πhε₁})/(i2πh) is multiplied by the tanh edge's transform
+    π²hs / sinh(π²hs) and by e^{−ihθ₀}: exact for the sharp rectangle, no aliasing, smooth in every parameter."""
+    depth = p[0]
+    duty = jax.nn.sigmoid(p[1])
+    width = jnp.exp(p[2])
+    h = jnp.arange(1, n_harm + 1, dtype=jnp.float64)
+    sharp = 2.0 * depth * (1.0 - jnp.exp(-1j * TWO_PI * h * duty)) / (1j * TWO_PI * h)
+    x = jnp.pi**2 * h * width
+    edge = jnp.where(x < 1e-6, 1.0, x / jnp.sinh(jnp.minimum(x, 700.0)))
+    return sharp * edge * jnp.exp(-1j * h * p[3])
 
 
 def _freewheel_factor(theta: Theta, t_fw):
@@ -304,25 +342,6 @@ def _freewheel_factor(theta: Theta, t_fw):
     ts = jnp.exp(theta.log_fw_ts)
     f = (1.0 + jnp.abs(t_fw) / ts) ** FREEWHEEL_EXPONENT
     return jnp.where(theta.fw_on > 0, f, 1.0)
-
-
-def _gauss_pos_mean(mu, sigma):
-    """E[max(Y, 0)] for Y ~ N(μ, σ²)."""
-    z = mu / sigma
-    return mu * norm.cdf(z) + sigma * norm.pdf(z)
-
-
-def _backlash_kappa(b, f_static_over_c, sigma):
-    """Statistical linearisation of the dead zone g(δ) = δ − b sign(δ) (|δ| > b), 0 inside, for δ = δ̄ + x,
-    x ~ N(0, σ²): the mean δ̄ solves E[g] = F0/c (Newton, monotone) and the equivalent stiffness factor is
-    κ = E[g'] = Φ((δ̄ − b)/σ) + Φ((−δ̄ − b)/σ). κ → 1 for b → 0 or for σ ≪ δ̄ − b (the teeth never separate)."""
-    sigma = jnp.maximum(sigma, 1e-12)
-    dbar = b + f_static_over_c  # the no-separation solution as the start
-    for _ in range(4):
-        Eg = _gauss_pos_mean(dbar - b, sigma) - _gauss_pos_mean(-dbar - b, sigma)
-        dEg = norm.cdf((dbar - b) / sigma) + norm.cdf((-dbar - b) / sigma)
-        dbar = dbar - (Eg - f_static_over_c) / jnp.maximum(dEg, 1e-6)
-    return norm.cdf((dbar - b) / sigma) + norm.cdf((-dbar - b) / sigma)
 
 
 def _receptance(J, c_eff, d_el, G, load_b, omega):
@@ -343,8 +362,9 @@ def _element_dyn_stiffness(theta, ctx, c, d, kappa, fw_factor, omega):
         e = MESH_ELEMENT[mesh]
         kb = jnp.exp(theta.log_bearing[s])
         mp, mg = ctx.lat_mass[2 * s], ctx.lat_mass[2 * s + 1]
-        zp = kb - omega**2 * mp + 1j * omega * 2.0 * BEARING_DAMPING_RATIO * jnp.sqrt(kb * mp)
-        zg = kb - omega**2 * mg + 1j * omega * 2.0 * BEARING_DAMPING_RATIO * jnp.sqrt(kb * mg)
+        zeta = jnp.exp(theta.log_bearing_zeta[s])
+        zp = kb - omega**2 * mp + 1j * omega * 2.0 * zeta * jnp.sqrt(kb * mp)
+        zg = kb - omega**2 * mg + 1j * omega * 2.0 * zeta * jnp.sqrt(kb * mg)
         cm = c_t[e] + 1j * omega * d[e]
         ceff = 1.0 / (1.0 / cm + 1.0 / zp + 1.0 / zg)
         # back to the (c_eff − iωd) form so that _receptance adds iωd again
@@ -358,56 +378,57 @@ def tone_table(theta: Theta, ctx: Context, c, d, kappa, run: RunData, G):
     coefficients `A`, `B` (n_k, 8) complex with F_k(ω) = A_k + iω B_k [N m], and the transmission-error displacement
     `te` (n_k, 2) of each line on (mesh1, mesh2) [m] (the mesh deflection is δ = gᵀφ − e).
 
-    The TE force is (c + iωd) e g_e; the mesh-stiffness variation adds α_h F0 g_e coherently at the same order."""
+    The TE force is (c + iωd) e g_e; the mesh-stiffness variation adds −α_h F0 g_e (its stiffness variation times
+    the static deflection) coherently at the same order; `run_psd` adds the coupling of the lines through the
+    varying stiffness (`_msv_coupled_forces`)."""
     T_in = run.motor_torque
     loads = static_element_loads_arrays(ctx, T_in, G)
     orders, A, B, te = [], [], [], []
     z8 = jnp.zeros(8, dtype=jnp.complex128)
     e_rotor = z8.at[0].set(1.0)
     orders.append(1.0)
-    A.append(ctx.order1_rel * jnp.abs(T_in) * e_rotor)
-    B.append(z8)
-    te.append(jnp.zeros(2))
+    A.append((ctx.order1_rel * jnp.abs(T_in) * e_rotor)[None])
+    B.append(z8[None])
+    te.append(jnp.zeros((1, 2)))
     for s, (mesh, tev, z) in enumerate((("mesh1", ctx.te1, ctx.z_p1), ("mesh2", ctx.te2, ctx.z_p2))):
         e = MESH_ELEMENT[mesh]
-        H = max(int(tev.shape[0]), N_MSV_HARMONICS)
+        H = max(int(tev.shape[0]), ctx.n_mesh_harmonics[s])
         g = G[e] + 0j
-        for h in range(1, H + 1):
-            a_te = tev[h - 1] if h <= tev.shape[0] else jnp.zeros(())
-            alpha = theta.msv[s, h - 1, 0] + 1j * theta.msv[s, h - 1, 1] if h <= N_MSV_HARMONICS else 0.0
-            orders.append((mesh, h))
-            A.append(g * (c[e] * kappa[s] * a_te + alpha * loads[e]))
-            B.append(g * (d[e] * a_te))
-            te.append(jnp.zeros(2).at[s].set(a_te))
+        alphas = msv_harmonics(theta.msv[s], H)
+        a_te = jnp.zeros(H).at[: tev.shape[0]].set(tev)  # (H,)
+        orders += [(mesh, h) for h in range(1, H + 1)]
+        A.append(g[None, :] * (c[e] * kappa[s] * a_te - alphas * loads[e])[:, None])
+        B.append(g[None, :] * (d[e] * a_te)[:, None])
+        te.append(jnp.zeros((H, 2)).at[:, s].set(a_te))
     g_c = G[6] + 0j
     orders.append(("chain", 1))
-    A.append(g_c * (c[6] * ctx.chain_polygon))
-    B.append(g_c * (d[6] * ctx.chain_polygon))
-    te.append(jnp.zeros(2))
-    for i, o in enumerate(ctx.emag):
-        amp = (theta.ripple[i, 0] + 1j * theta.ripple[i, 1]) * ctx.noise_rms
-        orders.append(o)
-        A.append(amp * e_rotor)
-        B.append(z8)
-        te.append(jnp.zeros(2))
-    return orders, jnp.stack(A), jnp.stack(B), jnp.stack(te)
+    A.append((g_c * (c[6] * ctx.chain_polygon))[None])
+    B.append((g_c * (d[6] * ctx.chain_polygon))[None])
+    te.append(jnp.zeros((1, 2)))
+    n_e = len(ctx.emag)
+    if n_e:
+        amp = (theta.ripple[:, 0] + 1j * theta.ripple[:, 1]) * ctx.noise_rms
+        orders += list(ctx.emag)
+        A.append(amp[:, None] * e_rotor[None, :])
+        B.append(jnp.zeros((n_e, 8), dtype=jnp.complex128))
+        te.append(jnp.zeros((n_e, 2)))
+    return orders, jnp.concatenate(A), jnp.concatenate(B), jnp.concatenate(te)
 
 
 def line_orders(ctx: Context, orders) -> jnp.ndarray:
     """Orders (relative to the rotor speed) of the entries of `tone_table`."""
-    out = []
-    for o in orders:
+    base = np.zeros(len(orders))
+    kind = np.zeros(len(orders), dtype=int)  # 0 rotor orders, 1 mesh1, 2 mesh2, 3 chain
+    for k, o in enumerate(orders):
         if isinstance(o, tuple):
             mesh, h = o
-            if mesh == "mesh1":
-                out.append(h * ctx.z_p1 * 1.0)
-            elif mesh == "mesh2":
-                out.append(h * ctx.z_p2 * ctx.s_inter)
-            else:
-                out.append(h * ctx.z_chain * ctx.s_drive)
+            kind[k] = {"mesh1": 1, "mesh2": 2}.get(mesh, 3)
+            base[k] = h * {"mesh1": ctx.z_p1, "mesh2": ctx.z_p2}.get(mesh, ctx.z_chain)
         else:
-            out.append(jnp.asarray(float(o)))
-    return jnp.stack([jnp.asarray(x, dtype=jnp.float64) for x in out])
+            base[k] = float(o)
+    scale = jnp.stack([jnp.ones(()), jnp.ones(()), jnp.asarray(ctx.s_inter, dtype=jnp.float64),
+                       jnp.asarray(ctx.s_drive, dtype=jnp.float64)])
+    return jnp.asarray(base) * scale[jnp.asarray(kind)]
 
 
 def static_element_loads_arrays(ctx: Context, T_in, G):
@@ -422,8 +443,51 @@ def static_element_loads_arrays(ctx: Context, T_in, G):
     return jnp.stack([t1, f1, t2, f2, t3, t3, fc])
 
 
-def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int = 160):
-    """Expected Welch PSD (n_f, n_ch) of the run's channels under the model `theta` (see the module docstring)."""
+def _msv_coupled_forces(theta: Theta, ctx: Context, c, kappa, orders, A, B, te, wk, receptance_at, G):
+    """The mesh-harmonic line forces with the coupling through the varying mesh stiffness (Hill's harmonic balance
+    of the linear periodic system, truncated to the modelled harmonics).
+
+    With v(θ) = Σ_n α̂_n e^{inθ} (α̂_n = α_n/2, α̂_₋n = ᾱ_n/2) and the mesh deflection δ = δ₀ + Re Σ_h D_h e^{ihΩt},
+    the force −g c̄ v δ has at harmonic h the phasor −g c̄ P_h, P_h = α_h δ₀ + Σ_{m≠h} (α̂_{h−m} D_m + α̂_{h+m} D̄_m):
+    the first term is in `tone_table`'s forces A; the rest couples the lines. With the receptance H_h at hΩ,
+    r_h = gᵀH_h g and the uncoupled deflections d_h = gᵀH_h F_h − e_h (e the transmission error), the deflections
+    solve D_h + c̄ r_h Σ_{m≠h} (α̂_{h−m} D_m + α̂_{h+m} D̄_m) = d_h — real-linear in D (the conjugates), solved as a
+    2H × 2H real system per mesh; the forces become F_h − g c̄ P'_h. Exact at depth 0 (no coupling)."""
+    for s, mesh in enumerate(MESHES):
+        idx = [k for k, o in enumerate(orders) if isinstance(o, tuple) and o[0] == mesh]
+        H = len(idx)
+        if H < 2:
+            continue
+        e = MESH_ELEMENT[mesh]
+        g = G[e] + 0j
+        cbar = c[e] * kappa[s]
+        ix = jnp.asarray(idx)
+        alpha = msv_harmonics(theta.msv[s], 2 * H)  # α_1 … α_2H
+        ahat = jnp.concatenate([jnp.conj(alpha[::-1]), jnp.zeros(1, dtype=alpha.dtype), alpha]) / 2.0  # n = −2H … 2H
+
+        def solves(w, Fk, Bk, g=g):
+            Z = receptance_at(w, kappa)
+            X = _la.solve(Z, jnp.stack([Fk + 1j * w * Bk, g], axis=-1))
+            return g @ X[:, 0], g @ X[:, 1]
+
+        gHF, r = jax.vmap(solves)(wk[ix], A[ix], B[ix])
+        d_h = gHF - te[ix, s]
+        hh = jnp.arange(1, H + 1)
+        diff = hh[:, None] - hh[None, :]  # h − m
+        summ = hh[:, None] + hh[None, :]
+        Am = jnp.where(diff == 0, 0.0, ahat[diff + 2 * H]) * (cbar * r)[:, None]
+        Bm = ahat[summ + 2 * H] * (cbar * r)[:, None]
+        I = jnp.eye(H)
+        M = jnp.block([[I + Am.real + Bm.real, -Am.imag + Bm.imag], [Am.imag + Bm.imag, I + Am.real - Bm.real]])
+        ab = _la.solve(M, jnp.concatenate([d_h.real, d_h.imag]))
+        D = ab[:H] + 1j * ab[H:]
+        Pc = jnp.where(diff == 0, 0.0, ahat[diff + 2 * H]) @ D + ahat[summ + 2 * H] @ jnp.conj(D)
+        A = A.at[ix].add(-(cbar * Pc)[:, None] * g[None, :])
+    return A
+
+
+def _run_setup(theta: Theta, model, ctx: Context, run: RunData):
+    """Shared set-up of a run: base parameters, static loads, noise PSD and the dynamic-stiffness matrix at ω."""
     J, c, d = apply_base(model, theta)
     G = ctx.G
     T_in = run.motor_torque
@@ -433,49 +497,48 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
     fw_factor = _freewheel_factor(theta, loads[4])
     noise_rms = ctx.noise_rms * jnp.exp(theta.log_noise)
     S_T = noise_rms**2 / ctx.noise_bw
+    kappa = jnp.ones(2)  # the mesh stiffness factors (backlash is a simulated extension, `diagnosis.simulated`)
 
-    def receptance_at(omega, kappa):
+    def receptance_at(omega, kappa=kappa):
         kel = _element_dyn_stiffness(theta, ctx, c, d, kappa, fw_factor, omega)
-        Z = _receptance(J, kel, d, G, b_load, omega)
-        return Z
+        return _receptance(J, kel, d, G, b_load, omega)
 
-    # --- backlash: self-consistent Gaussian linearisation of each mesh (only where switched on) ---
-    kappa = jnp.ones(2)
-    on = theta.backlash_on
-    b = jnp.exp(theta.log_backlash)
-    fgrid = jnp.linspace(1.0, jnp.minimum(ctx.noise_bw, 0.45 * run.fs), sigma_grid)
-    dfg = fgrid[1] - fgrid[0]
-    def mesh_sigma(kappa):
-        def one(f):
-            Z = receptance_at(TWO_PI * f, kappa)
-            h = _la.solve(Z, jnp.zeros(8).at[0].set(1.0) + 0j)
-            return jnp.stack([G[1] @ h, G[3] @ h])
+    return J, c, d, G, w1, loads, S_T, kappa, receptance_at
 
-        Hd = jax.vmap(one)(fgrid)  # (n, 2) deflection per unit torque
-        var_bb = jnp.sum(jnp.abs(Hd) ** 2, axis=0) * S_T * dfg
-        orders, A, B, te = tone_table(theta, ctx, c, d, kappa, run, G)
-        w = line_orders(ctx, orders) * w1
 
-        def tone(wk, Ak, Bk, tek):
-            x = _la.solve(receptance_at(wk, kappa), Ak + 1j * wk * Bk)
-            return jnp.stack([G[1] @ x, G[3] @ x]) - tek
+def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_grid: int = 400):
+    """(2,) static mesh forces F₀ and (2,) standard deviations σ_F of the dynamic mesh forces c·δ̃ of mesh1, mesh2
+    [N] in this run under the linear model `theta`: the broadband part ∫ |c gᵀH e_rotor|² S_T df over the noise band
+    (trapezoid on `n_grid` points) plus the tonal lines' mean squares. The teeth lose contact where the dynamic
+    force exceeds the static one; for a Gaussian force that happens a fraction Φ(−F₀/σ_F) of the time."""
+    J, c, d, G, w1, loads, S_T, kappa, receptance_at = _run_setup(theta, model, ctx, run)
+    fgrid = jnp.linspace(1.0, jnp.minimum(ctx.noise_bw, 0.5 * run.fs), n_grid)
+    e1, e2 = MESH_ELEMENT["mesh1"], MESH_ELEMENT["mesh2"]
 
-        dx = jax.vmap(tone)(w, A, B, te)
-        var_t = 0.5 * jnp.sum(jnp.abs(dx) ** 2, axis=0)
-        return jnp.sqrt(var_bb + var_t)
+    def one(f):
+        h = _la.solve(receptance_at(TWO_PI * f), jnp.zeros(8).at[0].set(1.0) + 0j)
+        return jnp.stack([G[e1] @ h, G[e2] @ h])
 
-    def kappa_step(_, kappa):
-        sig = mesh_sigma(kappa)
-        k_new = jnp.stack([
-            _backlash_kappa(b[s], loads[MESH_ELEMENT[m]] / (c[MESH_ELEMENT[m]]), sig[s]) for s, m in enumerate(MESHES)
-        ])
-        return jnp.where(on > 0, jnp.clip(k_new, 0.02, 1.0), 1.0)
+    Hd = jax.vmap(one)(fgrid)
+    y = jnp.abs(Hd) ** 2  # (n, 2)
+    var_bb = jnp.sum(0.5 * (y[1:] + y[:-1]) * jnp.diff(fgrid)[:, None], axis=0) * S_T
+    orders, A, B, te = tone_table(theta, ctx, c, d, kappa, run, G)
+    wk = line_orders(ctx, orders) * w1
 
-    # σ of the mesh deflection from the response with the teeth in contact (κ = 1): one pass of the fixed-point
-    # iteration σ(κ) → κ(σ). A single pass keeps the compiled program small; it is exact where the teeth do not
-    # separate and underestimates σ (so overestimates κ) where they do, which the fitted clearance absorbs.
-    kappa = jax.lax.stop_gradient(kappa)
-    kappa = kappa_step(0, kappa)
+    def tone(w, Ak, Bk, tek):
+        x = _la.solve(receptance_at(w), Ak + 1j * w * Bk)
+        return jnp.stack([G[e1] @ x, G[e2] @ x]) - tek
+
+    dx = jax.vmap(tone)(wk, A, B, te)
+    var_t = 0.5 * jnp.sum(jnp.abs(dx) ** 2, axis=0)
+    cm = jnp.stack([c[e1], c[e2]])
+    return jnp.stack([loads[e1], loads[e2]]), cm * jnp.sqrt(var_bb + var_t)
+
+
+def run_psd(theta: Theta, model, ctx: Context, run: RunData):
+    """Expected Welch PSD (n_f, n_ch) of the run's channels under the model `theta` (see the module docstring),
+    times the run's correction `run.mult` (ones unless a simulated extension was accepted)."""
+    J, c, d, G, w1, loads, S_T, kappa, receptance_at = _run_setup(theta, model, ctx, run)
 
     # --- broadband response ---
     freqs = run.freqs
@@ -493,8 +556,10 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
     S = jnp.abs(h) ** 2 * qfac * jnp.where(freqs < ctx.noise_bw, S_T, 0.0)[:, None]
 
     # --- tonal lines ---
-    orders, A, B, _ = tone_table(theta, ctx, c, d, kappa, run, G)
+    orders, A, B, te = tone_table(theta, ctx, c, d, kappa, run, G)
     wk = line_orders(ctx, orders) * w1
+
+    A = _msv_coupled_forces(theta, ctx, c, kappa, orders, A, B, te, wk, receptance_at, G)
 
     def tone(w, Ak, Bk):
         return _la.solve(receptance_at(w, kappa), Ak + 1j * w * Bk)[out_dofs]
@@ -506,23 +571,19 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData, *, sigma_grid: int 
         L = run.nperseg
         nu = freqs[:, None] - fk[None, :]
         kern = hann_kernel(nu, L, run.fs) + hann_kernel(freqs[:, None] + fk[None, :], L, run.fs)  # (n_f, n_k)
-        return S + 0.5 * kern @ amp2
+        return (S + 0.5 * kern @ amp2) * run.mult
     # every line is an order of the rotor speed, so its phase wanders with o·θ̃ (the rotor-speed fluctuation of the
     # tangent model, held only by the bench load): the Welch-expected line shape (as freqresp._wandering_lines)
     T_seg = run.nperseg / run.fs
-    tau = jnp.arange(_TAU_PER_SEGMENT + 1) * (T_seg / _TAU_PER_SEGMENT)
+    tau = jnp.arange(LINE_LAGS + 1) * (T_seg / LINE_LAGS)
     e_rot = jnp.zeros(8).at[0].set(1.0) + 0j
 
     def rotor_h(omega):
         return _la.solve(receptance_at(omega, kappa), e_rot)[0]
 
     Dth = rotor_angle_structure(rotor_h, S_T, ctx.noise_bw, run.record_s, tau)
-    o = wk / w1
-    nu = freqs[:, None] - fk[None, :]
-    kern = (wandering_line_kernel(nu, o, Dth, T_seg)
-            + wandering_line_kernel(freqs[:, None] + fk[None, :], o, Dth, T_seg))  # (n_f, n_k)
-    S = S + 0.5 * kern @ amp2
-    return S
+    S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], fk, wk / w1, Dth, T_seg, 0.5 * amp2)
+    return S * run.mult
 
 
 def tangent_summary(theta: Theta, model, ctx: Context, run: RunData) -> dict:

@@ -17,16 +17,17 @@ import optax
 
 from . import fdmodel as fd
 
-LBFGS_STEPS = 100
+FIT_STEPS = 100  # Adam steps of a fit whose result is reported (the accepted candidate on the whole campaign)
+CV_STEPS = 50  # Adam steps of the cross-validation fits (from the best grid start; the grid spacing is ~0.15 in log)
 ADAM_LR = 0.03
 
 
 def theta_sizes(n_emag: int) -> list[tuple[str, tuple[int, ...]]]:
-    H = fd.N_MSV_HARMONICS
     return [
         ("log_inertia", (8,)), ("log_stiffness", (7,)), ("log_damping", (7,)), ("log_noise", ()),
-        ("ripple", (n_emag, 2)), ("msv", (2, H, 2)), ("log_backlash", (2,)), ("log_fw_ts", ()),
-        ("log_bearing", (2,)), ("backlash_on", (2,)), ("fw_on", ()), ("bearing_on", (2,)),
+        ("ripple", (n_emag, 2)), ("msv", (2, fd.N_MSV_PARAMS)), ("log_fw_ts", ()),
+        ("log_bearing", (2,)), ("log_bearing_zeta", (2,)), ("fw_on", ()),
+        ("bearing_on", (2,)),
     ]
 
 
@@ -189,7 +190,7 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
 fit_one = eqx.filter_jit(_fit_one)
 
 
-def fit_batch(z0s, masks, prob: Problem, weights_batch: tuple, steps: int = LBFGS_STEPS):
+def fit_batch(z0s, masks, prob: Problem, weights_batch: tuple, steps: int = FIT_STEPS):
     """Adam (optax) of each z0 over its masked entries, on its own bin weights (one compiled fit, called per start).
 
     **Returns:** `(z, nll)` of shapes (n, P) and (n,).

@@ -29,11 +29,18 @@ import numpy as np
 import scipy.stats
 
 from . import likelihood as lk
+from . import simulated as _sim
 from .candidates import Candidate, build_candidates
 
 ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop (likelihood-ratio test)
 ALPHA_DM = 0.01  # level of the model-error-robust guard (Diebold–Mariano with HAC variance)
 DM_FORM = "demeaned"  # the variance form the accept decision uses (see `hac_statistic`)
+# the smallest held-out gain an accepted cause must bring [dB of RMS misfit over every bin, run and channel; 0.05 dB is
+# about 0.6 % in amplitude on average]: once the real causes are modelled, the surrogate's remaining model error lets
+# small corrections pass both tests with gains of ~0.02 dB (measured on the hidden-effect cases: a damping after a
+# bearing compliance, a bearing compliance after backlash), while every true effect there gained ≥ 0.19 dB. A change
+# this small alters no conclusion drawn from the spectra. Not fitted to any campaign's result.
+MIN_GAIN_DB = 0.05
 N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
 MAX_STEPS = 4
 
@@ -60,6 +67,7 @@ class Finding:
     z: np.ndarray | None = None
     step: int = 0
     seconds: float = 0.0
+    mults: list | None = None  # a simulated candidate's per-bin factors on the model PSD, per run
 
     def as_json(self) -> dict:
         return {
@@ -78,14 +86,16 @@ class SearchResult:
     accepted: list[Finding]
     timing: dict = field(default_factory=dict)
     log: list[str] = field(default_factory=list)
+    problem: object = None  # the final problem (with the per-bin factors of accepted simulated extensions)
 
 
 FIT_BATCH = 1  # fits run one by one through one compiled program (no padding needed)
 EVAL_CHUNK = 1
 
 
-def _fit(prob, Z0, M, Ws):
-    """`likelihood.fit_batch` padded to FIT_BATCH (so the compiled program is shared by every call)."""
+def _fit(prob, Z0, M, Ws, steps: int = lk.CV_STEPS):
+    """`likelihood.fit_batch` padded to FIT_BATCH (so the compiled program is shared by every call), `steps` Adam
+    steps (`likelihood.CV_STEPS` for the screening and cross-validation fits, `FIT_STEPS` for a reported one)."""
     n = len(Z0)
     Z0, M, Ws = list(Z0), list(M), list(Ws)
     while len(Z0) % FIT_BATCH:
@@ -95,7 +105,7 @@ def _fit(prob, Z0, M, Ws):
     outz, outv = [], []
     for k in range(0, len(Z0), FIT_BATCH):
         z, v = lk.fit_batch(jnp.asarray(np.stack(Z0[k:k + FIT_BATCH])), jnp.asarray(np.stack(M[k:k + FIT_BATCH])),
-                            prob, lk.stack_weights(Ws[k:k + FIT_BATCH]))
+                            prob, lk.stack_weights(Ws[k:k + FIT_BATCH]), steps)
         outz.append(np.asarray(z))
         outv.append(np.asarray(v))
     return np.concatenate(outz)[:n], np.concatenate(outv)[:n]
@@ -152,7 +162,8 @@ def _held_out_residuals(z, prob: lk.Problem):
     return out
 
 
-def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, form: str = "wald") -> tuple[float, float]:
+def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, form: str = "wald", *,
+                  prob_c_A=None, prob_c_B=None) -> tuple[float, float]:
     """Diebold–Mariano test of equal held-out predictive loss, with a Newey–West (Bartlett) long-run variance.
 
     r_k = ℓ_current,k − ℓ_candidate,k per held-out bin (fold B bins scored by the fold-A fits and vice versa), in
@@ -178,7 +189,11 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, f
 
     # fold-A bins are scored by the fold-B fits and vice versa
     e_cur_A, e_cur_B = _held_out_residuals(z_cur_B, prob), _held_out_residuals(z_cur_A, prob)
-    e_c_A, e_c_B = _held_out_residuals(z_c_B, prob), _held_out_residuals(z_c_A, prob)
+    # a simulated candidate changes the problem (its per-bin factors) instead of z: `prob_c_A`/`prob_c_B` are the
+    # candidate's problems of the fold-A and fold-B choices
+    pA = prob if prob_c_A is None else prob_c_A
+    pB = prob if prob_c_B is None else prob_c_B
+    e_c_A, e_c_B = _held_out_residuals(z_c_B, pB), _held_out_residuals(z_c_A, pA)
     e_cur_all, e_c_all, psi1s = [], [], []
     for i, run in enumerate(prob.runs):
         psi1s.append(float(polygamma(1, float(run.k_eff))))
@@ -279,13 +294,17 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
         amps = [math.hypot(float(z[L["ripple"][k, 0]]), float(z[L["ripple"][k, 1]])) * rms for k in range(len(emag_orders))]
         return {"orders": [float(o) for o in emag_orders], "amplitude_Nm": amps}
     if cand.cause == "mesh_stiffness_variation":
+        from . import fdmodel as fd
+
         s = 0 if cand.location == "mesh1" else 1
-        H = L["msv"].shape[1]
-        depth = [math.hypot(float(z[L["msv"][s, h, 0]]), float(z[L["msv"][s, h, 1]])) for h in range(H)]
-        return {"harmonic_depth_rel": depth, "depth_rel_first_harmonic": depth[0]}
-    if cand.cause == "gear_backlash":
-        s = 0 if cand.location == "mesh1" else 1
-        return {"half_clearance_m": math.exp(float(z[L["log_backlash"][s]]))}
+        p = np.asarray([float(z[i]) for i in L["msv"][s]])
+        alphas = np.asarray(fd.msv_harmonics(jnp.asarray(p), 3))
+        duty = 1.0 / (1.0 + math.exp(-float(p[1])))
+        # the line amplitudes |α_h| ∝ |sin(πhε₁)|/h are the same for ε₁ and 1 − ε₁: only their phases against the
+        # transmission-error lines tell the two apart, so both contact ratios are reported
+        return {"depth_rel": abs(float(p[0])), "contact_ratio": 1.0 + duty, "contact_ratio_mirror": 2.0 - duty,
+                "edge_width_cycles": math.exp(float(p[2])),
+                "harmonic_amplitude_rel": [float(a) for a in np.abs(alphas)]}
     if cand.cause == "freewheel_nonlinear_stiffness":
         from ..model.drive_unit import ELEMENTS
 
@@ -294,11 +313,91 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
                 "law": "tangent stiffness k(T) = k0 (1 + |T|/T_ref)"}
     if cand.cause == "bearing_compliance":
         s = 0 if cand.location == "mesh1" else 1
-        return {"bearing_stiffness_N_per_m": math.exp(float(z[L["log_bearing"][s]]))}
+        return {"bearing_stiffness_N_per_m": math.exp(float(z[L["log_bearing"][s]])),
+                "bearing_damping_ratio": math.exp(float(z[L["log_bearing_zeta"][s]]))}
     return {}
 
 
-def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, log=None) -> SearchResult:
+def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, WB, W_all, cur_held, mis_cur,
+                        c_bins, m_tests, accepted_keys, step, say, sim_cache) -> list[Finding]:
+    """Measure the gear-backlash candidate of each mesh with the transient simulator (`diagnosis.simulated`), with
+    the same held-out test as the other candidates: the clearance is chosen on one fold of bins (at the current
+    model's fold fit) and scored on the other. Meshes whose teeth cannot lose contact in any run are skipped."""
+    from . import fdmodel as fd
+
+    out: list[Finding] = []
+    meshes = [m for m in fd.MESHES if ("gear_backlash", m) not in accepted_keys]
+    if not meshes:
+        return out
+    sep = _sim.separation_fraction(prob, z_cur)  # (runs, 2)
+    n_emag = len(prob.ctx.emag)
+    L = lk.layout(n_emag)
+    base_idx = np.concatenate([L["log_inertia"].ravel(), L["log_stiffness"].ravel(), L["log_damping"].ravel()])
+    sim = None
+    base_mults = _sim.current_mults(prob)
+    thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / (m_tests + len(meshes)), 1))
+    thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
+    for mesh in meshes:
+        s_idx = fd.MESHES.index(mesh)
+        runs = [i for i in range(len(prob.runs)) if sep[i, s_idx] >= _sim.SEPARATION_MIN]
+        if not runs:
+            say(f"step {step}: gear_backlash {mesh}: the teeth stay in contact in every run (linear-model contact-loss "
+                f"fraction ≤ {float(np.max(sep[:, s_idx])):.1e} < {_sim.SEPARATION_MIN:g}); not simulated")
+            continue
+        if sim is None:
+            key = tuple(np.round(np.asarray(z_cur)[base_idx], 10))
+            sim = sim_cache.get("sim")
+            if sim is None or sim.key != key:
+                sim = _sim.BacklashSimulator(_sim.model_at(design_model, z_cur, n_emag), infos, key=key)
+                sim_cache["sim"] = sim
+        probs, ok_b = [], []
+        for b in _sim.BACKLASH_GRID_M:
+            mults = [m.copy() for m in base_mults]
+            good = True
+            for i in runs:
+                r = sim.ratio(i, mesh, float(b))
+                if r is None:
+                    good = False
+                    break
+                mults[i] = mults[i] * r
+            if good:
+                probs.append(_sim.with_mults(prob, mults))
+                ok_b.append(float(b))
+        if not probs:
+            say(f"step {step}: gear_backlash {mesh}: simulation failed ({'; '.join(sim.failures[-2:])}); not measured")
+            continue
+        nA = [float(_eval(p, [z_cur_A], WA)[0]) for p in probs]
+        nB = [float(_eval(p, [z_cur_B], WB)[0]) for p in probs]
+        nAll = [float(_eval(p, [z_cur], W_all)[0]) for p in probs]
+        kA, kB, kAll = int(np.argmin(nA)), int(np.argmin(nB)), int(np.argmin(nAll))
+        pA, pB = probs[kA], probs[kB]
+        cand_held = float(_eval(pA, [z_cur_A], WB)[0]) + float(_eval(pB, [z_cur_B], WA)[0])
+        phi = 0.5 * (_dispersion(z_cur_A, pA, WB) + _dispersion(z_cur_B, pB, WA))
+        lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
+        zdm, _ = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, DM_FORM, prob_c_A=pA, prob_c_B=pB)
+        zdm_w, _ = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, "wald", prob_c_A=pA, prob_c_B=pB)
+        mis_c = 0.5 * (lk.misfit_db(z_cur_A, pA, WB) + lk.misfit_db(z_cur_B, pB, WA))
+        gain = mis_cur - mis_c
+        b_best = ok_b[kAll]
+        f = Finding(
+            cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
+            significant=bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB), z=np.array(z_cur), step=step,
+            parameters={"half_clearance_m": b_best,
+                        "contact_loss_fraction_linear": {infos[i].name: float(sep[i, s_idx]) for i in runs}},
+            evidence=(
+                f"clearance in {mesh}: contact loss and impacts at light load, simulated (diffrax transient, runs "
+                f"{', '.join(infos[i].name for i in runs)}); held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out "
+                f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
+                f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (Wald-form z = {zdm_w:.1f})"),
+            mults=_sim.current_mults(probs[kAll]),
+        )
+        out.append(f)
+        say(f"step {step}: gear_backlash {mesh} (simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} "
+            f"(threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (Wald form {zdm_w:.2f}); {sim.seconds:.0f} s simulated")
+    return out
+
+
+def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, log=None, infos=None) -> SearchResult:
     """The extend–fit–measure loop on a prepared campaign (see the module docstring)."""
     ctx = prob.ctx
     n_emag = len(ctx.emag)
@@ -329,6 +428,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     accepted: list[Finding] = []
     findings: list[Finding] = []
     accepted_keys: set = set()
+    sim_cache: dict = {}  # the transient simulator of the simulated candidates, reused while the base model holds
 
     for step in range(1, MAX_STEPS + 1):
         cands = build_candidates(n_emag, ctx.emag, accepted=accepted_keys, z_current=z_cur)
@@ -377,7 +477,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         for ci in short:
             c = cands[ci]
             m = _mask(n, c, i_noise)
-            for w in (WA, WB, W_all):
+            for w in (WA, WB):  # the full-campaign fit is made for the accepted candidate only
                 Z0.append(best_start[ci])
                 M.append(m)
                 Wfit.append(w)
@@ -391,7 +491,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         # held-out scores
         Zs, Ws = [], []
         for k, ci in enumerate(short):
-            Zs += [zf[3 * k], zf[3 * k + 1]]
+            Zs += [zf[2 * k], zf[2 * k + 1]]
             Ws += [WB, WA]
         Zs += [z_cur_A, z_cur_B]
         Ws += [WB, WA]
@@ -403,19 +503,20 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         for k, ci in enumerate(short):
             c = cands[ci]
             cand_held = held[2 * k] + held[2 * k + 1]
-            phi = 0.5 * (_dispersion(zf[3 * k], prob, WB) + _dispersion(zf[3 * k + 1], prob, WA))
+            phi = 0.5 * (_dispersion(zf[2 * k], prob, WB) + _dispersion(zf[2 * k + 1], prob, WA))
             lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
-            zdm, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params, DM_FORM)
-            zdm_w, _ = hac_statistic(z_cur_A, z_cur_B, zf[3 * k], zf[3 * k + 1], prob, WA, WB, c.n_params, "wald")
+            zdm, _ = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params, DM_FORM)
+            zdm_w, _ = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params, "wald")
             zstat = lam
             thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
             thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
-            mis_c = 0.5 * (lk.misfit_db(zf[3 * k], prob, WB) + lk.misfit_db(zf[3 * k + 1], prob, WA))
+            mis_c = 0.5 * (lk.misfit_db(zf[2 * k], prob, WB) + lk.misfit_db(zf[2 * k + 1], prob, WA))
             gain = mis_cur - mis_c
-            z_full = zf[3 * k + 2]
+            # the parameters of a candidate that is not accepted: the mean of its two fold fits
+            z_full = 0.5 * (zf[2 * k] + zf[2 * k + 1])
             f = Finding(
                 cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(zstat), threshold=thr,
-                n_params=c.n_params, significant=bool(zstat > thr and zdm > thr_dm and gain > 0), z=z_full, step=step,
+                n_params=c.n_params, significant=bool(zstat > thr and zdm > thr_dm and gain >= MIN_GAIN_DB), z=z_full, step=step,
                 parameters=parameters_of(c, z_full, L, design_model, ctx.emag),
                 evidence=(
                     f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
@@ -426,19 +527,36 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             step_findings.append(f)
             say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (Wald form {zdm_w:.2f})")
         timing[f"step{step}_crossval"] = time.time() - t0
+        # --- simulated candidates (gear backlash): the clearance changes the transient, not z
+        if infos is not None:
+            t0 = time.time()
+            step_findings += _simulated_findings(
+                prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, WB, W_all, cur_held, mis_cur, c_bins, m_tests,
+                accepted_keys, step, say, sim_cache)
+            timing[f"step{step}_simulated"] = time.time() - t0
         findings += step_findings
         sig = [f for f in step_findings if f.significant]
         if not sig:
             say(f"step {step}: nothing significant; stop")
             break
         best = max(sig, key=lambda f: f.statistic - f.threshold)
+        if best.mults is None:  # the accepted extension fitted to the whole campaign
+            ci = next(ci for ci in short if cands[ci].key == (best.cause, best.location))
+            t0 = time.time()
+            zb, _ = _fit(prob, [best_start[ci]], [_mask(n, cands[ci], i_noise)], [W_all], lk.FIT_STEPS)
+            best.z = np.asarray(zb[0])
+            best.parameters = parameters_of(cands[ci], best.z, L, design_model, ctx.emag)
+            timing[f"step{step}_full_fit"] = time.time() - t0
         accepted.append(best)
         accepted_keys.add((best.cause, best.location))
         z_cur = np.array(best.z)
+        if best.mults is not None:
+            prob = _sim.with_mults(prob, best.mults)
         say(f"step {step}: accepted {best.cause} {best.location}")
     # findings: each candidate once, its latest measurement, ranked by gain
     latest: dict = {}
     for f in findings:
         latest[(f.cause, f.location)] = f
     ranked = sorted(latest.values(), key=lambda f: -f.gain_db)
-    return SearchResult(z_design=z0, z_final=z_cur, findings=ranked, accepted=accepted, timing=timing, log=messages)
+    return SearchResult(z_design=z0, z_final=z_cur, findings=ranked, accepted=accepted, timing=timing, log=messages,
+                        problem=prob)

@@ -16,14 +16,15 @@ def _fmt(x, spec=".1f"):
     return str(x)
 
 
-def _table7_rows(d, z):
-    """Table 7 (measured vs simulated peaks) of each run and channel under the model `z`."""
+def _table7_rows(d, z, prob=None):
+    """Table 7 (measured vs simulated peaks) of each run and channel under the model `z` (of the problem `prob`,
+    by default the design's)."""
     import jax.numpy as jnp
 
     from .. import spectra
     from ..diagnosis import likelihood as lk
 
-    S_all = lk.psd_all(jnp.asarray(z), d.problem)
+    S_all = lk.psd_all(jnp.asarray(z), d.problem if prob is None else prob)
     rows = []
     for i, info in enumerate(d.infos):
         f = np.asarray(info.run.freqs)
@@ -42,6 +43,12 @@ def _table7_rows(d, z):
     return rows
 
 
+def _final_problem(d):
+    """The final model's problem: the design's, with the per-bin factors of accepted simulated extensions."""
+    p = getattr(d.search, "problem", None)
+    return d.problem if p is None else p
+
+
 def write_report(d, obj: dict, out: Path) -> None:
     """Write `report.md` and its PNGs into `out`."""
     import matplotlib
@@ -53,7 +60,7 @@ def write_report(d, obj: dict, out: Path) -> None:
     from ..diagnosis import likelihood as lk
 
     S0 = lk.psd_all(jnp.asarray(d.search.z_design), d.problem)
-    S1 = lk.psd_all(jnp.asarray(d.search.z_final), d.problem)
+    S1 = lk.psd_all(jnp.asarray(d.search.z_final), _final_problem(d))
     pngs = []
     for i, info in enumerate(d.infos):
         f = np.asarray(info.run.freqs)
@@ -103,8 +110,9 @@ def write_report(d, obj: dict, out: Path) -> None:
         L.append("None: no candidate gains significantly; the design model explains the campaign.")
     for k, a in enumerate(obj["accepted"], 1):
         L.append(f"{k}. `{a['cause']}` at `{a['location']}`: gain {a['gain_db']:.2f} dB — {a['parameters']}")
-    for title, z in (("design model", d.search.z_design), ("final model", d.search.z_final)):
-        rows = _table7_rows(d, z)
+    for title, z, prob in (("design model", d.search.z_design, d.problem),
+                           ("final model", d.search.z_final, _final_problem(d))):
+        rows = _table7_rows(d, z, prob)
         L += ["", f"## Table 7 — measured vs simulated peaks, {title}", "",
               "| measurement | channel | designation | measured Hz | simulated Hz | deviation % |",
               "| --- | --- | --- | --- | --- | --- |"]

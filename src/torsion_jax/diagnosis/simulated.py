@@ -1,0 +1,148 @@
+"""Candidate extensions that the frequency-domain model cannot linearise, measured with the transient simulator.
+
+Gear backlash is one: at light load the dynamic mesh force exceeds the static one, the teeth lose contact and hit
+each other again (rattle). A Gaussian (statistical) linearisation of the dead zone does not reproduce that: the teeth
+drift across the clearance, far outside the Gaussian deflection of the linear model, and every re-contact is an
+impact. So the candidate runs the project's diffrax simulator (`simulate.simulate`) of the current model with and
+without the clearance, at each run's operating point, sample rate and channels, *with the same motor-noise seed*
+(common random numbers), and takes the ratio of the two Welch spectra, smoothed over a few bins, as a per-bin factor
+on the frequency-domain model (`RunData.mult`). Where the teeth cannot lose contact (the linear model's dynamic mesh
+force stays far below the static one, `separation_fraction`), the clearance does nothing and the run is not simulated.
+
+The candidate's one parameter, the half clearance b, is chosen on a log grid (`BACKLASH_GRID_M`) by the likelihood
+of each fold, as the search does for every candidate (fit on one fold of bins, score on the other).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import scipy.stats
+
+from ..model.drive_unit import DOFS, ELEMENTS, set_params
+from . import fdmodel as fd
+from . import likelihood as lk
+from .campaign import welch_psd
+
+# half clearances of the grid [m]: fine-pitch gears (a few µm) to worn or loose ones (0.2 mm); once the teeth lose
+# contact the rattle depends on the clearance only weakly, so a coarse grid suffices
+BACKLASH_GRID_M = np.geomspace(2e-6, 2e-4, 5)
+# a run is simulated where the linear model's Gaussian mesh force would fall below zero at least this fraction of
+# the time (1e-4: the teeth lose contact about once a second at a 1 kHz mode); below it backlash cannot act
+SEPARATION_MIN = 1e-4
+MIN_SIM_SECONDS = 2.0  # simulated record at least this long (the ratio's Welch noise), at most the record if longer
+MAX_SIM_SECONDS = 8.0
+SMOOTH_BINS = 2  # the log ratio is averaged over ±SMOOTH_BINS bins
+SEED = 0
+
+
+def separation_fraction(prob: lk.Problem, z) -> np.ndarray:
+    """(n_runs, 2) Φ(−F₀/σ_F) per run and mesh: the fraction of time the linear model's (Gaussian) dynamic mesh force
+    exceeds the static one (`fdmodel.mesh_force_statistics`)."""
+    th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag))
+    stats = eqx.filter_jit(fd.mesh_force_statistics)
+    out = []
+    for r in prob.runs:
+        F0, sig = stats(th, prob.model, prob.ctx, r)
+        out.append(scipy.stats.norm.cdf(-np.abs(np.asarray(F0)) / np.maximum(np.asarray(sig), 1e-300)))
+    return np.asarray(out)
+
+
+def model_at(model, z, n_emag: int):
+    """The design `model` with the base-parameter factors of z (inertias, stiffnesses, dampings) applied."""
+    L = lk.layout(n_emag)
+    z = np.asarray(z)
+    vals = {}
+    for j, dof in enumerate(DOFS):
+        vals[f"inertia.{dof}"] = float(getattr(model.inertia, dof)) * math.exp(float(z[L["log_inertia"][j]]))
+    for j, e in enumerate(ELEMENTS):
+        vals[f"stiffness.{e}"] = float(getattr(model.stiffness, e)) * math.exp(float(z[L["log_stiffness"][j]]))
+        vals[f"damping.{e}"] = float(getattr(model.damping, e)) * math.exp(float(z[L["log_damping"][j]]))
+    return set_params(model, vals)
+
+
+def _smooth_log(x: np.ndarray, k: int) -> np.ndarray:
+    """Moving average of x (n, c) over ±k rows (edges: the available rows)."""
+    if k <= 0:
+        return x
+    c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), x]), axis=0)
+    n = x.shape[0]
+    lo = np.clip(np.arange(n) - k, 0, n)
+    hi = np.clip(np.arange(n) + k + 1, 0, n)
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+
+class BacklashSimulator:
+    """Simulated spectra of the campaign's runs with a clearance in one mesh, cached (the no-clearance reference
+    once per run). `model`: the current model (`model_at`); `infos`: the runs' `RunInfo`."""
+
+    def __init__(self, model, infos, key=None):
+        self.model = model
+        self.key = key  # what the simulated model was made from (the search reuses the simulator while it holds)
+        self.infos = infos
+        self._ref: dict[int, np.ndarray] = {}
+        self._cache: dict[tuple, np.ndarray | None] = {}
+        self.seconds = 0.0
+        self.failures: list[str] = []
+
+    def _spectrum(self, model, i: int) -> np.ndarray | None:
+        import time
+
+        from ..simulate import SimulationError, simulate
+
+        info = self.infos[i]
+        run = info.run
+        fs = float(run.fs)
+        dur = float(min(max(float(run.record_s), MIN_SIM_SECONDS), MAX_SIM_SECONDS))
+        chans = [(f"c{k}", dof, q) for k, (dof, q) in enumerate(zip(info.channel_dofs, info.quantities, strict=True))]
+        t0 = time.time()
+        try:
+            m = simulate(model, info.motor_torque_Nm, info.rotor_speed_rpm, dur, sample_rate_hz=fs, seed=SEED,
+                         channels=chans, name=f"{info.name}-sim")
+        except (SimulationError, ValueError) as exc:
+            self.failures.append(f"{info.name}: {exc}")
+            return None
+        finally:
+            self.seconds += time.time() - t0
+        lo, hi = info.band
+        Ps = []
+        for k in range(len(chans)):
+            x = np.asarray(m.data[:, k], dtype=np.float64)
+            f, P = welch_psd(x - x.mean(), fs, int(run.nperseg))
+            Ps.append(P[(f >= lo) & (f <= hi)])
+        return np.stack(Ps, axis=1)
+
+    def ratio(self, i: int, mesh: str, half_clearance: float) -> np.ndarray | None:
+        """(n_f, n_ch) smoothed ratio of the run's simulated Welch spectra with and without the clearance."""
+        key = (i, mesh, float(half_clearance))
+        if key in self._cache:
+            return self._cache[key]
+        if i not in self._ref:
+            self._ref[i] = self._spectrum(self.model, i)
+        ref = self._ref[i]
+        out = None
+        if ref is not None:
+            from ..model import elements as el
+
+            m = eqx.tree_at(lambda x: x.backlash, self.model, el.Backlash(**{mesh: float(half_clearance)}),
+                            is_leaf=lambda x: x is None)
+            P = self._spectrum(m, i)
+            if P is not None and P.shape == ref.shape:
+                tiny = 1e-300
+                out = np.exp(_smooth_log(np.log(np.maximum(P, tiny)) - np.log(np.maximum(ref, tiny)), SMOOTH_BINS))
+        self._cache[key] = out
+        return out
+
+
+def with_mults(prob: lk.Problem, mults) -> lk.Problem:
+    """`prob` with the runs' model-PSD factors replaced by `mults` (a sequence of (n_f, n_ch) arrays)."""
+    runs = [eqx.tree_at(lambda r: r.mult, r, jnp.asarray(m, dtype=jnp.float64))
+            for r, m in zip(prob.runs, mults, strict=True)]
+    return lk.make_problem(runs, prob.model, prob.ctx, prob.floors)
+
+
+def current_mults(prob: lk.Problem) -> list[np.ndarray]:
+    return [np.asarray(r.mult) for r in prob.runs]
