@@ -310,6 +310,8 @@ def _diagnose_case(truth):
     return diagnose(model, meas)
 
 
+_DIAGNOSED: dict = {}  # the hidden-effect diagnoses of this session, reused by the output test
+
 # Measured on this machine (seed 7): every case is diagnosed exactly (the cause at its location and nothing else).
 KNOWN_MISSES: dict[str, str] = {}
 
@@ -321,10 +323,38 @@ KNOWN_MISSES: dict[str, str] = {}
 def test_hidden_effect_is_found(hidden_campaigns, name):
     truth = hidden_campaigns(name)
     d = _diagnose_case(truth)
+    _DIAGNOSED[name] = d
     got = [(f.cause, f.location) for f in d.search.accepted]
     assert got == [tuple(e) for e in CASES[name]], (got, [f.as_json() for f in d.search.findings])
     if got:
         assert d.final_misfit_db < d.baseline_misfit_db
+
+
+def test_diagnosis_outputs_follow_the_contract(hidden_campaigns, tmp_path):
+    """diagnosis.json (CONTRACT §3), report.md with its tables and overlay PNGs, and the plain-words summary, from
+    the diagnosis of the parameter_error campaign (reused from the hidden-effect test when it ran)."""
+    from torsion_jax.diagnose import diagnosis_json, summary_text
+    from torsion_jax.report.diagnose import write_report
+
+    d = _DIAGNOSED.get("parameter_error") or _diagnose_case(hidden_campaigns("parameter_error"))
+    obj = diagnosis_json(d)
+    assert obj["schema"] == "torsion-jax/diagnosis/1"
+    assert obj["final_misfit_db"] < obj["baseline_misfit_db"]
+    assert obj["discrepancies"] and {"measurement", "channel", "kind", "designation"} <= set(obj["discrepancies"][0])
+    gains = [f["gain_db"] for f in obj["findings"]]
+    assert gains == sorted(gains, reverse=True)
+    assert all({"cause", "location", "gain_db", "parameters", "evidence"} <= set(f) for f in obj["findings"])
+    assert [(a["cause"], a["location"]) for a in obj["accepted"]] == [("parameter_error", "stiffness.chain")]
+    ratio = next(f for f in obj["findings"] if f["location"] == "stiffness.chain")["parameters"]["ratio"]
+    truth_ratio = hidden_campaigns("parameter_error")["effects"][0]["parameters"]["ratio"]
+    assert abs(ratio / truth_ratio - 1) < 0.1, (ratio, truth_ratio)
+    json.dumps(obj)  # serialisable
+    write_report(d, obj, tmp_path)
+    text = (tmp_path / "report.md").read_text()
+    for heading in ("Accepted causes", "Table 7"):
+        assert heading in text
+    assert len(list(tmp_path.glob("*.png"))) >= len(d.infos)
+    assert "stiffness.chain" in summary_text(d) or "chain" in summary_text(d)
 
 
 @pytest.mark.slow
