@@ -360,7 +360,7 @@ def test_diagnosis_outputs_follow_the_contract(hidden_campaigns, tmp_path):
 @pytest.mark.slow
 def test_two_hidden_effects_are_both_found(tmp_path):
     """Bearing compliance at mesh1 and motor torque ripple together (seed 11): both accepted, nothing else
-    (passes, 110 s on this machine)."""
+    (passes: 244 s on this machine, 2026-12-15, beside a CI run)."""
     from torsion_jax.synthetic import make_campaign
 
     effects = [("bearing_compliance", "mesh1"), ("motor_torque_ripple", "motor")]
