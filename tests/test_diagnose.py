@@ -33,31 +33,41 @@ def test_hann_kernel_equals_scipy_welch_of_a_sinusoid():
     assert abs(np.sum(model) * fs / L / (0.5 * a**2) - 1) < 1e-3
 
 
-def test_wandering_line_kernel_without_wander_is_the_hann_kernel():
-    """D_θ = 0: the lag-domain line shape (freqresp's Hann autocorrelation) is the DTFT Hann kernel over ±m/2 bins."""
-    from torsion_jax.freqresp import _TAU_PER_SEGMENT as m
+def _line_shape(f, f0, order, Dth, T):
+    """The diagnosis's Welch-expected line shape (both images) of unit-power lines, on the uniform bins `f`: the
+    function `fdmodel.run_psd` calls (`freqresp.windowed_line_psd_uniform`), (n_f, n_lines)."""
+    from torsion_jax.freqresp import windowed_line_psd_uniform
 
+    f0 = jnp.atleast_1d(jnp.asarray(f0))
+    order = jnp.broadcast_to(jnp.atleast_1d(jnp.asarray(order, dtype=jnp.float64)), f0.shape)
+    cols = [windowed_line_psd_uniform(f[0], f.shape[0], f0[k:k + 1], order[k:k + 1], Dth, T, jnp.ones((1, 1)))[:, 0]
+            for k in range(f0.shape[0])]
+    return jnp.stack(cols, axis=1)
+
+
+def test_wandering_line_shape_without_wander_is_the_hann_kernel():
+    """D_θ = 0: the lag-domain line shape (freqresp's Hann autocorrelation) is the DTFT Hann kernel over ±m/2 bins,
+    for the diagnosis's m (`fdmodel.LINE_LAGS`)."""
+    m = fd.LINE_LAGS
     fs, L = 10240.0, 2048
     T = L / fs
     fk = jnp.asarray([1234.567, 300.3, 37.0])
     f = jnp.arange(0.0, 4000.0, fs / L)
     o = jnp.asarray([1.0, 11.0, 66.0])
-    zero = jnp.zeros(m + 1)
-    k_w = fd.wandering_line_kernel(f[:, None] - fk[None, :], o, zero, T) + fd.wandering_line_kernel(
-        f[:, None] + fk[None, :], o, zero, T)
+    k_w = _line_shape(f, fk, o, jnp.zeros(m + 1), T)
     k_h = fd.hann_kernel(f[:, None] - fk[None, :], L, fs) + fd.hann_kernel(f[:, None] + fk[None, :], L, fs)
     peak = float(jnp.max(k_h))
-    # measured 6.8e-12 of the peak (the Hann tail beyond ±32 bins, cut off, is below 1e-11 of the peak)
+    # the Hann tail beyond ±m/2 bins, cut off, is below 1e-11 of the peak
     assert float(jnp.max(jnp.abs(k_w - k_h))) < 1e-9 * peak
 
 
-def test_wandering_line_kernel_of_a_wandering_speed_matches_welch():
+def test_wandering_line_shape_of_a_wandering_speed_matches_welch():
     """A sinusoid whose frequency wanders as an Ornstein–Uhlenbeck process (the rigid-body mode driven by white torque
     noise and held by a viscous load), D(τ) = 2σ²τ_c²(τ/τ_c − 1 + e^{−τ/τ_c}): the Welch average of a long record
-    against the kernel, and its power. (Measured over seeds 5–7: bin ratios within 13 %, their mean within 1.7 %; a
-    Wiener phase, D ∝ |τ|, would show the lag sampling's aliasing, +6–10 % at ±12 bins, but is not the model's case.)"""
-    from torsion_jax.freqresp import _TAU_PER_SEGMENT as m
-
+    against the diagnosis's line shape, and its power. (Measured over seeds 5–7: bin ratios within 13 %, their mean
+    within 1.7 %; a Wiener phase, D ∝ |τ|, would show the lag sampling's aliasing, +6–10 % at ±12 bins, but is not
+    the model's case.)"""
+    m = fd.LINE_LAGS
     rng = np.random.default_rng(5)
     fs, L, f0, a, sw, tc = 2048.0, 512, 400.3, 1.0, 40.0, 0.05
     n = 600 * L
@@ -68,9 +78,7 @@ def test_wandering_line_kernel_of_a_wandering_speed_matches_welch():
     T = L / fs
     tau = np.arange(m + 1) * (T / m)
     Dth = jnp.asarray(2 * sw**2 * tc**2 * (tau / tc - 1 + np.exp(-tau / tc)))
-    one = jnp.ones(1)
-    model = 0.5 * a**2 * np.asarray(fd.wandering_line_kernel(jnp.asarray(f - f0)[:, None], one, Dth, T)
-                                    + fd.wandering_line_kernel(jnp.asarray(f + f0)[:, None], one, Dth, T))[:, 0]
+    model = 0.5 * a**2 * np.asarray(_line_shape(jnp.asarray(f), f0, 1.0, Dth, T))[:, 0]
     near = np.abs(f - f0) < 12 * fs / L
     r = model[near] / P[near]
     assert abs(r.mean() - 1) < 0.05 and np.abs(r - 1).max() < 0.25, r
@@ -94,7 +102,7 @@ def test_rotor_angle_structure_matches_freqresp(rdu1):
         b_load = T_in * ctx.ratio**2 / (rpm * math.pi / 30.0)
 
         def rotor_h(om):
-            kel = fd._element_dyn_stiffness(th, ctx, c, d, jnp.ones(2), 1.0, om)
+            kel = fd._element_dyn_stiffness(th, ctx, c, d, 1.0, om)
             return solve(fd._receptance(J, kel, d, ctx.G, b_load, om), jnp.zeros(8).at[0].set(1.0) + 0j)[0]
 
         D_fd = fd.rotor_angle_structure(rotor_h, ctx.noise_rms**2 / ctx.noise_bw, ctx.noise_bw, rec, tau)

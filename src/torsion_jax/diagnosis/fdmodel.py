@@ -52,7 +52,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from .. import linalg as _la
-from ..freqresp import lag_line_weights, structure_from_angle_psd, wander_grid, windowed_line_psd_uniform
+from ..freqresp import structure_from_angle_psd, wander_grid, windowed_line_psd_uniform
 from ..model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -202,25 +202,6 @@ def hann_kernel(nu, L, fs):
     return jnp.abs(W) ** 2 / (fs * sum_w2)
 
 
-def wandering_line_kernel(nu, order, Dth, T):
-    """Welch-expected PSD shape [1/Hz] of a unit-power line whose phase follows o·θ̃(t), at offsets `nu` (n_f, n_k)
-    [Hz] from the line, for orders `order` (n_k,) relative to the rotor and the rotor-angle structure function `Dth`
-    (m+1,) at the lags τ_j = j T/m, j = 0 … m, T = nperseg/f_s the segment length [s] (m = freqresp's
-    `_TAU_PER_SEGMENT`; the weights are `freqresp.lag_line_weights`).
-
-    For a line A cos(2πf₀t + o θ̃(t)) with Gaussian θ̃ the autocorrelation is (A²/2) cos(2πf₀τ) exp(−o² D_θ(τ)/2);
-    a Welch (Hann) estimate sees it multiplied by the window autocorrelation c(τ/T), so the expected line is
-    Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2πντ_j). With D_θ = 0 this is the Hann kernel (`hann_kernel` of a
-    length-L window, to the window's discreteness); the lag sampling T/m aliases the shape with period m/T, so it is
-    computed over ±m/2 bins around the line, 0 outside. The negative-frequency image is the caller's (call again with
-    f + f₀)."""
-    m = Dth.shape[0] - 1
-    tau, gw = lag_line_weights(order, Dth, T)  # (n_k, m+1)
-    ph = TWO_PI * nu[..., None] * tau[None, None, :]  # (n_f, n_k, m+1)
-    val = jnp.sum(gw[None, :, :] * jnp.cos(ph), axis=-1)
-    return jnp.where(jnp.abs(nu) * T < 0.5 * m, val, 0.0)
-
-
 def rotor_angle_structure(rotor_receptance, S_T, noise_bw, record_s, tau):
     """D_θ(τ) = E[(θ̃(t+τ) − θ̃(t))²] [rad²] of the rotor-angle fluctuation driven by the motor-torque noise, at the
     lags `tau` (n,) [s], with S_θ = |H_rotor(ω)|² S_T the one-sided angle PSD (`rotor_receptance(omega)`: rotor angle
@@ -352,11 +333,10 @@ def _receptance(J, c_eff, d_el, G, load_b, omega):
     return Z
 
 
-def _element_dyn_stiffness(theta, ctx, c, d, kappa, fw_factor, omega):
-    """Complex dynamic stiffness of every element (without the iωd term) at ω: mesh stiffness times the backlash
-    factor and, with bearing compliance, condensed with the lateral bearing DOFs; freewheel tangent factor."""
+def _element_dyn_stiffness(theta, ctx, c, d, fw_factor, omega):
+    """Complex dynamic stiffness of every element (without the iωd term) at ω: the mesh stiffness, with bearing
+    compliance condensed with the lateral bearing DOFs; the freewheel times its tangent factor."""
     c_t = c.at[4].multiply(fw_factor)
-    c_t = c_t.at[1].multiply(kappa[0]).at[3].multiply(kappa[1])
     out = c_t + 0j
     for s, mesh in enumerate(MESHES):
         e = MESH_ELEMENT[mesh]
@@ -373,7 +353,7 @@ def _element_dyn_stiffness(theta, ctx, c, d, kappa, fw_factor, omega):
     return out
 
 
-def tone_table(theta: Theta, ctx: Context, c, d, kappa, run: RunData, G):
+def tone_table(theta: Theta, ctx: Context, c, d, run: RunData, G):
     """The tonal lines of this run as arrays: `orders` (n_k,) relative to the rotor speed (static, NumPy), force
     coefficients `A`, `B` (n_k, 8) complex with F_k(ω) = A_k + iω B_k [N m], and the transmission-error displacement
     `te` (n_k, 2) of each line on (mesh1, mesh2) [m] (the mesh deflection is δ = gᵀφ − e).
@@ -397,7 +377,7 @@ def tone_table(theta: Theta, ctx: Context, c, d, kappa, run: RunData, G):
         alphas = msv_harmonics(theta.msv[s], H)
         a_te = jnp.zeros(H).at[: tev.shape[0]].set(tev)  # (H,)
         orders += [(mesh, h) for h in range(1, H + 1)]
-        A.append(g[None, :] * (c[e] * kappa[s] * a_te - alphas * loads[e])[:, None])
+        A.append(g[None, :] * (c[e] * a_te - alphas * loads[e])[:, None])
         B.append(g[None, :] * (d[e] * a_te)[:, None])
         te.append(jnp.zeros((H, 2)).at[:, s].set(a_te))
     g_c = G[6] + 0j
@@ -443,7 +423,7 @@ def static_element_loads_arrays(ctx: Context, T_in, G):
     return jnp.stack([t1, f1, t2, f2, t3, t3, fc])
 
 
-def _msv_coupled_forces(theta: Theta, ctx: Context, c, kappa, orders, A, B, te, wk, receptance_at, G):
+def _msv_coupled_forces(theta: Theta, ctx: Context, c, orders, A, B, te, wk, receptance_at, G):
     """The mesh-harmonic line forces with the coupling through the varying mesh stiffness (Hill's harmonic balance
     of the linear periodic system, truncated to the modelled harmonics).
 
@@ -460,13 +440,13 @@ def _msv_coupled_forces(theta: Theta, ctx: Context, c, kappa, orders, A, B, te, 
             continue
         e = MESH_ELEMENT[mesh]
         g = G[e] + 0j
-        cbar = c[e] * kappa[s]
+        cbar = c[e]
         ix = jnp.asarray(idx)
         alpha = msv_harmonics(theta.msv[s], 2 * H)  # α_1 … α_2H
         ahat = jnp.concatenate([jnp.conj(alpha[::-1]), jnp.zeros(1, dtype=alpha.dtype), alpha]) / 2.0  # n = −2H … 2H
 
         def solves(w, Fk, Bk, g=g):
-            Z = receptance_at(w, kappa)
+            Z = receptance_at(w)
             X = _la.solve(Z, jnp.stack([Fk + 1j * w * Bk, g], axis=-1))
             return g @ X[:, 0], g @ X[:, 1]
 
@@ -497,13 +477,12 @@ def _run_setup(theta: Theta, model, ctx: Context, run: RunData):
     fw_factor = _freewheel_factor(theta, loads[4])
     noise_rms = ctx.noise_rms * jnp.exp(theta.log_noise)
     S_T = noise_rms**2 / ctx.noise_bw
-    kappa = jnp.ones(2)  # the mesh stiffness factors (backlash is a simulated extension, `diagnosis.simulated`)
 
-    def receptance_at(omega, kappa=kappa):
-        kel = _element_dyn_stiffness(theta, ctx, c, d, kappa, fw_factor, omega)
+    def receptance_at(omega):
+        kel = _element_dyn_stiffness(theta, ctx, c, d, fw_factor, omega)
         return _receptance(J, kel, d, G, b_load, omega)
 
-    return J, c, d, G, w1, loads, S_T, kappa, receptance_at
+    return J, c, d, G, w1, loads, S_T, receptance_at
 
 
 def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_grid: int = 400):
@@ -511,7 +490,7 @@ def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_
     [N] in this run under the linear model `theta`: the broadband part ∫ |c gᵀH e_rotor|² S_T df over the noise band
     (trapezoid on `n_grid` points) plus the tonal lines' mean squares. The teeth lose contact where the dynamic
     force exceeds the static one; for a Gaussian force that happens a fraction Φ(−F₀/σ_F) of the time."""
-    J, c, d, G, w1, loads, S_T, kappa, receptance_at = _run_setup(theta, model, ctx, run)
+    J, c, d, G, w1, loads, S_T, receptance_at = _run_setup(theta, model, ctx, run)
     fgrid = jnp.linspace(1.0, jnp.minimum(ctx.noise_bw, 0.5 * run.fs), n_grid)
     e1, e2 = MESH_ELEMENT["mesh1"], MESH_ELEMENT["mesh2"]
 
@@ -522,7 +501,7 @@ def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_
     Hd = jax.vmap(one)(fgrid)
     y = jnp.abs(Hd) ** 2  # (n, 2)
     var_bb = jnp.sum(0.5 * (y[1:] + y[:-1]) * jnp.diff(fgrid)[:, None], axis=0) * S_T
-    orders, A, B, te = tone_table(theta, ctx, c, d, kappa, run, G)
+    orders, A, B, te = tone_table(theta, ctx, c, d, run, G)
     wk = line_orders(ctx, orders) * w1
 
     def tone(w, Ak, Bk, tek):
@@ -538,7 +517,7 @@ def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_
 def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     """Expected Welch PSD (n_f, n_ch) of the run's channels under the model `theta` (see the module docstring),
     times the run's correction `run.mult` (ones unless a simulated extension was accepted)."""
-    J, c, d, G, w1, loads, S_T, kappa, receptance_at = _run_setup(theta, model, ctx, run)
+    J, c, d, G, w1, loads, S_T, receptance_at = _run_setup(theta, model, ctx, run)
 
     # --- broadband response ---
     freqs = run.freqs
@@ -546,7 +525,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
 
     def bb(f):
         omega = TWO_PI * f
-        Z = receptance_at(omega, kappa)
+        Z = receptance_at(omega)
         h = _la.solve(Z, jnp.zeros(8).at[0].set(1.0) + 0j)
         return h[out_dofs], omega
 
@@ -556,13 +535,13 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     S = jnp.abs(h) ** 2 * qfac * jnp.where(freqs < ctx.noise_bw, S_T, 0.0)[:, None]
 
     # --- tonal lines ---
-    orders, A, B, te = tone_table(theta, ctx, c, d, kappa, run, G)
+    orders, A, B, te = tone_table(theta, ctx, c, d, run, G)
     wk = line_orders(ctx, orders) * w1
 
-    A = _msv_coupled_forces(theta, ctx, c, kappa, orders, A, B, te, wk, receptance_at, G)
+    A = _msv_coupled_forces(theta, ctx, c, orders, A, B, te, wk, receptance_at, G)
 
     def tone(w, Ak, Bk):
-        return _la.solve(receptance_at(w, kappa), Ak + 1j * w * Bk)[out_dofs]
+        return _la.solve(receptance_at(w), Ak + 1j * w * Bk)[out_dofs]
 
     x = jax.vmap(tone)(wk, A, B)  # (n_k, n_ch)
     amp2 = jnp.abs(x) ** 2 * (q[None, :] * wk[:, None] ** 2 + (1.0 - q[None, :]))
@@ -579,7 +558,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     e_rot = jnp.zeros(8).at[0].set(1.0) + 0j
 
     def rotor_h(omega):
-        return _la.solve(receptance_at(omega, kappa), e_rot)[0]
+        return _la.solve(receptance_at(omega), e_rot)[0]
 
     Dth = rotor_angle_structure(rotor_h, S_T, ctx.noise_bw, run.record_s, tau)
     S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], fk, wk / w1, Dth, T_seg, 0.5 * amp2)
