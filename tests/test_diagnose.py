@@ -15,6 +15,7 @@ import scipy.stats
 
 import torsion_jax as tj
 from torsion_jax.diagnosis import campaign as cp
+from torsion_jax import freqresp as fr
 from torsion_jax.diagnosis import fdmodel as fd
 
 # --- the window kernel and the Welch statistics ---------------------------------------------------------------------
@@ -25,8 +26,8 @@ def test_hann_kernel_equals_scipy_welch_of_a_sinusoid():
     t = np.arange(16 * L) / fs
     x = a * np.cos(2 * np.pi * f0 * t + 0.3)
     f, P = scipy.signal.welch(x, fs=fs, window="hann", nperseg=L, noverlap=L // 2, detrend=False)
-    model = 0.5 * a**2 * (np.asarray(fd.hann_kernel(jnp.asarray(f - f0), L, fs))
-                          + np.asarray(fd.hann_kernel(jnp.asarray(f + f0), L, fs)))
+    model = 0.5 * a**2 * (np.asarray(fr.welch_line_kernel(jnp.asarray(f - f0), L, fs))
+                          + np.asarray(fr.welch_line_kernel(jnp.asarray(f + f0), L, fs)))
     near = np.abs(f - f0) < 3 * fs / L
     np.testing.assert_allclose(model[near], P[near], rtol=2e-3)
     # the total power of the line is a²/2 (Parseval over the kernel)
@@ -55,7 +56,7 @@ def test_wandering_line_shape_without_wander_is_the_hann_kernel():
     f = jnp.arange(0.0, 4000.0, fs / L)
     o = jnp.asarray([1.0, 11.0, 66.0])
     k_w = _line_shape(f, fk, o, jnp.zeros(m + 1), T)
-    k_h = fd.hann_kernel(f[:, None] - fk[None, :], L, fs) + fd.hann_kernel(f[:, None] + fk[None, :], L, fs)
+    k_h = fr.welch_line_kernel(f[:, None] - fk[None, :], L, fs) + fr.welch_line_kernel(f[:, None] + fk[None, :], L, fs)
     peak = float(jnp.max(k_h))
     # the Hann tail beyond ±m/2 bins, cut off, is below 1e-11 of the peak
     assert float(jnp.max(jnp.abs(k_w - k_h))) < 1e-9 * peak
@@ -84,33 +85,8 @@ def test_wandering_line_shape_of_a_wandering_speed_matches_welch():
     assert abs(r.mean() - 1) < 0.05 and np.abs(r - 1).max() < 0.25, r
     assert abs(np.sum(model) * fs / L / (0.5 * a**2) - 1) < 2e-3
     # broader than the fixed line: the peak bin is well below the Hann kernel's (0.40 of it here)
-    hann = 0.5 * a**2 * np.asarray(fd.hann_kernel(jnp.asarray(f - f0), L, fs))
+    hann = 0.5 * a**2 * np.asarray(fr.welch_line_kernel(jnp.asarray(f - f0), L, fs))
     assert model.max() < 0.6 * hann.max()
-
-
-def test_rotor_angle_structure_matches_freqresp(rdu1):
-    """fdmodel's D_θ from its own receptance at the design parameters equals freqresp's from the linearised model."""
-    from torsion_jax import freqresp as fr
-    from torsion_jax.linalg import solve
-
-    ctx = fd.make_context(rdu1)
-    th = fd.neutral_theta(len(ctx.emag))
-    J, c, d = fd.apply_base(rdu1, th)
-    T_seg, rec = 0.2, 2.0
-    tau = jnp.arange(fr._TAU_PER_SEGMENT + 1) * (T_seg / fr._TAU_PER_SEGMENT)
-    for T_in, rpm in ((1.0, 1680.0), (12.0, 3000.0)):
-        b_load = T_in * ctx.ratio**2 / (rpm * math.pi / 30.0)
-
-        def rotor_h(om):
-            kel = fd._element_dyn_stiffness(th, ctx, c, d, 1.0, om)
-            return solve(fd._receptance(J, kel, d, ctx.G, b_load, om), jnp.zeros(8).at[0].set(1.0) + 0j)[0]
-
-        D_fd = fd.rotor_angle_structure(rotor_h, ctx.noise_rms**2 / ctx.noise_bw, ctx.noise_bw, rec, tau)
-        M, C, D = fr.linearized(rdu1, T_in, rpm)
-        D_fr = fr.rotor_angle_structure(rdu1, M, C, D, tau[1:], record_s=rec)
-        assert float(D_fd[0]) == 0.0
-        # measured 3e-9 relative
-        np.testing.assert_allclose(np.asarray(D_fd[1:]), np.asarray(D_fr), rtol=1e-6)
 
 
 def test_window_statistics_match_monte_carlo_and_closed_form():

@@ -125,12 +125,14 @@ def test_loss_gradient_matches_finite_differences(campaign):
     runs, _ = F.prepare_runs(start, meas[:2], opts)
     names = F.expand_params(start, ["stiffness.*", "damping.mesh1", "damping.freewheel"])
     obj = F.Objective(start, names, runs, F._theta0(start, names), opts)
-    theta = jnp.asarray(obj.theta0) + 0.05 * jnp.asarray(np.random.default_rng(0).standard_normal(len(names)))
+    chain = F.fit_measurement_chain(start, runs, opts)  # the loss is a function of the unit and the nuisances
+    x0 = obj.join(obj.theta0, chain)
+    theta = jnp.asarray(x0) + 0.05 * jnp.asarray(np.random.default_rng(0).standard_normal(x0.shape[0]))
     total = jax.jit(obj.total)
     g = np.asarray(jax.jit(jax.grad(obj.total))(theta))
     h = 1e-5
     fd = np.asarray([
-        (float(total(theta.at[i].add(h))) - float(total(theta.at[i].add(-h)))) / (2 * h) for i in range(len(names))
+        (float(total(theta.at[i].add(h))) - float(total(theta.at[i].add(-h)))) / (2 * h) for i in range(x0.shape[0])
     ])
     scale = np.max(np.abs(fd))
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * scale)

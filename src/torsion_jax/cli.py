@@ -156,8 +156,22 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _is_sidecar(path: Path) -> bool:
+    """A JSON file in a measurement folder is a sidecar when its `format` names the measurement format; other JSON
+    files there (a unit's LABEL.json, notes) are not measurements and are skipped. Unreadable JSON counts as a
+    sidecar, so that its reader reports the error."""
+    import json
+
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return True
+    return not isinstance(obj, dict) or "format" in obj or "channels" in obj
+
+
 def expand_measurement_args(items: list[str]) -> list[str]:
-    """MEAS arguments: a sidecar path, a folder (all its `*.json` sidecars, sorted), or a bundled name such as
+    """MEAS arguments: a sidecar path, a folder (all its `*.json` sidecars, sorted; JSON files without a `format` or
+    `channels` key, such as a LABEL.json, are skipped), or a bundled name such as
     `rdu1/campaign` or `rdu1/campaign/rated.json` (the example data shipped inside the package)."""
     from .design import bundled_path
 
@@ -169,7 +183,7 @@ def expand_measurement_args(items: list[str]) -> list[str]:
             if b.exists():
                 p = b
         if p.is_dir():
-            found = sorted(str(f) for f in p.glob("*.json"))
+            found = sorted(str(f) for f in p.glob("*.json") if _is_sidecar(f))
             if not found:
                 raise InputError(f"{p}: folder holds no measurement sidecar (*.json); expected MEAS.json files.")
             out += found

@@ -61,6 +61,41 @@ def diagnosis_json(d: Diagnosis) -> dict:
                   "nperseg": i.run.nperseg} for i in d.infos],
         "skipped": [{"what": a, "reason": b} for a, b in d.skipped],
         "timing_s": {k: round(v, 2) for k, v in d.timing.items()},
+        "measurement_chain": measurement_chain_json(d),
+        "excitation_nuisance": excitation_nuisance_json(d),
+    }
+
+
+def _final_theta(d: Diagnosis):
+    from .diagnosis import likelihood as lk
+
+    ctx = d.search.problem.ctx
+    return lk.from_flat(np.asarray(d.search.z_final), len(ctx.emag), ctx.floor_shape)
+
+
+def measurement_chain_json(d: Diagnosis) -> dict:
+    """The fitted sensor floors of the final model: `{run: {channel: {noise_floor, noise_floor_db}}}` (nuisance
+    parameters of the measurement, fitted in every step; never causes)."""
+    th = _final_theta(d)
+    lf = np.asarray(th.log_floor)
+    out = {}
+    for r, info in enumerate(d.infos):
+        out[info.name] = {
+            ch: {"noise_floor": float(np.exp(lf[r, c])), "noise_floor_db": float(10.0 * lf[r, c] / np.log(10.0))}
+            for c, ch in enumerate(info.channels)
+        }
+    return out
+
+
+def excitation_nuisance_json(d: Diagnosis) -> dict:
+    """The fitted motor-noise level factor and edge (corner [Hz], order) of the final model (nuisances)."""
+    th = _final_theta(d)
+    B = float(d.design_model.excitation.noise_bandwidth_hz)
+    return {
+        "noise_level_factor": float(np.exp(2.0 * float(th.log_noise))),
+        "noise_corner_hz": B * float(np.exp(float(th.log_noise_cut))),
+        "noise_order": float(np.exp(float(th.log_noise_order))),
+        "design_noise_bandwidth_hz": B,
     }
 
 

@@ -59,6 +59,7 @@ import optax
 import scipy.special as _sps
 
 from . import freqresp as fr
+from . import measurement_chain as mc
 from .errors import InputError
 from .model.drive_unit import dof_names, get_param, param_names, set_params
 
@@ -76,8 +77,15 @@ class FitOptions:
 
     **Arguments:**
     - `loss`: `"log"` (mean squared log-PSD residual) or `"whittle"`.
-    - `bands`: frequency bands [(lo, hi), …] [Hz]; default one band from 2 bins up to min(noise bandwidth, 0.45 fs).
-    - `floor_db`: noise floor, dB below the channel's median PSD over the band.
+    - `bands`: frequency bands [(lo, hi), …] [Hz]; default one band from 2 bins up to 0.45 fs (with the measurement
+      chain: the sensor floor and the noise edge are seen beyond the noise bandwidth), else up to min(noise
+      bandwidth, 0.45 fs).
+    - `measurement_chain`: fit the nuisance parameters of the measurement with the unit (a white sensor floor per run
+      and channel, the motor-noise level and the shape of its upper edge; `measurement_chain` module). On by default:
+      without it a sensor floor is explained by the unit's parameters.
+    - `floor_db`: numerical floor P_f of the log loss, dB below the channel's median PSD over the band (default 40
+      without the measurement chain); with the measurement chain P_f sits 20 dB below each channel's estimated sensor
+      floor (a bias below 0.05 dB) and `floor_db` is not used.
     - `nperseg`: Welch segment length; default the largest power of two ≤ n/4 (≥ 7 averages at 50 % overlap).
     - `include_tones`: model the known order lines.
     - `prior_tolerance`: relative 1-σ tolerance of a prior toward the initial values (None: no prior).
@@ -93,6 +101,7 @@ class FitOptions:
 
     loss: str = "log"
     bands: tuple[tuple[float, float], ...] | None = None
+    measurement_chain: bool = True
     floor_db: float = 40.0
     nperseg: int | None = None
     include_tones: bool = True
@@ -124,7 +133,8 @@ class RunSpectra:
     **Fields:** `name`; `motor_torque_Nm`, `rotor_speed_rpm`; `channels`, `dofs`, `quantities` (static);
     `freqs_hz` (n_b,); `psd` (n_b, n_ch) measured; `floor` (n_ch,); `plan` (`freqresp.PsdPlan`); `df_hz`;
     `n_segments` K and `k_eff` (effective averages, Welch 1967 for Hann at 50 % overlap); `full_f`, `full_psd` the
-    whole measured spectrum (plots).
+    whole measured spectrum (plots); `sensor_floor0` (n_ch,) the start value of the sensor floors (lowest running
+    median of the band, `measurement_chain.estimate_floor`).
     """
 
     name: str
@@ -142,6 +152,7 @@ class RunSpectra:
     k_eff: float
     full_f: np.ndarray = field(repr=False, default=None)
     full_psd: np.ndarray = field(repr=False, default=None)
+    sensor_floor0: np.ndarray | None = None
 
 
 def default_nperseg(n_samples: int) -> int:
@@ -232,14 +243,22 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
     for meas in steady:
         fs = float(meas.sample_rate_hz)
         n = meas.n_samples
+        where = meas.path or meas.name
+        chs = ", ".join(c.name for c in meas.channels)
+        if n < 64:
+            raise InputError(
+                f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least 64 for a Welch estimate."
+            )
         nperseg = options.nperseg or default_nperseg(n)
         if nperseg > n:
             raise InputError(
-                f"{meas.path or meas.name}: record has {n} samples; expected at least nperseg = {nperseg} for the fit."
+                f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least the Welch segment "
+                f"length nperseg = {nperseg}."
             )
         df = fs / nperseg
         f, P = _welch(meas.data, fs, nperseg)
-        bands = options.bands or ((2.0 * df, min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)),)
+        top = 0.45 * fs if options.measurement_chain else min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)
+        bands = options.bands or ((2.0 * df, top),)
         mask = _band_mask(f, bands) & (f > 0)
         if mask.sum() < 8:
             raise InputError(
@@ -248,7 +267,14 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
             )
         K, k_eff = _k_eff(n, nperseg)
         Pb = P[mask]
-        floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
+        floor0 = None
+        if options.measurement_chain:
+            floor0 = mc.estimate_floor(Pb, k_eff)
+            mc.check_informative(str(where), meas.name, [c.name for c in meas.channels],
+                                 [c.quantity for c in meas.channels], Pb, floor0, f[mask])
+            floor = floor0 * 1e-2
+        else:
+            floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
         f_fine, over = _narrow_mode_region(model, [(float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm))], df)
         plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
         runs.append(
@@ -268,6 +294,7 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
                 k_eff=k_eff,
                 full_f=f,
                 full_psd=P,
+                sensor_floor0=floor0,
             )
         )
     return runs, skipped
@@ -336,29 +363,39 @@ def model_with(model, names, theta):
 # --- the loss ----------------------------------------------------------------------------------------------------------
 
 
-def _model_psd(model, run: RunSpectra, include_tones: bool, forward=None):
+def model_psd(model, run: RunSpectra, include_tones: bool = True, forward=None, chain=None, i_run: int = 0):
+    """Expected Welch PSD (n_b, n_ch) of `run` under `model`: the frequency-domain model (`freqresp.psd_from_plan`)
+    or `forward(model, run)`, with the measurement chain `chain` = (noise (3,), [ln floor (n_ch,) per run]) —
+    the excitation shape and run `i_run`'s sensor floors — or without it (`chain` None)."""
+    noise = None if chain is None else chain[0]
     if forward is not None:
-        return forward(model, run)
-    return fr.psd_from_plan(
-        model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs, run.quantities, include_tones
-    )
+        S = forward(model, run)
+    else:
+        S = fr.psd_from_plan(
+            model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs, run.quantities, include_tones,
+            noise=noise,
+        )
+    if chain is not None:
+        S = S + jnp.exp(chain[1][i_run])[None, :]
+    return S
 
 
-def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = True, forward=None):
-    """Vector of log-PSD residuals r = ln(P̂ + P_f) − ln(S + P_f) − β_K over all runs, channels and band bins."""
+def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = True, forward=None, chain=None):
+    """Vector of log-PSD residuals r = ln(P̂ + P_f) − ln(S + P_f) − β_K over all runs, channels and band bins
+    (S with the measurement chain `chain`, see `model_psd`)."""
     out = []
-    for run in runs:
-        S = _model_psd(model, run, include_tones, forward)
+    for i, run in enumerate(runs):
+        S = model_psd(model, run, include_tones, forward, chain, i)
         fl = jnp.asarray(run.floor)[None, :]
         beta = float(_sps.digamma(run.k_eff)) - math.log(run.k_eff)
         out.append((jnp.log(jnp.asarray(run.psd) + fl) - jnp.log(S + fl) - beta).reshape(-1))
     return jnp.concatenate(out)
 
 
-def _whittle(model, runs, include_tones, forward):
+def _whittle(model, runs, include_tones, forward, chain=None):
     tot, n = 0.0, 0
-    for run in runs:
-        S = _model_psd(model, run, include_tones, forward) + jnp.asarray(run.floor)[None, :]
+    for i, run in enumerate(runs):
+        S = model_psd(model, run, include_tones, forward, chain, i) + jnp.asarray(run.floor)[None, :]
         Ph = jnp.asarray(run.psd) + jnp.asarray(run.floor)[None, :]
         tot = tot + jnp.sum(jnp.log(S) + Ph / S - jnp.log(Ph) - 1.0)
         n += run.psd.size
@@ -377,16 +414,62 @@ def _misfit_from_residuals(runs, r) -> tuple[float, dict]:
     return total, detail
 
 
-def misfit_db(model, runs_or_measurements, *, options: FitOptions = FitOptions(), forward=None, per_run=False):
+def misfit_db(model, runs_or_measurements, *, options: FitOptions = FitOptions(), forward=None, per_run=False,
+              chain=None):
     """Misfit [dB]: RMS over all band bins, channels and runs of 10·log10((S + P_f)/(P̂ + P_f)) (bias-corrected).
 
-    `runs_or_measurements`: prepared `RunSpectra` or `Measurement`s (prepared with `options`). With `per_run`, also a
-    dict `{run: {channel: dB}}`.
+    `runs_or_measurements`: prepared `RunSpectra` or `Measurement`s (prepared with `options`). With
+    `options.measurement_chain` the model includes the measurement chain: `chain` as given, else fitted to the data
+    with the unit fixed (`fit_measurement_chain`). With `per_run`, also a dict `{run: {channel: dB}}`.
     """
     runs = _as_runs(model, runs_or_measurements, options)
-    res = eqx.filter_jit(lambda mdl: log_residuals(mdl, runs, include_tones=options.include_tones, forward=forward))
-    total, detail = _misfit_from_residuals(runs, res(model))
+    if options.measurement_chain and chain is None:
+        chain = fit_measurement_chain(model, runs, options, forward)
+    res = eqx.filter_jit(
+        lambda mdl, ch: log_residuals(mdl, runs, include_tones=options.include_tones, forward=forward, chain=ch)
+    )
+    total, detail = _misfit_from_residuals(runs, res(model, chain))
     return (total, detail) if per_run else total
+
+
+_FLAT_NOISE = np.array([0.0, math.log(50.0), 0.0])  # an edge far above any band: S_T flat at RMS²/B
+
+
+def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions(), forward=None):
+    """The measurement chain fitted with the unit fixed at `model` (the nuisance-only fit; `measurement_chain`).
+
+    The broadband response at a flat motor-noise level and the order lines are computed once (one compiled call);
+    the excitation shape and the floors are then fitted by SciPy least squares on those arrays.
+
+    **Returns:** `(noise (3,), [ln floor (n_ch,) per run])` as JAX arrays.
+    """
+    flat = jnp.asarray(_FLAT_NOISE)
+
+    def parts(mdl):
+        out = []
+        for run in runs:
+            if forward is not None:
+                out.append((jnp.zeros_like(jnp.asarray(run.psd)), forward(mdl, run)))
+                continue
+            bbf = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs,
+                                   run.quantities, False, noise=flat)
+            full = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs,
+                                    run.quantities, options.include_tones, noise=flat)
+            out.append((bbf, full - bbf))
+        return out
+
+    comps = eqx.filter_jit(parts)(model)
+    S_bb = [np.asarray(a) for a, _ in comps]
+    S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
+    beta = [float(_sps.digamma(r.k_eff)) - math.log(r.k_eff) for r in runs]
+    f0 = [np.log(np.asarray(r.sensor_floor0)) for r in runs]
+    noise, lf = mc.fit_nuisances(
+        S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], beta,
+        float(model.excitation.noise_bandwidth_hz), mc.NOISE_START, f0,
+    )
+    if forward is not None:
+        noise = mc.NOISE_START
+    return jnp.asarray(noise), [jnp.asarray(v) for v in lf]
 
 
 def _as_runs(model, items, options):
@@ -398,7 +481,11 @@ def _as_runs(model, items, options):
 
 @dataclass
 class Objective:
-    """The fit's objective in θ = ln p: `residuals(θ)`, `spectral(θ)` (the loss without prior), `total(θ)`."""
+    """The fit's objective in the full vector x = [θ (P unit parameters, ln p), χ (measurement chain)]:
+    `residuals(x)`, `spectral(x)` (the loss without prior), `total(x)`.
+
+    χ = [ln g, ln(f_c/B), ln n, ln N (n_ch) of run 0, of run 1, …] (`measurement_chain`) when
+    `options.measurement_chain`, else empty. `theta0` is the start of the unit parameters (the prior's mean)."""
 
     model: Any
     names: list[str]
@@ -412,24 +499,49 @@ class Objective:
         k = float(np.mean([r.k_eff for r in self.runs]))
         self.sigma0_sq = float(_sps.polygamma(1, k))  # Welch log-variance trigamma(K_eff)
         self.n_eff = self.n_res / fr.HANN_BIN_CORRELATION
+        self.n_unit = len(self.names)
+        self.floor_slices = []
+        k0 = self.n_unit + 3
+        if self.options.measurement_chain:
+            for r in self.runs:
+                self.floor_slices.append((k0, k0 + len(r.channels)))
+                k0 += len(r.channels)
+        self.n_chain = (k0 - self.n_unit) if self.options.measurement_chain else 0
 
-    def residuals(self, theta):
+    def split(self, x):
+        """(θ, chain) of the full vector; chain = (noise (3,), [ln floor per run]) or None."""
+        theta = x[: self.n_unit]
+        if not self.options.measurement_chain:
+            return theta, None
+        return theta, (x[self.n_unit : self.n_unit + 3], [x[a:b] for a, b in self.floor_slices])
+
+    def join(self, theta, chain) -> np.ndarray:
+        theta = np.asarray(theta, float)
+        if not self.options.measurement_chain:
+            return theta
+        return np.concatenate([theta, np.asarray(chain[0], float)] + [np.asarray(v, float) for v in chain[1]])
+
+    def residuals(self, x):
+        theta, chain = self.split(x)
         return log_residuals(
             model_with(self.model, self.names, theta), self.runs, include_tones=self.options.include_tones,
-            forward=self.forward,
+            forward=self.forward, chain=chain,
         )
 
-    def spectral(self, theta):
+    def spectral(self, x):
         if self.options.loss == "whittle":
-            return _whittle(model_with(self.model, self.names, theta), self.runs, self.options.include_tones, self.forward)
-        r = self.residuals(theta)
+            theta, chain = self.split(x)
+            return _whittle(model_with(self.model, self.names, theta), self.runs, self.options.include_tones,
+                            self.forward, chain)
+        r = self.residuals(x)
         return jnp.mean(r**2)
 
-    def prior(self, theta):
+    def prior(self, x):
         tol = self.options.prior_tolerance
         if tol is None:
             return jnp.zeros(())
         s = math.log1p(tol)
+        theta = x[: self.n_unit]
         return (self.sigma0_sq / self.n_eff) * jnp.sum(((theta - jnp.asarray(self.theta0)) / s) ** 2)
 
     def total(self, theta):
@@ -497,7 +609,7 @@ def match_modes_to_peaks(model, runs: Sequence[RunSpectra], options: FitOptions 
     """
     targets: dict[int, list[tuple[float, float]]] = {}
     visible: dict[str, dict[str, list[int]]] = {}
-    broadband = eqx.filter_jit(lambda mdl: [_model_psd(mdl, run, False, None) for run in runs])(model)
+    broadband = eqx.filter_jit(lambda mdl: [model_psd(mdl, run, False, None) for run in runs])(model)
     modes_j = eqx.filter_jit(lambda mdl, T: fr.tangent_modes(mdl, T)[0])
     for run, S in zip(runs, broadband):
         fm = np.asarray(modes_j(model, run.motor_torque_Nm))
@@ -535,7 +647,7 @@ def _wasserstein(model, runs, include_tones, forward):
     spectra on the band (∫ |CDF_S − CDF_P̂| df, in units of the band width)."""
     tot, n = 0.0, 0
     for run in runs:
-        S = _model_psd(model, run, include_tones, forward)
+        S = model_psd(model, run, include_tones, forward)
         P = jnp.asarray(run.psd)
         cs = jnp.cumsum(S / jnp.sum(S, axis=0), axis=0)
         cp = jnp.cumsum(P / jnp.sum(P, axis=0), axis=0)
@@ -581,6 +693,48 @@ class FitResult:
     runs: list[RunSpectra] = field(repr=False, default_factory=list)
     sigma2: float = float("nan")
     phases: dict = field(default_factory=dict)
+    chain: tuple | None = None
+    chain_before: tuple | None = None
+    chain_rel_std_error: np.ndarray | None = None
+    expected_misfit_db: float = float("nan")
+    noise_bandwidth_hz: float = float("nan")
+
+    def measurement_chain(self) -> dict:
+        """The fitted nuisance parameters: `{run: {channel: {noise_floor, noise_floor_db, std_error_db, resolved}}}`
+        (`resolved`: the floor is seen in the band, its standard error below 1 dB; otherwise the value is an upper
+        bound of a floor hidden under the response) — empty without the measurement chain."""
+        if self.chain is None:
+            return {}
+        out, k = {}, 3
+        se = self.chain_rel_std_error
+        for i, r in enumerate(self.runs):
+            out[r.name] = {}
+            for c, ch in enumerate(r.channels):
+                lf = float(self.chain[1][i][c])
+                sdb = _LN10_10 * float(se[k])
+                out[r.name][ch] = {
+                    "noise_floor": math.exp(lf),
+                    "noise_floor_db": _LN10_10 * lf,
+                    "std_error_db": sdb,
+                    "resolved": bool(sdb < 1.0),
+                }
+                k += 1
+        return out
+
+    def excitation_nuisance(self) -> dict:
+        """The fitted shape of the known motor-noise excitation: level factor g, corner f_c [Hz] and order n of its
+        upper edge (with standard errors of their logs) — empty without the measurement chain."""
+        if self.chain is None:
+            return {}
+        nz = self.chain[0]
+        se = self.chain_rel_std_error
+        B = self.noise_bandwidth_hz
+        return {
+            "noise_level_factor": math.exp(float(nz[0])), "noise_level_rel_std_error": float(se[0]),
+            "noise_corner_hz": B * math.exp(float(nz[1])), "noise_corner_rel_std_error": float(se[1]),
+            "noise_order": math.exp(float(nz[2])), "noise_order_rel_std_error": float(se[2]),
+            "design_noise_bandwidth_hz": B,
+        }
 
     @property
     def ratio(self) -> np.ndarray:
@@ -633,6 +787,9 @@ class FitResult:
             "skipped": list(self.skipped),
             "loss_evaluations": int(self.n_loss_evals),
             "converged": bool(self.converged),
+            "expected_misfit_db": float(self.expected_misfit_db),
+            "measurement_chain": self.measurement_chain(),
+            "excitation_nuisance": self.excitation_nuisance(),
         }
 
     def format_table(self) -> str:
@@ -646,7 +803,20 @@ class FitResult:
                 f"{r['name']:<28} {r['design']:>11.4g} {r['fitted']:>11.4g} {r['ratio']:>7.3f} {r['std_error']:>10.3g}  {ident}"
             )
         lines.append(f"misfit: {self.misfit_before_db:.2f} dB before, {self.misfit_after_db:.2f} dB after "
-                     f"({self.n_loss_evals} loss evaluations, {self.wall_s:.1f} s)")
+                     f"({self.n_loss_evals} loss evaluations, {self.wall_s:.1f} s); Welch noise of these records "
+                     f"{self.expected_misfit_db:.2f} dB")
+        if self.chain is not None:
+            ex = self.excitation_nuisance()
+            lines.append(
+                f"measurement chain (nuisance, not causes): motor noise x{ex['noise_level_factor']:.3f}, edge at "
+                f"{ex['noise_corner_hz']:.0f} Hz, order {ex['noise_order']:.2f}; sensor floors:"
+            )
+            for run, chans in self.measurement_chain().items():
+                parts = [
+                    f"{ch} {v['noise_floor']:.3g}" + ("" if v["resolved"] else " (upper bound)")
+                    for ch, v in chans.items()
+                ]
+                lines.append(f"  {run}: " + ", ".join(parts))
         for s in self.skipped:
             lines.append(s)
         return "\n".join(lines)
@@ -796,9 +966,13 @@ def fit(
     obj = Objective(model, names, runs, theta0, options, forward)
     n_evals = 0
 
-    spectral = _AOT(obj.spectral)
+    # (0) the measurement chain at the design (nuisance-only fit): the "before" misfit is the design model's with
+    # its best measurement chain, so the gain of the fit is the unit's, not the sensor floor's
+    chain0 = fit_measurement_chain(model, runs, options, forward) if options.measurement_chain else None
+    x0 = obj.join(theta0, chain0)
+    P_unit = len(names)
     res_j = _AOT(obj.residuals)
-    before_total, before_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(theta0)))
+    before_total, before_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(x0)))
 
     # (1)–(2) peak matching and Levenberg–Marquardt on the eigenfrequencies
     T0 = runs[0].motor_torque_Nm
@@ -807,22 +981,22 @@ def fit(
     theta_pk, n_pk = _peak_levenberg(model, names, theta0, targets, T0)
     mark("peaks")
 
-    # (3) vmapped adam over starts
+    # (3) vmapped adam over starts (the unit parameters perturbed; the measurement chain starts at its design fit)
     S = max(1, int(options.n_starts))
     rng = np.random.default_rng(options.seed)
     starts = [theta_pk, theta0][:S]
     while len(starts) < S:
         starts.append(theta_pk + options.start_spread * rng.standard_normal(theta0.shape))
-    starts = jnp.asarray(np.stack(starts))
+    starts = jnp.asarray(np.stack([obj.join(t, chain0) for t in starts]))
     peak_term = _peak_term_fn(model, names, targets, T0)
     n_adam = int(options.adam_steps)
 
-    def start_loss(theta, frac):
+    def start_loss(x, frac):
         w = 1.0 - frac  # anneal the robust-start terms to zero over the phase
-        out = obj.total(theta) + w * options.peak_weight * peak_term(theta)
+        out = obj.total(x) + w * options.peak_weight * peak_term(x[:P_unit])
         if options.wasserstein_weight:
             out = out + w * options.wasserstein_weight * _wasserstein(
-                model_with(model, names, theta), runs, options.include_tones, forward
+                model_with(model, names, x[:P_unit]), runs, options.include_tones, forward
             )
         return out
 
@@ -913,21 +1087,25 @@ def fit(
     theta = carry[1]
     mark("lbfgs")
 
-    theta = np.asarray(theta)
+    x = np.asarray(theta)
+    theta = x[:P_unit]
     fitted_model = model_with(model, names, theta)
-    after_total, after_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(theta)))
-    se, corr, sigma2 = laplace_uncertainty(obj, theta, options)
+    after_total, after_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(x)))
+    se_all, corr_all, sigma2 = laplace_uncertainty(obj, x, options)
     mark("uncertainty")
+    all_names = list(names) + chain_names(runs) if options.measurement_chain else list(names)
     P = len(names)
     ident, partner = [], []
     for i in range(P):
-        c = np.abs(corr[i]).copy()
+        c = np.abs(corr_all[i]).copy()
         c[i] = 0.0
-        j = int(np.argmax(c)) if P > 1 else i
-        corr_bad = P > 1 and c[j] > options.corr_max
-        ident.append(bool(se[i] <= options.rel_se_max and not corr_bad))
-        partner.append(names[j] if corr_bad else None)
+        j = int(np.argmax(c)) if len(all_names) > 1 else i
+        corr_bad = len(all_names) > 1 and c[j] > options.corr_max
+        ident.append(bool(se_all[i] <= options.rel_se_max and not corr_bad))
+        partner.append(all_names[j] if corr_bad else None)
+    se, corr = se_all[:P], corr_all[:P, :P]
     fitted = np.exp(theta)
+    chain_fit = obj.split(jnp.asarray(x))[1]
     return FitResult(
         model=fitted_model,
         initial_model=model,
@@ -953,7 +1131,28 @@ def fit(
         runs=runs,
         sigma2=sigma2,
         phases=phases,
+        chain=None if chain_fit is None else (np.asarray(chain_fit[0]), [np.asarray(v) for v in chain_fit[1]]),
+        chain_before=None if chain0 is None else (np.asarray(chain0[0]), [np.asarray(v) for v in chain0[1]]),
+        chain_rel_std_error=se_all[P:] if options.measurement_chain else None,
+        expected_misfit_db=expected_misfit_of(runs),
+        noise_bandwidth_hz=float(model.excitation.noise_bandwidth_hz),
     )
+
+
+def chain_names(runs) -> list[str]:
+    """Names of the measurement-chain entries of the fit vector, in its order (for correlations and reports)."""
+    out = [f"measurement_chain.{n}" for n in mc.NOISE_PARAMS]
+    for r in runs:
+        out += [f"measurement_chain.floor[{r.name}/{ch}]" for ch in r.channels]
+    return out
+
+
+def expected_misfit_of(runs) -> float:
+    """The misfit [dB] a right model reaches on these records: the Welch noise of each run's estimate, RMS over all
+    band bins of all runs (`measurement_chain.expected_misfit_db`)."""
+    n = np.asarray([r.psd.size for r in runs], float)
+    e = np.asarray([mc.expected_misfit_db(r.k_eff) for r in runs])
+    return float(np.sqrt(np.sum(n * e**2) / np.sum(n)))
 
 
 # --- command line --------------------------------------------------------------------------------------------------------

@@ -43,6 +43,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import linalg as _la
+from . import measurement_chain as _mc
 from .model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -72,6 +73,25 @@ def hann_kernel(u):
     u = jnp.asarray(u, dtype=jnp.float64)
     w = 0.5 * jnp.sinc(u) + 0.25 * jnp.sinc(u - 1.0) + 0.25 * jnp.sinc(u + 1.0)
     return (8.0 / 3.0) * w * w
+
+
+def _dirichlet(nu, L, fs):
+    """D(ν) = Σ_{n<L} e^{−i2πνn/fs} (magnitude and phase), safe at ν = 0 (mod fs)."""
+    x = jnp.pi * nu / fs
+    s = jnp.sin(x)
+    small = jnp.abs(s) < 1e-12
+    ratio = jnp.where(small, L * jnp.cos(L * x) / jnp.where(small, jnp.cos(x), 1.0), jnp.sin(L * x) / jnp.where(small, 1.0, s))
+    return ratio * jnp.exp(-1j * x * (L - 1))
+
+
+def welch_line_kernel(nu, L, fs):
+    """|W(ν)|² / (f_s Σ w²) [1/Hz] for the periodic Hann window of length L (scipy's Welch window), exact for finite
+    L: a sinusoid of amplitude a at f_k gives the expected one-sided Welch density (a²/2)·kernel(f − f_k) (+ its
+    image at f + f_k). `hann_kernel` is its large-L form in bin units (kernel = hann_kernel(ν L/f_s) L/f_s)."""
+    d = fs / L
+    W = 0.5 * _dirichlet(nu, L, fs) - 0.25 * _dirichlet(nu - d, L, fs) - 0.25 * _dirichlet(nu + d, L, fs)
+    sum_w2 = 3.0 * L / 8.0
+    return jnp.abs(W) ** 2 / (fs * sum_w2)
 
 
 def _hann_kernel_np(u):
@@ -225,8 +245,37 @@ def _mesh_force_harmonics(model, mesh: str, delta0, pinion_speed, n_harm: int):
     return 2.0 * (basis @ F.astype(jnp.complex128)) / _N_CYCLE
 
 
+def te_line_coefficients(c, d, amps, g):
+    """The lines of a linear mesh's static transmission error e = Σ_h a_h sin(h z φ_p), in the A + iωB form of the
+    project's tone tables (used by this module and by the diagnosis's extended model).
+
+    The restoring force −g(c δ + d δ̇) with δ = gᵀq − e forces the DOFs with g (c + iωd) E_h, E_h = −i a_h the TE
+    phasor (sin convention, x(t) = Re(X e^{iωt})): A_h = c E_h g, B_h = d E_h g.
+
+    **Arguments:** `c` [N/m], `d` [N s/m]: mesh stiffness and damping; `amps` (H,): a_h [m]; `g` (N,): the mesh's
+    coupling vector. **Returns:** `(A (H, N), B (H, N), E (H,))` complex.
+    """
+    E = -1j * jnp.asarray(amps, dtype=jnp.float64)
+    g = jnp.asarray(g).astype(jnp.complex128)
+    return (c * E)[:, None] * g[None, :], (d * E)[:, None] * g[None, :], E
+
+
+def order1_forcing(motor_torque_Nm, order1_rel):
+    """Phasor of the first rotor order's torque T_in · rel · sin(φ₁) on the rotor [N m] (sin convention: −i T rel)."""
+    return -1j * motor_torque_Nm * order1_rel
+
+
+def dynamic_stiffness(M, C, D, omega):
+    """Z(ω) = C − ω²M + iωD (complex) for one ω, or for a batch ω (n,) → (n, N, N); C may be complex (an element
+    with a frequency-dependent stiffness, e.g. bearings condensed into a mesh)."""
+    omega = jnp.asarray(omega)
+    if omega.ndim == 0:
+        return C - omega**2 * M + 1j * omega * D
+    return (C[None] - (omega**2)[:, None, None] * M[None]) + 1j * omega[:, None, None] * D[None]
+
+
 def _analytic_te_phasors(model, mesh: str, pinion_speed, n_harm: int):
-    """Transmission-error forcing (c + iωd) a_h of a linear mesh, e = Σ a_h sin(h z φ_p): phasor −i a_h."""
+    """Transmission-error forcing (c + iωd)(−i a_h) of a linear mesh (`te_line_coefficients`), per harmonic."""
     if mesh == "chain":
         amps = jnp.atleast_1d(model.excitation.chain_polygon_m)
     else:
@@ -234,13 +283,10 @@ def _analytic_te_phasors(model, mesh: str, pinion_speed, n_harm: int):
     z = getattr(model.teeth, _PINION[mesh][1])
     c = getattr(model.stiffness, mesh)
     d = getattr(model.damping, mesh)
-    out = []
-    for h in range(n_harm):
-        a = amps[h] if h < amps.shape[0] else 0.0
-        w = (h + 1) * z * pinion_speed
-        # restoring force −g(c δ + d δ̇) with δ = gᵀq − e: the forcing phasor on the DOFs is +g (c + iωd)(−i a).
-        out.append(-(c + 1j * w * d) * (-1j) * a)
-    return jnp.stack(out)
+    a = jnp.zeros(n_harm).at[: min(n_harm, amps.shape[0])].set(amps[:n_harm])
+    A, B, _ = te_line_coefficients(c, d, a, jnp.ones(1))
+    w = jnp.arange(1, n_harm + 1) * z * pinion_speed
+    return A[:, 0] + 1j * w * B[:, 0]
 
 
 def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics: int | None = None):
@@ -266,7 +312,7 @@ def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics
     rotor = _dof_index(model, "rotor")
     out = []
     e_rot = jnp.zeros(N, dtype=jnp.complex128).at[rotor].set(1.0)
-    out.append(("rotor order 1", w1 / TWO_PI, e_rot * (T * model.excitation.rotor_order1_torque_rel * -1j)))
+    out.append(("rotor order 1", w1 / TWO_PI, e_rot * order1_forcing(T, model.excitation.rotor_order1_torque_rel)))
     speeds = _pinion_speeds(model, w1)
     nonlinear = _has_nonlinear_sections(model)
     delta0 = static_deflections(model, T) if nonlinear else None
@@ -302,7 +348,7 @@ def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics
 
 def _receptance(M, C, D, omega, rhs):
     """X(ω) = (C − ω²M + iωD)⁻¹ rhs for a batch of ω (n,) and rhs (n, N) or (N,): returns (n, N) complex."""
-    A = (C[None] - (omega**2)[:, None, None] * M[None]).astype(jnp.complex128) + 1j * omega[:, None, None] * D[None]
+    A = dynamic_stiffness(M.astype(jnp.complex128), C.astype(jnp.complex128), D.astype(jnp.complex128), omega)
     rhs = jnp.broadcast_to(rhs.astype(jnp.complex128), (omega.shape[0], A.shape[-1]))
     return _la.solve(A, rhs)
 
@@ -320,11 +366,12 @@ def _quantity_factor(quantities: tuple[str, ...], omega):
     return jnp.stack(cols, axis=-1)
 
 
-def _noise_psd(model, f):
-    """One-sided motor-torque noise PSD S_T(f) [N² m²/Hz]: RMS²/bandwidth below the bandwidth, 0 above."""
+def _noise_psd(model, f, noise=None):
+    """One-sided motor-torque noise PSD S_T(f) [N² m²/Hz]: RMS²/bandwidth below the bandwidth and 0 above, or with
+    `noise` = (ln g, ln(f_c/B), ln n) the fitted excitation shape of the measurement chain
+    (`measurement_chain.motor_noise_psd`)."""
     ex = model.excitation
-    level = ex.motor_torque_noise_Nm**2 / ex.noise_bandwidth_hz
-    return jnp.where((f >= 0.0) & (f <= ex.noise_bandwidth_hz), level, 0.0)
+    return _mc.motor_noise_psd(ex.motor_torque_noise_Nm, ex.noise_bandwidth_hz, f, noise)
 
 
 @dataclass(frozen=True)
@@ -411,22 +458,33 @@ def lag_line_weights(order, Dth, T):
     return tau, g * wts[None, :]
 
 
-def rotor_angle_structure(model, M, C, D, tau, *, record_s=None):
+def angle_structure(rotor_receptance, S_T_of, noise_bandwidth_hz, tau, record_s=None):
+    """D_θ(τ) [rad²] at the lags `tau` (n,) [s] of the rotor angle driven by the motor-torque noise, from any model's
+    rotor receptance: `rotor_receptance(ω)` the rotor angle per unit rotor torque (vmappable), `S_T_of(f)` the
+    motor-noise PSD [N² m²/Hz]; integrated on `wander_grid` by `structure_from_angle_psd` (high-passed at
+    1/`record_s`). The one implementation behind the fit's and the diagnosis's line wander."""
+    fg = wander_grid(noise_bandwidth_hz)
+    h = jax.vmap(rotor_receptance)(TWO_PI * fg)
+    return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T_of(fg), tau, record_s)
+
+
+def rotor_angle_structure(model, M, C, D, tau, *, record_s=None, noise=None):
     """Structure function D_θ(τ) = E[(θ̃(t+τ) − θ̃(t))²] of the rotor-angle fluctuation θ̃ driven by the motor-torque
     noise [rad²], for lags `tau` (n,) [s], with S_θ = |H_rotor(ω)|² S_T the one-sided angle PSD of the linearised
     model (H the rotor angle per unit rotor torque; the rigid-body mode held by the bench load makes S_θ ∝ 1/f² at
     low frequency: the speed wanders and the phase of every order line diffuses). See `structure_from_angle_psd`."""
-    fg = wander_grid(model.excitation.noise_bandwidth_hz)
-    wg = TWO_PI * fg
     N = M.shape[0]
     r = _dof_index(model, "rotor")
     b = jnp.zeros(N).at[r].set(1.0)
-    h = _receptance(M, C, D, wg, b)[:, r]  # angle per unit torque
-    S = jnp.abs(h) ** 2 * _noise_psd(model, fg)  # one-sided angle PSD [rad²/Hz]
-    return structure_from_angle_psd(fg, S, tau, record_s)
+
+    def rotor_h(omega):  # angle per unit torque
+        return _receptance(M, C, D, omega[None], b)[0, r]
+
+    return angle_structure(rotor_h, lambda f: _noise_psd(model, f, noise), model.excitation.noise_bandwidth_hz, tau,
+                           record_s)
 
 
-def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
+def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None, noise=None):
     """(n_b, n_ch) Welch-expected PSD of order lines of mean-square `power` (L, n_ch) whose phase follows o·θ̃(t).
 
     For a line A cos(2πf₀t + o θ̃(t)) with Gaussian θ̃ the autocorrelation is (A²/2) cos(2πf₀τ) exp(−o² D_θ(τ)/2);
@@ -441,7 +499,7 @@ def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None):
     m = _TAU_PER_SEGMENT
     T = 1.0 / df
     tau = jnp.arange(m + 1) * (T / m)  # 0 … T
-    Dth = rotor_angle_structure(model, M, C, D, tau[1:], record_s=record_s)
+    Dth = rotor_angle_structure(model, M, C, D, tau[1:], record_s=record_s, noise=noise)
     Dth = jnp.concatenate([jnp.zeros(1), Dth])
     return windowed_line_psd(f, f0, order, Dth, T, power)
 
@@ -565,10 +623,14 @@ def psd_from_plan(
     include_tones: bool = True,
     *,
     matrices=None,
+    noise=None,
+    floor=None,
 ):
     """Model PSD on the bins of `plan` (see `response_psd`), shape (n_b, n_ch) [(rad/s)²/Hz or rad²/Hz].
 
     `matrices`: optional `(M, C_t, D_t)` of the run (default `linearized(model, T, rpm)`), for per-run linearisations.
+    `noise`: the measurement chain's excitation shape (ln g, ln(f_c/B), ln n) or None (the design's flat noise up to
+    B); `floor`: (n_ch,) white sensor floors added to each channel [unit²/Hz] or None (see `measurement_chain`).
     """
     quantities = (quantity,) * len(dofs) if isinstance(quantity, str) else tuple(quantity)
     if len(quantities) != len(dofs):
@@ -582,14 +644,16 @@ def psd_from_plan(
     fn = jnp.asarray(plan.nodes_hz)
     wn = TWO_PI * fn
     X = _receptance(M, C, D, wn, b)[:, idx] * _quantity_factor(quantities, wn)  # (n_n, n_ch)
-    Sn = (jnp.abs(X) ** 2) * _noise_psd(model, fn)[:, None]
+    Sn = (jnp.abs(X) ** 2) * _noise_psd(model, fn, noise)[:, None]
     S = jnp.einsum("bj,bjc->bc", jnp.asarray(plan.weight), Sn[jnp.asarray(plan.index)])
     if include_tones:
-        S = S + _tone_psd(model, T, rpm, plan, idx, quantities, M, C, D)
+        S = S + _tone_psd(model, T, rpm, plan, idx, quantities, M, C, D, noise)
+    if floor is not None:
+        S = S + jnp.asarray(floor)[None, :]
     return S
 
 
-def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D):
+def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D, noise=None):
     f = jnp.asarray(plan.freqs_hz)
     lines = tonal_forcing(model, T, rpm * (TWO_PI / 60.0))
     if not lines:
@@ -597,7 +661,7 @@ def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D):
     f0 = jnp.stack([jnp.asarray(fl, dtype=jnp.float64) for _, fl, _ in lines])  # (L,)
     F = jnp.stack([Fl for _, _, Fl in lines])  # (L, N)
     w0 = TWO_PI * f0
-    A = (C[None] - (w0**2)[:, None, None] * M[None]).astype(jnp.complex128) + 1j * w0[:, None, None] * D[None]
+    A = dynamic_stiffness(M.astype(jnp.complex128), C.astype(jnp.complex128), D.astype(jnp.complex128), w0)
     Y = _la.solve(A, F.astype(jnp.complex128))[:, idx] * _quantity_factor(quantities, w0)  # (L, n_ch)
     power = 0.5 * jnp.abs(Y) ** 2  # mean square of each sinusoid
     if plan.df_hz is not None:
@@ -607,7 +671,7 @@ def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D):
     if plan.line_shape == "hann" and plan.df_hz is not None:
         if plan.phase_noise and plan.record_s is not None:
             order = f0 / (rpm / 60.0)  # every known line is an order of the rotor speed
-            return _wandering_lines(model, M, C, D, f, f0, order, df, power, plan.record_s)
+            return _wandering_lines(model, M, C, D, f, f0, order, df, power, plan.record_s, noise)
         else:
             u = (f[:, None] - f0[None, :]) / df
             ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
@@ -694,6 +758,10 @@ __all__ = [
     "response_psd",
     "static_deflections",
     "tangent_modes",
+    "dynamic_stiffness",
+    "order1_forcing",
+    "te_line_coefficients",
     "tonal_forcing",
     "tone_frequencies_hz",
+    "welch_line_kernel",
 ]

@@ -140,8 +140,10 @@ def ladder(model, measurement, *, variants: str = "ABCDEFG", band_hz: float | No
             runs, _ = fit.prepare_runs(vm, [measurement], opts)
         except InputError:
             runs = base_runs  # variants with merged DOFs read the same measured spectra (prepared on the 8-DOF model)
-        mis = fit.misfit_db(vm, runs, options=opts)
-        psd = np.asarray(fit._model_psd(vm, runs[0], opts.include_tones, None))
+        # each variant with its own best measurement chain (sensor floors, excitation edge: nuisances, not effects)
+        chain = fit.fit_measurement_chain(vm, runs, opts) if opts.measurement_chain else None
+        mis = fit.misfit_db(vm, runs, options=opts, chain=chain)
+        psd = np.asarray(fit.model_psd(vm, runs[0], opts.include_tones, None, chain, 0))
         out.append(dict(name=name, description=VARIANTS[name] + ("" if not notes else " (" + "; ".join(notes) + ")"),
                         misfit_db=float(mis), modes_hz=_variant_modes(vm), notes=notes, psd=psd, model=vm,
                         freqs_hz=np.asarray(runs[0].freqs_hz)))

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.signal
 
+from .. import measurement_chain as _mc
 from ..errors import InputError
 from ..model.drive_unit import DOFS
 from ..model.orders import shaft_speed_ratios
@@ -93,6 +94,7 @@ class RunInfo:
     rotor_speed_rpm: float
     source: str = ""
     floor: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    floor0: np.ndarray = field(default_factory=lambda: np.zeros(0))  # start of the sensor floors (n_ch,)
 
 
 def mean_rotor_speed(meas, model) -> float:
@@ -112,7 +114,14 @@ def mean_rotor_speed(meas, model) -> float:
     return float(meas.rotor_speed_rpm) * math.pi / 30.0
 
 
-def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None = None, f_hi: float | None = None):
+# The analysis band ends this far beyond the design's noise bandwidth (at most 0.45 fs): far enough to see the
+# sensor floor where the unit's response has died out and the excitation's edge (the measurement chain), not so far
+# that the extra bins, which hold only those nuisances, dominate the campaign's cost.
+BAND_BEYOND_NOISE = 1.2
+
+
+def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None = None, f_hi: float | None = None,
+                index: int = 0):
     """Welch spectra of the usable channels of a steady run and its `RunData` for the likelihood.
 
     Channels whose DOF is not one of the 8 torsional DOFs, or whose quantity is not an angle or an angular
@@ -129,7 +138,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
     df = fs / L
     lo = max(4.0 * df, 8.0) if f_lo is None else f_lo
     bw = float(model.excitation.noise_bandwidth_hz)
-    hi = min(0.95 * bw, 0.4 * fs) if f_hi is None else f_hi
+    hi = min(BAND_BEYOND_NOISE * bw, 0.45 * fs) if f_hi is None else f_hi
     skipped = []
     names, dofs, qs, Ps = [], [], [], []
     f_all = None
@@ -150,6 +159,8 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
         return None, skipped
     P_all = np.stack(Ps, axis=1)
     sel = (f_all >= lo) & (f_all <= hi)
+    floor0 = _mc.estimate_floor(P_all[sel], k_eff)
+    _mc.check_informative(str(meas.path or meas.name), meas.name, names, qs, P_all[sel], floor0, f_all[sel])
     w1 = mean_rotor_speed(meas, model)
     run = RunData(
         freqs=jnp.asarray(f_all[sel]),
@@ -160,6 +171,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
         fs=jnp.asarray(fs),
         record_s=jnp.asarray(n / fs),
         mult=jnp.ones(P_all[sel].shape),
+        index=jnp.asarray(int(index)),
         nperseg=L,
         out_dofs=tuple(DOFS.index(d) for d in dofs),
         velocity=tuple(q == "angular_velocity" for q in qs),
@@ -168,6 +180,6 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
         name=meas.name, run=run, channels=tuple(names), channel_dofs=tuple(dofs), quantities=tuple(qs),
         f_all=f_all, P_all=P_all, band=(lo, hi), K=K, c_bins=c_bins,
         motor_torque_Nm=float(meas.motor_torque_Nm), rotor_speed_rpm=w1 * 30.0 / math.pi,
-        source=str(meas.path or meas.name),
+        source=str(meas.path or meas.name), floor0=floor0,
     )
     return info, skipped

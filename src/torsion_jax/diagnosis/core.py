@@ -39,22 +39,28 @@ def build_problem(model, measurements, *, nperseg=None):
         if m.run != "steady":
             skipped.append((m.name, "ramp run: used for Campbell/order evidence only, not in the steady-state fit"))
             continue
-        info, sk = prepare_run(m, model, nperseg=nperseg)
+        info, sk = prepare_run(m, model, nperseg=nperseg, index=len(infos))
         for ch, why in sk:
             skipped.append((f"{m.name}/{ch}", why))
         if info is None:
             skipped.append((m.name, "no channel the torsional model can predict"))
             continue
         infos.append(info)
+    n_ch = max((len(i.channels) for i in infos), default=0)
+    floor_shape = (len(infos), n_ch)
     if infos:
         ctx = fd.make_context(model, f_max_hz=max(float(np.max(np.asarray(i.run.freqs))) for i in infos),
-                              rotor_speed_min=min(float(i.run.rotor_speed) for i in infos))
+                              rotor_speed_min=min(float(i.run.rotor_speed) for i in infos), floor_shape=floor_shape)
     else:
         ctx = fd.make_context(model)
     floors = []
     for info in infos:
         floors.append(jnp.asarray(FLOOR_REL * np.median(np.asarray(info.run.P), axis=0)))
-    prob = lk.make_problem([i.run for i in infos], model, ctx, floors)
+    # start of the sensor floors (measurement chain), per run and channel: the data's lowest running median
+    log_floor0 = np.full(floor_shape, -60.0)
+    for r, info in enumerate(infos):
+        log_floor0[r, : len(info.channels)] = np.log(info.floor0)
+    prob = lk.make_problem([i.run for i in infos], model, ctx, floors, log_floor0)
     return prob, infos, skipped
 
 

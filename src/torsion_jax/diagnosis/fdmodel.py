@@ -52,7 +52,14 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from .. import linalg as _la
-from ..freqresp import structure_from_angle_psd, wander_grid, windowed_line_psd_uniform
+from .. import measurement_chain as _mc
+from ..freqresp import (
+    angle_structure,
+    dynamic_stiffness,
+    order1_forcing,
+    te_line_coefficients,
+    windowed_line_psd_uniform,
+)
 from ..model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -102,6 +109,10 @@ class Theta(eqx.Module):
     - `log_bearing` (2,): log of the lateral bearing stiffness per stage [log N/m]; used where `bearing_on` is 1.
     - `log_bearing_zeta` (2,): log of the bearings' damping ratio per stage (d_b = 2ζ√(k_b m)) [-].
     - `fw_on` (), `bearing_on` (2,): 0/1 switches (never fitted).
+    - `log_noise_cut`, `log_noise_order`: the motor-noise edge of the measurement chain, ln(f_c/B) and ln n
+      (`measurement_chain.noise_shape`; with `log_noise`, a nuisance always fitted) [-].
+    - `log_floor` (n_runs, n_ch): ln of the white sensor floor of each run and channel [ln unit²/Hz] (nuisance,
+      always fitted; never a cause).
     """
 
     log_inertia: Any
@@ -115,9 +126,14 @@ class Theta(eqx.Module):
     log_bearing_zeta: Any
     fw_on: Any
     bearing_on: Any
+    log_noise_cut: Any
+    log_noise_order: Any
+    log_floor: Any
 
 
-def neutral_theta(n_emag: int) -> Theta:
+def neutral_theta(n_emag: int, log_floor=None) -> Theta:
+    """The design model (every cause off) with the measurement chain at its start: the design's motor-noise level, a
+    4th-order edge at the noise bandwidth, and the floors `log_floor` (n_runs, n_ch) (default: none, shape (0, 0))."""
     z = lambda *s: jnp.zeros(s, dtype=jnp.float64)
     return Theta(
         log_inertia=z(8),
@@ -131,7 +147,15 @@ def neutral_theta(n_emag: int) -> Theta:
         log_bearing_zeta=jnp.full((2,), math.log(BEARING_DAMPING_RATIO)),
         fw_on=z(),
         bearing_on=z(2),
+        log_noise_cut=jnp.asarray(float(_mc.NOISE_START[1])),
+        log_noise_order=jnp.asarray(float(_mc.NOISE_START[2])),
+        log_floor=z(0, 0) if log_floor is None else jnp.asarray(log_floor, dtype=jnp.float64),
     )
+
+
+def noise_params(theta: Theta):
+    """The measurement chain's excitation shape (ln g, ln(f_c/B), ln n) of `theta` (g on the PSD: 2·log_noise)."""
+    return jnp.stack([2.0 * theta.log_noise, theta.log_noise_cut, theta.log_noise_order])
 
 
 SWITCHES = ("fw_on", "bearing_on")
@@ -163,6 +187,7 @@ class RunData(eqx.Module):
       of the measured mean speed, see `rotor_angle_structure`); `nperseg`: Welch segment length (static).
     - `mult` (n_f, n_ch): factor on the model PSD from accepted simulated extensions (`diagnosis.simulated`),
       ones otherwise.
+    - `index`: the run's row in `Theta.log_floor` (its sensor floors).
     - `out_dofs`, `velocity`: static channel DOF indices and whether each channel is an angular velocity.
     """
 
@@ -174,48 +199,15 @@ class RunData(eqx.Module):
     fs: Any
     record_s: Any
     mult: Any
+    index: Any
     nperseg: int = eqx.field(static=True)
     out_dofs: tuple[int, ...] = eqx.field(static=True)
     velocity: tuple[bool, ...] = eqx.field(static=True)
 
 
-# --- window kernel --------------------------------------------------------------------------------------------------
-
-
-def _dirichlet(nu, L, fs):
-    """D(ν) = Σ_{n<L} e^{−i2πνn/fs} (magnitude and phase), safe at ν = 0 (mod fs)."""
-    x = jnp.pi * nu / fs
-    s = jnp.sin(x)
-    small = jnp.abs(s) < 1e-12
-    ratio = jnp.where(small, L * jnp.cos(L * x) / jnp.where(small, jnp.cos(x), 1.0), jnp.sin(L * x) / jnp.where(small, 1.0, s))
-    return ratio * jnp.exp(-1j * x * (L - 1))
-
-
-def hann_kernel(nu, L, fs):
-    """|W(ν)|² / (f_s Σ w²) for the periodic Hann window of length L (scipy's Welch window) [1/Hz · Hz²... ].
-
-    A sinusoid of amplitude a at f_k gives the expected one-sided Welch density (a²/2) · hann_kernel(f − f_k).
-    """
-    d = fs / L
-    W = 0.5 * _dirichlet(nu, L, fs) - 0.25 * _dirichlet(nu - d, L, fs) - 0.25 * _dirichlet(nu + d, L, fs)
-    sum_w2 = 3.0 * L / 8.0
-    return jnp.abs(W) ** 2 / (fs * sum_w2)
-
-
-def rotor_angle_structure(rotor_receptance, S_T, noise_bw, record_s, tau):
-    """D_θ(τ) = E[(θ̃(t+τ) − θ̃(t))²] [rad²] of the rotor-angle fluctuation driven by the motor-torque noise, at the
-    lags `tau` (n,) [s], with S_θ = |H_rotor(ω)|² S_T the one-sided angle PSD (`rotor_receptance(omega)`: rotor angle
-    per unit rotor torque, vmappable; S_T constant below `noise_bw`), high-passed at 1/`record_s` and integrated as in
-    freqresp (`wander_grid`, `structure_from_angle_psd`)."""
-    fg = wander_grid(noise_bw)
-    h = jax.vmap(rotor_receptance)(TWO_PI * fg)
-    return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T, tau, record_s)
-
-
-# Lines spread by the rotor-speed wander (as the fit's forward model does), each over ±LINE_LAGS/2 bins
-# (`freqresp.windowed_line_psd_uniform`). Static: read when the likelihood is traced. Off gives the fixed Hann line
-# (session 2 measured that the freewheel effect is then missed; mesh-harmonic lines far above the floor need it).
-LINE_WANDER = True
+# Lines are spread by the rotor-speed wander (as the fit's forward model does), each over ±LINE_LAGS/2 bins
+# (`freqresp.windowed_line_psd_uniform`); a fixed Hann line misses the freewheel effect (measured), and mesh-harmonic
+# lines far above the floor need the skirts.
 # lag samples per Welch segment of the diagnosis's line shapes: each line is modelled over ±LINE_LAGS/2 bins (high
 # mesh harmonics at light load spread over more than freqresp's ±32)
 LINE_LAGS = 128
@@ -262,9 +254,11 @@ class Context(eqx.Module):
     z_chain: int = eqx.field(static=True)
     emag: tuple[float, ...] = eqx.field(static=True)
     n_mesh_harmonics: tuple[int, int] = eqx.field(static=True, default=(3, 3))
+    floor_shape: tuple[int, int] = eqx.field(static=True, default=(0, 0))  # (runs, channels) of Theta.log_floor
 
 
-def make_context(model, *, f_max_hz: float | None = None, rotor_speed_min: float | None = None) -> Context:
+def make_context(model, *, f_max_hz: float | None = None, rotor_speed_min: float | None = None,
+                 floor_shape: tuple[int, int] = (0, 0)) -> Context:
     """The static context of `model`. `f_max_hz` (the top of the analysis band) and `rotor_speed_min` (the slowest
     run's rotor speed [rad/s]) set how many harmonics of each mesh frequency are modelled: all that fall in the band
     (at most `MAX_MESH_HARMONICS`); without them 3, or as many as the design lists transmission-error amplitudes."""
@@ -296,6 +290,7 @@ def make_context(model, *, f_max_hz: float | None = None, rotor_speed_min: float
         z_chain=int(t.chainring),
         emag=tuple(float(o.order) for o in emag_orders(model)),
         n_mesh_harmonics=n_h,
+        floor_shape=tuple(int(v) for v in floor_shape),
     )
 
 
@@ -326,11 +321,11 @@ def _freewheel_factor(theta: Theta, t_fw):
 
 
 def _receptance(J, c_eff, d_el, G, load_b, omega):
-    """H(ω) = (Gᵀ diag(c_eff(ω) + iω d) G − ω² M + iω b e8e8ᵀ)⁻¹ for one frequency; c_eff may be complex."""
-    kel = c_eff + 1j * omega * d_el
-    Z = G.T @ (kel[:, None] * G) - omega**2 * jnp.diag(J) + 0j
-    Z = Z.at[7, 7].add(1j * omega * load_b)
-    return Z
+    """The dynamic stiffness Z(ω) = Gᵀ diag(c_eff(ω)) G − ω² M + iω (Gᵀ diag(d) G + b e8e8ᵀ) of one frequency
+    (`freqresp.dynamic_stiffness` of the element-space matrices; c_eff may be complex); H(ω) = Z⁻¹."""
+    C = G.T @ (c_eff[:, None] * G)
+    D = (G.T @ (d_el[:, None] * G)).at[7, 7].add(load_b)
+    return dynamic_stiffness(jnp.diag(J) + 0j, C + 0j, D + 0j, omega)
 
 
 def _element_dyn_stiffness(theta, ctx, c, d, fw_factor, omega):
@@ -353,7 +348,7 @@ def _element_dyn_stiffness(theta, ctx, c, d, fw_factor, omega):
     return out
 
 
-def tone_table(theta: Theta, ctx: Context, c, d, run: RunData, G):
+def tone_table(theta: Theta, ctx: Context, c, d, run: RunData, G, loads):
     """The tonal lines of this run as arrays: `orders` (n_k,) relative to the rotor speed (static, NumPy), force
     coefficients `A`, `B` (n_k, 8) complex with F_k(ω) = A_k + iω B_k [N m], and the transmission-error displacement
     `te` (n_k, 2) of each line on (mesh1, mesh2) [m] (the mesh deflection is δ = gᵀφ − e).
@@ -362,14 +357,13 @@ def tone_table(theta: Theta, ctx: Context, c, d, run: RunData, G):
     the static deflection) coherently at the same order; `run_psd` adds the coupling of the lines through the
     varying stiffness (`_msv_coupled_forces`)."""
     T_in = run.motor_torque
-    loads = static_element_loads_arrays(ctx, T_in, G)
     orders, A, B, te = [], [], [], []
     z8 = jnp.zeros(8, dtype=jnp.complex128)
     e_rotor = z8.at[0].set(1.0)
     orders.append(1.0)
-    A.append((ctx.order1_rel * jnp.abs(T_in) * e_rotor)[None])
+    A.append((order1_forcing(T_in, ctx.order1_rel) * e_rotor)[None])
     B.append(z8[None])
-    te.append(jnp.zeros((1, 2)))
+    te.append(jnp.zeros((1, 2), dtype=jnp.complex128))
     for s, (mesh, tev, z) in enumerate((("mesh1", ctx.te1, ctx.z_p1), ("mesh2", ctx.te2, ctx.z_p2))):
         e = MESH_ELEMENT[mesh]
         H = max(int(tev.shape[0]), ctx.n_mesh_harmonics[s])
@@ -377,21 +371,22 @@ def tone_table(theta: Theta, ctx: Context, c, d, run: RunData, G):
         alphas = msv_harmonics(theta.msv[s], H)
         a_te = jnp.zeros(H).at[: tev.shape[0]].set(tev)  # (H,)
         orders += [(mesh, h) for h in range(1, H + 1)]
-        A.append(g[None, :] * (c[e] * a_te - alphas * loads[e])[:, None])
-        B.append(g[None, :] * (d[e] * a_te)[:, None])
-        te.append(jnp.zeros((H, 2)).at[:, s].set(a_te))
-    g_c = G[6] + 0j
+        A_te, B_te, E_te = te_line_coefficients(c[e], d[e], a_te, g)
+        A.append(A_te - g[None, :] * (alphas * loads[e])[:, None])
+        B.append(B_te)
+        te.append(jnp.zeros((H, 2), dtype=jnp.complex128).at[:, s].set(E_te))
     orders.append(("chain", 1))
-    A.append((g_c * (c[6] * ctx.chain_polygon))[None])
-    B.append((g_c * (d[6] * ctx.chain_polygon))[None])
-    te.append(jnp.zeros((1, 2)))
+    A_c, B_c, _ = te_line_coefficients(c[6], d[6], jnp.atleast_1d(ctx.chain_polygon), G[6])
+    A.append(A_c)
+    B.append(B_c)
+    te.append(jnp.zeros((1, 2), dtype=jnp.complex128))
     n_e = len(ctx.emag)
     if n_e:
         amp = (theta.ripple[:, 0] + 1j * theta.ripple[:, 1]) * ctx.noise_rms
         orders += list(ctx.emag)
         A.append(amp[:, None] * e_rotor[None, :])
         B.append(jnp.zeros((n_e, 8), dtype=jnp.complex128))
-        te.append(jnp.zeros((n_e, 2)))
+        te.append(jnp.zeros((n_e, 2), dtype=jnp.complex128))
     return orders, jnp.concatenate(A), jnp.concatenate(B), jnp.concatenate(te)
 
 
@@ -409,18 +404,6 @@ def line_orders(ctx: Context, orders) -> jnp.ndarray:
     scale = jnp.stack([jnp.ones(()), jnp.ones(()), jnp.asarray(ctx.s_inter, dtype=jnp.float64),
                        jnp.asarray(ctx.s_drive, dtype=jnp.float64)])
     return jnp.asarray(base) * scale[jnp.asarray(kind)]
-
-
-def static_element_loads_arrays(ctx: Context, T_in, G):
-    """Mean element loads at steady state [N m or N] from the coupling radii: the torque balance of the chain."""
-    r_p1, r_w1, r_p2, r_w2, r_c = G[1, 1], -G[1, 2], G[3, 3], -G[3, 4], G[6, 6]
-    t1 = T_in
-    f1 = t1 / r_p1
-    t2 = f1 * r_w1
-    f2 = t2 / r_p2
-    t3 = f2 * r_w2
-    fc = t3 / r_c
-    return jnp.stack([t1, f1, t2, f2, t3, t3, fc])
 
 
 def _msv_coupled_forces(theta: Theta, ctx: Context, c, orders, A, B, te, wk, receptance_at, G):
@@ -473,10 +456,12 @@ def _run_setup(theta: Theta, model, ctx: Context, run: RunData):
     T_in = run.motor_torque
     w1 = run.rotor_speed
     b_load = T_in * ctx.ratio**2 / w1
-    loads = static_element_loads_arrays(ctx, T_in, G)
+    loads = static_element_loads(model, T_in)
     fw_factor = _freewheel_factor(theta, loads[4])
-    noise_rms = ctx.noise_rms * jnp.exp(theta.log_noise)
-    S_T = noise_rms**2 / ctx.noise_bw
+    nz = noise_params(theta)
+
+    def S_T(f):
+        return _mc.motor_noise_psd(ctx.noise_rms, ctx.noise_bw, f, nz)
 
     def receptance_at(omega):
         kel = _element_dyn_stiffness(theta, ctx, c, d, fw_factor, omega)
@@ -491,7 +476,7 @@ def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_
     (trapezoid on `n_grid` points) plus the tonal lines' mean squares. The teeth lose contact where the dynamic
     force exceeds the static one; for a Gaussian force that happens a fraction Φ(−F₀/σ_F) of the time."""
     J, c, d, G, w1, loads, S_T, receptance_at = _run_setup(theta, model, ctx, run)
-    fgrid = jnp.linspace(1.0, jnp.minimum(ctx.noise_bw, 0.5 * run.fs), n_grid)
+    fgrid = jnp.linspace(1.0, jnp.minimum(2.0 * ctx.noise_bw, 0.5 * run.fs), n_grid)
     e1, e2 = MESH_ELEMENT["mesh1"], MESH_ELEMENT["mesh2"]
 
     def one(f):
@@ -500,8 +485,9 @@ def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_
 
     Hd = jax.vmap(one)(fgrid)
     y = jnp.abs(Hd) ** 2  # (n, 2)
-    var_bb = jnp.sum(0.5 * (y[1:] + y[:-1]) * jnp.diff(fgrid)[:, None], axis=0) * S_T
-    orders, A, B, te = tone_table(theta, ctx, c, d, run, G)
+    y = y * S_T(fgrid)[:, None]
+    var_bb = jnp.sum(0.5 * (y[1:] + y[:-1]) * jnp.diff(fgrid)[:, None], axis=0)
+    orders, A, B, te = tone_table(theta, ctx, c, d, run, G, loads)
     wk = line_orders(ctx, orders) * w1
 
     def tone(w, Ak, Bk, tek):
@@ -532,10 +518,10 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     h, omega = jax.vmap(bb)(freqs)
     q = jnp.stack([jnp.where(v, 1.0, 0.0) for v in run.velocity])
     qfac = q[None, :] * omega[:, None] ** 2 + (1.0 - q[None, :])
-    S = jnp.abs(h) ** 2 * qfac * jnp.where(freqs < ctx.noise_bw, S_T, 0.0)[:, None]
+    S = jnp.abs(h) ** 2 * qfac * S_T(freqs)[:, None]
 
     # --- tonal lines ---
-    orders, A, B, te = tone_table(theta, ctx, c, d, run, G)
+    orders, A, B, te = tone_table(theta, ctx, c, d, run, G, loads)
     wk = line_orders(ctx, orders) * w1
 
     A = _msv_coupled_forces(theta, ctx, c, orders, A, B, te, wk, receptance_at, G)
@@ -546,11 +532,6 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     x = jax.vmap(tone)(wk, A, B)  # (n_k, n_ch)
     amp2 = jnp.abs(x) ** 2 * (q[None, :] * wk[:, None] ** 2 + (1.0 - q[None, :]))
     fk = wk / TWO_PI
-    if not LINE_WANDER:
-        L = run.nperseg
-        nu = freqs[:, None] - fk[None, :]
-        kern = hann_kernel(nu, L, run.fs) + hann_kernel(freqs[:, None] + fk[None, :], L, run.fs)  # (n_f, n_k)
-        return (S + 0.5 * kern @ amp2) * run.mult
     # every line is an order of the rotor speed, so its phase wanders with o·θ̃ (the rotor-speed fluctuation of the
     # tangent model, held only by the bench load): the Welch-expected line shape (as freqresp._wandering_lines)
     T_seg = run.nperseg / run.fs
@@ -560,15 +541,23 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     def rotor_h(omega):
         return _la.solve(receptance_at(omega), e_rot)[0]
 
-    Dth = rotor_angle_structure(rotor_h, S_T, ctx.noise_bw, run.record_s, tau)
+    Dth = angle_structure(rotor_h, S_T, ctx.noise_bw, tau, run.record_s)
     S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], fk, wk / w1, Dth, T_seg, 0.5 * amp2)
-    return S * run.mult
+    return S * run.mult + _floor(theta, run)
+
+
+def _floor(theta: Theta, run: RunData):
+    """(1, n_ch) white sensor floors of the run (the measurement chain; added after the unit's model)."""
+    n_ch = len(run.out_dofs)
+    if theta.log_floor.size == 0:
+        return jnp.zeros((1, n_ch))
+    return jnp.exp(theta.log_floor[run.index, :n_ch])[None, :]
 
 
 def tangent_summary(theta: Theta, model, ctx: Context, run: RunData) -> dict:
     """Per-run tangent quantities for the report: backlash factors κ and freewheel stiffness factor."""
     J, c, d = apply_base(model, theta)
-    loads = static_element_loads_arrays(ctx, run.motor_torque, ctx.G)
+    loads = static_element_loads(model, run.motor_torque)
     return {"freewheel_factor": float(_freewheel_factor(theta, loads[4]))}
 
 

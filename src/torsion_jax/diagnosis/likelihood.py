@@ -22,19 +22,30 @@ CV_STEPS = 50  # Adam steps of the cross-validation fits (from the best grid sta
 ADAM_LR = 0.03
 
 
-def theta_sizes(n_emag: int) -> list[tuple[str, tuple[int, ...]]]:
+def theta_sizes(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> list[tuple[str, tuple[int, ...]]]:
+    """Field names and shapes of `Theta`, in the flat vector's order. The measurement chain comes last, so the
+    indices of every other field do not depend on the number of runs and channels (`floor_shape`)."""
     return [
         ("log_inertia", (8,)), ("log_stiffness", (7,)), ("log_damping", (7,)), ("log_noise", ()),
         ("ripple", (n_emag, 2)), ("msv", (2, fd.N_MSV_PARAMS)), ("log_fw_ts", ()),
         ("log_bearing", (2,)), ("log_bearing_zeta", (2,)), ("fw_on", ()),
-        ("bearing_on", (2,)),
+        ("bearing_on", (2,)), ("log_noise_cut", ()), ("log_noise_order", ()), ("log_floor", tuple(floor_shape)),
     ]
 
 
-def layout(n_emag: int) -> dict[str, np.ndarray]:
+NUISANCES = ("log_noise", "log_noise_cut", "log_noise_order", "log_floor")
+
+
+def nuisance_indices(n_emag: int, floor_shape: tuple[int, int]) -> np.ndarray:
+    """Flat indices of the measurement chain (fitted in every fit, never a cause)."""
+    L = layout(n_emag, floor_shape)
+    return np.concatenate([np.ravel(L[k]) for k in NUISANCES]).astype(int)
+
+
+def layout(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
     """Indices of every field of `Theta` in the flat vector."""
     out, k = {}, 0
-    for name, shape in theta_sizes(n_emag):
+    for name, shape in theta_sizes(n_emag, floor_shape):
         n = int(np.prod(shape)) if shape else 1
         out[name] = np.arange(k, k + n).reshape(shape)
         k += n
@@ -42,12 +53,15 @@ def layout(n_emag: int) -> dict[str, np.ndarray]:
 
 
 def to_flat(theta: fd.Theta) -> jnp.ndarray:
-    return jnp.concatenate([jnp.ravel(jnp.asarray(getattr(theta, n))) for n, _ in theta_sizes(theta.ripple.shape[0])])
+    fs = tuple(theta.log_floor.shape)
+    return jnp.concatenate(
+        [jnp.ravel(jnp.asarray(getattr(theta, n))) for n, _ in theta_sizes(theta.ripple.shape[0], fs)]
+    )
 
 
-def from_flat(z, n_emag: int) -> fd.Theta:
+def from_flat(z, n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> fd.Theta:
     vals, k = {}, 0
-    for name, shape in theta_sizes(n_emag):
+    for name, shape in theta_sizes(n_emag, floor_shape):
         n = int(np.prod(shape)) if shape else 1
         vals[name] = z[k : k + n].reshape(shape)
         k += n
@@ -66,9 +80,10 @@ class Problem(eqx.Module):
     floors: tuple  # (n_ch,) per run: numerical floor added to model and measurement in the log [unit²/Hz]
     groups: tuple = ()
     group_index: tuple = eqx.field(static=True, default=())
+    log_floor0: object = None  # (n_runs, n_ch) start of the sensor floors (the measurement chain)
 
 
-def make_problem(runs, model, ctx, floors) -> "Problem":
+def make_problem(runs, model, ctx, floors, log_floor0=None) -> "Problem":
     """Group the runs by shape and stack each group (see `Problem`)."""
     import jax.tree_util as jtu
 
@@ -80,19 +95,21 @@ def make_problem(runs, model, ctx, floors) -> "Problem":
     for k, idx in keys.items():
         groups.append(jtu.tree_map(lambda *xs: jnp.stack(xs), *[runs[i] for i in idx]))
         index.append(tuple(idx))
+    if log_floor0 is None:
+        log_floor0 = jnp.zeros(ctx.floor_shape)
     return Problem(runs=tuple(runs), model=model, ctx=ctx, floors=tuple(floors), groups=tuple(groups),
-                   group_index=tuple(index))
+                   group_index=tuple(index), log_floor0=jnp.asarray(log_floor0))
 
 
 def _group_psd(z, prob: "Problem", g: int):
-    th = from_flat(z, len(prob.ctx.emag))
+    th = from_flat(z, len(prob.ctx.emag), prob.ctx.floor_shape)
     return jax.vmap(lambda r: fd.run_psd(th, prob.model, prob.ctx, r))(prob.groups[g])
 
 
 def run_terms(z, prob: Problem, i: int):
     """Per-bin Whittle terms K_eff (log S + P̂/S) of run i, shape (n_f, n_ch), and the model PSD."""
     run = prob.runs[i]
-    th = from_flat(z, len(prob.ctx.emag))
+    th = from_flat(z, len(prob.ctx.emag), prob.ctx.floor_shape)
     S = fd.run_psd(th, prob.model, prob.ctx, run) + prob.floors[i][None, :]
     P = run.P + prob.floors[i][None, :]
     return run.k_eff * (jnp.log(S) + P / S), S

@@ -142,7 +142,7 @@ def _start_vector(z_cur: np.ndarray, cand: Candidate, start: dict) -> np.ndarray
     return z
 
 
-def _mask(n: int, cand: Candidate, i_noise: int) -> np.ndarray:
+def _mask(n: int, cand: Candidate, i_noise) -> np.ndarray:
     m = np.zeros(n)
     m[cand.free] = 1.0
     m[i_noise] = 1.0
@@ -401,12 +401,12 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     """The extend–fit–measure loop on a prepared campaign (see the module docstring)."""
     ctx = prob.ctx
     n_emag = len(ctx.emag)
-    L = lk.layout(n_emag)
-    i_noise = int(L["log_noise"])
-    n = sum(int(np.prod(s)) if s else 1 for _, s in lk.theta_sizes(n_emag))
+    L = lk.layout(n_emag, ctx.floor_shape)
+    i_noise = lk.nuisance_indices(n_emag, ctx.floor_shape)  # the measurement chain: refitted in every fit
+    n = sum(int(np.prod(s)) if s else 1 for _, s in lk.theta_sizes(n_emag, ctx.floor_shape))
     from . import fdmodel as fd
 
-    z0 = np.asarray(lk.to_flat(fd.neutral_theta(n_emag)))
+    z0 = np.asarray(lk.to_flat(fd.neutral_theta(n_emag, prob.log_floor0)))
     W_all = lk.all_weights(prob)
     WA, WB = lk.fold_weights(prob)
     timing: dict[str, float] = {}
@@ -417,14 +417,16 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         if log:
             log(msg)
 
-    # the design model with its noise level fitted (the nuisance every model refits)
+    # the design model with its measurement chain fitted (noise level and edge, sensor floors: the nuisances every
+    # model refits)
     t0 = time.time()
     noise_mask = np.zeros(n)
     noise_mask[i_noise] = 1.0
     zs, _ = _fit(prob, [z0], [noise_mask], [W_all])
     z_cur = np.asarray(zs[0])
+    z_base = np.array(z_cur)  # the design model with its measurement chain: the baseline of every gain
     timing["baseline"] = time.time() - t0
-    say(f"baseline (design model, noise level refitted) in {timing['baseline']:.1f} s")
+    say(f"baseline (design model, measurement chain refitted) in {timing['baseline']:.1f} s")
     accepted: list[Finding] = []
     findings: list[Finding] = []
     accepted_keys: set = set()
@@ -558,5 +560,5 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     for f in findings:
         latest[(f.cause, f.location)] = f
     ranked = sorted(latest.values(), key=lambda f: -f.gain_db)
-    return SearchResult(z_design=z0, z_final=z_cur, findings=ranked, accepted=accepted, timing=timing, log=messages,
+    return SearchResult(z_design=z_base, z_final=z_cur, findings=ranked, accepted=accepted, timing=timing, log=messages,
                         problem=prob)

@@ -42,7 +42,7 @@ SEED = 0
 def separation_fraction(prob: lk.Problem, z) -> np.ndarray:
     """(n_runs, 2) Φ(−F₀/σ_F) per run and mesh: the fraction of time the linear model's (Gaussian) dynamic mesh force
     exceeds the static one (`fdmodel.mesh_force_statistics`)."""
-    th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag))
+    th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag), prob.ctx.floor_shape)
     stats = eqx.filter_jit(fd.mesh_force_statistics)
     out = []
     for r in prob.runs:
