@@ -582,3 +582,49 @@ def test_uff_with_explicit_abscissa(written, tmp_path):
     write(t * 1.001)
     with pytest.raises(InputError, match=r"abscissa has a time step"):
         read_measurement(p)
+
+
+# --- plausibility: mean speeds against the operating point ------------------------------------------------------------
+
+
+def _scaled_copy(tmp_path, col, scale, fmt="uff58"):
+    m = _synthetic()
+    data = m.data.copy()
+    data[:, col] *= scale
+    m = Measurement(**{**m.__dict__, "data": data})
+    return write_measurement(m, tmp_path / "run.json", fmt)
+
+
+def test_rpm_declared_as_rad_s_is_refused_with_the_cause(tmp_path):
+    p = _scaled_copy(tmp_path, 0, 60.0 / (2 * math.pi))
+    with pytest.raises(InputError, match=r"channel 'rotor_speed' has a mean speed of 1671.*likely rpm declared as rad/s"):
+        read_measurement(p)
+
+
+def test_driveshaft_checked_through_the_gear_ratios(tmp_path):
+    # 7.0 rad/s is right for the driveshaft behind both gear stages (ratio 24.83); 7 x 1.08 is 8 % off
+    p = _scaled_copy(tmp_path, 1, 1.08)
+    with pytest.raises(InputError, match=r"driveshaft_speed.*speed ratio 24\.83.*found \+"):
+        read_measurement(p)
+    # without a design only the rotor-side channels can be checked: the same file reads with a design-less sidecar
+    obj = json.loads(p.read_text())
+    del obj["design"]
+    p.write_text(json.dumps(obj))
+    assert read_measurement(p).channel("driveshaft_speed").mean() == pytest.approx(7.0 * 1.08, rel=1e-3)
+    with pytest.raises(InputError, match="driveshaft_speed"):
+        read_measurement(p, design="rdu1")
+
+
+def test_plausibility_within_five_percent_passes(tmp_path):
+    p = _scaled_copy(tmp_path, 0, 1.04, fmt="csv")  # 175 x 1.04 = 182 rad/s against 175.9: +3.5 %
+    assert read_measurement(p).channel("rotor_speed").mean() == pytest.approx(182.0, rel=1e-3)
+
+
+def test_speed_factors_match_the_model_rigid_mode():
+    from torsion_jax.measurement import speed_factors
+    from torsion_jax.model.drive_unit import DOFS, rigid_mode
+
+    model = tj.load_design("rdu1")
+    u = np.asarray(rigid_mode(model))
+    for f in (speed_factors("rdu1"), speed_factors(model)):
+        np.testing.assert_allclose([f[d] for d in DOFS], u, rtol=1e-12)

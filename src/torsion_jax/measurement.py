@@ -436,7 +436,11 @@ def sidecar_design(path: str | Path) -> Path | None:
 
 
 def read_measurement(
-    path: str | Path, *, dofs: Iterable[str] | None = None, min_duration_s: float | None = None
+    path: str | Path,
+    *,
+    dofs: Iterable[str] | None = None,
+    min_duration_s: float | None = None,
+    design: str | Path | Any | None = None,
 ) -> Measurement:
     """Read and validate a `drive-unit-measurement/1` sidecar and its data file.
 
@@ -444,6 +448,8 @@ def read_measurement(
     - `path`: the JSON sidecar.
     - `dofs`: the DOF names a channel may name (default: the 8 DOFs; pass `dof_names(model)` for an extended model).
     - `min_duration_s`: the shortest record the caller can use [s] (e.g. for a frequency resolution), or `None`.
+    - `design`: the design whose gear ratios the plausibility check uses (a path, a bundled name or a model); by
+      default the design the sidecar names. Without any design only the rotor-side channels (ratio 1) are checked.
 
     **Returns:** a `Measurement` with SI data of shape (n_samples, n_channels).
 
@@ -451,7 +457,8 @@ def read_measurement(
     every violation of CONTRACT §2 and §4: unknown format, missing/unknown keys, wrong types, signs or units, a DOF
     or quantity not known, a sample rate that disagrees with the data file, a non-increasing or irregular time
     column, NaN/inf samples, a clipped or constant channel, a truncated or unreadable data file, a missing data file,
-    a record shorter than the sidecar's `duration_s` or than `min_duration_s`.
+    a record shorter than the sidecar's `duration_s` or than `min_duration_s`, and a channel whose mean speed
+    disagrees with the operating point by more than 5 % (`check_plausibility`).
     """
     path = Path(path)
     obj = _load_sidecar(path)
@@ -475,6 +482,15 @@ def read_measurement(
     if min_duration_s is not None and n / sc.fs < min_duration_s * (1 - 1e-12):
         raise _fail(path, "duration_s", n / sc.fs, f"a record of at least {min_duration_s:g} s")
     m = sc.meta
+    check_plausibility(
+        data,
+        sc.channels,
+        m["run"],
+        m["rotor_speed_rpm"],
+        speed_factors(design if design is not None else m["design"]),
+        where=str(dp),
+        sidecar=path.name,
+    )
     return Measurement(
         name=path.stem,
         unit_under_test=m["unit_under_test"],
@@ -560,6 +576,105 @@ def _check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: 
                     f"{dp}: channel '{ch.name}' is clipped: {count} samples sit at its {label} {v!r} {ch.unit}; "
                     f"expected fewer than {limit} (an unsaturated sensor)."
                 )
+
+
+# --- plausibility: the mean speeds against the operating point --------------------------------------------------------
+
+# Beyond this relative deviation of a channel's mean speed from the operating point, the file or its sidecar is wrong
+# (a steady bench run holds its speed to well within 1 %; the bundled campaign is within 2 %).
+PLAUSIBILITY_RTOL = 0.05
+_RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+# measured/expected ratios that a unit or sign mix-up produces, and the words that name it
+_MIXUPS: tuple[tuple[float, str], ...] = (
+    (_RPM_PER_RAD_S, "rpm declared as rad/s"),
+    (1.0 / _RPM_PER_RAD_S, "rad/s where rpm was expected (or an operating point given in rad/s)"),
+    (180.0 / math.pi, "deg/s declared as rad/s"),
+    (1.0 / (2.0 * math.pi), "rev/s (Hz) declared as rad/s"),
+    (-1.0, "a sensor mounted with reversed sign"),
+)
+
+
+def speed_factors(design: str | Path | Any | None) -> dict[str, float]:
+    """Each DOF's speed per unit rotor speed in rigid-body motion, from the design's radii (no JAX needed).
+
+    **Arguments:**
+    - `design`: a design TOML path, a bundled name, a model with a `radius` field, or `None`.
+
+    **Returns:** `{dof: factor}`: 1 for the rotor and pinion 1, r_p1/r_w1 for wheel 1 and pinion 2, and so on down to
+    the sprocket. Without a readable design only the DOFs on the rotor shaft (factor 1 by construction) are listed:
+    the design file itself is validated, with its own messages, by the command that loads it.
+    """
+    out = {"rotor": 1.0, "pinion1": 1.0}
+    if design is None:
+        return out
+    if hasattr(design, "radius"):
+        r = {k: float(getattr(design.radius, k)) for k in ("pinion1", "wheel1", "pinion2", "wheel2", "chainring",
+                                                           "sprocket")}
+    else:
+        import tomllib
+
+        from .design import resolve_design_path
+
+        try:
+            with open(resolve_design_path(design), "rb") as fh:
+                radius = tomllib.load(fh).get("radius", {})
+            r = {k: float(radius[k]) for k in ("pinion1", "wheel1", "pinion2", "wheel2", "chainring", "sprocket")}
+        except (OSError, ValueError, KeyError, TypeError, tomllib.TOMLDecodeError):
+            return out
+        if not all(math.isfinite(v) and v > 0 for v in r.values()):
+            return out
+    s1 = r["pinion1"] / r["wheel1"]
+    s2 = s1 * r["pinion2"] / r["wheel2"]
+    s3 = s2 * r["chainring"] / r["sprocket"]
+    out.update(wheel1=s1, pinion2=s1, wheel2=s2, driveshaft=s2, chainring=s2, sprocket=s3)
+    return out
+
+
+def check_plausibility(
+    data: np.ndarray,
+    channels: Sequence[Channel],
+    run: str,
+    rotor_speed_rpm: float | tuple[float, float],
+    factors: dict[str, float],
+    *,
+    where: str,
+    sidecar: str = "the sidecar",
+) -> None:
+    """The mean of each angular-velocity channel agrees with the operating point within `PLAUSIBILITY_RTOL`.
+
+    The expected mean is ω̄ = 2π/60 · n̄ · u_dof [rad/s], n̄ the steady speed or the mid-point of a linear ramp [rpm]
+    and u_dof the DOF's rigid-body speed factor (`speed_factors`). Channels whose DOF has no factor (extension DOFs,
+    or no design known for a DOF behind a gear stage) and angle channels are not checked.
+
+    **Raises:** `InputError` naming the channel, both speeds and the likely unit mix-up.
+    """
+    n_bar = 0.5 * (float(rotor_speed_rpm[0]) + float(rotor_speed_rpm[1])) if run == "ramp" else float(rotor_speed_rpm)
+    for j, ch in enumerate(channels):
+        if ch.quantity != "angular_velocity" or ch.dof not in factors:
+            continue
+        u = factors[ch.dof]
+        expected = n_bar / _RPM_PER_RAD_S * u
+        mean = float(np.mean(data[:, j]))
+        dev = mean / expected - 1.0
+        if abs(dev) <= PLAUSIBILITY_RTOL:
+            continue
+        ratio = mean / expected
+        cause = next((words for f, words in _MIXUPS if abs(ratio / f - 1.0) <= 2 * PLAUSIBILITY_RTOL), None)
+        if cause is None and ch.dof in ("rotor", "pinion1"):
+            far = {d: v for d, v in factors.items() if v != 1.0}
+            near = [d for d, v in far.items() if abs(ratio / v - 1.0) <= 2 * PLAUSIBILITY_RTOL]
+            if near:
+                cause = f"a sensor on the {'/'.join(near)} declared as dof '{ch.dof}'"
+        if cause is None and u != 1.0 and abs(ratio * u - 1.0) <= 2 * PLAUSIBILITY_RTOL:
+            cause = f"a rotor-speed sensor declared as dof '{ch.dof}'"
+        hint = f"likely {cause}" if cause else "check the channel's unit and dof and the operating point"
+        via = "" if u == 1.0 else f" through the design's speed ratio {1.0 / u:.4g}"
+        raise InputError(
+            f"{where}: channel '{ch.name}' has a mean speed of {mean:.6g} rad/s ({mean * _RPM_PER_RAD_S:.6g} rpm); "
+            f"expected {expected:.6g} rad/s ({expected * _RPM_PER_RAD_S:.6g} rpm) from "
+            f"operating_point.rotor_speed_rpm = {n_bar:g} rpm in {sidecar}{via} within "
+            f"{PLAUSIBILITY_RTOL:.0%}, found {dev:+.1%}: {hint}."
+        )
 
 
 # --- CSV --------------------------------------------------------------------------------------------------------------
