@@ -15,9 +15,53 @@ from pathlib import Path
 from .errors import InputError
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the examples' line breaks and shows each option's default (where it has a meaningful one)."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "%(default)" not in h and action.default not in (None, False, "", argparse.SUPPRESS) and (
+            action.option_strings or action.nargs in ("?", "*")
+        ):
+            h += " (default: %(default)s)"
+        return h
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2 (argparse's own convention, kept short)
         self.exit(2, f"{self.prog}: {message}\n")
+
+
+# One example per command, shown at the end of its --help.
+EXAMPLES = {
+    "modes": "torsion-jax modes rdu1\n  torsion-jax modes rdu1 --json > modes.json",
+    "simulate": "torsion-jax simulate rdu1 --torque 4 --rpm 1680 --duration 1 --out runs/sim.json\n"
+    "  torsion-jax simulate rdu1 --torque 4 --rpm 600:1800 --duration 4 --out runs/ramp.json",
+    "spectrum": "torsion-jax spectrum rdu1/campaign/rated.json --out spec\n"
+    "  (writes spec/spectrum.json, spec/psd.csv and PNGs; python -c \"import pandas; "
+    "print(pandas.read_csv('spec/psd.csv'))\")",
+    "fit": "torsion-jax fit --design rdu1 rdu1/campaign/rated.json --params 'stiffness.*' --out fit-out",
+    "diagnose": "torsion-jax diagnose --design rdu1 rdu1/campaign --out diag",
+    "ladder": "torsion-jax ladder rdu1-embd rdu1/campaign/rated.json --out ladder",
+    "sweep": "torsion-jax sweep rdu1 --param stiffness.chain=5e5:2e6 --samples 256 --rpm 600:2400 --out sweep",
+    "import": "torsion-jax import bench.csv --channel 'Motor speed [rpm]=rotor:rpm' "
+    "--channel 'Output shaft speed [rpm]=driveshaft:rpm' --torque 4 --rpm 1680 --design rdu1 --out runs/rated.json\n"
+    "  torsion-jax import bench.uff --channel 'Motor speed=rotor:rpm' --channel 3=driveshaft:rad/s "
+    "--torque 4 --rpm 1680 --out runs/rated.json",
+}
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("torsion-jax")
+    except Exception:  # not installed (a source checkout on sys.path)
+        return "0.1.0"
 
 
 def _design_arg(p, optional=False):
@@ -28,7 +72,15 @@ def _design_arg(p, optional=False):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="torsion-jax", description="Structural dynamics of e-bike drive units.")
+    ap = _Parser(
+        prog="torsion-jax",
+        description="Structural dynamics of e-bike drive units.",
+        epilog="Each command's --help shows an example. Formats: docs/formats.md.",
+    )
+    ap.add_argument("--version", action="version", version=f"torsion-jax {_version()}")
+    ap.add_argument(
+        "--quiet", action="store_true", help="no progress lines on stderr (also: TORSION_JAX_QUIET=1)"
+    )
     sub = ap.add_subparsers(dest="command", parser_class=_Parser, required=True)
 
     p = sub.add_parser("modes", help="undamped and damped modes, modal energy, eigenfrequency sensitivities")
@@ -80,6 +132,34 @@ def build_parser() -> argparse.ArgumentParser:
         help="operating point TORQUE@RPM for the steady-state response level, repeatable",
     )
     p.add_argument("--out", required=True, help="output folder")
+
+    p = sub.add_parser(
+        "import",
+        help="turn a bench export (CSV or UFF58) into a measurement sidecar",
+        description="Turn a bench export into a drive-unit-measurement/1 sidecar and its data file (SI units). "
+        "CSV: any header names, delimiter ',' ';' tab or '|', decimal point or comma, preamble lines above the "
+        "header, a time column ('Time ...', in s or ms) or --sample-rate. UFF: datasets 58 picked by id1 or "
+        "1-based number. Unmapped columns and datasets are ignored.",
+    )
+    p.add_argument("data", help="the bench export: CSV (.csv, .txt, .tsv) or UFF (.uff, .unv)")
+    p.add_argument(
+        "--channel", action="append", required=True, metavar="COLUMN=DOF:UNIT",
+        help="map a column (header name, UFF id1 or 1-based number) to a DOF, in rpm, rad/s, deg/s, rad or deg; "
+        "repeatable, one must be the rotor",
+    )
+    p.add_argument("--torque", type=float, required=True, help="mean motor torque of the run [N m]")
+    p.add_argument("--rpm", required=True, help="rotor speed of the run [rpm]; START:END for a ramp")
+    p.add_argument("--design", default=None, help="design TOML file or bundled name (rdu1), written to the sidecar")
+    p.add_argument("--sample-rate", type=float, default=None, help="sample rate [Hz] (required without a time column)")
+    p.add_argument("--time-column", default=None, help="the time column's name (default: the first 'Time...' column)")
+    p.add_argument("--format", choices=("csv", "uff58"), default="csv", help="data file format written")
+    p.add_argument("--unit-under-test", default="", help="free text for the sidecar's unit_under_test")
+    p.add_argument("--out", required=True, help="sidecar path RUN.json (data file written beside it)")
+
+    for name, sp in sub.choices.items():
+        sp.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress lines on stderr")
+        if name in EXAMPLES:
+            sp.epilog = "example:\n  " + EXAMPLES[name]
     return ap
 
 
@@ -149,6 +229,13 @@ def _cmd_ladder(args) -> int:
     return 0
 
 
+def _cmd_import(args) -> int:
+    from .importer import run_import
+
+    print(run_import(args))
+    return 0
+
+
 def _cmd_sweep(args) -> int:
     from .sweep import run_sweep
 
@@ -181,6 +268,10 @@ def expand_measurement_args(items: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handler = globals()[f"_cmd_{args.command}"]
+    if getattr(args, "quiet", False):
+        from .progress import set_quiet
+
+        set_quiet(True)
     try:
         if hasattr(args, "measurements"):
             args.measurements = expand_measurement_args(args.measurements)

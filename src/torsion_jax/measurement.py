@@ -171,6 +171,17 @@ class Measurement:
         """Samples of channel `name`, shape (n,) [SI]."""
         return self.data[:, self.channel_index(name)]
 
+    @classmethod
+    def from_arrays(cls, signals, channels, **kwargs) -> Measurement:
+        """A validated measurement from arrays in bench units: `importer.from_arrays` (see there for the arguments).
+
+        `Measurement.from_arrays({"motor": w_rpm, "out": w6_rpm}, {"motor": "rotor:rpm", "out": "driveshaft:rpm"},
+        sample_rate_hz=20480, motor_torque_Nm=4.0, rotor_speed_rpm=1680.0, design="rdu1")`
+        """
+        from .importer import from_arrays
+
+        return from_arrays(signals, channels, **kwargs)
+
     def rotor_speed_at(self, t: np.ndarray) -> np.ndarray:
         """The nominal rotor speed of the operating point at times `t` [rpm]: constant, or the linear ramp."""
         t = np.asarray(t, dtype=float)
@@ -489,7 +500,7 @@ def read_measurement(
         m["rotor_speed_rpm"],
         speed_factors(design if design is not None else m["design"]),
         where=str(dp),
-        sidecar=path.name,
+        sidecar=f"operating_point.rotor_speed_rpm in {path.name}",
     )
     return Measurement(
         name=path.stem,
@@ -586,9 +597,12 @@ PLAUSIBILITY_RTOL = 0.05
 _RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 # measured/expected ratios that a unit or sign mix-up produces, and the words that name it
 _MIXUPS: tuple[tuple[float, str], ...] = (
-    (_RPM_PER_RAD_S, "rpm declared as rad/s"),
-    (1.0 / _RPM_PER_RAD_S, "rad/s where rpm was expected (or an operating point given in rad/s)"),
+    (_RPM_PER_RAD_S, "rpm declared as rad/s (or an operating point in rad/s declared as rpm)"),
+    (1.0 / _RPM_PER_RAD_S, "rad/s declared as rpm"),
     (180.0 / math.pi, "deg/s declared as rad/s"),
+    (math.pi / 180.0, "rad/s declared as deg/s"),
+    (1.0 / 6.0, "rpm declared as deg/s"),
+    (6.0, "deg/s declared as rpm"),
     (1.0 / (2.0 * math.pi), "rev/s (Hz) declared as rad/s"),
     (-1.0, "a sensor mounted with reversed sign"),
 )
@@ -638,7 +652,7 @@ def check_plausibility(
     factors: dict[str, float],
     *,
     where: str,
-    sidecar: str = "the sidecar",
+    sidecar: str = "operating_point.rotor_speed_rpm",
 ) -> None:
     """The mean of each angular-velocity channel agrees with the operating point within `PLAUSIBILITY_RTOL`.
 
@@ -659,7 +673,9 @@ def check_plausibility(
         if abs(dev) <= PLAUSIBILITY_RTOL:
             continue
         ratio = mean / expected
-        cause = next((words for f, words in _MIXUPS if abs(ratio / f - 1.0) <= 2 * PLAUSIBILITY_RTOL), None)
+        near_mix = [(abs(math.log(ratio / f)), words) for f, words in _MIXUPS if ratio / f > 0]
+        best = min(near_mix) if near_mix else (math.inf, None)
+        cause = best[1] if best[0] <= 2 * PLAUSIBILITY_RTOL else None
         if cause is None and ch.dof in ("rotor", "pinion1"):
             far = {d: v for d, v in factors.items() if v != 1.0}
             near = [d for d, v in far.items() if abs(ratio / v - 1.0) <= 2 * PLAUSIBILITY_RTOL]
@@ -671,9 +687,8 @@ def check_plausibility(
         via = "" if u == 1.0 else f" through the design's speed ratio {1.0 / u:.4g}"
         raise InputError(
             f"{where}: channel '{ch.name}' has a mean speed of {mean:.6g} rad/s ({mean * _RPM_PER_RAD_S:.6g} rpm); "
-            f"expected {expected:.6g} rad/s ({expected * _RPM_PER_RAD_S:.6g} rpm) from "
-            f"operating_point.rotor_speed_rpm = {n_bar:g} rpm in {sidecar}{via} within "
-            f"{PLAUSIBILITY_RTOL:.0%}, found {dev:+.1%}: {hint}."
+            f"expected {expected:.6g} rad/s ({expected * _RPM_PER_RAD_S:.6g} rpm) from the operating point "
+            f"{n_bar:g} rpm ({sidecar}){via} within {PLAUSIBILITY_RTOL:.0%}, found {dev:+.1%}: {hint}."
         )
 
 
@@ -869,7 +884,11 @@ def sidecar_dict(meas: Measurement, data_file: str, data_format: str, sidecar_di
         "unit_under_test": meas.unit_under_test,
     }
     if meas.design is not None:
-        obj["design"] = _design_ref(Path(meas.design), sidecar_dir)
+        from .design import BUNDLED
+
+        d = Path(meas.design)
+        # a bundled example by name stays a name: the sidecar then reads on any installation
+        obj["design"] = str(d) if (str(d) in BUNDLED and not d.exists()) else _design_ref(d, sidecar_dir)
     obj.update(
         {
             "arrangement": meas.arrangement,

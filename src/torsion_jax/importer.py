@@ -1,0 +1,585 @@
+"""Bench exports → `drive-unit-measurement/1`: the `torsion-jax import` command and `Measurement.from_arrays`.
+
+A bench export is a CSV file as a bench software writes it (any header names, `,` `;` tab or `|` as delimiter, a
+decimal point or comma, preamble lines above the header, a time column or none) or a UFF file whose datasets 58 hold
+the signals. A channel map `COLUMN=DOF:UNIT` picks each signal (a CSV header name, a UFF `id1`, or a 1-based column /
+dataset number), names the model DOF its sensor sees and the unit it is in; everything is converted once to SI
+(rad/s, rad) and written with `write_measurement`, so the result reads back with `read_measurement`.
+
+This is an I/O edge: every failure is an `InputError` whose one sentence names the file, the column or dataset, the
+value found and what was expected. Nothing is written before all checks (including the plausibility of the mean
+speeds, `measurement.check_plausibility`) have passed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import os
+import re
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .measurement import (
+    DEFAULT_DOFS,
+    Channel,
+    Measurement,
+    check_plausibility,
+    speed_factors,
+)
+
+# unit as the user types it -> (quantity, factor to SI)
+UNITS: dict[str, tuple[str, float]] = {
+    "rpm": ("angular_velocity", 2.0 * math.pi / 60.0),
+    "rad/s": ("angular_velocity", 1.0),
+    "deg/s": ("angular_velocity", math.pi / 180.0),
+    "rad": ("angle", 1.0),
+    "deg": ("angle", math.pi / 180.0),
+}
+DELIMITERS = (";", "\t", ",", "|")
+# A time stamp may sit at most this fraction of a sample period off the uniform grid (rounded stamps in text files);
+# a missing or repeated sample is a whole period off.
+TIME_TOLERANCE_PERIODS = 0.45
+# a --sample-rate and the time column must agree this closely
+SAMPLE_RATE_AGREEMENT = 1e-3
+_TIME_NAME = re.compile(r"^\s*(time|t|zeit|temps|tiempo)\b", re.IGNORECASE)
+_TIME_UNITS = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "min": 60.0}
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One entry of the channel map: `column` (name or 1-based number) → `dof`, in `unit`, written as `name`."""
+
+    column: str
+    dof: str
+    unit: str
+    name: str
+
+    @property
+    def quantity(self) -> str:
+        return UNITS[self.unit][0]
+
+
+def parse_channel_spec(text: str, dofs: Sequence[str] = DEFAULT_DOFS, *, where: str = "--channel") -> ChannelSpec:
+    """Parse `COLUMN=DOF:UNIT` (the column may itself hold `=` or `:`; the last `=` and the last `:` split).
+
+    The written channel is named `<dof>_speed` or `<dof>_angle`.
+    """
+    if "=" not in text or ":" not in text.rsplit("=", 1)[1]:
+        raise InputError(f"{where}: value {text!r}; expected COLUMN=DOF:UNIT, e.g. 'Motor speed [rpm]=rotor:rpm'.")
+    column, rhs = text.rsplit("=", 1)
+    dof, unit = (s.strip() for s in rhs.rsplit(":", 1))
+    column = column.strip()
+    if not column:
+        raise InputError(f"{where}: value {text!r} names no column; expected COLUMN=DOF:UNIT.")
+    if dof not in dofs:
+        raise InputError(f"{where}: value {text!r} has DOF {dof!r}; expected one of: {', '.join(dofs)}.")
+    if unit not in UNITS:
+        raise InputError(f"{where}: value {text!r} has unit {unit!r}; expected one of: {', '.join(UNITS)}.")
+    suffix = "speed" if UNITS[unit][0] == "angular_velocity" else "angle"
+    return ChannelSpec(column, dof, unit, f"{dof}_{suffix}")
+
+
+def _check_specs(specs: Sequence[ChannelSpec], where: str) -> None:
+    if not specs:
+        raise InputError(f"{where}: no channel mapped; expected at least one --channel COLUMN=DOF:UNIT.")
+    names = [s.name for s in specs]
+    for n in names:
+        if names.count(n) > 1:
+            raise InputError(f"{where}: two channels map to {n!r}; expected each DOF and quantity once.")
+    if not any(s.dof == "rotor" for s in specs):
+        raise InputError(
+            f"{where}: no channel is mapped to the rotor (mapped: {', '.join(s.column for s in specs)}); expected "
+            "one COLUMN=rotor:UNIT, the speed reference of every analysis."
+        )
+
+
+# --- CSV exports ------------------------------------------------------------------------------------------------------
+
+
+def _decode(path: Path) -> str:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc.strerror}); expected a readable bench export.") from None
+    for enc in ("utf-8-sig", "cp1252"):
+        try:
+            return raw.decode(enc)
+        except UnicodeDecodeError:
+            continue
+    return raw.decode("latin-1")
+
+
+def _to_float(cell: str, decimal: str) -> float:
+    c = cell.strip().strip('"').strip()
+    if decimal == ",":
+        c = c.replace(".", "").replace(",", ".") if re.fullmatch(r"[-+]?\d{1,3}(\.\d{3})+,\d*", c) else c.replace(
+            ",", "."
+        )
+    return float(c)
+
+
+def _is_numeric_row(cells: list[str], decimal: str) -> bool:
+    try:
+        for c in cells:
+            _to_float(c, decimal)
+    except ValueError:
+        return False
+    return True
+
+
+def _sniff(lines: list[str]) -> tuple[str, str, int]:
+    """(delimiter, decimal mark, index of the first data line) of a CSV export, from its last lines."""
+    tail = [ln for ln in lines[-50:] if ln.strip()]
+    for d in DELIMITERS:
+        rows = list(csv.reader(tail, delimiter=d))
+        widths = {len(r) for r in rows}
+        if len(widths) != 1 or widths.pop() < 2:
+            continue
+        for decimal in ((".", ",") if d != "," else (".",)):
+            if all(_is_numeric_row(r, decimal) for r in rows):
+                # the data block starts at the first row of that width that is numeric, like the three after it
+                width = len(rows[0])
+                all_rows = list(csv.reader(lines, delimiter=d))
+                ok = [len(r) == width and _is_numeric_row(r, decimal) for r in all_rows]
+                for i in range(len(lines)):
+                    if ok[i] and all(ok[i : i + 4]):
+                        return d, decimal, i
+    return "", "", -1
+
+
+def read_csv_export(path: str | Path) -> tuple[list[str], list[list[str]], str, int]:
+    """The header names, the data rows (cells as text), the decimal mark and the file line of the first data row.
+
+    Lines above the header (a bench software's preamble) are ignored; a file without a header row gets the column
+    numbers `1`, `2`, … as names.
+    """
+    path = Path(path)
+    text = _decode(path)
+    lines = text.splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise InputError(f"{path}: is empty; expected a bench export with a header row and data rows.")
+    d, decimal, first = _sniff(lines)
+    if not d:
+        raise InputError(
+            f"{path}: no block of data rows found (last row {lines[-1][:60]!r}); expected rows of numbers separated "
+            "by ',', ';', tab or '|', the same number in every row."
+        )
+    rows = [r for r in csv.reader(lines[first:], delimiter=d) if any(c.strip() for c in r)]
+    width = len(rows[0])
+    if first > 0:
+        header = [h.strip().strip('"').strip() for h in next(csv.reader([lines[first - 1]], delimiter=d))]
+        if len(header) != width:
+            raise InputError(
+                f"{path}: header row {lines[first - 1][:80]!r} has {len(header)} fields; expected {width} like the "
+                f"data rows (delimiter {d!r})."
+            )
+    else:
+        header = [str(i + 1) for i in range(width)]
+    return header, rows, decimal, first + 1
+
+
+def _find_column(path: Path, header: list[str], column: str, what: str = "column") -> int:
+    if column in header:
+        if header.count(column) > 1:
+            raise InputError(f"{path}: {what} {column!r} appears {header.count(column)} times; expected it once.")
+        return header.index(column)
+    folded = [h.casefold() for h in header]
+    if folded.count(column.casefold()) == 1:
+        return folded.index(column.casefold())
+    num = column.lstrip("#")
+    if num.isdigit() and 1 <= int(num) <= len(header):
+        return int(num) - 1
+    raise InputError(
+        f"{path}: has no {what} {column!r}; expected one of: {', '.join(repr(h) for h in header)} (or a 1-based "
+        "number)."
+    )
+
+
+def _numeric_column(path: Path, rows: list[list[str]], j: int, name: str, decimal: str, line0: int) -> np.ndarray:
+    out = np.empty(len(rows))
+    for i, r in enumerate(rows):
+        try:
+            out[i] = _to_float(r[j], decimal)
+        except (ValueError, IndexError):
+            cell = r[j] if j < len(r) else ""
+            raise InputError(
+                f"{path}: line {line0 + i}, column {name!r} holds {cell.strip()[:40]!r}; expected a number "
+                f"(decimal mark {decimal!r})."
+            ) from None
+    if not np.all(np.isfinite(out)):
+        i = int(np.flatnonzero(~np.isfinite(out))[0])
+        raise InputError(f"{path}: line {line0 + i}, column {name!r} holds {out[i]!r}; expected a finite number.")
+    return out
+
+
+def _time_scale(name: str) -> float:
+    m = re.search(r"[\[(]\s*([a-zµ]+)\s*[\])]|/\s*([a-zµ]+)\s*$|_([a-zµ]+)$", name, re.IGNORECASE)
+    unit = next((g for g in (m.groups() if m else ()) if g), "s").lower()
+    return _TIME_UNITS.get(unit, 1.0)
+
+
+def sample_rate_from_time(path: Path, where: str, t: np.ndarray, sample_rate_hz: float | None) -> float:
+    """The sample rate of a time column [Hz], checked for a uniform, increasing time base (and against a given rate)."""
+    if t.size < 2:
+        raise InputError(f"{path}: {where} holds {t.size} time stamp(s); expected a record of many samples.")
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise InputError(
+            f"{path}: {where} is not increasing at sample {i} ({t[i - 1]!r} then {t[i]!r} s); expected strictly "
+            "increasing times."
+        )
+    idx = np.arange(t.size, dtype=float)
+    slope, t0 = np.polyfit(idx, t, 1)  # least squares: rounded stamps average out
+    fs_est = 1.0 / slope
+    fs = float(sample_rate_hz) if sample_rate_hz is not None else fs_est
+    if sample_rate_hz is not None and abs(fs_est / fs - 1.0) > SAMPLE_RATE_AGREEMENT:
+        raise InputError(
+            f"{path}: {where} has a sample rate of {fs_est:.6g} Hz; expected --sample-rate {fs:g} Hz (within "
+            f"{SAMPLE_RATE_AGREEMENT:.1%})."
+        )
+    if sample_rate_hz is None:
+        r = round(fs_est)
+        if abs(fs_est - r) <= 1e-6 * fs_est:
+            fs = float(r)
+    resid = (t - t[0]) * fs - idx
+    resid -= np.median(resid)
+    worst = int(np.argmax(np.abs(resid)))
+    if abs(resid[worst]) > TIME_TOLERANCE_PERIODS:
+        raise InputError(
+            f"{path}: {where} is non-uniform at sample {worst} (t = {t[worst]!r} s is {resid[worst]:+.3g} sample "
+            f"periods off the uniform grid at {fs:.6g} Hz); expected evenly spaced samples (a missing or repeated "
+            "sample?)."
+        )
+    return fs
+
+
+def _signals_from_csv(path: Path, specs: Sequence[ChannelSpec], sample_rate_hz: float | None, time_column: str | None):
+    header, rows, decimal, line0 = read_csv_export(path)
+    if time_column is not None:
+        jt: int | None = _find_column(path, header, time_column, "time column")
+    else:
+        cands = [j for j, h in enumerate(header) if _TIME_NAME.match(h)]
+        jt = cands[0] if cands else None
+    cols = []
+    for s in specs:
+        j = _find_column(path, header, s.column)
+        if j == jt:
+            raise InputError(f"{path}: column {s.column!r} is the time column; expected a signal column.")
+        cols.append(_numeric_column(path, rows, j, header[j], decimal, line0))
+    if jt is not None:
+        t = _numeric_column(path, rows, jt, header[jt], decimal, line0) * _time_scale(header[jt])
+        fs = sample_rate_from_time(path, f"time column {header[jt]!r}", t, sample_rate_hz)
+    elif sample_rate_hz is not None:
+        fs = float(sample_rate_hz)
+    else:
+        raise InputError(
+            f"{path}: has no time column (columns: {', '.join(repr(h) for h in header)}); expected a column named "
+            "'Time …' or a --sample-rate HZ."
+        )
+    return np.column_stack(cols), fs
+
+
+# --- UFF exports ------------------------------------------------------------------------------------------------------
+
+
+def _signals_from_uff(path: Path, specs: Sequence[ChannelSpec], sample_rate_hz: float | None):
+    import pyuff
+
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(open(os.devnull, "w")):
+            warnings.simplefilter("ignore")
+            uff = pyuff.UFF(str(path))
+            types = [int(t) for t in uff.get_set_types()]
+            sets = uff.read_sets() if types else []
+    except Exception as exc:  # pyuff raises bare Exceptions on malformed input
+        raise InputError(f"{path}: not a readable UFF file ({exc}); expected datasets 58.") from None
+    if isinstance(sets, dict):
+        sets = [sets]
+    if not sets:
+        raise InputError(f"{path}: holds no UFF dataset; expected datasets 58 (time responses).")
+    ids = [str(ds.get("id1", "")).strip() for ds in sets]
+    cols, fss = [], []
+    for s in specs:
+        if s.column in ids:
+            k = ids.index(s.column)
+        elif s.column.lstrip("#").isdigit() and 1 <= int(s.column.lstrip("#")) <= len(sets):
+            k = int(s.column.lstrip("#")) - 1
+        else:
+            raise InputError(
+                f"{path}: has no dataset with id1 {s.column!r}; expected one of: {', '.join(repr(i) for i in ids)} "
+                "(or a 1-based dataset number)."
+            )
+        where = f"dataset {k + 1} ({ids[k]!r})"
+        if types[k] != 58 or sets[k].get("type") != 58:
+            raise InputError(f"{path}: {where} is of type {types[k]}; expected dataset 58 (a time response).")
+        ds = sets[k]
+        if ds.get("func_type") not in (0, 1):
+            raise InputError(f"{path}: {where} has function type {ds.get('func_type')!r}; expected 1 (time response).")
+        y = np.asarray(ds.get("data"))
+        if y.ndim != 1 or np.iscomplexobj(y) or y.size != ds.get("num_pts"):
+            raise InputError(
+                f"{path}: {where} holds {y.size} values; expected num_pts = {ds.get('num_pts')} real values (the "
+                "file may be truncated)."
+            )
+        if ds.get("abscissa_spacing") == 1:
+            inc = float(ds.get("abscissa_inc", float("nan")))
+            if not (math.isfinite(inc) and inc > 0):
+                raise InputError(f"{path}: {where} has abscissa increment {inc!r}; expected a positive time step [s].")
+            fs = 1.0 / inc
+            if sample_rate_hz is not None and abs(fs / sample_rate_hz - 1.0) > SAMPLE_RATE_AGREEMENT:
+                raise InputError(
+                    f"{path}: {where} has a sample rate of {fs:.6g} Hz; expected --sample-rate {sample_rate_hz:g} Hz."
+                )
+            fs = float(sample_rate_hz) if sample_rate_hz is not None else fs
+        else:
+            fs = sample_rate_from_time(path, f"{where} abscissa", np.asarray(ds["x"], dtype=float), sample_rate_hz)
+        if cols and y.size != cols[0].size:
+            raise InputError(
+                f"{path}: {where} holds {y.size} samples; expected {cols[0].size} like the first mapped dataset."
+            )
+        if fss and abs(fs / fss[0] - 1.0) > 1e-5:
+            raise InputError(
+                f"{path}: {where} is sampled at {fs:.6g} Hz; expected {fss[0]:.6g} Hz like the first mapped dataset."
+            )
+        cols.append(np.asarray(y, dtype=np.float64))
+        fss.append(fs)
+    fs = fss[0]
+    r = round(fs)
+    if abs(fs - r) <= 1e-5 * fs:  # E13.5 abscissa increments: 6 significant digits
+        fs = float(r)
+    return np.column_stack(cols), fs
+
+
+# --- building the measurement -----------------------------------------------------------------------------------------
+
+
+def _rpm(value: Any, where: str) -> tuple[str, float | tuple[float, float]]:
+    """A steady speed or a `START:END` ramp [rpm], validated."""
+    text = str(value)
+    try:
+        parts = [float(p) for p in text.split(":")] if isinstance(value, str) else list(np.atleast_1d(value))
+    except ValueError:
+        raise InputError(f"{where}: value {text!r}; expected a speed in rpm or START:END for a ramp.") from None
+    if len(parts) not in (1, 2) or not all(math.isfinite(float(p)) and float(p) > 0 for p in parts):
+        raise InputError(f"{where}: value {text!r}; expected one positive speed in rpm or START:END for a ramp.")
+    if len(parts) == 2:
+        if float(parts[0]) == float(parts[1]):
+            raise InputError(f"{where}: value {text!r}; expected two different speeds START:END for a ramp.")
+        return "ramp", (float(parts[0]), float(parts[1]))
+    return "steady", float(parts[0])
+
+
+def build_measurement(
+    data: np.ndarray,
+    specs: Sequence[ChannelSpec],
+    *,
+    sample_rate_hz: float,
+    motor_torque_Nm: float,
+    rotor_speed_rpm: Any,
+    design: str | Path | None = None,
+    name: str = "run",
+    unit_under_test: str = "",
+    notes: str = "",
+    source: str = "arrays",
+    provenance: dict | None = None,
+) -> Measurement:
+    """Convert raw signals (columns in `specs` order, in the specs' units) to a validated SI `Measurement`."""
+    from .measurement import MIN_SAMPLES, _check_samples
+
+    _check_specs(specs, source)
+    if not (isinstance(motor_torque_Nm, (int, float)) and math.isfinite(motor_torque_Nm) and motor_torque_Nm >= 0):
+        raise InputError(f"{source}: motor torque {motor_torque_Nm!r}; expected a non-negative number [N m].")
+    if not (isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
+        raise InputError(f"{source}: sample rate {sample_rate_hz!r}; expected a positive number [Hz].")
+    run, rpm = _rpm(rotor_speed_rpm, f"{source}: rotor speed")
+    data = np.asarray(data, dtype=np.float64)
+    if data.shape[0] < MIN_SAMPLES:
+        raise InputError(f"{source}: holds {data.shape[0]} samples; expected at least {MIN_SAMPLES}.")
+    si = data * np.array([UNITS[s.unit][1] for s in specs])
+    channels = tuple(
+        Channel(s.name, s.dof, s.quantity, "rad/s" if s.quantity == "angular_velocity" else "rad",
+                f"imported from column {s.column!r} in {s.unit}")
+        for s in specs
+    )
+    _check_samples(Path(source), si, channels, float(sample_rate_hz))
+    if design is not None:
+        from .design import resolve_design_path
+
+        if not resolve_design_path(design).exists():
+            raise InputError(f"{design}: design file not found; expected a TOML design file or a bundled name (rdu1).")
+    op = "--rpm" if source != "signals" else "rotor_speed_rpm"
+    check_plausibility(si, channels, run, rpm, speed_factors(design), where=source, sidecar=op)
+    return Measurement(
+        name=name,
+        unit_under_test=unit_under_test,
+        arrangement="test_bench",
+        run=run,
+        motor_torque_Nm=float(motor_torque_Nm),
+        rotor_speed_rpm=rpm,
+        sample_rate_hz=float(sample_rate_hz),
+        channels=channels,
+        data=np.ascontiguousarray(si),
+        design=Path(design) if design is not None else None,
+        notes=notes,
+        provenance=dict(provenance or {}),
+    )
+
+
+def from_arrays(
+    signals: Mapping[str, Any],
+    channels: Mapping[str, str],
+    *,
+    sample_rate_hz: float,
+    motor_torque_Nm: float,
+    rotor_speed_rpm: float | str | tuple[float, float],
+    design: str | Path | None = None,
+    name: str = "run",
+    unit_under_test: str = "",
+    notes: str = "",
+) -> Measurement:
+    """A validated `Measurement` from arrays in bench units (the Python twin of `torsion-jax import`).
+
+    **Arguments:**
+    - `signals`: `{column: samples}`, 1-D arrays of equal length.
+    - `channels`: `{column: "DOF:UNIT"}` for the signals to keep, e.g. `{"motor": "rotor:rpm"}`; units `rpm`,
+      `rad/s`, `deg/s`, `rad`, `deg`. Signals not listed are ignored.
+    - `sample_rate_hz`: [Hz].
+    - `motor_torque_Nm`: mean motor torque [N m]; `rotor_speed_rpm`: the steady rotor speed [rpm], or `(start, end)`
+      of a ramp.
+    - `design`: design path or bundled name, for the sidecar and for the plausibility check through the gear ratios.
+
+    **Returns:** a `Measurement` in SI (channels named `<dof>_speed` / `<dof>_angle`); `write_measurement` writes it.
+
+    **Raises:** `InputError` for an unknown unit or DOF, a missing or non-numeric signal, unequal lengths, non-finite
+    or constant samples, or a mean speed more than 5 % off the operating point.
+    """
+    dofs = DEFAULT_DOFS
+    specs = [parse_channel_spec(f"{col}={spec}", dofs, where=f"channels[{col!r}]") for col, spec in channels.items()]
+    cols = []
+    for s in specs:
+        if s.column not in signals:
+            raise InputError(
+                f"signals: no signal {s.column!r}; expected one of: {', '.join(repr(k) for k in signals)}."
+            )
+        try:
+            x = np.asarray(signals[s.column], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"signals[{s.column!r}]: not numeric; expected a 1-D array of numbers.") from None
+        if x.ndim != 1:
+            raise InputError(f"signals[{s.column!r}]: shape {x.shape}; expected a 1-D array.")
+        if cols and x.size != cols[0].size:
+            raise InputError(f"signals[{s.column!r}]: {x.size} samples; expected {cols[0].size} like the first signal.")
+        cols.append(x)
+    if isinstance(rotor_speed_rpm, tuple | list):
+        rotor_speed_rpm = f"{rotor_speed_rpm[0]}:{rotor_speed_rpm[1]}"
+    return build_measurement(
+        np.column_stack(cols) if cols else np.zeros((0, 0)),
+        specs,
+        sample_rate_hz=sample_rate_hz,
+        motor_torque_Nm=motor_torque_Nm,
+        rotor_speed_rpm=rotor_speed_rpm,
+        design=design,
+        name=name,
+        unit_under_test=unit_under_test,
+        notes=notes,
+        source="signals",
+    )
+
+
+def import_export(
+    data_path: str | Path,
+    channel_specs: Sequence[str],
+    *,
+    motor_torque_Nm: float,
+    rotor_speed_rpm: str | float,
+    out: str | Path,
+    design: str | Path | None = None,
+    sample_rate_hz: float | None = None,
+    time_column: str | None = None,
+    data_format: str = "csv",
+    unit_under_test: str = "",
+    notes: str = "",
+) -> Path:
+    """Read a bench export (CSV or UFF58), convert it, validate it and write the sidecar `out` plus its data file.
+
+    **Returns:** the sidecar path. Nothing is written unless every check passes; the export is never modified.
+    """
+    src = Path(data_path)
+    if not src.exists():
+        raise InputError(f"{src}: not found; expected a bench export (CSV or UFF).")
+    if src.is_dir():
+        raise InputError(f"{src}: is a directory; expected a bench export file (CSV or UFF).")
+    out = Path(out)
+    if out.suffix.lower() != ".json":
+        raise InputError(f"--out: value {str(out)!r}; expected a sidecar path ending in .json.")
+    if sample_rate_hz is not None and not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
+        raise InputError(f"--sample-rate: value {sample_rate_hz!r}; expected a positive rate [Hz].")
+    specs = [parse_channel_spec(s) for s in channel_specs]
+    _check_specs(specs, str(src))
+    is_uff = _looks_like_uff(src)
+    if is_uff:
+        data, fs = _signals_from_uff(src, specs, sample_rate_hz)
+    else:
+        data, fs = _signals_from_csv(src, specs, sample_rate_hz, time_column)
+    meas = build_measurement(
+        data,
+        specs,
+        sample_rate_hz=fs,
+        motor_torque_Nm=motor_torque_Nm,
+        rotor_speed_rpm=rotor_speed_rpm,
+        design=design,
+        name=out.stem,
+        unit_under_test=unit_under_test,
+        notes=notes or f"imported from {src.name}",
+        source=str(src),
+        provenance={"imported_from": src.name, "channels": list(channel_specs)},
+    )
+    data_out = out.with_suffix(".csv" if data_format == "csv" else ".uff")
+    if src.resolve() in (out.resolve(), data_out.resolve()):
+        raise InputError(f"--out: {str(out)!r} would overwrite the export {src}; expected another name.")
+    from .measurement import write_measurement
+
+    return write_measurement(meas, out, data_format)
+
+
+def _looks_like_uff(path: Path) -> bool:
+    if path.suffix.lower() in (".uff", ".unv", ".uf"):
+        return True
+    if path.suffix.lower() in (".csv", ".txt", ".tsv", ".dat"):
+        return False
+    with open(path, "rb") as fh:
+        head = fh.read(200).lstrip()
+    return head.startswith(b"-1")
+
+
+def run_import(args) -> str:
+    """`torsion-jax import DATA --channel COLUMN=DOF:UNIT… --torque NM --rpm RPM --out RUN.json`."""
+    path = import_export(
+        args.data,
+        args.channel,
+        motor_torque_Nm=args.torque,
+        rotor_speed_rpm=args.rpm,
+        out=args.out,
+        design=args.design,
+        sample_rate_hz=args.sample_rate,
+        time_column=args.time_column,
+        data_format=args.format,
+        unit_under_test=args.unit_under_test,
+    )
+    from .measurement import read_measurement
+
+    m = read_measurement(path)
+    chans = ", ".join(f"{c.name} ({c.dof}, mean {m.channel(c.name).mean():.4g} {c.unit})" for c in m.channels)
+    return f"import: {m.n_samples} samples at {m.sample_rate_hz:g} Hz ({m.duration_s:g} s), {chans} -> {path}"
