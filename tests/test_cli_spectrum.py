@@ -95,6 +95,29 @@ def test_spectrum_pngs(spectrum_run):
     assert not [f for f in out.parent.iterdir() if f.name.startswith(".out.")]  # no temporary left
 
 
+def test_spectrum_writes_the_plotted_psds_as_a_tidy_table(spectrum_run, short_campaign):
+    pd = pytest.importorskip("pandas")
+    _, out = spectrum_run
+    obj = json.loads((out / "spectrum.json").read_text())
+    df = pd.read_csv(out / "psd.csv")
+    assert list(df.columns) == ["run", "channel", "frequency_hz", "quantity", "value"]
+    assert set(df["run"]) == {"rated", "ramp_up"} and set(df["quantity"]) <= {"psd_measured", "psd_design_model"}
+    assert "psd_design_model" in set(df["quantity"])  # the sidecars name the design: the twin is in the table
+    # the measured rows are the Welch PSD of the record: scipy's Welch with the same segments is an independent check
+    from scipy.signal import welch
+
+    m = read_measurement(short_campaign["rated"])
+    nper = obj["runs"][0]["nperseg"]
+    f, P = welch(m.channel("driveshaft_speed"), m.sample_rate_hz, nperseg=nper)
+    sel = df[(df.run == "rated") & (df.channel == "driveshaft_speed") & (df.quantity == "psd_measured")]
+    np.testing.assert_allclose(sel.frequency_hz.to_numpy(), f, rtol=1e-12)
+    np.testing.assert_allclose(sel.value.to_numpy(), P, rtol=1e-6)
+    if "psd.parquet" in obj["tables"]:
+        pq = pd.read_parquet(out / "psd.parquet")
+        assert len(pq) == len(df)
+        np.testing.assert_allclose(pq.value.to_numpy(), df.value.to_numpy(), rtol=1e-9)
+
+
 def test_spectrum_without_a_design(short_campaign, tmp_path, capsys):
     src = short_campaign["rated"]
     d = tmp_path / "nodesign"

@@ -84,7 +84,7 @@ class Progress:
         self._bar = None
         self._closed = False
         if not self.quiet and _isatty(self.stream):
-            from tqdm.auto import tqdm
+            from tqdm import tqdm
 
             self._bar = tqdm(total=total, desc=desc, unit=unit, file=self.stream, leave=False, dynamic_ncols=True)
 

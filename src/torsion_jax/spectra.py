@@ -921,6 +921,9 @@ def run_spectrum(args) -> str:
 
     sim_duration = getattr(args, "sim_duration", None)
     runs, comparison, unmatched, table_texts, figures = [], [], [], [], []
+    from .progress import Progress
+
+    bar = Progress("spectrum", total=len(meas_list), unit="run")
     modes_hz = zeta = None
     if model is not None:
         from .modal import damped_modes, frequencies_hz
@@ -986,6 +989,8 @@ def run_spectrum(args) -> str:
                         table_texts.append(format_table7(rows, title, m_only, s_only))
         figures.append((m, chans, sim_chans, sim))
         runs.append(run)
+        bar.update(run=m.name)
+    bar.close()
 
     obj: dict[str, Any] = {"schema": "torsion-jax/spectrum/1", "runs": runs}
     if model is not None:
@@ -997,11 +1002,26 @@ def run_spectrum(args) -> str:
 
         pngs = _write_figures(tmp, figures, model, modes_hz)
         obj["figures"] = pngs
+        obj["tables"] = _write_psd_tables(tmp, figures)
         write_text_atomic(tmp / "spectrum.json", to_json(obj))
     head = f"spectrum: {len(meas_list)} run(s) -> {Path(args.out) / 'spectrum.json'}, {len(pngs)} PNG(s)"
     if model is None:
         return head + "\n(no design given: peaks without designations and no Table 7; use --design)"
     return head + "\n\n" + "\n\n".join(table_texts) if table_texts else head
+
+
+def _write_psd_tables(tmp: Path, figures) -> list[str]:
+    """The PSDs the figures plot, as the tidy table `psd.csv` (+ `psd.parquet`): `tables.write_psd_table`."""
+    from .tables import psd_rows, write_psd_table
+
+    rows = []
+    for m, chans, sim_chans, _ in figures:
+        for j, c in enumerate(chans):
+            rows += psd_rows(m.name, c.name, "psd_measured", c.f, c.P)
+            if sim_chans is not None:
+                s = sim_chans[j]
+                rows += psd_rows(m.name, c.name, "psd_design_model", s.f, s.P)
+    return write_psd_table(tmp, rows)
 
 
 def _write_figures(tmp: Path, figures, model, modes_hz) -> list[str]:
