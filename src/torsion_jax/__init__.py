@@ -63,12 +63,100 @@ from .spectra import welch as welch  # noqa: E402
 from .sweep import ParamRange as ParamRange  # noqa: E402
 from .sweep import margin_improvements as margin_improvements  # noqa: E402
 from .sweep import parse_param_ranges as parse_param_ranges  # noqa: E402
-from .sweep import read_table as read_sweep  # noqa: E402
+from .tables import read_sweep as read_sweep  # noqa: E402
 from .sweep import resonance_margins as resonance_margins  # noqa: E402
 from .sweep import sweep as design_sweep  # noqa: E402
 from .tolerance import Distribution as Distribution  # noqa: E402
 from .tolerance import load_tolerances as load_tolerances  # noqa: E402
 from .tolerance import sobol_indices as sobol_indices  # noqa: E402
 from .tolerance import tolerance_study as tolerance_study  # noqa: E402
+from .labelled import FRF as FRF  # noqa: E402
+from .labelled import frf as frf  # noqa: E402
+from .labelled import mode_shapes as mode_shapes  # noqa: E402
+from .labelled import sensitivities as sensitivities  # noqa: E402
+from .importer import import_export as import_bench_export  # noqa: E402
+from .measurement import check_plausibility as check_plausibility  # noqa: E402
+from .measurement import speed_factors as speed_factors  # noqa: E402
+from .progress import Progress as Progress  # noqa: E402
+from .progress import set_quiet as set_quiet  # noqa: E402
+from .tables import read_psd_table as read_psd_table  # noqa: E402
 
 __version__ = "0.1.0"
+
+# The public API: every name above, and nothing else (submodules such as `torsion_jax.sweep` stay importable as
+# modules; their main function is re-exported under a distinct name, e.g. `design_sweep`).
+__all__ = [
+    "__version__",
+    "bundled_path",
+    "load_design",
+    "InputError",
+    "Modes",
+    "damped_modes",
+    "energy_fractions",
+    "frequencies_hz",
+    "modal_summary",
+    "modes",
+    "sensitivity_autodiff",
+    "sensitivity_closed_form",
+    "DOFS",
+    "ELEMENTS",
+    "DriveUnit",
+    "damping_matrix",
+    "gear_ratio",
+    "get_param",
+    "load_damping",
+    "mass_matrix",
+    "model_matrices",
+    "param_names",
+    "set_params",
+    "stiffness_matrix",
+    "batched_modes",
+    "batched_modes_with_shapes",
+    "CraigBamptonBody",
+    "Channel",
+    "Measurement",
+    "read_measurement",
+    "resolve_design_for",
+    "sidecar_design",
+    "write_measurement",
+    "ExtendedDriveUnit",
+    "bearing_compliance_model",
+    "build_extended",
+    "excitation_orders",
+    "SimulationError",
+    "simulate_like",
+    "solve",
+    "solve_batch",
+    "static_equilibrium",
+    "Peak",
+    "campbell",
+    "default_nperseg",
+    "designate",
+    "find_peaks",
+    "model_lines",
+    "order_spectrum",
+    "pick_peaks",
+    "spectrogram",
+    "table7",
+    "welch",
+    "ParamRange",
+    "margin_improvements",
+    "parse_param_ranges",
+    "read_sweep",
+    "resonance_margins",
+    "design_sweep",
+    "Distribution",
+    "load_tolerances",
+    "sobol_indices",
+    "tolerance_study",
+    "FRF",
+    "frf",
+    "mode_shapes",
+    "sensitivities",
+    "import_bench_export",
+    "check_plausibility",
+    "speed_factors",
+    "Progress",
+    "set_quiet",
+    "read_psd_table",
+]

@@ -180,6 +180,11 @@ def _cmd_modes(args) -> int:
             | {"damped_frequency_hz": m["damped_frequency_hz"]}
             for m in s["modes"]
         ]
+        from .labelled import mode_shapes
+
+        obj["shape_normalisation"] = "largest |amplitude| of each mode is 1 (dimensionless)"
+        for m, shape in zip(obj["modes"], mode_shapes(model), strict=True):
+            m["shape"] = shape
         if s["degenerate_pairs"]:
             obj["degenerate_pairs"] = s["degenerate_pairs"]
         print(to_json(obj))

@@ -65,6 +65,8 @@ def read_psd_table(path: str | Path):
     """A `psd.csv` or `psd.parquet` as a pandas DataFrame (needs pandas: `pip install 'torsion-jax[io]'`)."""
     pd = require("pandas", "reading a PSD table")
     path = Path(path)
+    if path.suffix == ".parquet":
+        require("pyarrow", "reading a Parquet table")
     return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
 
 
@@ -76,3 +78,15 @@ def require(module: str, what: str):
         raise ImportError(
             f"{what} needs {module}, which is not installed; install it with: pip install 'torsion-jax[io]'"
         ) from None
+
+
+def read_sweep(path: str | Path):
+    """A sweep table (`DIR/sweep.parquet` or `.csv`) as a pandas DataFrame, one row per design (needs the `[io]`
+    extra: `pip install 'torsion-jax[io]'`)."""
+    require("pandas", "reading a sweep table")
+    p = Path(path)
+    if p.suffix == ".parquet" or (p.is_dir() and (p / "sweep.parquet").exists()):
+        require("pyarrow", "reading a Parquet table")
+    from .sweep import read_table
+
+    return read_table(path)

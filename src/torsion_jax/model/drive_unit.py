@@ -24,11 +24,17 @@ rule of PHYSICS.md §1; it replaces the printed Eqs. 4–5, whose typos it corre
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import math
 from typing import Any
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
+
+from ..errors import InputError
 
 DOFS: tuple[str, ...] = (
     "rotor",
@@ -232,13 +238,65 @@ def get_param(model, name: str) -> Float[Array, ""]:
     return getattr(obj, key)
 
 
+# Value rules of the design loader (design.py) that a single parameter can break on its own.
+_POSITIVE_SECTIONS = ("inertia", "radius", "stiffness")
+_NONNEGATIVE_SECTIONS = ("damping",)
+
+
+def _check_param_value(model, name: str, sec: str, value: Any) -> None:
+    """Concrete values follow the design file's rules (finite; inertia, radius, stiffness > 0; damping ≥ 0).
+
+    Traced values (inside jit, grad or vmap) are not checked: a fit moves them in unconstrained coordinates.
+    """
+    if isinstance(value, jax.core.Tracer):
+        return
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"set_params: parameter '{name}' has value {value!r}; expected a number.") from None
+    if arr.shape != ():
+        raise InputError(f"set_params: parameter '{name}' has shape {arr.shape}; expected a scalar.")
+    v = float(arr)
+    if not math.isfinite(v):
+        raise InputError(f"set_params: parameter '{name}' has value {v!r}; expected a finite number.")
+    if sec in _POSITIVE_SECTIONS and not v > 0:
+        raise InputError(f"set_params: parameter '{name}' has value {v!r}; expected a positive number.")
+    if sec in _NONNEGATIVE_SECTIONS and v < 0:
+        raise InputError(f"set_params: parameter '{name}' has value {v!r}; expected a non-negative number.")
+
+
+def _unknown_param(model, name: str) -> InputError:
+    valid = param_names(model, tuple(_sections_of(model)))
+    close = difflib.get_close_matches(name, valid, n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    return InputError(f"model has no parameter '{name}'{hint}; expected one of: {', '.join(valid)}.")
+
+
+def _sections_of(model) -> list[str]:
+    """The parameter sections of `model`: the design file's, then an extended model's own (its fields)."""
+    cands = ["inertia", "radius", "stiffness", "damping", "excitation"] + [f.name for f in dataclasses.fields(model)]
+    out = []
+    for sec in cands:
+        if sec not in out and dataclasses.is_dataclass(getattr(model, sec, None)):
+            out.append(sec)
+    return out
+
+
 def set_params(model, values: dict[str, Any]):
-    """A copy of `model` with the parameters `{section.key: value}` replaced (via `eqx.tree_at`)."""
+    """A copy of `model` with the parameters `{section.key: value}` replaced (via `eqx.tree_at`).
+
+    **Raises:** `InputError` (a `ValueError`) for a name the model does not have — the sentence lists the valid
+    names — and, for concrete values, a value the design loader would refuse: non-finite, a non-positive inertia,
+    radius or stiffness, a negative damping.
+    """
     for name, value in values.items():
-        sec, key = _split(name)
+        if not isinstance(name, str) or name.count(".") != 1:
+            raise _unknown_param(model, str(name))
+        sec, key = name.split(".")
         obj = getattr(model, sec, None)
-        if obj is None or not hasattr(obj, key):
-            raise ValueError(f"model has no parameter {name!r}")
+        if obj is None or not dataclasses.is_dataclass(obj) or not hasattr(obj, key):
+            raise _unknown_param(model, name)
+        _check_param_value(model, name, sec, value)
         model = eqx.tree_at(
             lambda m, s=sec, k=key: getattr(getattr(m, s), k), model, jnp.asarray(value, dtype=jnp.float64)
         )
