@@ -1,4 +1,4 @@
-"""`torsion-jax modes`: the CONTRACT §3 JSON object, the table, and exit status 2 with one line for bad design files."""
+"""`torsion-jax modes`: the docs/formats.md §4 JSON object, the table, and exit status 2 with one line for bad design files."""
 
 import hashlib
 import json

@@ -99,6 +99,10 @@ def test_spectrum_writes_the_plotted_psds_as_a_tidy_table(spectrum_run, short_ca
     pd = pytest.importorskip("pandas")
     _, out = spectrum_run
     obj = json.loads((out / "spectrum.json").read_text())
+    jsonschema = pytest.importorskip("jsonschema")
+    from torsion_jax.schemas import load_schema
+
+    jsonschema.validate(obj, load_schema("spectrum-1"))
     df = pd.read_csv(out / "psd.csv")
     assert list(df.columns) == ["run", "channel", "frequency_hz", "quantity", "value"]
     assert set(df["run"]) == {"rated", "ramp_up"} and set(df["quantity"]) <= {"psd_measured", "psd_design_model"}

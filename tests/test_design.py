@@ -1,4 +1,4 @@
-"""Design-file validation (CONTRACT §1 and §4): every bad file raises `InputError` with one sentence that names the
+"""Design-file validation (docs/formats.md §1 and §5): every bad file raises `InputError` with one sentence that names the
 file and the key. Bad files are made by editing the text of the bundled RDU-1 design."""
 
 import math

@@ -1,4 +1,4 @@
-"""The model ladder (paper Table 6): variant structure, the 8-DOF step, ladder.json per CONTRACT §3, bad input."""
+"""The model ladder (paper Table 6): variant structure, the 8-DOF step, ladder.json per docs/formats.md §4, bad input."""
 
 import json
 import math

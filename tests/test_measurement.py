@@ -1,4 +1,4 @@
-"""drive-unit-measurement/1 I/O (CONTRACT §2, §4): round trips, every bad-file rule, random corruption."""
+"""drive-unit-measurement/1 I/O (docs/formats.md §2, §5): round trips, every bad-file rule, random corruption."""
 
 from __future__ import annotations
 

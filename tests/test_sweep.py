@@ -34,7 +34,7 @@ def swept(rdu1, ranges):
 
 
 def _margin_loop(freq, orders, rpm):
-    """Independent reference: plain Python over modes and orders (CONTRACT §3 definition)."""
+    """Independent reference: plain Python over modes and orders (docs/formats.md §4 definition)."""
     lo, hi = rpm[0] / 60.0, rpm[1] / 60.0
     best = np.inf
     per_mode = []

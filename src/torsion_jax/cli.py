@@ -1,4 +1,4 @@
-"""The `torsion-jax` command line (CONTRACT §3). Thin: parse, call the library, print.
+"""The `torsion-jax` command line (docs/formats.md §4). Thin: parse, call the library, print.
 
 Exit status: 0 done; 2 bad input or usage (one sentence on stderr, no traceback); 1 internal failure.
 Set `TORSION_JAX_DEBUG=1` to see the traceback of an internal failure.

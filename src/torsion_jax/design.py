@@ -1,4 +1,4 @@
-"""Design data (TOML, CONTRACT §1) → validated `DriveUnit`.
+"""Design data (TOML, docs/formats.md §1) → validated `DriveUnit`.
 
 This is an I/O edge: every check of the file lives here, and every failure is an `InputError` whose one sentence
 names the file, the key, the value found and what was expected.
@@ -164,7 +164,7 @@ def read_toml(path: Path) -> dict:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML ({exc}); expected a design file as in CONTRACT §1.") from None
+        raise InputError(f"{path}: not valid TOML ({exc}); expected a design file as in docs/formats.md §1.") from None
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a UTF-8 text file; expected a TOML design file.") from None
 

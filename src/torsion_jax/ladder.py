@@ -22,7 +22,7 @@ is fitted to a measurement.
 
 `run_ladder(args)`: each variant's spectrum at the measurement's operating point by the frequency-domain fast path
 (`freqresp` — the exact steady-state PSD of the linearised model; no transient), its misfit against the measurement
-(`fit.misfit_db`, RMS of the log-PSD difference over the band [dB]) and its modes; `DIR/ladder.json` (CONTRACT §3,
+(`fit.misfit_db`, RMS of the log-PSD difference over the band [dB]) and its modes; `DIR/ladder.json` (docs/formats.md §4,
 schema `torsion-jax/ladder/1`), `DIR/ladder.png` (every step against the measurement, like Figure 23),
 `DIR/ladder_last.png` (the last step against the measurement, like Figure 24) and a Table 7 for the last step.
 """
@@ -174,7 +174,7 @@ def table7_last(result, measurement, *, min_prominence_db: float = 6.0) -> list[
 
 
 def run_ladder(args) -> str:
-    """`torsion-jax ladder DESIGN MEAS.json --out DIR` (CONTRACT §3)."""
+    """`torsion-jax ladder DESIGN MEAS.json --out DIR` (docs/formats.md §4)."""
     from .design import load_design
     from .measurement import read_measurement
     from .model.drive_unit import DOFS

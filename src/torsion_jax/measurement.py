@@ -1,10 +1,10 @@
-"""Measurements in the `drive-unit-measurement/1` format (CONTRACT §2): read, validate, write.
+"""Measurements in the `drive-unit-measurement/1` format (docs/formats.md §2): read, validate, write.
 
 A measurement is a JSON sidecar that describes one steady-state (or ramp-up) run and names its data file, relative to
 the sidecar: either Universal File Format dataset 58 (one dataset per channel in channel order, `id1` = channel name,
 binary or ASCII, read and written with `pyuff`) or CSV (header row `time_s,<channel names…>`).
 
-This is an I/O edge: every check of CONTRACT §4 that applies to a measurement lives here, and every failure is an
+This is an I/O edge: every check of docs/formats.md §5 that applies to a measurement lives here, and every failure is an
 `InputError` whose one sentence names the file, the key or column, the value found and what was expected. Readers never
 modify their input; the writer is atomic (data file and sidecar are written under temporary names and renamed, the
 sidecar last, so a reader never sees a sidecar whose data file is incomplete).
@@ -30,12 +30,20 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
+from .schemas import load_schema
 
-FORMAT = "drive-unit-measurement/1"
-DATA_FORMATS = ("uff58", "csv")
-RUNS = ("steady", "ramp")
-# quantity -> its SI unit as written in the sidecar. More quantities may be added (CONTRACT §2).
-QUANTITY_UNITS: dict[str, str] = {"angular_velocity": "rad/s", "angle": "rad"}
+# Keys, enums and units come from the sidecar's JSON Schema shipped in the package (schemas/, docs/formats.md).
+_SCHEMA = load_schema("drive-unit-measurement-1")
+_PROPS = _SCHEMA["properties"]
+_CHANNEL_SCHEMA = _PROPS["channels"]["items"]
+
+FORMAT = _PROPS["format"]["const"]
+DATA_FORMATS = tuple(_PROPS["data"]["properties"]["format"]["enum"])
+RUNS = tuple(_PROPS["run"]["enum"])
+# quantity -> its SI unit as written in the sidecar. More quantities may be added.
+QUANTITY_UNITS: dict[str, str] = dict(
+    zip(_CHANNEL_SCHEMA["properties"]["quantity"]["enum"], _CHANNEL_SCHEMA["properties"]["unit"]["enum"], strict=True)
+)
 # The 8 DOFs of the torsional model (model/drive_unit.py: DOFS); repeated here so that reading a file needs no JAX.
 DEFAULT_DOFS: tuple[str, ...] = (
     "rotor",
@@ -48,19 +56,10 @@ DEFAULT_DOFS: tuple[str, ...] = (
     "sprocket",
 )
 
-_TOP_REQUIRED = (
-    "format",
-    "unit_under_test",
-    "arrangement",
-    "operating_point",
-    "sample_rate_hz",
-    "duration_s",
-    "data",
-    "channels",
-)
-_TOP_OPTIONAL = ("design", "run", "notes", "provenance")
-_CHANNEL_REQUIRED = ("name", "dof", "quantity", "unit")
-_CHANNEL_OPTIONAL = ("sensor",)
+_TOP_REQUIRED = tuple(_SCHEMA["required"])
+_TOP_OPTIONAL = tuple(k for k in _PROPS if k not in _TOP_REQUIRED)
+_CHANNEL_REQUIRED = tuple(_CHANNEL_SCHEMA["required"])
+_CHANNEL_OPTIONAL = tuple(k for k in _CHANNEL_SCHEMA["properties"] if k not in _CHANNEL_REQUIRED)
 
 # Relative agreement required between the sidecar's sample rate and the data file's time step. UFF58 stores the
 # abscissa increment as E13.5 (6 significant digits, a relative rounding error below 5e-6), so 1e-5 is the
@@ -465,7 +464,7 @@ def read_measurement(
     **Returns:** a `Measurement` with SI data of shape (n_samples, n_channels).
 
     **Raises:** `InputError` with one sentence naming the file, the key or column, the value and the expectation, for
-    every violation of CONTRACT §2 and §4: unknown format, missing/unknown keys, wrong types, signs or units, a DOF
+    every violation of docs/formats.md §2 and §5: unknown format, missing/unknown keys, wrong types, signs or units, a DOF
     or quantity not known, a sample rate that disagrees with the data file, a non-increasing or irregular time
     column, NaN/inf samples, a clipped or constant channel, a truncated or unreadable data file, a missing data file,
     a record shorter than the sidecar's `duration_s` or than `min_duration_s`, and a channel whose mean speed
@@ -876,7 +875,7 @@ def _validate_for_write(meas: Measurement) -> None:
 
 
 def sidecar_dict(meas: Measurement, data_file: str, data_format: str, sidecar_dir: Path) -> dict:
-    """The JSON object of the sidecar of `meas` (CONTRACT §2), its data in `data_file`."""
+    """The JSON object of the sidecar of `meas` (docs/formats.md §2), its data in `data_file`."""
     rpm = list(meas.rotor_speed_rpm) if meas.run == "ramp" else float(meas.rotor_speed_rpm)
     fs = float(meas.sample_rate_hz)
     obj: dict[str, Any] = {

@@ -1,4 +1,4 @@
-"""Atomic outputs: everything is written under a temporary name and renamed when complete (CONTRACT §3).
+"""Atomic outputs: everything is written under a temporary name and renamed when complete (docs/formats.md §4).
 
 A command that fails half-way leaves no partial output behind, and never touches its inputs.
 """

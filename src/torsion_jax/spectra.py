@@ -13,7 +13,7 @@
 - `spectrogram` (STFT, equal to `scipy.signal.spectrogram` in PSD mode), `order_spectrum` (computed order tracking:
   the rotor speed integrated to angle, the signal resampled uniformly in angle, Welch over revolutions) and
   `campbell` (spectrogram against rotor speed with order and mode lines) for ramp-ups.
-- `run_spectrum(args)` is the `torsion-jax spectrum` command (CONTRACT §3).
+- `run_spectrum(args)` is the `torsion-jax spectrum` command (docs/formats.md §4).
 
 Units: frequencies [Hz], PSDs [unit²/Hz] of the channel's SI unit, order spectra [unit²/order], levels [dB re 1
 unit²/Hz].
@@ -145,7 +145,7 @@ def default_nperseg(
     """Welch segment length for a record: a power of two, at least `min_segments` 50 %-overlapping segments.
 
     With `df_target_hz` the segment is the shortest power of two whose bin fs/N is at most the target; a record too
-    short to give that resolution with `min_segments` averages is an `InputError` (CONTRACT §4). Without a target, the
+    short to give that resolution with `min_segments` averages is an `InputError` (docs/formats.md §5). Without a target, the
     finest resolution that still averages `min_segments` segments (variance of the estimate ≈ 1/segments).
 
     **Arguments:**
@@ -876,7 +876,7 @@ def _frequency_domain_side(model, meas, f, df):
 
 
 def run_spectrum(args) -> str:
-    """`torsion-jax spectrum MEAS.json… [--design D] --out DIR` (CONTRACT §3).
+    """`torsion-jax spectrum MEAS.json… [--design D] --out DIR` (docs/formats.md §4).
 
     Reads and validates every measurement first, then per run and channel: the Welch PSD (`default_nperseg`), the
     peaks with designations, and — when a design is known (`--design`, else the sidecars' `design`) — the simulated
@@ -989,7 +989,7 @@ def run_spectrum(args) -> str:
                         table_texts.append(format_table7(rows, title, m_only, s_only))
         figures.append((m, chans, sim_chans, sim))
         runs.append(run)
-        bar.update(run=m.name)
+        bar.update(measurement=m.name)
     bar.close()
 
     obj: dict[str, Any] = {"schema": "torsion-jax/spectrum/1", "runs": runs}

@@ -135,7 +135,7 @@ def _with_bearings(model, location: str, kb: float):
 
 
 def design_toml(model, name: str | None = None) -> str:
-    """The CONTRACT §1 TOML text of a `DriveUnit`'s design data (without extension sections)."""
+    """The docs/formats.md §1 TOML text of a `DriveUnit`'s design data (without extension sections)."""
     def f(x):
         return repr(float(x))
 

@@ -2,7 +2,7 @@
 variance-based ranking of the tolerances (first-order and total Sobol indices, checked against the linearised
 autodiff estimate).
 
-**Tolerance file** (TOML). Sections and keys are the design file's (`section.key`, CONTRACT §1); each entry is an
+**Tolerance file** (TOML). Sections and keys are the design file's (`section.key`, docs/formats.md §1); each entry is an
 inline table. An optional `[settings]` table holds defaults of the study.
 
 ```toml

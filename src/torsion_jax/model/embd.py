@@ -875,7 +875,7 @@ SECTION_PARSERS = {
 
 def bearing_compliance_model(model, stage: str, stiffness: float | None = None, *, directions: int = 1):
     """The model with flexible bearings at one gear stage only (the other stage's bearings rigid, seats on ground):
-    the candidate model of the diagnosis cause `bearing_compliance` at `stage` (CONTRACT §3).
+    the candidate model of the diagnosis cause `bearing_compliance` at `stage` (docs/formats.md §4).
 
     **Arguments:**
     - `model`: a `DriveUnit` or an `ExtendedDriveUnit` (its bearing values are used where present).
