@@ -14,7 +14,7 @@ SMALL_ENV = {"TORSION_JAX_NB_SAMPLES": "512", "TORSION_JAX_NB_MC": "128", "TORSI
 def test_three_notebooks_present():
     names = {p.name for p in NOTEBOOKS}
     assert {"01_modes_and_sensitivities.ipynb", "02_design_sweep_and_tolerances.ipynb",
-            "03_fit_rdu1_campaign.ipynb"} <= names
+            "03_fit_rdu1_campaign.ipynb", "04_your_own_data.ipynb"} <= names
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
