@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._layout import db, model_db
+
 
 def _fmt(x, spec=".1f"):
     if x is None:
@@ -67,13 +69,17 @@ def write_report(d, obj: dict, out: Path) -> None:
         fig, axes = plt.subplots(len(info.channels), 1, figsize=(9, 3.2 * len(info.channels)), squeeze=False)
         for c, ch in enumerate(info.channels):
             ax = axes[c, 0]
-            ax.semilogx(f, 10 * np.log10(np.asarray(info.run.P)[:, c]), color="0.3", lw=0.8, label="measured")
-            ax.semilogx(f, 10 * np.log10(np.asarray(S0[i])[:, c] + 1e-300), color="tab:blue", lw=1.0, label="design model")
-            ax.semilogx(f, 10 * np.log10(np.asarray(S1[i])[:, c] + 1e-300), color="tab:red", lw=1.0, ls="--",
+            Lm = db(np.asarray(info.run.P)[:, c])
+            ax.semilogx(f, Lm, color="0.3", lw=0.8, label="measured")
+            # the models are not drawn where they fall far below the measurement (beyond their excitation band)
+            ax.semilogx(f, model_db(np.asarray(S0[i])[:, c], Lm), color="tab:blue", lw=1.0, label="design model")
+            ax.semilogx(f, model_db(np.asarray(S1[i])[:, c], Lm), color="tab:red", lw=1.0, ls="--",
                         label="final model")
-            ax.set_ylabel(f"{ch} PSD [dB]")
+            qs = getattr(info, "quantities", ())
+            unit = "rad²/Hz" if (c < len(qs) and qs[c] == "angle") else "(rad/s)²/Hz"
+            ax.set_ylabel(f"{ch}\nPSD [dB re 1 {unit}]")
             ax.set_title(f"{info.name}: {info.motor_torque_Nm:g} N m, {info.rotor_speed_rpm:.0f} rpm — {ch}", fontsize=9)
-            lo = np.percentile(10 * np.log10(np.asarray(info.run.P)[:, c]), 1) - 15
+            lo = np.nanpercentile(Lm, 1) - 15
             ax.set_ylim(bottom=lo)
             ax.grid(True, which="both", alpha=0.3)
             ax.legend(fontsize=8, loc="lower left")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
+from ._layout import db, model_db
 
 
 def _plt():
@@ -18,7 +18,7 @@ def _plt():
 
 
 def _db(P):
-    return 10.0 * np.log10(np.maximum(np.asarray(P, float), 1e-300))
+    return db(P)
 
 
 def ladder_png(path: str | Path, result: dict, *, title: str = "") -> Path:
@@ -35,7 +35,8 @@ def ladder_png(path: str | Path, result: dict, *, title: str = "") -> Path:
         for r, v in enumerate(vs):
             ax = axes[r, c]
             ax.plot(f, Pm, color="0.65", lw=0.6, label="measured")
-            ax.plot(v.get("freqs_hz", f), _db(v["psd"][:, c]), lw=0.8, color=f"C{r}", label=f"variant {v['name']}")
+            ax.plot(v.get("freqs_hz", f), model_db(v["psd"][:, c], Pm), lw=0.8, color=f"C{r}",
+                    label=f"variant {v['name']}")
             ax.set_xscale("log")
             ax.grid(True, which="both", lw=0.3)
             label = f"{v['name']}  ({v['misfit_db']:.1f} dB)" if c == 0 else v["name"]
@@ -60,8 +61,9 @@ def ladder_last_png(path: str | Path, result: dict, *, title: str = "") -> Path:
     fig, ax = plt.subplots(figsize=(9, 4))
     f = result["freqs_hz"]
     for c, ch in enumerate(result["channels"]):
-        ax.plot(f, _db(result["measured_psd"][:, c]), color=f"C{c}", lw=0.8, label=f"{ch} measured")
-        ax.plot(v.get("freqs_hz", f), _db(v["psd"][:, c]), color=f"C{c}", lw=0.8, ls="--",
+        Pm = _db(result["measured_psd"][:, c])
+        ax.plot(f, Pm, color=f"C{c}", lw=0.8, label=f"{ch} measured")
+        ax.plot(v.get("freqs_hz", f), model_db(v["psd"][:, c], Pm), color=f"C{c}", lw=0.8, ls="--",
                 label=f"{ch} variant {v['name']}")
     ax.set_xscale("log")
     ax.set_xlabel("frequency [Hz]")

@@ -23,23 +23,10 @@ def _db(P):
     return 10.0 * np.log10(np.maximum(np.asarray(P, dtype=float), 1e-300))
 
 
-def _annotate(ax, peaks, designations, color, n_max=14):
-    """Label the most prominent designated peaks (unknowns only if room is left)."""
+def _label_items(peaks, designations, color, n_max=14):
+    """The most prominent designated peaks first (unknowns only if room is left), as `_layout.place_labels` items."""
     order = sorted(range(len(peaks)), key=lambda i: (designations[i] == "unknown", -peaks[i].prominence_db))[:n_max]
-    for i in order:
-        p = peaks[i]
-        ax.plot([p.frequency_hz], [p.level_db], "v", color=color, ms=4)
-        ax.annotate(
-            designations[i],
-            (p.frequency_hz, p.level_db),
-            xytext=(0, 6),
-            textcoords="offset points",
-            fontsize=6,
-            rotation=90,
-            ha="center",
-            va="bottom",
-            color=color,
-        )
+    return [(peaks[i].frequency_hz, peaks[i].level_db, designations[i], color) for i in order]
 
 
 def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", log_frequency: bool = True) -> Path:
@@ -47,18 +34,29 @@ def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", 
 
     **Arguments:** `measured`, `simulated`: objects with `f`, `P`, `peaks`, `designations`, `quantity` (the
     `spectra.ChannelSpectrum` of a run); `log_frequency`: log or linear frequency axis.
+
+    The simulated curve is not drawn where it falls far below the measurement (outside the model's excitation band);
+    labels that would overlap are left out (the measured ones first, then the simulated ones where room is left).
     """
+    from ._layout import db, model_db, place_labels, set_db_limits
+
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, 5), dpi=110)
     try:
         sl = slice(1, None)  # DC left off (log axis)
-        ax.plot(measured.f[sl], _db(measured.P)[sl], lw=0.8, color="C0", label="measured")
-        _annotate(ax, measured.peaks, measured.designations, "C0")
+        Lm = db(measured.P)[sl]
+        ax.plot(measured.f[sl], Lm, lw=0.8, color="C0", label="measured")
+        items = _label_items(measured.peaks, measured.designations, "C0")
+        curves = [(measured.f[sl], Lm)]
         if simulated is not None:
-            ax.plot(simulated.f[sl], _db(simulated.P)[sl], lw=0.8, color="C3", alpha=0.85, label="simulated")
-            _annotate(ax, simulated.peaks, simulated.designations, "C3", n_max=8)
+            Ls = model_db(simulated.P, Lm)[sl]
+            ax.plot(simulated.f[sl], Ls, lw=0.8, color="C3", alpha=0.85, label="simulated (design model)")
+            items += _label_items(simulated.peaks, simulated.designations, "C3", n_max=8)
+            curves.append((simulated.f[sl], Ls))
         if log_frequency:
             ax.set_xscale("log")
+        ax.set_xlim(measured.f[1], measured.f[-1])
+        set_db_limits(ax, *(c[1] for c in curves))
         unit = "(rad/s)²/Hz" if measured.quantity == "angular_velocity" else "rad²/Hz"
         ax.set_xlabel("frequency [Hz]")
         ax.set_ylabel(f"PSD [dB re 1 {unit}]")
@@ -66,6 +64,7 @@ def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", 
         ax.grid(True, which="both", lw=0.3, alpha=0.6)
         ax.legend(loc="upper right", fontsize=8)
         fig.tight_layout()
+        place_labels(ax, items, curves=curves)
         fig.savefig(path)
     finally:
         plt.close(fig)
@@ -135,13 +134,19 @@ def order_spectrum_png(
         top = max_order or min(orders[-1], 4.0 * max([o for _, o in lines], default=orders[-1] / 4))
         keep = (orders > 0) & (orders <= top)
         ax.plot(orders[keep], _db(P)[keep], lw=0.8)
-        for name, o in lines:
+        ax.set_xscale("log")
+        ax.set_xlim(orders[keep][0], orders[keep][-1])
+        fig.canvas.draw()
+        placed: list[float] = []
+        for name, o in sorted(lines, key=lambda x: x[1]):
             if o <= top:
                 ax.axvline(o, color="0.5", lw=0.5, ls=":")
-                ax.text(o, ax.get_ylim()[1], name, rotation=90, fontsize=6, va="top", ha="right", color="0.3")
-        ax.set_xscale("log")
-        ax.set_xlabel("order [-] (per rotor revolution)")
-        ax.set_ylabel("order PSD [dB re 1 unit²/order]")
+                px = ax.transData.transform((o, 0.0))[0]
+                if all(abs(px - q) >= 9.0 for q in placed):  # labels of near orders would overlap: first one only
+                    placed.append(px)
+                    ax.text(o, ax.get_ylim()[1], name, rotation=90, fontsize=6, va="top", ha="right", color="0.3")
+        ax.set_xlabel("order [-] (cycles per rotor revolution)")
+        ax.set_ylabel("order PSD [dB re 1 (rad/s)²/order]")
         ax.set_title(title)
         ax.grid(True, which="both", lw=0.3, alpha=0.6)
         fig.tight_layout()
