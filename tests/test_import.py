@@ -291,3 +291,12 @@ def test_every_command_help_has_an_example(capsys):
     with pytest.raises(SystemExit):
         main(["import", "--help"])
     assert "(default: csv)" in capsys.readouterr().out
+
+
+def test_bad_design_is_refused_before_anything_is_written(tmp_path):
+    src = _bench_csv(tmp_path / "bench.csv")
+    bad = tmp_path / "design.toml"
+    bad.write_text((tj.bundled_path("rdu1")).read_text().replace("chain = 1.0e6", "chain = -1.0e6"))
+    rc, err = _run(["import", str(src), *MAP, "--torque", "4", "--rpm", "1680", "--design", str(bad),
+                    "--out", str(tmp_path / "o" / "r.json")])
+    assert rc == 2 and "stiffness.chain" in err and str(bad) in err and not (tmp_path / "o").exists()

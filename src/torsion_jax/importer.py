@@ -415,10 +415,14 @@ def build_measurement(
     )
     _check_samples(Path(source), si, channels, float(sample_rate_hz))
     if design is not None:
-        from .design import resolve_design_path
+        from .design import load_design
 
-        if not resolve_design_path(design).exists():
-            raise InputError(f"{design}: design file not found; expected a TOML design file or a bundled name (rdu1).")
+        design_model = load_design(design)  # a bad design file is its own one-sentence error, before anything else
+        dofs = tuple(getattr(design_model, "dof_names", lambda: DEFAULT_DOFS)())
+        for c in channels:
+            if c.dof not in dofs:
+                raise InputError(f"{source}: channel {c.name!r} names DOF {c.dof!r}; expected one of the design's "
+                                 f"DOFs: {', '.join(dofs)}.")
     op = "--rpm" if source != "signals" else "rotor_speed_rpm"
     check_plausibility(si, channels, run, rpm, speed_factors(design), where=source, sidecar=op)
     return Measurement(

@@ -22,9 +22,10 @@ is fitted to a measurement.
 
 `run_ladder(args)`: each variant's spectrum at the measurement's operating point by the frequency-domain fast path
 (`freqresp` — the exact steady-state PSD of the linearised model; no transient), its misfit against the measurement
-(`fit.misfit_db`, RMS of the log-PSD difference over the band [dB]) and its modes; `DIR/ladder.json` (docs/formats.md §4,
-schema `torsion-jax/ladder/1`), `DIR/ladder.png` (every step against the measurement, like Figure 23),
-`DIR/ladder_last.png` (the last step against the measurement, like Figure 24) and a Table 7 for the last step.
+(`fit.misfit_db`, RMS of the log-PSD difference over the band [dB]) and its modes; `DIR/ladder.json`
+(docs/formats.md §4, schema `torsion-jax/ladder/1`), `DIR/ladder.png` (every step against the measurement, like
+Figure 23), `DIR/ladder_last.png` (the last step against the measurement, like Figure 24) and a Table 7 for the last
+step.
 """
 
 from __future__ import annotations
@@ -134,7 +135,11 @@ def ladder(model, measurement, *, variants: str = "ABCDEFG", band_hz: float | No
     opts = fit.FitOptions() if band_hz is None else fit.FitOptions(bands=((1.0, float(band_hz)),))
     base_runs, _ = fit.prepare_runs(ladder_model(model, "C")[0], [measurement], opts)
     out = []
+    from .progress import Progress
+
+    bar = Progress("ladder", total=len(variants), unit="variant")
     for name in variants:
+        bar.update(0, variant=name)
         vm, notes = ladder_model(model, name)
         try:
             runs, _ = fit.prepare_runs(vm, [measurement], opts)
@@ -145,6 +150,8 @@ def ladder(model, measurement, *, variants: str = "ABCDEFG", band_hz: float | No
         out.append(dict(name=name, description=VARIANTS[name] + ("" if not notes else " (" + "; ".join(notes) + ")"),
                         misfit_db=float(mis), modes_hz=_variant_modes(vm), notes=notes, psd=psd, model=vm,
                         freqs_hz=np.asarray(runs[0].freqs_hz)))
+        bar.update(1, variant=name, misfit_db=float(mis))
+    bar.close()
     run = base_runs[0]
     return dict(variants=out, freqs_hz=np.asarray(run.freqs_hz), measured_psd=np.asarray(run.psd),
                 channels=run.channels, runs=base_runs)

@@ -464,8 +464,8 @@ def read_measurement(
     **Returns:** a `Measurement` with SI data of shape (n_samples, n_channels).
 
     **Raises:** `InputError` with one sentence naming the file, the key or column, the value and the expectation, for
-    every violation of docs/formats.md §2 and §5: unknown format, missing/unknown keys, wrong types, signs or units, a DOF
-    or quantity not known, a sample rate that disagrees with the data file, a non-increasing or irregular time
+    every violation of docs/formats.md §2 and §5: unknown format, missing/unknown keys, wrong types, signs or units, a
+    DOF or quantity not known, a sample rate that disagrees with the data file, a non-increasing or irregular time
     column, NaN/inf samples, a clipped or constant channel, a truncated or unreadable data file, a missing data file,
     a record shorter than the sidecar's `duration_s` or than `min_duration_s`, and a channel whose mean speed
     disagrees with the operating point by more than 5 % (`check_plausibility`).

@@ -11,13 +11,13 @@ themselves do not need it (their checks go further: data files, units, plausibil
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 
 NAMES = ("drive-unit-measurement-1", "design-1", "modes-1", "spectrum-1", "ladder-1", "sweep-1", "fit-1", "diagnosis-1")
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(name: str) -> dict:
     """The JSON Schema `name` (e.g. `"drive-unit-measurement-1"`) as a dict."""
     if name not in NAMES:
