@@ -1038,12 +1038,13 @@ def _write_figures(tmp: Path, figures, model, modes_hz) -> list[str]:
             for c in m.channels:
                 cb = campbell(m, c.name, model, modes_hz=modes_hz)
                 fn = f"campbell_{m.name}_{c.name}.png"
-                rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (measured)")
+                unit = "(rad/s)²/Hz" if c.quantity == "angular_velocity" else "rad²/Hz"
+                rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (measured)", unit=unit)
                 names.append(fn)
                 if sim is not None and c.name in sim.channel_names:
                     cb = campbell(sim, c.name, model, modes_hz=modes_hz)
                     fn = f"campbell_{m.name}_{c.name}_simulated.png"
-                    rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (simulated)")
+                    rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (simulated)", unit=unit)
                     names.append(fn)
         speed, src = reference_speed_rad_s(m, model)
         if speed.min() > 0:

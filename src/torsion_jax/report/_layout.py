@@ -70,3 +70,19 @@ def place_labels(ax, items, *, curves=(), min_px: float = 11.0, fontsize: float 
                     ha="center", va="bottom", color=color, annotation_clip=True)
         drawn.append(text)
     return drawn
+
+
+def spaced(ax, positions, *, axis: str = "y", min_px: float = 8.0) -> list[int]:
+    """Indices of `positions` (data coordinates, in priority order) to label so that no two labels along `axis` are
+    closer than `min_px` pixels: the others are left unlabelled (their lines are still drawn)."""
+    ax.figure.canvas.draw()
+    k = 1 if axis == "y" else 0
+    keep: list[int] = []
+    placed: list[float] = []
+    for i, v in enumerate(positions):
+        pt = (0.0, v) if axis == "y" else (v, 0.0)
+        px = ax.transData.transform(pt)[k]
+        if all(abs(px - q) >= min_px for q in placed):
+            keep.append(i)
+            placed.append(px)
+    return keep

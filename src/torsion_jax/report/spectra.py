@@ -71,7 +71,10 @@ def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", 
     return Path(path)
 
 
-def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None = None, n_orders: int = 12) -> Path:
+def campbell_png(
+    path: str | Path, cb, *, title: str = "", fmax_hz: float | None = None, n_orders: int = 12,
+    unit: str = "(rad/s)²/Hz",
+) -> Path:
     """Campbell diagram of a ramp: spectrogram in dB over rotor speed and frequency, order lines (f = k·n/60) and
     mode lines (horizontal)."""
     plt = _plt()
@@ -101,17 +104,25 @@ def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None
             [[fk[0] - 0.5 * (fk[1] - fk[0])], 0.5 * (fk[1:] + fk[:-1]), [fk[-1] + 0.5 * (fk[-1] - fk[-2])]]
         )
         mesh = ax.pcolormesh(xe, fe, L[o].T, shading="flat", cmap="viridis", vmin=lo)
-        fig.colorbar(mesh, ax=ax, label="PSD [dB]")
+        fig.colorbar(mesh, ax=ax, label=f"PSD [dB re 1 {unit}]")
         rpm = np.array([cb.rotor_speed_rpm.min(), cb.rotor_speed_rpm.max()])
+        ax.set_ylim(f[keep][0], fmax)
+        ax.set_xlim(xe[0], xe[-1])
+        from ._layout import spaced
+
+        ends = []
         for name, order in shown:
             fo = order * rpm / 60.0
             ax.plot(rpm, fo, "w--", lw=0.5, alpha=0.45)
             if fo[-1] <= fmax:
-                ax.text(rpm[-1], fo[-1], f" {name}", color="w", fontsize=6, va="center")
-        for name, fm in cb.mode_lines:
-            if fm <= fmax:
-                ax.axhline(fm, color="r", lw=0.6, ls=":", alpha=0.7)
-                ax.text(rpm[0], fm, f"{name} ", color="r", fontsize=6, ha="right", va="center")
+                ends.append((name, fo[-1]))
+        for i in spaced(ax, [e[1] for e in ends]):  # labels of near lines would overlap: the lower order wins
+            ax.text(rpm[-1], ends[i][1], f"{ends[i][0]} ", color="w", fontsize=6, ha="right", va="bottom")
+        modes = [(name, fm) for name, fm in cb.mode_lines if fm <= fmax]
+        for _, fm in modes:
+            ax.axhline(fm, color="r", lw=0.6, ls=":", alpha=0.7)
+        for i in spaced(ax, [m[1] for m in modes]):
+            ax.text(rpm[0], modes[i][1], f" {modes[i][0]}", color="tomato", fontsize=6, ha="left", va="bottom")
         ax.set_ylim(f[keep][0], fmax)
         ax.set_xlabel("rotor speed [rpm]")
         ax.set_ylabel("frequency [Hz]")
