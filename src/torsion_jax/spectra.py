@@ -13,7 +13,7 @@
 - `spectrogram` (STFT, equal to `scipy.signal.spectrogram` in PSD mode), `order_spectrum` (computed order tracking:
   the rotor speed integrated to angle, the signal resampled uniformly in angle, Welch over revolutions) and
   `campbell` (spectrogram against rotor speed with order and mode lines) for ramp-ups.
-- `run_spectrum(args)` is the `torsion-jax spectrum` command (CONTRACT §3).
+- `run_spectrum(args)` is the `torsion-jax spectrum` command (docs/formats.md §4).
 
 Units: frequencies [Hz], PSDs [unit²/Hz] of the channel's SI unit, order spectra [unit²/order], levels [dB re 1
 unit²/Hz].
@@ -145,7 +145,7 @@ def default_nperseg(
     """Welch segment length for a record: a power of two, at least `min_segments` 50 %-overlapping segments.
 
     With `df_target_hz` the segment is the shortest power of two whose bin fs/N is at most the target; a record too
-    short to give that resolution with `min_segments` averages is an `InputError` (CONTRACT §4). Without a target, the
+    short to give that resolution with `min_segments` averages is an `InputError` (docs/formats.md §5). Without a target, the
     finest resolution that still averages `min_segments` segments (variance of the estimate ≈ 1/segments).
 
     **Arguments:**
@@ -876,7 +876,7 @@ def _frequency_domain_side(model, meas, f, df):
 
 
 def run_spectrum(args) -> str:
-    """`torsion-jax spectrum MEAS.json… [--design D] --out DIR` (CONTRACT §3).
+    """`torsion-jax spectrum MEAS.json… [--design D] --out DIR` (docs/formats.md §4).
 
     Reads and validates every measurement first, then per run and channel: the Welch PSD (`default_nperseg`), the
     peaks with designations, and — when a design is known (`--design`, else the sidecars' `design`) — the simulated
@@ -921,6 +921,9 @@ def run_spectrum(args) -> str:
 
     sim_duration = getattr(args, "sim_duration", None)
     runs, comparison, unmatched, table_texts, figures = [], [], [], [], []
+    from .progress import Progress
+
+    bar = Progress("spectrum", total=len(meas_list), unit="run")
     modes_hz = zeta = None
     if model is not None:
         from .modal import damped_modes, frequencies_hz
@@ -986,6 +989,8 @@ def run_spectrum(args) -> str:
                         table_texts.append(format_table7(rows, title, m_only, s_only))
         figures.append((m, chans, sim_chans, sim))
         runs.append(run)
+        bar.update(measurement=m.name)
+    bar.close()
 
     obj: dict[str, Any] = {"schema": "torsion-jax/spectrum/1", "runs": runs}
     if model is not None:
@@ -997,11 +1002,26 @@ def run_spectrum(args) -> str:
 
         pngs = _write_figures(tmp, figures, model, modes_hz)
         obj["figures"] = pngs
+        obj["tables"] = _write_psd_tables(tmp, figures)
         write_text_atomic(tmp / "spectrum.json", to_json(obj))
     head = f"spectrum: {len(meas_list)} run(s) -> {Path(args.out) / 'spectrum.json'}, {len(pngs)} PNG(s)"
     if model is None:
         return head + "\n(no design given: peaks without designations and no Table 7; use --design)"
     return head + "\n\n" + "\n\n".join(table_texts) if table_texts else head
+
+
+def _write_psd_tables(tmp: Path, figures) -> list[str]:
+    """The PSDs the figures plot, as the tidy table `psd.csv` (+ `psd.parquet`): `tables.write_psd_table`."""
+    from .tables import psd_rows, write_psd_table
+
+    rows = []
+    for m, chans, sim_chans, _ in figures:
+        for j, c in enumerate(chans):
+            rows += psd_rows(m.name, c.name, "psd_measured", c.f, c.P)
+            if sim_chans is not None:
+                s = sim_chans[j]
+                rows += psd_rows(m.name, c.name, "psd_design_model", s.f, s.P)
+    return write_psd_table(tmp, rows)
 
 
 def _write_figures(tmp: Path, figures, model, modes_hz) -> list[str]:
@@ -1018,12 +1038,13 @@ def _write_figures(tmp: Path, figures, model, modes_hz) -> list[str]:
             for c in m.channels:
                 cb = campbell(m, c.name, model, modes_hz=modes_hz)
                 fn = f"campbell_{m.name}_{c.name}.png"
-                rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (measured)")
+                unit = "(rad/s)²/Hz" if c.quantity == "angular_velocity" else "rad²/Hz"
+                rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (measured)", unit=unit)
                 names.append(fn)
                 if sim is not None and c.name in sim.channel_names:
                     cb = campbell(sim, c.name, model, modes_hz=modes_hz)
                     fn = f"campbell_{m.name}_{c.name}_simulated.png"
-                    rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (simulated)")
+                    rep.campbell_png(tmp / fn, cb, title=f"{m.name}: {c.name} (simulated)", unit=unit)
                     names.append(fn)
         speed, src = reference_speed_rad_s(m, model)
         if speed.min() > 0:

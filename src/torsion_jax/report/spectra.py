@@ -23,23 +23,10 @@ def _db(P):
     return 10.0 * np.log10(np.maximum(np.asarray(P, dtype=float), 1e-300))
 
 
-def _annotate(ax, peaks, designations, color, n_max=14):
-    """Label the most prominent designated peaks (unknowns only if room is left)."""
+def _label_items(peaks, designations, color, n_max=14):
+    """The most prominent designated peaks first (unknowns only if room is left), as `_layout.place_labels` items."""
     order = sorted(range(len(peaks)), key=lambda i: (designations[i] == "unknown", -peaks[i].prominence_db))[:n_max]
-    for i in order:
-        p = peaks[i]
-        ax.plot([p.frequency_hz], [p.level_db], "v", color=color, ms=4)
-        ax.annotate(
-            designations[i],
-            (p.frequency_hz, p.level_db),
-            xytext=(0, 6),
-            textcoords="offset points",
-            fontsize=6,
-            rotation=90,
-            ha="center",
-            va="bottom",
-            color=color,
-        )
+    return [(peaks[i].frequency_hz, peaks[i].level_db, designations[i], color) for i in order]
 
 
 def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", log_frequency: bool = True) -> Path:
@@ -47,18 +34,29 @@ def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", 
 
     **Arguments:** `measured`, `simulated`: objects with `f`, `P`, `peaks`, `designations`, `quantity` (the
     `spectra.ChannelSpectrum` of a run); `log_frequency`: log or linear frequency axis.
+
+    The simulated curve is not drawn where it falls far below the measurement (outside the model's excitation band);
+    labels that would overlap are left out (the measured ones first, then the simulated ones where room is left).
     """
+    from ._layout import db, model_db, place_labels, set_db_limits
+
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, 5), dpi=110)
     try:
         sl = slice(1, None)  # DC left off (log axis)
-        ax.plot(measured.f[sl], _db(measured.P)[sl], lw=0.8, color="C0", label="measured")
-        _annotate(ax, measured.peaks, measured.designations, "C0")
+        Lm = db(measured.P)[sl]
+        ax.plot(measured.f[sl], Lm, lw=0.8, color="C0", label="measured")
+        items = _label_items(measured.peaks, measured.designations, "C0")
+        curves = [(measured.f[sl], Lm)]
         if simulated is not None:
-            ax.plot(simulated.f[sl], _db(simulated.P)[sl], lw=0.8, color="C3", alpha=0.85, label="simulated")
-            _annotate(ax, simulated.peaks, simulated.designations, "C3", n_max=8)
+            Ls = model_db(simulated.P, Lm)[sl]
+            ax.plot(simulated.f[sl], Ls, lw=0.8, color="C3", alpha=0.85, label="simulated (design model)")
+            items += _label_items(simulated.peaks, simulated.designations, "C3", n_max=8)
+            curves.append((simulated.f[sl], Ls))
         if log_frequency:
             ax.set_xscale("log")
+        ax.set_xlim(measured.f[1], measured.f[-1])
+        set_db_limits(ax, *(c[1] for c in curves))
         unit = "(rad/s)²/Hz" if measured.quantity == "angular_velocity" else "rad²/Hz"
         ax.set_xlabel("frequency [Hz]")
         ax.set_ylabel(f"PSD [dB re 1 {unit}]")
@@ -66,13 +64,17 @@ def psd_overlay(path: str | Path, measured, simulated=None, *, title: str = "", 
         ax.grid(True, which="both", lw=0.3, alpha=0.6)
         ax.legend(loc="upper right", fontsize=8)
         fig.tight_layout()
+        place_labels(ax, items, curves=curves)
         fig.savefig(path)
     finally:
         plt.close(fig)
     return Path(path)
 
 
-def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None = None, n_orders: int = 12) -> Path:
+def campbell_png(
+    path: str | Path, cb, *, title: str = "", fmax_hz: float | None = None, n_orders: int = 12,
+    unit: str = "(rad/s)²/Hz",
+) -> Path:
     """Campbell diagram of a ramp: spectrogram in dB over rotor speed and frequency, order lines (f = k·n/60) and
     mode lines (horizontal)."""
     plt = _plt()
@@ -102,17 +104,25 @@ def campbell_png(path: str | Path, cb, *, title: str = "", fmax_hz: float | None
             [[fk[0] - 0.5 * (fk[1] - fk[0])], 0.5 * (fk[1:] + fk[:-1]), [fk[-1] + 0.5 * (fk[-1] - fk[-2])]]
         )
         mesh = ax.pcolormesh(xe, fe, L[o].T, shading="flat", cmap="viridis", vmin=lo)
-        fig.colorbar(mesh, ax=ax, label="PSD [dB]")
+        fig.colorbar(mesh, ax=ax, label=f"PSD [dB re 1 {unit}]")
         rpm = np.array([cb.rotor_speed_rpm.min(), cb.rotor_speed_rpm.max()])
+        ax.set_ylim(f[keep][0], fmax)
+        ax.set_xlim(xe[0], xe[-1])
+        from ._layout import spaced
+
+        ends = []
         for name, order in shown:
             fo = order * rpm / 60.0
             ax.plot(rpm, fo, "w--", lw=0.5, alpha=0.45)
             if fo[-1] <= fmax:
-                ax.text(rpm[-1], fo[-1], f" {name}", color="w", fontsize=6, va="center")
-        for name, fm in cb.mode_lines:
-            if fm <= fmax:
-                ax.axhline(fm, color="r", lw=0.6, ls=":", alpha=0.7)
-                ax.text(rpm[0], fm, f"{name} ", color="r", fontsize=6, ha="right", va="center")
+                ends.append((name, fo[-1]))
+        for i in spaced(ax, [e[1] for e in ends]):  # labels of near lines would overlap: the lower order wins
+            ax.text(rpm[-1], ends[i][1], f"{ends[i][0]} ", color="w", fontsize=6, ha="right", va="bottom")
+        modes = [(name, fm) for name, fm in cb.mode_lines if fm <= fmax]
+        for _, fm in modes:
+            ax.axhline(fm, color="r", lw=0.6, ls=":", alpha=0.7)
+        for i in spaced(ax, [m[1] for m in modes]):
+            ax.text(rpm[0], modes[i][1], f" {modes[i][0]}", color="tomato", fontsize=6, ha="left", va="bottom")
         ax.set_ylim(f[keep][0], fmax)
         ax.set_xlabel("rotor speed [rpm]")
         ax.set_ylabel("frequency [Hz]")
@@ -135,13 +145,19 @@ def order_spectrum_png(
         top = max_order or min(orders[-1], 4.0 * max([o for _, o in lines], default=orders[-1] / 4))
         keep = (orders > 0) & (orders <= top)
         ax.plot(orders[keep], _db(P)[keep], lw=0.8)
-        for name, o in lines:
+        ax.set_xscale("log")
+        ax.set_xlim(orders[keep][0], orders[keep][-1])
+        fig.canvas.draw()
+        placed: list[float] = []
+        for name, o in sorted(lines, key=lambda x: x[1]):
             if o <= top:
                 ax.axvline(o, color="0.5", lw=0.5, ls=":")
-                ax.text(o, ax.get_ylim()[1], name, rotation=90, fontsize=6, va="top", ha="right", color="0.3")
-        ax.set_xscale("log")
-        ax.set_xlabel("order [-] (per rotor revolution)")
-        ax.set_ylabel("order PSD [dB re 1 unit²/order]")
+                px = ax.transData.transform((o, 0.0))[0]
+                if all(abs(px - q) >= 9.0 for q in placed):  # labels of near orders would overlap: first one only
+                    placed.append(px)
+                    ax.text(o, ax.get_ylim()[1], name, rotation=90, fontsize=6, va="top", ha="right", color="0.3")
+        ax.set_xlabel("order [-] (cycles per rotor revolution)")
+        ax.set_ylabel("order PSD [dB re 1 (rad/s)²/order]")
         ax.set_title(title)
         ax.grid(True, which="both", lw=0.3, alpha=0.6)
         fig.tight_layout()
