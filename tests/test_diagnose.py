@@ -315,7 +315,7 @@ def test_hidden_effect_is_found(hidden_campaigns, name):
 
 
 def test_diagnosis_outputs_follow_the_contract(hidden_campaigns, tmp_path):
-    """diagnosis.json (CONTRACT §3), report.md with its tables and overlay PNGs, and the plain-words summary, from
+    """diagnosis.json (docs/formats.md), report.md with its tables and overlay PNGs, and the plain-words summary, from
     the diagnosis of the parameter_error campaign (reused from the hidden-effect test when it ran)."""
     from torsion_jax.diagnose import diagnosis_json, summary_text
     from torsion_jax.report.diagnose import write_report

@@ -1,6 +1,7 @@
 """The spectral fit (issue 4) against a synthetic campaign made with the *transient simulator* (not the
 frequency-domain model the fit uses, so the test is not an inverse crime): a perturbed unit (not RDU-1 itself) whose
-stiffnesses are moved by up to ±40 % and dampings by up to ×2, three steady runs at rated, part and light load.
+stiffnesses are moved by up to ±40 % and dampings by up to ×2, three steady runs at rated, part and light load, each
+recorded with a white sensor floor like the reference bench's (the fit models it as a nuisance).
 
 What must hold: every stiffness whose mode is visible in the channels is recovered to 2 %, every such damping to 25 %,
 starting from the design values; a parameter whose mode lies above the excitation band is reported not identifiable;
@@ -47,10 +48,24 @@ def campaign():
     truth_vals = {n: float(get_param(start, n)) * factors[n] for n in NAMES}
     truth = set_params(start, truth_vals)
     meas = [
-        simulate(truth, T, 1680.0, DURATION_S, sample_rate_hz=20480.0, seed=SEED * 10 + k, name=name)
+        _with_sensor_floor(simulate(truth, T, 1680.0, DURATION_S, sample_rate_hz=20480.0, seed=SEED * 10 + k,
+                                    name=name), rng)
         for k, (name, T) in enumerate(RUNS)
     ]
     return start, truth, truth_vals, meas
+
+
+SENSOR_FLOOR = 3.5e-11  # (rad/s)²/Hz, one-sided: the reference bench's vibrometer floor (white)
+
+
+def _with_sensor_floor(meas, rng):
+    """The simulated run as a bench records it: plus white sensor noise of one-sided PSD `SENSOR_FLOOR` per channel
+    (σ² = N f_s / 2). Without it the record above the excitation band is numerical noise at ~1e-18, which no bench
+    shows and which a log-spectral loss weighs like signal."""
+    import dataclasses
+
+    sigma = math.sqrt(SENSOR_FLOOR * float(meas.sample_rate_hz) / 2.0)
+    return dataclasses.replace(meas, data=meas.data + sigma * rng.standard_normal(meas.data.shape))
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ with v = M⁻¹ Gᵀ K^½ w / ω (mass-normalised when ‖w‖ = 1). B is tridia
 neighbouring DOFs, and it has no zero eigenvalue, so ω = √λ needs no guard. The element-space eigenvector is the
 strain-energy distribution itself: k_e (g_eᵀ v)² = ω² w_e², so
 
-    ∂ln f/∂ln k_e = w_e² / 2,        ∂ln f/∂ln J_j = −J_j v_j² / 2          (PHYSICS.md §1, Eq. 9 corrected),
+    ∂ln f/∂ln k_e = w_e² / 2,        ∂ln f/∂ln J_j = −J_j v_j² / 2          (docs/physics.md §1, Eq. 9 corrected),
 
 and the energy share of element e in the mode is w_e².
 """

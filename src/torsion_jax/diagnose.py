@@ -1,7 +1,7 @@
 """Diagnose: what the simulation gets wrong, which physical cause explains it, the extended model, and the gain.
 
 `diagnose(model, measurements)` compares the design model with a bench campaign run by run and channel by channel
-(the discrepancies), then runs the extend–fit–measure loop over the candidate causes of CONTRACT §3 and accepts
+(the discrepancies), then runs the extend–fit–measure loop over the candidate causes of docs/formats.md and accepts
 those whose held-out likelihood gain is statistically significant (see `diagnosis.search` for the test).
 `run_diagnose(args)` is the `torsion-jax diagnose` command: `DIR/diagnosis.json`, `DIR/report.md` and PNGs.
 
@@ -36,17 +36,95 @@ def diagnose(model, measurements, *, progress=None, log=None) -> Diagnosis:
       with a stated reason.
     - `progress`, `log`: optional callables taking a message.
 
-    **Returns:** a `Diagnosis` (`diagnosis_json` turns it into the CONTRACT §3 object).
+    **Returns:** a `Diagnosis` (`diagnosis_json` turns it into the object of docs/formats.md).
     """
     from .diagnosis.discrepancies import find_discrepancies
 
     d = diagnose_campaign(model, list(measurements), progress=progress, log=log)
     d.discrepancies = find_discrepancies(model, d.infos, d.problem, d.search.z_design)
+    # what the final model (accepted causes and measurement chain) still misses: the same detector, and only what
+    # lies beyond the Welch noise where it is (`_beyond_noise`)
+    import jax.numpy as jnp
+
+    from .diagnosis import likelihood as lk
+
+    S_final = lk.psd_all(jnp.asarray(d.search.z_final), d.search.problem)
+    found = find_discrepancies(model, d.infos, d.search.problem, d.search.z_final)
+    d.unexplained = [_unexplained_entry(x) for x in found if _beyond_noise(x, d.infos, S_final)]
     return d
 
 
+# A discrepancy is beyond the noise when the RMS of the bias-corrected log residual over the bins where it is exceeds
+# this many times the Welch noise of one bin, (10/ln 10)·√ψ₁(K_eff): for the ≥ 5 bins of a region (≈ 2.6 independent
+# ones with the Hann correlation) noise alone passes with a probability of about 1 % (first principles, χ²).
+UNEXPLAINED_NOISE_FACTOR = 2.0
+
+
+def _beyond_noise(x: dict, infos, S_all) -> bool:
+    import scipy.special as sps
+
+    from . import measurement_chain as mc
+
+    names = {i.name: k for k, i in enumerate(infos)}
+    runs = [r for r in str(x["measurement"]).split(",") if r in names]
+    for r in runs:
+        info = infos[names[r]]
+        if x["channel"] not in info.channels:
+            continue
+        c = info.channels.index(x["channel"])
+        f = np.asarray(info.run.freqs)
+        df = float(f[1] - f[0]) if f.size > 1 else 1.0
+        if x.get("band_hz"):
+            lo, hi = x["band_hz"]
+        else:
+            f0 = x.get("frequency_hz") or x.get("simulated_hz")
+            if f0 is None:
+                continue
+            half = max(3.0 * df, 0.05 * f0) if x["kind"] in ("shifted_resonance", "moves_with_load") else 3.0 * df
+            lo, hi = f0 - half, f0 + half
+        sel = (f >= lo) & (f <= hi)
+        if sel.sum() < 3:
+            continue
+        k_eff = float(info.run.k_eff)
+        beta = float(sps.digamma(k_eff)) - math.log(k_eff)
+        r_log = np.log(np.asarray(info.run.P)[sel, c]) - np.log(np.asarray(S_all[names[r]])[sel, c]) - beta
+        rms_db = 10.0 / math.log(10.0) * float(np.sqrt(np.mean(r_log**2)))
+        if rms_db > UNEXPLAINED_NOISE_FACTOR * mc.expected_misfit_db(k_eff):
+            return True
+    return False
+
+
+_KIND_WORDS = {
+    "missing_in_model": "a line or peak", "shifted_resonance": "a resonance shifted", "level_error": "a peak level",
+    "missing_in_measurement": "a model peak absent from the measurement", "band_level_error": "a band level",
+    "moves_with_load": "a peak that moves with load",
+}
+
+
+def _unexplained_entry(x: dict) -> dict:
+    keys = ("measurement", "channel", "kind", "frequency_hz", "designation", "size_db")
+    out = {k: x.get(k) for k in keys}
+    if out["frequency_hz"] is None:
+        out["frequency_hz"] = x.get("simulated_hz")
+    for k in ("band_hz", "simulated_hz"):
+        if x.get(k) is not None:
+            out[k] = x[k]
+    return out
+
+
+def _unexplained_words(u: dict) -> str:
+    f = u.get("frequency_hz")
+    where = f"at {f:.0f} Hz" if f is not None else ""
+    if u.get("band_hz"):
+        where = f"in the band {u['band_hz'][0]:.0f}–{u['band_hz'][1]:.0f} Hz"
+    des = u.get("designation") or ""
+    des = f" ({des})" if des and des != "band" else ""
+    return (f"{_KIND_WORDS.get(u['kind'], u['kind'])} {where}{des} in the {u['measurement']} {u['channel']} channel, "
+            f"{u['size_db']:+.0f} dB")
+
+
 def diagnosis_json(d: Diagnosis) -> dict:
-    """The `torsion-jax/diagnosis/1` object of CONTRACT §3."""
+    """The `torsion-jax/diagnosis/1` object (docs/formats.md)."""
     return {
         "schema": SCHEMA,
         "design": getattr(d.design_model, "name", ""),
@@ -61,9 +139,31 @@ def diagnosis_json(d: Diagnosis) -> dict:
                   "nperseg": i.run.nperseg} for i in d.infos],
         "skipped": [{"what": a, "reason": b} for a, b in d.skipped],
         "timing_s": {k: round(v, 2) for k, v in d.timing.items()},
+        "unexplained": list(getattr(d, "unexplained", [])),
         "measurement_chain": measurement_chain_json(d),
         "excitation_nuisance": excitation_nuisance_json(d),
     }
+
+
+def _write_psd_table(d: Diagnosis, out_dir) -> None:
+    """`psd.csv` (and `psd.parquet` with pyarrow): the measured PSD and the design and final models' expected PSDs
+    (measurement chain included) on the analysis band of each run, tidy (run, channel, frequency_hz, quantity,
+    value; see docs/formats.md)."""
+    import jax.numpy as jnp
+
+    from .diagnosis import likelihood as lk
+    from .tables import psd_rows, write_psd_table
+
+    S0 = lk.psd_all(jnp.asarray(d.search.z_design), d.problem)
+    S1 = lk.psd_all(jnp.asarray(d.search.z_final), d.search.problem)
+    rows = []
+    for i, info in enumerate(d.infos):
+        f = np.asarray(info.run.freqs)
+        for c, ch in enumerate(info.channels):
+            rows += psd_rows(info.name, ch, "psd_measured", f, np.asarray(info.run.P)[:, c])
+            rows += psd_rows(info.name, ch, "psd_design_model", f, np.asarray(S0[i])[:, c])
+            rows += psd_rows(info.name, ch, "psd_final_model", f, np.asarray(S1[i])[:, c])
+    write_psd_table(out_dir, rows)
 
 
 def _final_theta(d: Diagnosis):
@@ -129,17 +229,24 @@ def summary_text(d: Diagnosis) -> str:
     """The plain-words summary printed at the end of `torsion-jax diagnose`."""
     lines = [f"{getattr(d.design_model, 'name', 'design')}: {len(d.infos)} steady run(s), misfit "
              f"{d.baseline_misfit_db:.2f} dB (design) → {d.final_misfit_db:.2f} dB (final model)"]
+    unexplained = list(getattr(d, "unexplained", []))
     if not d.search.accepted:
-        lines.append("no cause gains significantly: the design model explains the data.")
+        lines.append("no cause gains significantly" + (": the design model explains the data." if not unexplained
+                                                       else "; what the model misses is listed below as not explained."))
     for f in d.search.accepted:
         lines.append(f"- {_plain(f)}; gain {f.gain_db:.1f} dB")
+    big = sorted(unexplained, key=lambda u: -abs(u["size_db"] or 0.0))
+    for u in big[:6]:
+        lines.append(f"- not explained: {_unexplained_words(u)}")
+    if len(big) > 6:
+        lines.append(f"- not explained: {len(big) - 6} more (diagnosis.json, report.md)")
     for a, b in d.skipped:
         lines.append(f"(skipped {a}: {b})")
     return "\n".join(lines)
 
 
 def run_diagnose(args) -> str:
-    """`torsion-jax diagnose [--design DESIGN] MEAS.json… --out DIR` (CONTRACT §3)."""
+    """`torsion-jax diagnose [--design DESIGN] MEAS.json… --out DIR` (docs/formats.md)."""
     from .measurement import read_measurement, resolve_design_for
 
     out = Path(args.out)
@@ -152,13 +259,12 @@ def run_diagnose(args) -> str:
         raise InputError(
             f"{meas[0].path}: key 'run' is '{meas[0].run}' in every measurement; expected at least one steady run."
         )
-    from tqdm import tqdm
+    from .progress import Progress
 
-    bar = tqdm(total=None, desc="diagnose", file=sys.stderr, leave=False, disable=None)
+    bar = Progress("diagnose", total=None, unit="step")
 
     def progress(msg):
-        bar.set_postfix_str(msg[:60])
-        bar.update(1)
+        bar.update(1, now=msg[:60])
 
     d = diagnose(model, meas, progress=progress)
     bar.close()
@@ -168,4 +274,5 @@ def run_diagnose(args) -> str:
         from .report.diagnose import write_report
 
         write_report(d, obj, tmp)
+        _write_psd_table(d, tmp)
     return summary_text(d) + f"\nwrote {out / 'diagnosis.json'} and {out / 'report.md'}"

@@ -24,7 +24,7 @@ multi-start is then a plain `vmap` over a (S, P) array. An optional Gaussian pri
 values with a stated relative tolerance τ: + (σ₀²/n_eff) Σ ((θ − θ₀)/ln(1+τ))², scaled so that it is the MAP term of
 the same likelihood (σ₀² = trigamma(K_eff), the Welch log-variance).
 
-**Robust start** (a spectral loss has little gradient when peaks do not overlap, PHYSICS.md §5): (1) peaks are picked
+**Robust start** (a spectral loss has little gradient when peaks do not overlap, docs/physics.md §5): (1) peaks are picked
 in the measured spectra and in the initial model's spectra; each model peak is assigned to the tangent mode it belongs
 to (nearest eigenfrequency), modes are matched to measured peaks per channel by an order-preserving assignment; (2) a
 few Levenberg–Marquardt steps move the model eigenfrequencies onto the matched peaks; (3) an adam phase (with
@@ -759,7 +759,7 @@ class FitResult:
         return rows
 
     def to_json(self) -> dict:
-        """The `torsion-jax/fit/1` object of CONTRACT §3 (plus informative extra keys)."""
+        """The `torsion-jax/fit/1` object (docs/formats.md), with informative extra keys."""
         params = {}
         for row in self.table():
             entry = {k: row[k] for k in ("design", "fitted", "ratio", "std_error", "identifiable")}
@@ -813,7 +813,7 @@ class FitResult:
             )
             for run, chans in self.measurement_chain().items():
                 parts = [
-                    f"{ch} {v['noise_floor']:.3g}" + ("" if v["resolved"] else " (upper bound)")
+                    f"{ch} {v['noise_floor']:.3g}" if v["resolved"] else f"{ch} under the response (not resolved)"
                     for ch, v in chans.items()
                 ]
                 lines.append(f"  {run}: " + ", ".join(parts))
@@ -864,26 +864,11 @@ class _AOT:
         return self.compiled(*args)
 
 
-class _Progress:
-    def __init__(self, total, enabled, desc):
-        self.bar = None
-        if enabled:
-            try:
-                from tqdm.auto import tqdm
+def _progress(total, enabled, desc):
+    """The package's progress display (`progress.Progress`: a bar on a terminal, periodic lines elsewhere)."""
+    from .progress import Progress
 
-                self.bar = tqdm(total=total, desc=desc, file=sys.stderr, leave=False, dynamic_ncols=True)
-            except ImportError:  # pragma: no cover
-                self.bar = None
-
-    def update(self, n, **post):
-        if self.bar is not None:
-            self.bar.update(n)
-            if post:
-                self.bar.set_postfix(**{k: f"{v:.4g}" for k, v in post.items()})
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
+    return Progress(desc, total=total, unit="step", quiet=None if enabled else True)
 
 
 def _peak_term_fn(model, names, targets: dict[int, float], T0: float):
@@ -1021,7 +1006,7 @@ def fit(
     thetas = starts
     if n_adam > 0:
         states = jax.vmap(adam.init)(thetas)
-        bar = _Progress(n_adam, options.progress, "fit: adam")
+        bar = _progress(n_adam, options.progress, "fit: adam")
         done = 0
         while done < n_adam:
             thetas, states, vals = adam_chunk(thetas, states, jnp.asarray(done))
@@ -1068,7 +1053,7 @@ def fit(
         jnp.asarray(0), theta, lbfgs.init(theta), jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf),
         jnp.asarray(0), jnp.asarray(False),
     )
-    bar = _Progress(options.lbfgs_steps, options.progress, "fit: L-BFGS")
+    bar = _progress(options.lbfgs_steps, options.progress, "fit: L-BFGS")
     converged, steps = False, 0
     while steps < int(options.lbfgs_steps):
         carry = lbfgs_chunk((jnp.asarray(0),) + carry[1:])
@@ -1184,7 +1169,7 @@ def run_fit(args) -> str:
             )
     model = resolve_design_for(meas, design_arg)
     names = expand_params(model, getattr(args, "params", None))
-    opts = FitOptions(progress=sys.stderr.isatty())
+    opts = FitOptions(progress=True)  # a bar on a terminal, periodic lines otherwise; --quiet silences it
     runs, skipped = prepare_runs(model, meas, opts)
     res = fit(model, None, names, opts, runs=runs)
     res.skipped = skipped

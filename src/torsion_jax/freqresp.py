@@ -1,7 +1,7 @@
 """Frequency-domain model of the drive unit: the steady-state response PSD of the linear(ised) model.
 
 For a linear model M q̈ + D q̇ + C q = b T(t), driven by broadband motor-torque noise of one-sided PSD S_T, the
-steady-state response is exact in the frequency domain (PHYSICS.md §5):
+steady-state response is exact in the frequency domain (docs/physics.md §5):
 
     H(ω) = (C − ω² M + iω D)⁻¹ b,        S_y(f) = |s(ω) H_j(ω)|² S_T(f),
 
@@ -188,7 +188,7 @@ def linearized(model, motor_torque_Nm, rotor_speed_rpm=None):
 
     **Returns:** `(M, C_t, D_t)`, each (N, N) [SI]. Without nonlinear sections these are the model's M, C, D; with
     `[freewheel_law]`, `[backlash]` or `[mesh_variation]`, C_t = Gᵀ diag(∂F/∂δ) G and D_t = Gᵀ diag(∂F/∂δ̇) G at the
-    static deflections (PHYSICS.md §2). An extended model may define `model.linearized(motor_torque_Nm)`.
+    static deflections (docs/physics.md §2). An extended model may define `model.linearized(motor_torque_Nm)`.
     """
     if hasattr(model, "linearized") and not isinstance(model, DriveUnit):
         M, C, D = model.linearized(motor_torque_Nm)
@@ -274,19 +274,44 @@ def dynamic_stiffness(M, C, D, omega):
     return (C[None] - (omega**2)[:, None, None] * M[None]) + 1j * omega[:, None, None] * D[None]
 
 
-def _analytic_te_phasors(model, mesh: str, pinion_speed, n_harm: int):
-    """Transmission-error forcing (c + iωd)(−i a_h) of a linear mesh (`te_line_coefficients`), per harmonic."""
-    if mesh == "chain":
-        amps = jnp.atleast_1d(model.excitation.chain_polygon_m)
-    else:
-        amps = getattr(model.excitation, f"transmission_error_{mesh}_m")
-    z = getattr(model.teeth, _PINION[mesh][1])
-    c = getattr(model.stiffness, mesh)
-    d = getattr(model.damping, mesh)
-    a = jnp.zeros(n_harm).at[: min(n_harm, amps.shape[0])].set(amps[:n_harm])
-    A, B, _ = te_line_coefficients(c, d, a, jnp.ones(1))
-    w = jnp.arange(1, n_harm + 1) * z * pinion_speed
-    return A[:, 0] + 1j * w * B[:, 0]
+def known_tone_table(*, g, c, d, te_amps, n_harm, chain_polygon, order1_rel, motor_torque, e_rotor):
+    """The design's known order excitations as one tone table in the A + iωB form: the force phasor of line k at its
+    angular frequency ω_k is F_k = A_k + iω_k B_k on the DOFs. The one table behind the fit's lines (`tonal_forcing`
+    of a linear model) and the diagnosis's (`diagnosis.fdmodel.tone_table`, which adds its candidates' lines).
+
+    Lines, in order: rotor order 1 (`order1_forcing`), the static transmission error of mesh1 and of mesh2 at
+    harmonics h = 1 … n_harm[mesh] of its tooth order (`te_line_coefficients`; amplitudes beyond the design's list
+    are 0), the chain polygon at the chainring tooth order.
+
+    **Arguments** (keyword-only): `g`, `c`, `d`: dicts over `"mesh1"`, `"mesh2"`, `"chain"` of the coupling vector
+    (N,), the stiffness [N/m] and the damping [N s/m]; `te_amps`: dict over the two meshes of the design's TE
+    amplitudes (H_design,) [m]; `n_harm`: dict over the two meshes of the harmonics modelled; `chain_polygon` [m];
+    `order1_rel` [-]; `motor_torque` T_in [N m]; `e_rotor` (N,): the rotor's unit vector.
+
+    **Returns:** `(keys, A (n_k, N), B (n_k, N), te (n_k, 2))`: `keys` static, `1.0` for rotor order 1 and
+    `(mesh, h)` for the mesh and chain lines; `te` the TE phasors on (mesh1, mesh2) [m] (zero for other lines).
+    """
+    e_rotor = jnp.asarray(e_rotor).astype(jnp.complex128)
+    N = e_rotor.shape[0]
+    keys = [1.0]
+    A = [(order1_forcing(motor_torque, order1_rel) * e_rotor)[None]]
+    B = [jnp.zeros((1, N), dtype=jnp.complex128)]
+    te = [jnp.zeros((1, 2), dtype=jnp.complex128)]
+    for s_, mesh in enumerate(("mesh1", "mesh2")):
+        H = int(n_harm[mesh])
+        amps = jnp.atleast_1d(jnp.asarray(te_amps[mesh], dtype=jnp.float64))
+        a = jnp.zeros(H).at[: min(H, amps.shape[0])].set(amps[:H])
+        A_m, B_m, E_m = te_line_coefficients(c[mesh], d[mesh], a, g[mesh])
+        keys += [(mesh, h) for h in range(1, H + 1)]
+        A.append(A_m)
+        B.append(B_m)
+        te.append(jnp.zeros((H, 2), dtype=jnp.complex128).at[:, s_].set(E_m))
+    A_c, B_c, _ = te_line_coefficients(c["chain"], d["chain"], jnp.atleast_1d(chain_polygon), g["chain"])
+    keys.append(("chain", 1))
+    A.append(A_c)
+    B.append(B_c)
+    te.append(jnp.zeros((1, 2), dtype=jnp.complex128))
+    return keys, jnp.concatenate(A), jnp.concatenate(B), jnp.concatenate(te)
 
 
 def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics: int | None = None):
@@ -312,11 +337,31 @@ def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics
     rotor = _dof_index(model, "rotor")
     out = []
     e_rot = jnp.zeros(N, dtype=jnp.complex128).at[rotor].set(1.0)
-    out.append(("rotor order 1", w1 / TWO_PI, e_rot * order1_forcing(T, model.excitation.rotor_order1_torque_rel)))
     speeds = _pinion_speeds(model, w1)
     nonlinear = _has_nonlinear_sections(model)
+    if not nonlinear:
+        ex = model.excitation
+        n_harm = {m: (n_mesh_harmonics if n_mesh_harmonics is not None
+                      else getattr(ex, f"transmission_error_{m}_m").shape[0]) for m in ("mesh1", "mesh2")}
+        meshes = ("mesh1", "mesh2", "chain")
+        keys, A, B, _ = known_tone_table(
+            g={m: _coupling_vector(model, m) for m in meshes}, c={m: getattr(model.stiffness, m) for m in meshes},
+            d={m: getattr(model.damping, m) for m in meshes},
+            te_amps={m: getattr(ex, f"transmission_error_{m}_m") for m in ("mesh1", "mesh2")}, n_harm=n_harm,
+            chain_polygon=ex.chain_polygon_m, order1_rel=ex.rotor_order1_torque_rel, motor_torque=T, e_rotor=e_rot,
+        )
+        for k, key in enumerate(keys):
+            if key == 1.0:
+                name, w = "rotor order 1", w1
+            else:
+                mesh, h = key
+                name = f"{'chain' if mesh == 'chain' else mesh} x{h}"
+                w = h * getattr(model.teeth, _PINION[mesh][1]) * speeds[mesh]
+            out.append((name, w / TWO_PI, A[k] + 1j * w * B[k]))
+    else:
+        out.append(("rotor order 1", w1 / TWO_PI, e_rot * order1_forcing(T, model.excitation.rotor_order1_torque_rel)))
     delta0 = static_deflections(model, T) if nonlinear else None
-    for mesh in ("mesh1", "mesh2", "chain"):
+    for mesh in ("mesh1", "mesh2", "chain") if nonlinear else ():
         z = getattr(model.teeth, _PINION[mesh][1])
         if mesh == "chain":
             n_h = 1
@@ -327,11 +372,7 @@ def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics
         if n_mesh_harmonics is not None and mesh != "chain":
             n_h = n_mesh_harmonics
         g = _coupling_vector(model, mesh).astype(jnp.complex128)
-        if nonlinear:
-            Fh = _mesh_force_harmonics(model, mesh, delta0[ELEMENTS.index(mesh)], speeds[mesh], n_h)
-            Fh = -Fh  # restoring force −g F on the DOFs
-        else:
-            Fh = _analytic_te_phasors(model, mesh, speeds[mesh], n_h)
+        Fh = -_mesh_force_harmonics(model, mesh, delta0[ELEMENTS.index(mesh)], speeds[mesh], n_h)  # force −g F
         label = "chain x" if mesh == "chain" else f"{mesh} x"
         for h in range(n_h):
             out.append((f"{label}{h + 1}", (h + 1) * z * speeds[mesh] / TWO_PI, g * Fh[h]))
@@ -759,6 +800,7 @@ __all__ = [
     "static_deflections",
     "tangent_modes",
     "dynamic_stiffness",
+    "known_tone_table",
     "order1_forcing",
     "te_line_coefficients",
     "tonal_forcing",

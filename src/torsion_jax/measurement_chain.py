@@ -15,7 +15,7 @@ Welch estimate of a channel sees, in expectation, is
 These are **nuisance parameters**: they are fitted in every fit and every diagnosis step, reported as
 `measurement_chain` in `fit.json` and `diagnosis.json`, and never named as a cause of the drive unit. Without them a
 fit explains the sensor floor with the unit's parameters (a mode pulled into the band, a damping driven to zero) and
-a diagnosis names a false cause (PHYSICS §5 of the project docs: docs/fit.md).
+a diagnosis names a false cause (docs/fit.md, "The measurement chain").
 
 Parametrisation (all unconstrained, log space): `noise = (ln g, ln(f_c/B), ln n)`, neutral start
 `NOISE_START = (0, 0, ln 4)` — a 4th-order edge at B (order 4 is the middle of what current-controller and

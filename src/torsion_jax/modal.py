@@ -5,7 +5,7 @@ form): A = L⁻¹ C L⁻ᵀ, v = L⁻ᵀ y, so that the mode shapes are mass-nor
 (zero eigenvalues of the free chain; their number is a static property of the model) are dropped *before* the square
 root, so ω = √λ and every gradient through it stay NaN-free.
 
-Sensitivities, mass-normalised v_i (PHYSICS.md §1, Eq. 9 corrected):
+Sensitivities, mass-normalised v_i (docs/physics.md §1, Eq. 9 corrected):
 
     ∂(ω_i²)/∂p = v_iᵀ (∂C/∂p − ω_i² ∂M/∂p) v_i,        ∂ln f_i/∂ln p = p/(2 ω_i²) · ∂(ω_i²)/∂p.
 
@@ -211,7 +211,7 @@ def damped_modes(model, load_damping: float = 0.0):
 
 
 def modal_summary(model, load_damping: float = 0.0) -> dict:
-    """Everything `torsion-jax modes` reports, as plain Python data (the CONTRACT §3 `modes` object, less schema)."""
+    """Everything `torsion-jax modes` reports, as plain Python data (the `modes` object of docs/formats.md, less schema)."""
     m = modes(model)
     names = param_names(model, ("inertia", "stiffness"))
     sens = np.asarray(sensitivity_closed_form(model, names, m))

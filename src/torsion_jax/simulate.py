@@ -5,11 +5,11 @@ and their rates. The equations of motion are
 
     M q̈ = internal_forces(model, t, q, q̇, ctx) + T_m(t, φ_rotor) e_rotor + T_load(t, φ8, ω8) e_sprocket
 
-with the element chain of PHYSICS.md §1 (shafts, meshes with transmission error, freewheel, chain with polygon
+with the element chain of docs/physics.md §1 (shafts, meshes with transmission error, freewheel, chain with polygon
 effect; nonlinear laws of `model.elements` where their design sections are present), the motor torque
 `excitation.motor_torque` and the bench load:
 
-- steady run: the viscous load T_load = −b ω8, b = `drive_unit.load_damping(T_in, ω1)` (CONTRACT §1);
+- steady run: the viscous load T_load = −b ω8, b = `drive_unit.load_damping(T_in, ω1)` (docs/formats.md);
 - ramp-up: the load machine is speed controlled. It follows the reference ω8,ref(t) = ω1,ref(t)/G, rising linearly
   from the start to the end speed over the record, with T_load = −b(t) ω8 + J_eq α_ref − k_d (ω8 − ω8,ref) −
   k_p (φ8 − φ8,ref): a viscous part b(t) = T_in G/ω8,ref(t) that absorbs the mean motor torque, the acceleration

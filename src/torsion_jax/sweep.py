@@ -1,6 +1,6 @@
 """Batched design sweeps: eigenfrequencies, sensitivities and resonance margins of many designs at once.
 
-A sweep varies named parameters (`section.key`, CONTRACT §1) over ranges, samples designs (grid, random or
+A sweep varies named parameters (`section.key`, docs/formats.md) over ranges, samples designs (grid, random or
 Latin hypercube), and evaluates every design with one jit-compiled, vmapped function, chunk by chunk so memory stays
 bounded for any sweep size. Chunks are written as they finish and a rerun with the same arguments resumes.
 
@@ -64,7 +64,7 @@ from .model.orders import Order, excitation_orders, shaft_speed_ratios
 SCHEMA = "torsion-jax/sweep/1"
 TWO_PI = 2.0 * math.pi
 # Default speed range when no --rpm is given: a crank cadence of 30–120 rpm at the driveshaft (the pedal shaft of a
-# mid-mounted drive unit, PHYSICS.md §1), converted to rotor speed through the tooth numbers. A generic e-bike
+# mid-mounted drive unit, docs/physics.md §1), converted to rotor speed through the tooth numbers. A generic e-bike
 # range, not a property of any one unit; pass --rpm for the unit's real operating range.
 DEFAULT_CADENCE_RPM = (30.0, 120.0)
 SENS_PARAMS_8DOF: tuple[str, ...] = tuple(f"inertia.{d}" for d in DOFS) + tuple(f"stiffness.{e}" for e in ELEMENTS)
@@ -146,7 +146,7 @@ _RADIUS_PAIRS = (("pinion1", "wheel1"), ("pinion2", "wheel2"), ("chainring", "sp
 
 
 def parse_param_ranges(specs: Sequence[str], model, source: str = "--param") -> list[ParamRange]:
-    """Parse and validate all ranges: names unique; swept radii keep the teeth ratio within 2 % (CONTRACT §1)."""
+    """Parse and validate all ranges: names unique; swept radii keep the teeth ratio within 2 % (docs/formats.md)."""
     if not specs:
         raise InputError(f"{source}: no parameter given; expected at least one NAME=LO:HI.")
     ranges = [parse_param_range(s, model, source) for s in specs]
@@ -1088,7 +1088,7 @@ def _summary(ev: DesignEvaluator, ranges, samples, method, seed, rpm, columns, s
 
 
 def run_sweep(args) -> str:
-    """`torsion-jax sweep` (CONTRACT §3): validate, sweep chunk by chunk with a progress bar, write DIR."""
+    """`torsion-jax sweep` (docs/formats.md): validate, sweep chunk by chunk with a progress bar, write DIR."""
     from .design import load_design
 
     maybe_initialize_distributed()

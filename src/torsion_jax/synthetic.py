@@ -10,7 +10,7 @@ transient simulator (`simulate.simulate`, diffrax, nonlinear element laws of `mo
 - `truth.txt` (JSON): the hidden effects and their drawn sizes (the diagnosis never reads it; not named `*.json`, so
   that `torsion-jax diagnose FOLDER` does not take it for a sidecar).
 
-Realistic ranges (PHYSICS.md §2–3, drawn log-uniformly unless stated):
+Realistic ranges (docs/physics.md §2–3, drawn log-uniformly unless stated):
 
 | cause | location | size |
 | --- | --- | --- |

@@ -1,6 +1,6 @@
-"""Candidate causes (CONTRACT §3 vocabulary): each a model extension with its own parameters, as a mask on the flat
+"""Candidate causes (the cause vocabulary of docs/formats.md): each a model extension with its own parameters, as a mask on the flat
 parameter vector, a switch, and a grid of starting values (a spectral likelihood has almost no gradient when a model
-peak does not overlap the measured one, PHYSICS.md §5, so every candidate starts from the best point of a grid).
+peak does not overlap the measured one, docs/physics.md §5, so every candidate starts from the best point of a grid).
 """
 
 from __future__ import annotations

@@ -29,6 +29,7 @@ class Diagnosis:
     baseline_misfit_db: float
     final_misfit_db: float
     discrepancies: list = field(default_factory=list)
+    unexplained: list = field(default_factory=list)  # discrepancies the final model still shows
     timing: dict = field(default_factory=dict)
 
 

@@ -38,7 +38,7 @@ def _designate(freq, model, rpm, df):
 
 
 def find_discrepancies(model, infos, prob: lk.Problem, z_design) -> list[dict]:
-    """The discrepancy list of CONTRACT §3 (`diagnosis.json` → `discrepancies`)."""
+    """The discrepancy list of docs/formats.md (`diagnosis.json` → `discrepancies`)."""
     import jax.numpy as jnp
 
     S_all = lk.psd_all(jnp.asarray(z_design), prob)

@@ -2,7 +2,7 @@
 
 For every steady run of a campaign the diagnosis needs the *expected Welch estimate* of each measured channel under a
 model: the design model, or the design model extended by candidate causes. It is computed in the frequency domain,
-linearised at each run's static load (PHYSICS.md §5):
+linearised at each run's static load (docs/physics.md §5):
 
     S_y(f) = |q(ω) H_j1(ω)|² S_T(f)  +  Σ_k  |q(ω_k) H_j(ω_k) F_k|² / 2 · |W(f − f_k)|² / (f_s Σ w²)
 
@@ -31,7 +31,7 @@ that one compiled likelihood serves every candidate and every test case of the s
 | `freewheel_nonlinear_stiffness` | tangent stiffness k(T) = k0 (1 + |T|/T_s) at the run's freewheel torque (the `exponential` law of model.elements) |
 | `bearing_compliance` | lateral bearing stiffness k_b per gear of the stage, condensed exactly into the mesh |
 
-The bearing model is the lumped eMBD extension (PHYSICS.md §3) reduced to the line of action: pinion and wheel
+The bearing model is the lumped eMBD extension (docs/physics.md §3) reduced to the line of action: pinion and wheel
 centres move along n on bearings k_b with lateral masses m = 2J/r² (a disc's mass from its inertia and pitch radius,
 or the design's bearing masses); eliminating the two lateral DOFs exactly gives the frequency-dependent mesh stiffness
 c_eff(ω) = 1 / (1/(c + iωd) + 1/z_p(ω) + 1/z_g(ω)), z = k_b − ω² m + iω d_b, d_b = 2 ζ_b √(k_b m) (k_b and ζ_b
@@ -56,8 +56,7 @@ from .. import measurement_chain as _mc
 from ..freqresp import (
     angle_structure,
     dynamic_stiffness,
-    order1_forcing,
-    te_line_coefficients,
+    known_tone_table,
     windowed_line_psd_uniform,
 )
 from ..model.drive_unit import (
@@ -357,29 +356,22 @@ def tone_table(theta: Theta, ctx: Context, c, d, run: RunData, G, loads):
     the static deflection) coherently at the same order; `run_psd` adds the coupling of the lines through the
     varying stiffness (`_msv_coupled_forces`)."""
     T_in = run.motor_torque
-    orders, A, B, te = [], [], [], []
-    z8 = jnp.zeros(8, dtype=jnp.complex128)
-    e_rotor = z8.at[0].set(1.0)
-    orders.append(1.0)
-    A.append((order1_forcing(T_in, ctx.order1_rel) * e_rotor)[None])
-    B.append(z8[None])
-    te.append(jnp.zeros((1, 2), dtype=jnp.complex128))
-    for s, (mesh, tev, z) in enumerate((("mesh1", ctx.te1, ctx.z_p1), ("mesh2", ctx.te2, ctx.z_p2))):
+    e_rotor = jnp.zeros(8, dtype=jnp.complex128).at[0].set(1.0)
+    el = {"mesh1": MESH_ELEMENT["mesh1"], "mesh2": MESH_ELEMENT["mesh2"], "chain": 6}
+    n_harm = {m: max(int(tev.shape[0]), ctx.n_mesh_harmonics[s]) for s, (m, tev) in
+              enumerate((("mesh1", ctx.te1), ("mesh2", ctx.te2)))}
+    keys, A0, B0, te0 = known_tone_table(
+        g={m: G[e] for m, e in el.items()}, c={m: c[e] for m, e in el.items()}, d={m: d[e] for m, e in el.items()},
+        te_amps={"mesh1": ctx.te1, "mesh2": ctx.te2}, n_harm=n_harm, chain_polygon=ctx.chain_polygon,
+        order1_rel=ctx.order1_rel, motor_torque=T_in, e_rotor=e_rotor,
+    )
+    # the candidate mesh-stiffness variation: −α_h F0 g at each harmonic of its mesh, coherent with the TE line
+    for s, mesh in enumerate(MESHES):
         e = MESH_ELEMENT[mesh]
-        H = max(int(tev.shape[0]), ctx.n_mesh_harmonics[s])
-        g = G[e] + 0j
-        alphas = msv_harmonics(theta.msv[s], H)
-        a_te = jnp.zeros(H).at[: tev.shape[0]].set(tev)  # (H,)
-        orders += [(mesh, h) for h in range(1, H + 1)]
-        A_te, B_te, E_te = te_line_coefficients(c[e], d[e], a_te, g)
-        A.append(A_te - g[None, :] * (alphas * loads[e])[:, None])
-        B.append(B_te)
-        te.append(jnp.zeros((H, 2), dtype=jnp.complex128).at[:, s].set(E_te))
-    orders.append(("chain", 1))
-    A_c, B_c, _ = te_line_coefficients(c[6], d[6], jnp.atleast_1d(ctx.chain_polygon), G[6])
-    A.append(A_c)
-    B.append(B_c)
-    te.append(jnp.zeros((1, 2), dtype=jnp.complex128))
+        rows = np.asarray([k for k, key in enumerate(keys) if isinstance(key, tuple) and key[0] == mesh])
+        alphas = msv_harmonics(theta.msv[s], rows.size)
+        A0 = A0.at[rows].add(-(G[e] + 0j)[None, :] * (alphas * loads[e])[:, None])
+    orders, A, B, te = list(keys), [A0], [B0], [te0]
     n_e = len(ctx.emag)
     if n_e:
         amp = (theta.ripple[:, 0] + 1j * theta.ripple[:, 1]) * ctx.noise_rms

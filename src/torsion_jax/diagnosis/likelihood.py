@@ -181,7 +181,7 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
         z = jnp.where(mask > 0, z0 + u, z0)
         return (nll(z, prob, weights) - ref) / scale
 
-    # Adam with clipped gradients (STYLE.md "to start"): one value-and-gradient per step keeps the compiled
+    # Adam with clipped gradients: one value-and-gradient per step keeps the compiled
     # program small; the start comes from the candidate's grid, so a short run refines a good basin.
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(ADAM_LR))
     u0 = jnp.zeros_like(z0)
@@ -223,7 +223,8 @@ def fit_batch(z0s, masks, prob: Problem, weights_batch: tuple, steps: int = FIT_
 
 @eqx.filter_jit
 def psd_all(z, prob: Problem):
-    """Model PSD of every run (tuple of (n_f, n_ch)), floors excluded."""
+    """Model PSD of every run (tuple of (n_f, n_ch)): the sensor floors of the measurement chain included, the
+    numerical floors of the log likelihood excluded."""
     out = [None] * len(prob.runs)
     for g, idx in enumerate(prob.group_index):
         S = _group_psd(z, prob, g)

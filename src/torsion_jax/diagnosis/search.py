@@ -280,7 +280,7 @@ def _dispersion_mad(z, prob: lk.Problem, weights: tuple) -> float:
 
 
 def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_orders) -> dict:
-    """The candidate's fitted parameters in physical units (CONTRACT: `parameters`)."""
+    """The candidate's fitted parameters in physical units (`parameters` in docs/formats.md)."""
     from ..model.drive_unit import get_param
 
     if cand.cause == "parameter_error":

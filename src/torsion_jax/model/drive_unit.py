@@ -18,7 +18,7 @@ Every element acts between two neighbouring DOFs with a deflection that is linea
 | chain | 7–8 | r7 e7 − r8 e8 |
 
 With G the (7, 8) matrix of the rows g_e: `C = Gᵀ diag(c) G`, `D = Gᵀ diag(d) G`, `M = diag(J)`. This is the element
-rule of PHYSICS.md §1; it replaces the printed Eqs. 4–5, whose typos it corrects by construction.
+rule of docs/physics.md §1; it replaces the printed Eqs. 4–5, whose typos it corrects by construction.
 """
 
 from __future__ import annotations

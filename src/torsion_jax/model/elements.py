@@ -2,7 +2,7 @@
 
 Every law is a pure JAX function, smooth in its arguments (so adaptive solvers and gradients work), and converges to
 its sharp law as its regularisation width goes to zero. The nonlinear elements are switched on per element by optional
-design sections (PHYSICS.md §2); a design without them gives the linear element of the 8-DOF model:
+design sections (docs/physics.md §2); a design without them gives the linear element of the 8-DOF model:
 
 | section | field of `DriveUnit` | law |
 | --- | --- | --- |
@@ -14,7 +14,7 @@ design sections (PHYSICS.md §2); a design without them gives the linear element
 The frequency-domain linearisation uses the tangents: `mesh_tangent`, `shaft_tangent` (∂F/∂δ at δ̇ = 0).
 The transient uses `mesh_force` and `shaft_torque`.
 
-Sign conventions (unfolded coordinates, PHYSICS.md §1): an element's deflection δ is positive when its driving side
+Sign conventions (unfolded coordinates, docs/physics.md §1): an element's deflection δ is positive when its driving side
 leads; its force F > 0 then puts −r_a F on the driving DOF and +r_b F on the driven DOF.
 
 References: Modelica Standard Library `Mechanics.Rotational.Components.ElastoBacklash` and `FreeWheel`;

@@ -1,4 +1,4 @@
-"""The lumped eMBD extension (paper §2.8 steps c–f, §3.3; PHYSICS.md §3): gear-centre lateral DOFs on radial bearings,
+"""The lumped eMBD extension (paper §2.8 steps c–f, §3.3; docs/physics.md §3): gear-centre lateral DOFs on radial bearings,
 bearing seats on ground, on a stiff test-rig plate or on a flexible housing (Craig–Bampton bodies).
 
 **Coordinates.** The full coordinate vector is
@@ -10,7 +10,7 @@ The gear centres are `pinion1, wheel1` (stage `mesh1`) and `pinion2, wheel2` (st
 `bearings.directions = 1` each centre moves along its stage's line of action n (one DOF `<gear>_loa` [m]); with
 `directions = 2` in both in-plane directions of the housing frame (`<gear>_x`, `<gear>_y` [m]).
 
-**Mesh.** δ = hᵀz − e(φ_p), h = g + [n on the pinion's lateral DOFs, −n on the wheel's]: in PHYSICS.md §3's form
+**Mesh.** δ = hᵀz − e(φ_p), h = g + [n on the pinion's lateral DOFs, −n on the wheel's]: in docs/physics.md §3's form
 h = [n_x, n_y, r_p, −n_x, −n_y, −r_g] for q = [x_p, y_p, θ_p, x_g, y_g, θ_g]. The mesh stiffness matrix is c h hᵀ.
 
 **Bearings.** Each gear centre sits on its shaft's bearings, lumped into one radial spring–damper k_b, d_b between
@@ -73,7 +73,7 @@ BODY_KINDS: tuple[str, ...] = ("test_rig", "housing")
 RIGIDABLE: tuple[str, ...] = ("rotorshaft", "intermediate_shaft", "freewheel", "driveshaft")
 
 # Package defaults for a design without a [bearings] section (used by the model ladder, flagged in its output):
-# a ball bearing's radial stiffness is 1e7–1e8 N/m (PHYSICS.md §3); the geometric middle is taken. The lateral mass of
+# a ball bearing's radial stiffness is 1e7–1e8 N/m (docs/physics.md §3); the geometric middle is taken. The lateral mass of
 # a gear centre defaults to that of a solid disc of the gear's inertia and pitch radius, m = 2 J / r².
 DEFAULT_BEARING_STIFFNESS = 3.0e7
 DEFAULT_BEARING_DAMPING_RATIO = 0.02

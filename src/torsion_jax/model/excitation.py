@@ -1,4 +1,4 @@
-"""Known excitations of the drive unit (design section `[excitation]`, PHYSICS.md §1) and motor torque ripple.
+"""Known excitations of the drive unit (design section `[excitation]`, docs/physics.md §1) and motor torque ripple.
 
 - Motor torque: T_m(t, φ₁) = T_in + n(t) + ρ₁ T_in sin(φ₁) + T_ripple(φ₁), with n(t) the broadband motor torque noise,
   ρ₁ = `rotor_order1_torque_rel` and T_ripple of `[torque_ripple]` (`elements.ripple_torque`).

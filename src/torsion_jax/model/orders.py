@@ -1,4 +1,4 @@
-"""Excitation orders of the drive unit, relative to the rotor speed (PHYSICS.md §1–2).
+"""Excitation orders of the drive unit, relative to the rotor speed (docs/physics.md §1–2).
 
 An order k means a line at k · f_rotor, f_rotor = rotor speed [rev/s]. Speeds follow the tooth numbers exactly:
 pinion1 turns with the rotor, wheel1/pinion2 at z_p1/z_w1, wheel2/driveshaft/chainring at (z_p1/z_w1)(z_p2/z_w2).

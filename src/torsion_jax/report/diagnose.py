@@ -112,10 +112,33 @@ def write_report(d, obj: dict, out: Path) -> None:
         L.append(f"| {f['cause']} | {f['location']} | {f['gain_db']:.2f} | {f['statistic']:.1f} | {f['threshold']:.1f} | "
                  f"{f['n_params']} | {'yes' if f['significant'] else 'no'} | {par} |")
     L += ["", "## Accepted causes, in order", ""]
+    unexplained = obj.get("unexplained", [])
     if not obj["accepted"]:
-        L.append("None: no candidate gains significantly; the design model explains the campaign.")
+        L.append("None: no candidate gains significantly" + (
+            "; the design model explains the campaign." if not unexplained else
+            "; what the model misses is listed below as not explained."))
     for k, a in enumerate(obj["accepted"], 1):
         L.append(f"{k}. `{a['cause']}` at `{a['location']}`: gain {a['gain_db']:.2f} dB — {a['parameters']}")
+    L += ["", "## Not explained (final model vs measurement, same detector as the discrepancies)", ""]
+    if not unexplained:
+        L.append("Nothing: the final model leaves no discrepancy beyond the detector's thresholds.")
+    else:
+        L += ["| measurement | channel | kind | Hz | designation | size dB |", "| --- | --- | --- | --- | --- | --- |"]
+        for x in unexplained:
+            L.append(f"| {x['measurement']} | {x['channel']} | {x['kind']} | {_fmt(x.get('frequency_hz'))} | "
+                     f"{x.get('designation', '')} | {_fmt(x.get('size_db'))} |")
+    chain = obj.get("measurement_chain", {})
+    if chain:
+        ex = obj.get("excitation_nuisance", {})
+        L += ["", "## Measurement chain (nuisance parameters, fitted in every step; never causes)", ""]
+        if ex:
+            L.append(f"Motor noise ×{ex['noise_level_factor']:.3f} of the design's level, upper edge at "
+                     f"{ex['noise_corner_hz']:.0f} Hz, order {ex['noise_order']:.2f}.")
+            L.append("")
+        L += ["| measurement | channel | sensor floor [unit²/Hz] | dB |", "| --- | --- | --- | --- |"]
+        for run, chans in chain.items():
+            for ch, v in chans.items():
+                L.append(f"| {run} | {ch} | {v['noise_floor']:.3g} | {v['noise_floor_db']:.1f} |")
     for title, z, prob in (("design model", d.search.z_design, d.problem),
                            ("final model", d.search.z_final, _final_problem(d))):
         rows = _table7_rows(d, z, prob)
