@@ -114,10 +114,11 @@ def mean_rotor_speed(meas, model) -> float:
     return float(meas.rotor_speed_rpm) * math.pi / 30.0
 
 
-# The analysis band ends this far beyond the design's noise bandwidth (at most 0.45 fs): far enough to see the
-# sensor floor where the unit's response has died out and the excitation's edge (the measurement chain), not so far
-# that the extra bins, which hold only those nuisances, dominate the campaign's cost.
-BAND_BEYOND_NOISE = 1.2
+# The analysis band ends at this fraction of the sample rate, beyond the design's noise bandwidth, as the fit's does:
+# the sensor floor shows where the unit's response has died out, and the excitation's edge is told apart from the
+# floor only where the response keeps falling below it (a band ending at 1.2 × the noise bandwidth let a golden
+# sample's rotor floor take the edge's place, 20 dB too high).
+BAND_TOP_FS = 0.45
 
 
 def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None = None, f_hi: float | None = None,
@@ -137,8 +138,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
     k_eff, c_bins, K = window_statistics(L, n)
     df = fs / L
     lo = max(4.0 * df, 8.0) if f_lo is None else f_lo
-    bw = float(model.excitation.noise_bandwidth_hz)
-    hi = min(BAND_BEYOND_NOISE * bw, 0.45 * fs) if f_hi is None else f_hi
+    hi = BAND_TOP_FS * fs if f_hi is None else f_hi
     skipped = []
     names, dofs, qs, Ps = [], [], [], []
     f_all = None
