@@ -1,6 +1,7 @@
 """`torsion-jax modes`: the CONTRACT §3 JSON object, the table, and exit status 2 with one line for bad design files."""
 
 import hashlib
+import os
 import json
 
 import numpy as np
@@ -127,3 +128,40 @@ def test_usage_error_exit_2(capsys):
         main(["modes"])
     assert exc.value.code == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_modes_imports_neither_diffrax_nor_matplotlib(tmp_path):
+    """`torsion-jax modes` in a fresh interpreter, as the program (persistent cache on, in a temporary folder)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.argv = ['torsion-jax', 'modes', 'rdu1']\n"
+        "from torsion_jax.cli import main\n"
+        "rc = main()\n"
+        "heavy = sorted(m for m in ('diffrax', 'matplotlib', 'optax', 'lineax') if m in sys.modules)\n"
+        "print('HEAVY', heavy, rc)\n"
+    )
+    env = dict(os.environ, TORSION_JAX_CACHE_DIR=str(tmp_path / "jax"))
+    env.pop("TORSION_JAX_NO_CACHE", None)
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "HEAVY [] 0" in res.stdout
+    assert "RDU-1: 7 elastic modes" in res.stdout
+    assert any((tmp_path / "jax").iterdir())  # the compiled programs went to the persistent cache
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    from torsion_jax.jaxcache import cache_dir
+
+    monkeypatch.delenv("TORSION_JAX_CACHE_DIR", raising=False)
+    monkeypatch.delenv("TORSION_JAX_NO_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache_dir() == tmp_path / "torsion-jax" / "jax"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_dir() == tmp_path / "home" / ".cache" / "torsion-jax" / "jax"
+    monkeypatch.setenv("TORSION_JAX_CACHE_DIR", str(tmp_path / "elsewhere"))
+    assert cache_dir() == tmp_path / "elsewhere"
+    monkeypatch.setenv("TORSION_JAX_NO_CACHE", "1")
+    assert cache_dir() is None

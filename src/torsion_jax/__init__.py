@@ -1,74 +1,102 @@
 """torsion-jax: structural dynamics of e-bike drive units — model, simulate, compare, fit, diagnose.
 
 float64 is switched on at import (`jax_enable_x64`): every array in the package is double precision.
+
+The public API below is re-exported explicitly, name by name, but each submodule is imported on first use (PEP 562
+`__getattr__`): `import torsion_jax` costs JAX and nothing else, so the CLI's `modes` never imports diffrax or the
+plotting stack. `from torsion_jax import simulate_like` works as before.
 """
+
+import importlib as _importlib
 
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from .design import bundled_path as bundled_path  # noqa: E402
-from .design import load_design as load_design  # noqa: E402
-from .errors import InputError as InputError  # noqa: E402
-from .modal import Modes as Modes  # noqa: E402
-from .modal import damped_modes as damped_modes  # noqa: E402
-from .modal import energy_fractions as energy_fractions  # noqa: E402
-from .modal import frequencies_hz as frequencies_hz  # noqa: E402
-from .modal import modal_summary as modal_summary  # noqa: E402
-from .modal import modes as modes  # noqa: E402
-from .modal import sensitivity_autodiff as sensitivity_autodiff  # noqa: E402
-from .modal import sensitivity_closed_form as sensitivity_closed_form  # noqa: E402
-from .model.drive_unit import DOFS as DOFS  # noqa: E402
-from .model.drive_unit import ELEMENTS as ELEMENTS  # noqa: E402
-from .model.drive_unit import DriveUnit as DriveUnit  # noqa: E402
-from .model.drive_unit import damping_matrix as damping_matrix  # noqa: E402
-from .model.drive_unit import gear_ratio as gear_ratio  # noqa: E402
-from .model.drive_unit import get_param as get_param  # noqa: E402
-from .model.drive_unit import load_damping as load_damping  # noqa: E402
-from .model.drive_unit import mass_matrix as mass_matrix  # noqa: E402
-from .model.drive_unit import model_matrices as model_matrices  # noqa: E402
-from .model.drive_unit import param_names as param_names  # noqa: E402
-from .model.drive_unit import set_params as set_params  # noqa: E402
-from .model.drive_unit import stiffness_matrix as stiffness_matrix  # noqa: E402
+# public name -> (submodule, attribute)
+_EXPORTS = {
+    "bundled_path": (".design", "bundled_path"),
+    "load_design": (".design", "load_design"),
+    "InputError": (".errors", "InputError"),
+    "Modes": (".modal", "Modes"),
+    "damped_modes": (".modal", "damped_modes"),
+    "energy_fractions": (".modal", "energy_fractions"),
+    "frequencies_hz": (".modal", "frequencies_hz"),
+    "modal_summary": (".modal", "modal_summary"),
+    "modes": (".modal", "modes"),
+    "sensitivity_autodiff": (".modal", "sensitivity_autodiff"),
+    "sensitivity_closed_form": (".modal", "sensitivity_closed_form"),
+    "DOFS": (".model.drive_unit", "DOFS"),
+    "ELEMENTS": (".model.drive_unit", "ELEMENTS"),
+    "DriveUnit": (".model.drive_unit", "DriveUnit"),
+    "damping_matrix": (".model.drive_unit", "damping_matrix"),
+    "gear_ratio": (".model.drive_unit", "gear_ratio"),
+    "get_param": (".model.drive_unit", "get_param"),
+    "load_damping": (".model.drive_unit", "load_damping"),
+    "mass_matrix": (".model.drive_unit", "mass_matrix"),
+    "model_matrices": (".model.drive_unit", "model_matrices"),
+    "param_names": (".model.drive_unit", "param_names"),
+    "set_params": (".model.drive_unit", "set_params"),
+    "stiffness_matrix": (".model.drive_unit", "stiffness_matrix"),
+    "batched_modes": (".batched", "batched_modes"),
+    "batched_modes_with_shapes": (".batched", "batched_modes_with_shapes"),
+    "CraigBamptonBody": (".craig_bampton", "CraigBamptonBody"),
+    "Channel": (".measurement", "Channel"),
+    "Measurement": (".measurement", "Measurement"),
+    "read_measurement": (".measurement", "read_measurement"),
+    "resolve_design_for": (".measurement", "resolve_design_for"),
+    "sidecar_design": (".measurement", "sidecar_design"),
+    "write_measurement": (".measurement", "write_measurement"),
+    "ExtendedDriveUnit": (".model.embd", "ExtendedDriveUnit"),
+    "bearing_compliance_model": (".model.embd", "bearing_compliance_model"),
+    "build_extended": (".model.embd", "build_extended"),
+    "excitation_orders": (".model.orders", "excitation_orders"),
+    "SimulationError": (".simulate", "SimulationError"),
+    "simulate_like": (".simulate", "simulate_like"),
+    "solve": (".simulate", "solve"),
+    "solve_batch": (".simulate", "solve_batch"),
+    "static_equilibrium": (".simulate", "static_equilibrium"),
+    "Peak": (".spectra", "Peak"),
+    "campbell": (".spectra", "campbell"),
+    "default_nperseg": (".spectra", "default_nperseg"),
+    "designate": (".spectra", "designate"),
+    "find_peaks": (".spectra", "find_peaks"),
+    "model_lines": (".spectra", "model_lines"),
+    "order_spectrum": (".spectra", "order_spectrum"),
+    "pick_peaks": (".spectra", "pick_peaks"),
+    "spectrogram": (".spectra", "spectrogram"),
+    "table7": (".spectra", "table7"),
+    "welch": (".spectra", "welch"),
+    "ParamRange": (".sweep", "ParamRange"),
+    "margin_improvements": (".sweep", "margin_improvements"),
+    "parse_param_ranges": (".sweep", "parse_param_ranges"),
+    "read_sweep": (".sweep", "read_table"),
+    "resonance_margins": (".sweep", "resonance_margins"),
+    "design_sweep": (".sweep", "sweep"),
+    "Distribution": (".tolerance", "Distribution"),
+    "load_tolerances": (".tolerance", "load_tolerances"),
+    "sobol_indices": (".tolerance", "sobol_indices"),
+    "tolerance_study": (".tolerance", "tolerance_study"),
+}
 
-from .batched import batched_modes as batched_modes  # noqa: E402
-from .batched import batched_modes_with_shapes as batched_modes_with_shapes  # noqa: E402
-from .craig_bampton import CraigBamptonBody as CraigBamptonBody  # noqa: E402
-from .measurement import Channel as Channel  # noqa: E402
-from .measurement import Measurement as Measurement  # noqa: E402
-from .measurement import read_measurement as read_measurement  # noqa: E402
-from .measurement import resolve_design_for as resolve_design_for  # noqa: E402
-from .measurement import sidecar_design as sidecar_design  # noqa: E402
-from .measurement import write_measurement as write_measurement  # noqa: E402
-from .model.embd import ExtendedDriveUnit as ExtendedDriveUnit  # noqa: E402
-from .model.embd import bearing_compliance_model as bearing_compliance_model  # noqa: E402
-from .model.embd import build_extended as build_extended  # noqa: E402
-from .model.orders import excitation_orders as excitation_orders  # noqa: E402
-from .simulate import SimulationError as SimulationError  # noqa: E402
-from .simulate import simulate_like as simulate_like  # noqa: E402
-from .simulate import solve as solve  # noqa: E402
-from .simulate import solve_batch as solve_batch  # noqa: E402
-from .simulate import static_equilibrium as static_equilibrium  # noqa: E402
-from .spectra import Peak as Peak  # noqa: E402
-from .spectra import campbell as campbell  # noqa: E402
-from .spectra import default_nperseg as default_nperseg  # noqa: E402
-from .spectra import designate as designate  # noqa: E402
-from .spectra import find_peaks as find_peaks  # noqa: E402
-from .spectra import model_lines as model_lines  # noqa: E402
-from .spectra import order_spectrum as order_spectrum  # noqa: E402
-from .spectra import pick_peaks as pick_peaks  # noqa: E402
-from .spectra import spectrogram as spectrogram  # noqa: E402
-from .spectra import table7 as table7  # noqa: E402
-from .spectra import welch as welch  # noqa: E402
-from .sweep import ParamRange as ParamRange  # noqa: E402
-from .sweep import margin_improvements as margin_improvements  # noqa: E402
-from .sweep import parse_param_ranges as parse_param_ranges  # noqa: E402
-from .sweep import read_table as read_sweep  # noqa: E402
-from .sweep import resonance_margins as resonance_margins  # noqa: E402
-from .sweep import sweep as design_sweep  # noqa: E402
-from .tolerance import Distribution as Distribution  # noqa: E402
-from .tolerance import load_tolerances as load_tolerances  # noqa: E402
-from .tolerance import sobol_indices as sobol_indices  # noqa: E402
-from .tolerance import tolerance_study as tolerance_study  # noqa: E402
-
+__all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    if name not in _EXPORTS:
+        # a submodule (`tj.sweep.SweepConfig`), as an eager package import used to leave them all as attributes
+        try:
+            return _importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module 'torsion_jax' has no attribute {name!r}") from None
+    mod, attr = _EXPORTS[name]
+    value = getattr(_importlib.import_module(mod, __name__), attr)
+    globals()[name] = value  # later look-ups skip __getattr__
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -1,7 +1,9 @@
 """The `torsion-jax` command line (CONTRACT §3). Thin: parse, call the library, print.
 
 Exit status: 0 done; 2 bad input or usage (one sentence on stderr, no traceback); 1 internal failure.
-Set `TORSION_JAX_DEBUG=1` to see the traceback of an internal failure.
+Set `TORSION_JAX_DEBUG=1` to see the traceback of an internal failure. Run as the program, it uses JAX's persistent
+compilation cache (`jaxcache`; `TORSION_JAX_NO_CACHE=1` switches it off). Every command imports what it needs inside its
+handler, so `modes` loads neither diffrax nor matplotlib.
 """
 
 from __future__ import annotations
@@ -179,6 +181,10 @@ def expand_measurement_args(items: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # the program itself; calls with explicit arguments (tests, scripts) leave JAX's config alone
+        from .jaxcache import enable_persistent_cache
+
+        enable_persistent_cache()
     args = build_parser().parse_args(argv)
     handler = globals()[f"_cmd_{args.command}"]
     try:
