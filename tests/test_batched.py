@@ -203,3 +203,25 @@ def test_ill_conditioned_designs_against_high_precision(rdu1_arrays):
     assert min(d[3][0] / d[3][6] for d in designs) < 1e-5
     for Ji, ri, ki, fi in designs:
         np.testing.assert_allclose(fi, _reference_frequencies_60_digits(Ji, ri, ki), rtol=1e-9)
+
+
+def test_sensitivities_without_eigenvectors_equal_the_vector_path(rdu1_arrays, random_designs, batched_result):
+    """`batched_modes` forms no eigenvectors (squared components from the adjugate); it must give the numbers of the
+    eigenvector path (`batched_modes_with_shapes`), also on designs spread ×/÷ 100, and keep both sum rules."""
+    f, s = (np.asarray(x) for x in tb.batched_modes(*random_designs))
+    fv, sv, _ = batched_result
+    np.testing.assert_allclose(f, fv, rtol=1e-14)
+    np.testing.assert_allclose(s, sv, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(s[:, :, 8:].sum(-1), 0.5, atol=1e-13)
+    np.testing.assert_allclose(s[:, :, :8].sum(-1), -0.5, atol=1e-13)
+    J, r, k = rdu1_arrays
+    rng = np.random.default_rng(5)
+    Jb = J * np.exp(rng.uniform(-1, 1, (200, 8)) * np.log(100.0))
+    kb = k * np.exp(rng.uniform(-1, 1, (200, 7)) * np.log(100.0))
+    rb = r * np.exp(rng.uniform(-1, 1, (200, 6)) * np.log(2.0))
+    f, s = (np.asarray(x) for x in tb.batched_modes(Jb, rb, kb))
+    fv, sv, _ = (np.asarray(x) for x in tb.batched_modes_with_shapes(Jb, rb, kb))
+    np.testing.assert_allclose(f, fv, rtol=1e-14)
+    np.testing.assert_allclose(s, sv, rtol=0, atol=1e-9)
+    assert np.all(s[:, :, 8:] >= 0) and np.all(s[:, :, :8] <= 0)
+    np.testing.assert_allclose(s[:, :, :8].sum(-1), -0.5, atol=1e-13)

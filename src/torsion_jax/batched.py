@@ -234,9 +234,28 @@ def _qr_sweep(d, e, m):
             z = -s * e[k + 1]  # the bulge chased down the band
             e[k + 1] = c * e[k + 1]
             x = e[k]
-        # materialise the rotation's results: without it XLA's fusion duplicates the whole dependency chain
-        d[k], d[k + 1], e[k], x, z = jax.lax.optimization_barrier((d[k], d[k + 1], e[k], x, z))
+        # Materialise the rotation's results as one (5, B) array: XLA:CPU gives every separate output its own fusion,
+        # each re-reading the whole chain of cheap producers since the last materialised value (≈30 arrays per
+        # output, measured in the optimised HLO); stacked, a rotation is one kernel that reads 6 arrays.
+        st = jax.lax.optimization_barrier(jnp.stack([d[k], d[k + 1], e[k], x, z]))
+        d[k], d[k + 1], e[k], x, z = st[0], st[1], st[2], st[3], st[4]
     return d, e
+
+
+# Knuth's optimal 16-comparator sorting network for 7 keys (TAOCP vol. 3, §5.3.4): elementwise min/max over the
+# designs, no data-dependent control flow; XLA's generic sort of a (7, B) array costs ~4x the whole QR sweep schedule.
+_SORT7 = ((0, 6), (2, 3), (4, 5), (0, 2), (1, 4), (3, 6), (0, 1), (2, 5), (3, 4), (1, 2), (4, 6), (2, 3), (4, 5),
+          (1, 2), (3, 4), (5, 6))
+
+
+def _sort_rows(xs):
+    """Ascending sort of a list of n ≤ 7 (B,) arrays, row-wise per design, by the network `_SORT7`."""
+    xs = list(xs)
+    if len(xs) != 7:
+        return list(jnp.sort(jnp.stack(xs), axis=0))
+    for i, j in _SORT7:
+        xs[i], xs[j] = jnp.minimum(xs[i], xs[j]), jnp.maximum(xs[i], xs[j])
+    return xs
 
 
 def _eigenvalues_qr(a, b):
@@ -254,7 +273,7 @@ def _eigenvalues_qr(a, b):
         dd, ee = jax.lax.fori_loop(0, _QR_SWEEPS.get(m, 3), body, (tuple(d[: m + 1]), tuple(e[:m])))
         d[: m + 1], e[:m] = list(dd), list(ee)
         ok = ok & (e[m - 1] * e[m - 1] <= _QR_TOL * jnp.abs(d[m - 1] - d[m]) * jnp.abs(d[m]))
-    x = jnp.sort(jnp.stack(d), axis=0)
+    x = jnp.stack(_sort_rows(d))
     return x, ok & jnp.all(x > 0, axis=0)
 
 
@@ -321,8 +340,9 @@ def _element_matrix_soa_scaled(inertia, radius, stiffness):
     return a, b
 
 
-def _batched_fast_soa(inertia, radius, stiffness):
-    """The fast path on (·, B) arrays: returns freq_hz (m, B), w (n, m, B), v (8, m, B), converged (B,)."""
+def _eigenvalues_fast_soa(inertia, radius, stiffness):
+    """Scaled element-space tridiagonal and its eigenvalues: (a, b, scale, ga, gb, sk) of `_element_matrix_soa`, the
+    eigenvalues x (m, B) of the scaled form, ascending, and the converged flag (B,)."""
     a, b, scale, ga, gb, sk = _element_matrix_soa(inertia, radius, stiffness)
     xq, ok = _eigenvalues_qr(a, b)
 
@@ -331,6 +351,12 @@ def _batched_fast_soa(inertia, radius, stiffness):
         return x, conv
 
     x, converged = jax.lax.cond(jnp.all(ok), lambda _: (xq, ok), robust, None)
+    return (a, b, scale, ga, gb, sk), x, converged
+
+
+def _batched_fast_soa(inertia, radius, stiffness):
+    """The fast path on (·, B) arrays: returns freq_hz (m, B), w (n, m, B), v (8, m, B), converged (B,)."""
+    (a, b, scale, ga, gb, sk), x, converged = _eigenvalues_fast_soa(inertia, radius, stiffness)
     w = _adjugate_vectors(a, b, x)  # w: (element, mode, B)
     omega = jnp.sqrt(x * scale[None])
     s = sk[:, None, :] * w  # K^½ w
@@ -345,6 +371,76 @@ def _batched_fast_soa(inertia, radius, stiffness):
         big = jnp.where(jnp.abs(v[j]) > jnp.abs(big), v[j], big)
     sign = jax.lax.optimization_barrier(jnp.where(big < 0, -1.0, 1.0))  # the same sign for w and v
     return omega / TWO_PI, w * sign[None], v * sign[None], converged
+
+
+def _sens_from_adjugate(inertia, a, b, x, scale, ga, gb, sk):
+    """Eigenfrequencies (m, B) [Hz] and sensitivities (15, m, B) without eigenvectors: from the diagonal and first
+    off-diagonal of adj(T − λ I) (T the scaled tridiagonal), which for a simple eigenvalue λ is c · w wᵀ with
+    c = Π_{i≠k}(λ_i − λ) = trace adj:
+
+        w_i² = p_i q_{i+2} / c,        w_i w_{i+1} = −β_i p_i q_{i+3} / c,
+
+    (p, q the leading and trailing minors of `_adjugate_vectors`). The sensitivities need only these products:
+    ∂ln f/∂ln k_e = w_e²/2 and ∂ln f/∂ln J_j = −J_j v_j²/2 with J_j v_j² ∝ (Gᵀ K^½ w)_j² / J_j, normalised so that
+    Σ_j J_j v_j² = vᵀ M v = 1 (the Rayleigh quotient wᵀ B w in place of ω², equal for an exact eigenpair). The square
+    (g_a √k_j w_j − g_b √k_{j−1} w_{j−1})² is formed as w_j² (g_a √k_j − g_b √k_{j−1} ρ)², ρ = w_{j−1}/w_j from the
+    adjugate, on the side of the larger of w_j², w_{j−1}², so a node of the mode (v_j ≈ 0) costs no cancellation of
+    squares. Everything is elementwise over (mode, design): no twist selection, no signs, no square root but ω's.
+    """
+    n = a.shape[0]
+    a3, b3 = a[:, None, :], b[:, None, :]
+    b2 = b3 * b3
+    one = jnp.ones_like(x)
+    p = [one, a3[0] - x]
+    for i in range(1, n):
+        p.append((a3[i] - x) * p[-1] - b2[i - 1] * p[-2])
+    q = [None] * (n + 2)
+    q[n + 1], q[n] = one, a3[n - 1] - x
+    for j in range(n - 1, 0, -1):
+        q[j] = (a3[j - 1] - x) * q[j + 1] - b2[j - 1] * q[j + 2]
+    diag = [p[i] * q[i + 2] for i in range(n)]  # c w_i²
+    off = [-b3[i] * p[i] * q[i + 3] for i in range(n - 1)]  # c w_i w_{i+1}
+    c = diag[0]
+    for i in range(1, n):
+        c = c + diag[i]
+    w2 = [jnp.maximum(d_ / c, 0.0) for d_ in diag]  # ≥ 0 as squares are: rounding leaves −1e-18 at a node
+    ka = [(ga[j] * sk[j])[None] for j in range(n)]  # g_a √k of element j at its driving DOF j
+    kb = [(gb[j] * sk[j])[None] for j in range(n)]  # g_b √k of element j at its driven DOF j + 1
+    g = [ka[0] ** 2 * w2[0]]  # (Gᵀ K^½ w)_j², DOF by DOF
+    for j in range(1, n):
+        right = jnp.abs(diag[j]) >= jnp.abs(diag[j - 1])  # w_j the larger: ρ = w_{j−1}/w_j
+        den = jnp.where(right, diag[j], diag[j - 1])
+        rho = off[j - 1] / jnp.where(den == 0, 1.0, den)  # w_{j−1}/w_j or w_j/w_{j−1}
+        big = jnp.where(right, w2[j], w2[j - 1])
+        diff = jnp.where(right, ka[j] - kb[j - 1] * rho, ka[j] * rho - kb[j - 1])
+        g.append(big * diff * diff)
+    g.append(kb[n - 1] ** 2 * w2[n - 1])
+    g = [gj / inertia[j][None] for j, gj in enumerate(g)]  # J_j v_j² ω²
+    tot = g[0]
+    for j in range(1, n + 1):
+        tot = tot + g[j]
+    h = -0.5 / tot
+    sens = jnp.stack([gj * h for gj in g] + [0.5 * w for w in w2])
+    return jnp.sqrt(x * scale[None]) / TWO_PI, sens
+
+
+def _fallback_eigh(inertia, radius, stiffness, conv, f, s):
+    """Designs not `conv`erged (exactly repeated eigenvalues) solved again with the dense `eigh`."""
+    fe, se, ve = batched_modes_eigh(inertia.T, radius.T, stiffness.T)
+    c = conv[None]
+    return jnp.where(c, f, fe.T), jnp.where(c[None], s, jnp.transpose(se, (2, 1, 0))), ve
+
+
+@jax.jit
+def batched_modes_soa_fs(inertia, radius, stiffness):
+    """`batched_modes_soa` without mode shapes: freq_hz (7, B), sens (15, 7, B), converged (B,), from
+    `_sens_from_adjugate` (no eigenvectors formed); same layout and the same numbers to rounding."""
+    (a, b, scale, ga, gb, sk), x, conv = _eigenvalues_fast_soa(inertia, radius, stiffness)
+    f, s = _sens_from_adjugate(inertia, a, b, x, scale, ga, gb, sk)
+    f, s = jax.lax.cond(
+        jnp.all(conv), lambda _: (f, s), lambda _: _fallback_eigh(inertia, radius, stiffness, conv, f, s)[:2], None
+    )
+    return f, s, conv
 
 
 @jax.jit
@@ -383,8 +479,8 @@ def _batched_modes_aos(inertia, radius, stiffness):
 
 
 @jax.jit
-def _batched_modes_aos_fs(inertia, radius, stiffness):  # no mode shapes out: saves their transpose
-    f, s, _, _ = batched_modes_soa(inertia.T, radius.T, stiffness.T)
+def _batched_modes_aos_fs(inertia, radius, stiffness):  # no mode shapes out: no eigenvectors formed at all
+    f, s, _ = batched_modes_soa_fs(inertia.T, radius.T, stiffness.T)
     return f.T, jnp.transpose(s, (2, 1, 0))
 
 
