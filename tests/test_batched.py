@@ -225,3 +225,7 @@ def test_sensitivities_without_eigenvectors_equal_the_vector_path(rdu1_arrays, r
     np.testing.assert_allclose(s, sv, rtol=0, atol=1e-9)
     assert np.all(s[:, :, 8:] >= 0) and np.all(s[:, :, :8] <= 0)
     np.testing.assert_allclose(s[:, :, :8].sum(-1), -0.5, atol=1e-13)
+
+
+def test_frequencies_alone_equal_batched_modes(random_designs, batched_result):
+    np.testing.assert_allclose(np.asarray(tj.batched_frequencies(*random_designs)), batched_result[0], rtol=1e-14)

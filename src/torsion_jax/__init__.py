@@ -40,6 +40,7 @@ _EXPORTS = {
     "stiffness_matrix": (".model.drive_unit", "stiffness_matrix"),
     "batched_modes": (".batched", "batched_modes"),
     "batched_modes_with_shapes": (".batched", "batched_modes_with_shapes"),
+    "batched_frequencies": (".batched", "batched_frequencies"),
     "CraigBamptonBody": (".craig_bampton", "CraigBamptonBody"),
     "Channel": (".measurement", "Channel"),
     "Measurement": (".measurement", "Measurement"),

@@ -484,6 +484,24 @@ def _batched_modes_aos_fs(inertia, radius, stiffness):  # no mode shapes out: no
     return f.T, jnp.transpose(s, (2, 1, 0))
 
 
+@jax.jit
+def _batched_frequencies_aos(inertia, radius, stiffness):
+    (_, _, scale, *_), x, conv = _eigenvalues_fast_soa(inertia.T, radius.T, stiffness.T)
+    f = jnp.sqrt(x * scale[None]) / TWO_PI
+    f = jax.lax.cond(
+        jnp.all(conv), lambda _: f, lambda _: jnp.where(conv[None], f, batched_modes_eigh(inertia, radius, stiffness)[0].T),
+        None,
+    )
+    return f.T
+
+
+def batched_frequencies(
+    inertia: Float[Array, "B 8"], radius: Float[Array, "B 6"], stiffness: Float[Array, "B 7"]
+) -> Float[Array, "B 7"]:
+    """The elastic eigenfrequencies [Hz] of `batched_modes` alone, shape (B, 7), ascending (same arguments)."""
+    return _batched_frequencies_aos(*_as_batch(inertia, radius, stiffness))
+
+
 def batched_modes(
     inertia: Float[Array, "B 8"], radius: Float[Array, "B 6"], stiffness: Float[Array, "B 7"]
 ) -> tuple[Float[Array, "B 7"], Float[Array, "B 7 15"]]:

@@ -365,12 +365,17 @@ def _fast_batched_modes(shapes: bool = False) -> Callable | None:
 
 
 def _fast_batched_soa() -> Callable | None:
-    """`batched.batched_modes_soa` (design axis last: (8, B), (6, B), (7, B) → (7, B), (15, 7, B), …) if present."""
+    """`batched.batched_modes_soa_fs` (design axis last: (8, B), (6, B), (7, B) → (7, B), (15, 7, B), converged (B,);
+    no eigenvectors formed), else `batched.batched_modes_soa`, if present."""
     try:
         from . import batched
     except ImportError:
         return None
-    return getattr(batched, "batched_modes_soa", None)
+    fs = getattr(batched, "batched_modes_soa_fs", None)
+    if fs is not None:
+        return lambda *a: fs(*a)[:2]
+    soa = getattr(batched, "batched_modes_soa", None)
+    return None if soa is None else (lambda *a: soa(*a)[:2])
 
 
 def _margins_soa(freq, orders: np.ndarray, n_lo: float, n_hi: float):
@@ -508,7 +513,7 @@ class DesignEvaluator:
         fast = _fast_batched_modes(track) if self.config.fast else None
         soa = _fast_batched_soa() if (self.config.fast and not track) else None
         if soa is not None:
-            freq, sens, _, _ = soa(inertia, radius, stiff)  # (m, B), (S, m, B)
+            freq, sens = soa(inertia, radius, stiff)  # (m, B), (S, m, B)
             return freq, sens, None
         if fast is not None and track:
             freq, sens, v = fast(inertia.T, radius.T, stiff.T)
