@@ -116,6 +116,12 @@ def opentorsion_loop(values, r):
     return out
 
 
+def _timed(fn):
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description="batched design sweep benchmark")
     ap.add_argument("--designs", type=int, default=100_000)
@@ -166,18 +172,28 @@ def main(argv=None):
 
     ev = sw.DesignEvaluator(model, sw.SweepConfig(NAMES, rpm, sensitivities=True, track=False))
 
+    split = {}
+
     def run_batched():
         # results land in preallocated host arrays, design axis last (the evaluator's layout), as the loops fill theirs
+        t_in = t_dev = t_out = 0.0
         fs, ss, ms = np.empty((7, a.designs)), np.empty((15, 7, a.designs)), np.empty(a.designs)
         for s in range(0, a.designs, a.chunk):
+            t0 = time.perf_counter()
             v = values[s:s + a.chunk]
             n = v.shape[0]
             if n < a.chunk:  # pad the last chunk: one compiled shape
                 v = np.concatenate([v, np.repeat(v[-1:], a.chunk - n, axis=0)])
-            out = ev.raw(jnp.asarray(v))
+            vj = jnp.asarray(v)
+            t1 = time.perf_counter()
+            out = jax.block_until_ready(ev.raw(vj))
+            t2 = time.perf_counter()
             fs[:, s:s + n] = np.asarray(out["freq"])[:, :n]
             ss[..., s:s + n] = np.asarray(out["sens"])[..., :n]
             ms[s:s + n] = np.asarray(out["min_margin"])[:n]
+            t3 = time.perf_counter()
+            t_in, t_dev, t_out = t_in + t1 - t0, t_dev + t2 - t1, t_out + t3 - t2
+        split["t"] = (t_in, t_dev, t_out)
         return fs, ss, ms
 
     t = time.perf_counter()
@@ -187,11 +203,34 @@ def main(argv=None):
     for _ in range(a.repeats):
         t = time.perf_counter()
         fb, sb, mb = run_batched()
-        best = min(best, time.perf_counter() - t)
+        dt = time.perf_counter() - t
+        if dt < best:
+            best, best_split = dt, split["t"]
+    # the compiled evaluator alone, its stages compiled apart on one chunk: modes+sensitivities, then margins
+    vj = jnp.asarray(values[: a.chunk])
+    r_all = ev.raw(vj)
+    jax.block_until_ready(r_all)
+    t_ev = min(_timed(lambda: jax.block_until_ready(ev.raw(vj))) for _ in range(5))
+    from torsion_jax import batched as tb
+
+    # the same modes and sensitivities on the design axis last, as the evaluator calls them (inertias, stiffnesses
+    # swept; radii nominal)
+    Jt, kt = jnp.asarray(values[: a.chunk, :8].T), jnp.asarray(values[: a.chunk, 8:].T)
+    rt = jnp.asarray(np.repeat(r[:, None], a.chunk, axis=1))
+    jax.block_until_ready(tb.batched_modes_soa_fs(Jt, rt, kt))
+    t_modes = min(_timed(lambda: jax.block_until_ready(tb.batched_modes_soa_fs(Jt, rt, kt))) for _ in range(5))
     fb, sb = fb.T, np.transpose(sb, (2, 1, 0))  # to (B, 7) and (B, 7, 15) for the comparison, outside the timing
     thr_b = a.designs / best
     print(f"batched jit+vmap        : {thr_b:12,.0f} designs/s  ({best:.3f} s for {a.designs}, compile "
           f"{t_compile:.2f} s)")
+    t_in, t_dev, t_out = best_split
+    us = 1e6 / a.designs
+    print(f"  where the time goes: chunk slicing/padding + transfer in {t_in * us:.3f} us/design, compiled evaluator "
+          f"{t_dev * us:.3f} us/design, copies to the host arrays {t_out * us:.3f} us/design, Python loop "
+          f"{(best - t_in - t_dev - t_out) * us:.3f} us/design")
+    print(f"  inside the evaluator (one chunk of {a.chunk}): all {t_ev * 1e6 / a.chunk:.3f} us/design, of which "
+          f"modes + sensitivities (batched_modes_soa_fs) {t_modes * 1e6 / a.chunk:.3f} us/design; margins and "
+          f"the parameter gather the rest")
 
     # --- agreement ----------------------------------------------------------------------------------------------------
     rel = lambda x, y: float(np.max(np.abs(x - y) / np.abs(y)))  # noqa: E731

@@ -1,6 +1,7 @@
 """Benchmark: 1 s of the full RDU-1 model (all nonlinear elements on, motor noise, all known excitations), output at
 20,480 Hz, diffrax vs scipy.integrate.solve_ivp (LSODA with the exact Jacobian, DOP853) on the same vector field at the
-same tolerances, in the same process; and a vmap over 16 operating points vs 16 sequential runs.
+same tolerances, in the same process; and a vmap over 16 operating points vs 16 sequential runs (one batch, and two
+sub-batches of 8 grouped by speed, which measured slower: see docs/performance.md).
 
 Run: `.venv/bin/python studies/bench_transient.py [--duration S]`. The last line is `ratio: N` (diffrax vs the best
 scipy method). Compile time is reported separately and excluded from the ratios.
@@ -132,13 +133,33 @@ def main():
     seq = [jax.block_until_ready(S.solve(m, c, y, ts, idx, **kw)) for c, y in zip(ctxs, y0s, strict=True)]
     t_seq = time.perf_counter() - t
     dmax = max(float(jnp.max(jnp.abs(bsol.ys[i] - seq[i].ys))) for i in range(16))
+    steps = np.array([int(r.num_steps) for r in seq])
     print(
         f"batch of 16 operating points (vmapped vector field, shared adaptive step, worst-member error norm): "
-        f"{int(bsol.num_steps)} steps"
+        f"{int(bsol.num_steps)} steps; sequential members {steps.min()}-{steps.max()} steps (mean {steps.mean():.0f})"
     )
     print(
         f"batch of 16 operating points: vmap {t_batch:.3f} s (compile {t_bcompile:.2f} s), sequential {t_seq:.3f} s, "
         f"batch speed-up {t_seq / t_batch:.1f}x, max |vmap - sequential| = {dmax:.1e} rad/s"
+    )
+    print(
+        f"  per step: batch {t_batch / int(bsol.num_steps) * 1e6:.1f} us for 16 members "
+        f"({t_batch / int(bsol.num_steps) / 16 * 1e6:.1f} us per member), sequential "
+        f"{t_seq / steps.sum() * 1e6:.1f} us"
+    )
+    # grouping by expected stiffness: the step count grows with speed (and load, which rises with it here), so two
+    # sub-batches of 8 sorted by speed take their own hardest member's step count each
+    order = np.argsort(speeds)
+    groups = [order[:8], order[8:]]
+    gctx = [S.stack_contexts([ctxs[i] for i in g]) for g in groups]
+    gy0 = [jnp.stack([y0s[i] for i in g]) for g in groups]
+    jax.block_until_ready(S.solve_batch(m, gctx[0], gy0[0], ts, idx, **kw))  # compile (both groups share the shape)
+    t_groups, gsol = best_of(
+        lambda: [S.solve_batch(m, c, y, ts, idx, **kw) for c, y in zip(gctx, gy0, strict=True)], n=2
+    )
+    print(
+        f"  grouped by speed, 2 sub-batches of 8: {t_groups:.3f} s, steps {[int(g.num_steps) for g in gsol]}, "
+        f"speed-up {t_seq / t_groups:.1f}x (vs {t_seq / t_batch:.1f}x for one batch of 16)"
     )
     print(f"best scipy method: {best}")
     print(f"ratio: {ratio:.1f}")

@@ -557,13 +557,13 @@ solve = eqx.filter_jit(_solve_traced)
 
 
 def _max_member_rms_norm(x):
-    """Error norm of a batch (B, 2N): the worst member's RMS norm, so every member is controlled as in its own solve."""
-    return jnp.max(jnp.sqrt(jnp.mean(x**2, axis=-1)))
+    """Error norm of a batch (2N, B): the worst member's RMS norm, so every member is controlled as in its own solve."""
+    return jnp.max(jnp.sqrt(jnp.mean(x**2, axis=0)))
 
 
 def _batched_vector_field(t, Y, args):
     model, bctx = args
-    return jax.vmap(lambda y, c: vector_field(t, y, (model, c)))(Y, bctx)
+    return jax.vmap(lambda y, c: vector_field(t, y, (model, c)), in_axes=(1, 0), out_axes=1)(Y, bctx)
 
 
 def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e-7, atol=1e-9, max_steps=1_000_000):
@@ -573,10 +573,14 @@ def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e
     norm is the worst member's RMS norm, so each member is integrated at least as accurately as in its own `solve`. One
     while loop drives all members, which is much cheaper on CPU than a `vmap` of B adaptive solves (each of which would
     run its own control flow in lock-step). Same arguments as `solve`; `ys` of the result has shape (B, n, k).
+
+    Inside, the state is laid out (2N, B), members on the fast axis: every scalar of the vector field (an angle, a
+    mesh force) is then one contiguous (B,) vector, which XLA vectorises; with (B, 2N) each is a strided column
+    (measured: a step of 16 members costs about a third less).
     """
     bctx = jax.vmap(lambda c: prepare_context(model, c))(bctx)
     idx = jnp.asarray(save_index)
-    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, Y, args: Y[:, idx])
+    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, Y, args: Y[idx])
     controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4, norm=_max_member_rms_norm)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_batched_vector_field),
@@ -584,7 +588,7 @@ def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e
         t0=0.0,
         t1=ts[-1],
         dt0=None,
-        y0=Y0,
+        y0=Y0.T,
         args=(model, bctx),
         saveat=saveat,
         stepsize_controller=controller,
@@ -594,7 +598,7 @@ def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e
     )
     return TransientSolution(
         ts=sol.ts,
-        ys=jnp.moveaxis(sol.ys, 0, 1),  # (B, n, k)
+        ys=jnp.transpose(sol.ys, (2, 0, 1)),  # (n, k, B) -> (B, n, k)
         result=sol.result,
         num_steps=sol.stats["num_steps"],
         num_rejected=sol.stats["num_rejected_steps"],
