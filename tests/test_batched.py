@@ -216,9 +216,9 @@ def test_sensitivities_without_eigenvectors_equal_the_vector_path(rdu1_arrays, r
     np.testing.assert_allclose(s[:, :, :8].sum(-1), -0.5, atol=1e-13)
     J, r, k = rdu1_arrays
     rng = np.random.default_rng(5)
-    Jb = J * np.exp(rng.uniform(-1, 1, (200, 8)) * np.log(100.0))
-    kb = k * np.exp(rng.uniform(-1, 1, (200, 7)) * np.log(100.0))
-    rb = r * np.exp(rng.uniform(-1, 1, (200, 6)) * np.log(2.0))
+    Jb = J * np.exp(rng.uniform(-1, 1, (256, 8)) * np.log(100.0))  # 256: the compiled shapes of the fixtures
+    kb = k * np.exp(rng.uniform(-1, 1, (256, 7)) * np.log(100.0))
+    rb = r * np.exp(rng.uniform(-1, 1, (256, 6)) * np.log(2.0))
     f, s = (np.asarray(x) for x in tb.batched_modes(Jb, rb, kb))
     fv, sv, _ = (np.asarray(x) for x in tb.batched_modes_with_shapes(Jb, rb, kb))
     np.testing.assert_allclose(f, fv, rtol=1e-14)

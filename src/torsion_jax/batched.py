@@ -488,10 +488,10 @@ def _batched_modes_aos_fs(inertia, radius, stiffness):  # no mode shapes out: no
 def _batched_frequencies_aos(inertia, radius, stiffness):
     (_, _, scale, *_), x, conv = _eigenvalues_fast_soa(inertia.T, radius.T, stiffness.T)
     f = jnp.sqrt(x * scale[None]) / TWO_PI
-    f = jax.lax.cond(
-        jnp.all(conv), lambda _: f, lambda _: jnp.where(conv[None], f, batched_modes_eigh(inertia, radius, stiffness)[0].T),
-        None,
-    )
+    def fallback(_):
+        return jnp.where(conv[None], f, batched_modes_eigh(inertia, radius, stiffness)[0].T)
+
+    f = jax.lax.cond(jnp.all(conv), lambda _: f, fallback, None)
     return f.T
 
 
