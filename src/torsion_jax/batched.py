@@ -373,7 +373,7 @@ def _batched_fast_soa(inertia, radius, stiffness):
     return omega / TWO_PI, w * sign[None], v * sign[None], converged
 
 
-def _sens_from_adjugate(inertia, a, b, x, scale, ga, gb, sk):
+def _sens_from_adjugate(inertia, a, b, x, scale, ga, gb, sk, rows=False):
     """Eigenfrequencies (m, B) [Hz] and sensitivities (15, m, B) without eigenvectors: from the diagonal and first
     off-diagonal of adj(T − λ I) (T the scaled tridiagonal), which for a simple eigenvalue λ is c · w wᵀ with
     c = Π_{i≠k}(λ_i − λ) = trace adj:
@@ -420,8 +420,8 @@ def _sens_from_adjugate(inertia, a, b, x, scale, ga, gb, sk):
     for j in range(1, n + 1):
         tot = tot + g[j]
     h = -0.5 / tot
-    sens = jnp.stack([gj * h for gj in g] + [0.5 * w for w in w2])
-    return jnp.sqrt(x * scale[None]) / TWO_PI, sens
+    sens = [gj * h for gj in g] + [0.5 * w for w in w2]  # the 15 rows, each (m, B)
+    return jnp.sqrt(x * scale[None]) / TWO_PI, (sens if rows else jnp.stack(sens))
 
 
 def _fallback_eigh(inertia, radius, stiffness, conv, f, s):
@@ -480,8 +480,17 @@ def _batched_modes_aos(inertia, radius, stiffness):
 
 @jax.jit
 def _batched_modes_aos_fs(inertia, radius, stiffness):  # no mode shapes out: no eigenvectors formed at all
-    f, s, _ = batched_modes_soa_fs(inertia.T, radius.T, stiffness.T)
-    return f.T, jnp.transpose(s, (2, 1, 0))
+    J, r, k = inertia.T, radius.T, stiffness.T
+    (a, b, scale, ga, gb, sk), x, conv = _eigenvalues_fast_soa(J, r, k)
+    f, rows = _sens_from_adjugate(J, a, b, x, scale, ga, gb, sk, rows=True)
+    # stacked straight into the (B, m, 15) layout: one pass, no (15, m, B) copy to transpose afterwards
+    s = jnp.stack([jnp.transpose(rw) for rw in rows], axis=-1)
+
+    def fallback(_):
+        fe, se, _ = batched_modes_eigh(inertia, radius, stiffness)
+        return jnp.where(conv[:, None], f.T, fe), jnp.where(conv[:, None, None], s, se)
+
+    return jax.lax.cond(jnp.all(conv), lambda _: (f.T, s), fallback, None)
 
 
 @jax.jit
