@@ -13,7 +13,6 @@ candidate extension), `campaign` (Welch spectra and their statistics), `likeliho
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np

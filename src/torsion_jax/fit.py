@@ -45,7 +45,6 @@ from __future__ import annotations
 import dataclasses
 import fnmatch
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -60,13 +60,10 @@ from ..freqresp import (
     windowed_line_psd_uniform,
 )
 from ..model.drive_unit import (
-    DOFS,
-    ELEMENTS,
     coupling_matrix,
     damping_vector,
     gear_ratio,
     inertia_vector,
-    load_damping,
     static_element_loads,
     stiffness_vector,
 )
