@@ -72,8 +72,10 @@ def main():
     print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res.phases.items()))
 
     # (b) scipy least_squares, 2-point finite-difference Jacobian, on the jit-compiled residual
-    theta0 = tf._theta0(model, names)
-    obj = tf.Objective(model, names, runs, theta0, opts)
+    obj = tf.Objective(model, names, runs, tf._theta0(model, names), opts)
+    # the same vector as the fit's: unit parameters and the measurement chain, from the same nuisance-only start
+    chain0 = tf.fit_measurement_chain(model, runs, opts) if opts.measurement_chain else None
+    theta0 = obj.join(obj.theta0, chain0)
     t = time.perf_counter()
     res_c = jax.jit(obj.residuals).lower(jnp.asarray(theta0)).compile()
     r0 = np.asarray(res_c(jnp.asarray(theta0)))
@@ -95,9 +97,10 @@ def main():
           f"(nfev {sp.nfev}, njev {sp.njev}), status {sp.status}: {sp.message}")
 
     # agreement of the two optima (ln p)
-    d = np.abs(np.log(res.fitted) - sp.x)
+    d = np.abs(np.log(res.fitted) - sp.x[: len(names)])
     print(f"max |ln p_torsion-jax - ln p_scipy| = {d.max():.3f} ({names[int(np.argmax(d))]}); "
-          f"loss mean r^2: torsion-jax {float(np.mean(np.asarray(res_c(jnp.log(jnp.asarray(res.fitted))))**2)):.5f}, "
+          f"loss mean r^2: torsion-jax "
+          f"{float(np.mean(np.asarray(res_c(jnp.asarray(obj.join(np.log(res.fitted), res.chain))))**2)):.5f}, "
           f"scipy {float(np.mean(sp.fun**2)):.5f}")
 
     print()

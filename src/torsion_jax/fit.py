@@ -700,8 +700,10 @@ class FitResult:
 
     def measurement_chain(self) -> dict:
         """The fitted nuisance parameters: `{run: {channel: {noise_floor, noise_floor_db, std_error_db, resolved}}}`
-        (`resolved`: the floor is seen in the band, its standard error below 1 dB; otherwise the value is an upper
-        bound of a floor hidden under the response) — empty without the measurement chain."""
+        [unit²/Hz, dB re 1 unit²/Hz]. `resolved`: the floor is seen in the band (standard error below 1 dB). A floor
+        hidden under the unit's response everywhere is not resolved: `noise_floor` is then an upper bound, the
+        channel's lowest measured level (its running median, as a mean), and `fitted_floor` the value the fit left
+        — empty without the measurement chain."""
         if self.chain is None:
             return {}
         out, k = {}, 3
@@ -711,12 +713,14 @@ class FitResult:
             for c, ch in enumerate(r.channels):
                 lf = float(self.chain[1][i][c])
                 sdb = _LN10_10 * float(se[k])
-                out[r.name][ch] = {
-                    "noise_floor": math.exp(lf),
-                    "noise_floor_db": _LN10_10 * lf,
-                    "std_error_db": sdb,
-                    "resolved": bool(sdb < 1.0),
-                }
+                resolved = bool(sdb < 1.0)
+                if resolved or r.sensor_floor0 is None:
+                    entry = {"noise_floor": math.exp(lf), "noise_floor_db": _LN10_10 * lf}
+                else:
+                    ub = float(r.sensor_floor0[c])
+                    entry = {"noise_floor": ub, "noise_floor_db": _LN10_10 * math.log(ub), "upper_bound": True,
+                             "fitted_floor": math.exp(lf)}
+                out[r.name][ch] = entry | {"std_error_db": sdb, "resolved": resolved}
                 k += 1
         return out
 
@@ -812,7 +816,8 @@ class FitResult:
             )
             for run, chans in self.measurement_chain().items():
                 parts = [
-                    f"{ch} {v['noise_floor']:.3g}" if v["resolved"] else f"{ch} under the response (not resolved)"
+                    f"{ch} {v['noise_floor']:.3g}" if v["resolved"] else
+                    f"{ch} under the response (≤ {v['noise_floor']:.2g}, not resolved)"
                     for ch, v in chans.items()
                 ]
                 lines.append(f"  {run}: " + ", ".join(parts))

@@ -39,7 +39,6 @@ import hashlib
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -872,7 +871,7 @@ def sweep(model, ranges: Sequence[ParamRange], samples: int, *, method: str = "l
     - `chunk`: designs per compiled batch (memory is O(chunk), not O(N)).
     - `out`: output folder (`sweep.parquet` or `sweep.csv`, `summary.json`, `manifest.json`); `None` → in memory.
     - `sensitivities`, `track`, `operating_points`: optional outputs (`SweepConfig`).
-    - `progress`: show a tqdm progress bar on stderr; `devices`: devices of the mesh (default all).
+    - `progress`: show progress on stderr (`progress.Progress`); `devices`: devices of the mesh (default all).
     - `fast`, `path`: formulation of the modes (`SweepConfig`).
 
     **Returns:** `(table, summary)` — `table` a dict of numpy columns (in memory, `out=None`) or the path of the
@@ -910,9 +909,9 @@ def sweep(model, ranges: Sequence[ParamRange], samples: int, *, method: str = "l
 
     bar = None
     if progress:
-        from tqdm import tqdm
+        from .progress import Progress  # a bar on a terminal, periodic lines elsewhere, nothing under --quiet
 
-        bar = tqdm(total=samples, unit="design", file=sys.stderr, desc="sweep", leave=False)
+        bar = Progress("sweep", total=samples, unit="design")
     stats = _Stats(columns)
     try:
         if out is None:
@@ -1102,7 +1101,7 @@ def run_sweep(args) -> str:
     rpm = parse_rpm(getattr(args, "rpm", None), model)
     ops = parse_operating_points(getattr(args, "op", None))
     show = getattr(args, "progress", None)
-    show = sys.stderr.isatty() if show is None else show
+    show = True if show is None else show
     path, s = sweep(model, ranges, int(args.samples), method=args.method, seed=int(args.seed), rpm=rpm,
                     chunk=int(args.chunk), out=args.out, operating_points=ops, progress=show)
     best = s.get("best_design") or {}
