@@ -169,6 +169,7 @@ def make_campaign(
     rotor_speed_rpm: float = 1680.0,
     runs=RUNS,
     data_format: str = "csv",
+    sensor_floor: float = 3.5e-11,
 ) -> dict:
     """Write a synthetic campaign with hidden `effects` (a sequence of `(cause, location)`) to `out_dir`.
 
@@ -177,6 +178,9 @@ def make_campaign(
     - `seed`: seeds the perturbation of the design, the effect sizes and the motor noise of each run.
     - `base`: the design to start from (path or bundled name); `perturb`: the spread of the perturbation (0: none).
     - `duration_s`, `sample_rate_hz`, `rotor_speed_rpm`, `runs` ((name, motor torque [N m]) pairs), `data_format`.
+    - `sensor_floor`: one-sided PSD of the white sensor noise added to every channel [(rad/s)²/Hz or rad²/Hz]; the
+      default is the floor of the reference bench's vibrometers (3.5e-11 (rad/s)²/Hz); 0 records the unit alone
+      (no bench does: above the excitation band such a record holds only numerical noise).
 
     **Returns:** the truth dict (also written to `truth.txt`): design path, sidecars, effects and their sizes.
     """
@@ -203,8 +207,13 @@ def make_campaign(
         meas = simulate(truth_model, float(torque), float(rotor_speed_rpm), float(duration_s),
                         sample_rate_hz=float(sample_rate_hz), seed=seed * 100 + k, name=run,
                         unit_under_test=f"{name} seed {seed} (synthetic, hidden effects)")
+        if sensor_floor > 0:
+            noise_rng = np.random.default_rng(20_000 + seed * 100 + k)
+            sigma = math.sqrt(float(sensor_floor) * float(sample_rate_hz) / 2.0)  # white: σ² = N f_s / 2
+            meas.data = meas.data + sigma * noise_rng.standard_normal(meas.data.shape)
         meas.design = out / "design.toml"
-        meas.notes = f"synthetic steady run at {torque} N m"
+        meas.notes = f"synthetic steady run at {torque} N m" + (
+            f", white sensor floor {sensor_floor:.3g} per channel" if sensor_floor > 0 else "")
         p = write_measurement(meas, out / f"{run}.json", data_format=data_format)
         sidecars.append(str(p))
     truth = dict(design=str(out / "design.toml"), sidecars=sidecars, effects=truths, seed=seed, perturb=perturb,

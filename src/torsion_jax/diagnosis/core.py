@@ -56,12 +56,41 @@ def build_problem(model, measurements, *, nperseg=None):
     floors = []
     for info in infos:
         floors.append(jnp.asarray(FLOOR_REL * np.median(np.asarray(info.run.P), axis=0)))
-    # start of the sensor floors (measurement chain), per run and channel: the data's lowest running median
+    # start of the measurement chain: the data's lowest running median for each floor, then the nuisance-only fit of
+    # the design model in the fit's frequency-domain model (floors and the motor-noise edge; SciPy least squares on
+    # one compiled evaluation), so that every diagnosis fit starts its nuisances near their optimum
     log_floor0 = np.full(floor_shape, -60.0)
     for r, info in enumerate(infos):
         log_floor0[r, : len(info.channels)] = np.log(info.floor0)
-    prob = lk.make_problem([i.run for i in infos], model, ctx, floors, log_floor0)
+    noise0 = None
+    if infos:
+        noise0, log_floor0 = _chain_start(model, measurements, infos, log_floor0)
+    prob = lk.make_problem([i.run for i in infos], model, ctx, floors, log_floor0, noise0)
     return prob, infos, skipped
+
+
+def _chain_start(model, measurements, infos, log_floor0):
+    """(noise (3,) or None, log_floor0) from `fit.fit_measurement_chain` of the design on the same steady runs."""
+    from .. import fit as _fit
+    from ..errors import InputError
+
+    names = {i.name for i in infos}
+    steady = [m for m in measurements if m.run == "steady" and m.name in names]
+    opts = _fit.FitOptions(progress=False)
+    try:
+        runs, _ = _fit.prepare_runs(model, steady, opts)
+    except InputError:
+        return None, log_floor0  # a channel the fit's model cannot take: keep the data's own floor starts
+    noise, lf = _fit.fit_measurement_chain(model, runs, opts)
+    out = np.array(log_floor0)
+    by_run = {r.name: (r, np.asarray(v)) for r, v in zip(runs, lf, strict=True)}
+    for k, info in enumerate(infos):
+        if info.name in by_run:
+            r, v = by_run[info.name]
+            for c, ch in enumerate(info.channels):
+                if ch in r.channels:
+                    out[k, c] = v[r.channels.index(ch)]
+    return np.asarray(noise), out
 
 
 def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=None) -> Diagnosis:

@@ -127,15 +127,17 @@ class Theta(eqx.Module):
     log_floor: Any
 
 
-def neutral_theta(n_emag: int, log_floor=None) -> Theta:
-    """The design model (every cause off) with the measurement chain at its start: the design's motor-noise level, a
-    4th-order edge at the noise bandwidth, and the floors `log_floor` (n_runs, n_ch) (default: none, shape (0, 0))."""
+def neutral_theta(n_emag: int, log_floor=None, noise=None) -> Theta:
+    """The design model (every cause off) with the measurement chain at its start: the floors `log_floor`
+    (n_runs, n_ch) (default: none, shape (0, 0)) and the excitation shape `noise` = (ln g, ln(f_c/B), ln n) (default:
+    the design's motor-noise level with a 4th-order edge at the noise bandwidth)."""
     z = lambda *s: jnp.zeros(s, dtype=jnp.float64)
+    nz = _mc.NOISE_START if noise is None else np.asarray(noise, dtype=float)
     return Theta(
         log_inertia=z(8),
         log_stiffness=z(7),
         log_damping=z(7),
-        log_noise=z(),
+        log_noise=jnp.asarray(0.5 * float(nz[0])),  # ln of the RMS factor: half the PSD's ln g
         ripple=z(n_emag, 2),
         msv=z(2, N_MSV_PARAMS),
         log_fw_ts=jnp.asarray(math.log(2.0)),
@@ -143,8 +145,8 @@ def neutral_theta(n_emag: int, log_floor=None) -> Theta:
         log_bearing_zeta=jnp.full((2,), math.log(BEARING_DAMPING_RATIO)),
         fw_on=z(),
         bearing_on=z(2),
-        log_noise_cut=jnp.asarray(float(_mc.NOISE_START[1])),
-        log_noise_order=jnp.asarray(float(_mc.NOISE_START[2])),
+        log_noise_cut=jnp.asarray(float(nz[1])),
+        log_noise_order=jnp.asarray(float(nz[2])),
         log_floor=z(0, 0) if log_floor is None else jnp.asarray(log_floor, dtype=jnp.float64),
     )
 

@@ -81,9 +81,10 @@ class Problem(eqx.Module):
     groups: tuple = ()
     group_index: tuple = eqx.field(static=True, default=())
     log_floor0: object = None  # (n_runs, n_ch) start of the sensor floors (the measurement chain)
+    noise0: object = None  # (3,) start of the excitation shape (ln g, ln(f_c/B), ln n), or None: the neutral start
 
 
-def make_problem(runs, model, ctx, floors, log_floor0=None) -> "Problem":
+def make_problem(runs, model, ctx, floors, log_floor0=None, noise0=None) -> "Problem":
     """Group the runs by shape and stack each group (see `Problem`)."""
     import jax.tree_util as jtu
 
@@ -98,7 +99,8 @@ def make_problem(runs, model, ctx, floors, log_floor0=None) -> "Problem":
     if log_floor0 is None:
         log_floor0 = jnp.zeros(ctx.floor_shape)
     return Problem(runs=tuple(runs), model=model, ctx=ctx, floors=tuple(floors), groups=tuple(groups),
-                   group_index=tuple(index), log_floor0=jnp.asarray(log_floor0))
+                   group_index=tuple(index), log_floor0=jnp.asarray(log_floor0),
+                   noise0=None if noise0 is None else jnp.asarray(noise0))
 
 
 def _group_psd(z, prob: "Problem", g: int):

@@ -406,7 +406,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     n = sum(int(np.prod(s)) if s else 1 for _, s in lk.theta_sizes(n_emag, ctx.floor_shape))
     from . import fdmodel as fd
 
-    z0 = np.asarray(lk.to_flat(fd.neutral_theta(n_emag, prob.log_floor0)))
+    z0 = np.asarray(lk.to_flat(fd.neutral_theta(n_emag, prob.log_floor0, prob.noise0)))
     W_all = lk.all_weights(prob)
     WA, WB = lk.fold_weights(prob)
     timing: dict[str, float] = {}
