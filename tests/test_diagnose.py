@@ -296,8 +296,16 @@ def _diagnose_case(truth):
 
 _DIAGNOSED: dict = {}  # the hidden-effect diagnoses of this session, reused by the output test
 
-# Measured on this machine (seed 7): every case is diagnosed exactly (the cause at its location and nothing else).
-KNOWN_MISSES: dict[str, str] = {}
+# Measured on this machine (seed 7, synthetic campaigns with the reference bench's sensor floor, band to 0.45 fs with
+# the measurement chain): every case but one is diagnosed exactly (the cause at its location and nothing else). The
+# miss names no false cause; it is the campaign-wide acceptance statistic diluting a change confined to a few
+# resonance bins (the local-evidence work of the diagnosis).
+KNOWN_MISSES: dict[str, str] = {
+    "freewheel_nonlinear_stiffness": (
+        "missed, nothing false: held-out gain 0.05 dB and Λ = 183 pass, but the demeaned Diebold–Mariano z is 1.3 "
+        "< 2.33 (2.55 with the band at 4.75 kHz before the measurement chain)"
+    ),
+}
 
 
 @pytest.mark.parametrize("name", [

@@ -7,17 +7,18 @@ linearised at each run's static load (docs/physics.md §5):
     S_y(f) = |q(ω) H_j1(ω)|² S_T(f)  +  Σ_k  |q(ω_k) H_j(ω_k) F_k|² / 2 · |W(f − f_k)|² / (f_s Σ w²)
 
 with H(ω) = (C_t(ω) − ω² M + iω D_t)⁻¹ the receptance of the tangent model, q = iω for an angular-velocity channel
-(1 for an angle), S_T the one-sided PSD of the broadband motor-torque noise (RMS²/bandwidth below the bandwidth),
-F_k the complex force amplitude of the tonal line k (an order of the rotor speed) and W the DTFT of the Welch window,
-so that a line is spread over the bins exactly as Welch spreads a sinusoid. Lines of the same order add coherently.
+(1 for an angle), S_T the one-sided PSD of the broadband motor-torque noise with the measurement chain's fitted
+edge (`measurement_chain.motor_noise_psd`), F_k the complex force amplitude of the tonal line k (an order of the rotor
+speed; the known lines from `freqresp.known_tone_table`) and W the DTFT of the Welch window
+(`freqresp.welch_line_kernel`). Lines of the same order add coherently. A white sensor floor per run and channel
+(`Theta.log_floor`) is added last.
 
-With `LINE_WANDER` (on): every line is an order o of the rotor speed, and the rotor speed
-wanders (the motor-torque noise drives the rigid-body mode, held only by the viscous bench load — weakly at light
-load), so each line is phase-modulated by o·θ̃(t). Its
-Welch-expected shape replaces |W|²: Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2π(f − f_k)τ_j) (+ image), with c the
-Hann window autocorrelation, T = nperseg/f_s and D_θ the rotor-angle structure function of the same tangent model
-(`rotor_angle_structure`, high-passed at 1/record length); D_θ = 0 gives |W|²/(f_s Σw²) back (freqresp does the same
-for the fit's forward model).
+Every line is an order o of the rotor speed, and the rotor speed wanders (the motor-torque noise drives the
+rigid-body mode, held only by the viscous bench load — weakly at light load), so each line is phase-modulated by
+o·θ̃(t). Its Welch-expected shape replaces |W|²: Σ_j w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) cos(2π(f − f_k)τ_j) (+ image),
+with c the Hann window autocorrelation, T = nperseg/f_s and D_θ the rotor-angle structure function of the same
+tangent model (`freqresp.angle_structure`, high-passed at 1/record length); D_θ = 0 gives |W|²/(f_s Σw²) back, as in
+the fit's forward model, which uses the same functions.
 
 All candidate causes of the diagnosis are parameters of one fixed structure (`Theta`), neutral when switched off, so
 that one compiled likelihood serves every candidate and every test case of the same shape:
@@ -182,7 +183,7 @@ class RunData(eqx.Module):
     - `k_eff`: effective number of independent averages of the Welch estimate [-].
     - `motor_torque`: mean motor torque T_in [N m]; `rotor_speed`: mean rotor speed ω1 [rad/s].
     - `fs`: sample rate [Hz]; `record_s`: record length n/f_s [s] (the slowest speed fluctuation that is not part
-      of the measured mean speed, see `rotor_angle_structure`); `nperseg`: Welch segment length (static).
+      of the measured mean speed, see `freqresp.angle_structure`); `nperseg`: Welch segment length (static).
     - `mult` (n_f, n_ch): factor on the model PSD from accepted simulated extensions (`diagnosis.simulated`),
       ones otherwise.
     - `index`: the run's row in `Theta.log_floor` (its sensor floors).
