@@ -28,3 +28,16 @@ def rdu1_design_path():
 @pytest.fixture(scope="session")
 def campaign_dir():
     return tj.bundled_path("rdu1/campaign")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Release every compiled XLA program when a test module ends (`jax.clear_caches`). Each executable holds
+    memory mappings of its own (LLVM JIT code), and one interpreter running the whole suite accumulated them past the
+    kernel's limit (vm.max_map_count, 65,530 here: +100 mappings per second of testing, measured), which crashed
+    XLA in a compilation (segmentation fault). Programs shared across modules are compiled again where needed."""
+    yield
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
