@@ -505,7 +505,6 @@ class Objective:
             for r in self.runs:
                 self.floor_slices.append((k0, k0 + len(r.channels)))
                 k0 += len(r.channels)
-        self.n_chain = (k0 - self.n_unit) if self.options.measurement_chain else 0
 
     def split(self, x):
         """(θ, chain) of the full vector; chain = (noise (3,), [ln floor per run]) or None."""

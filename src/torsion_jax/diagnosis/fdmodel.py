@@ -42,7 +42,6 @@ the model is exactly the 8-DOF oscillator.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
@@ -50,7 +49,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.flatten_util import ravel_pytree
 
 from .. import linalg as _la
 from .. import measurement_chain as _mc
@@ -157,18 +155,6 @@ def noise_params(theta: Theta):
     return jnp.stack([2.0 * theta.log_noise, theta.log_noise_cut, theta.log_noise_order])
 
 
-SWITCHES = ("fw_on", "bearing_on")
-
-
-def flat_index(theta: Theta) -> dict[str, np.ndarray]:
-    """For each field of `Theta`, the indices of its entries in the flat vector of `ravel_pytree(theta)`."""
-    leaves = {f.name: np.asarray(getattr(theta, f.name)) for f in dataclasses.fields(theta)}
-    out, k = {}, 0
-    # ravel_pytree flattens the leaves in field order
-    for name, v in leaves.items():
-        out[name] = np.arange(k, k + v.size).reshape(v.shape)
-        k += v.size
-    return out
 
 
 # --- the campaign as arrays -----------------------------------------------------------------------------------------
@@ -546,12 +532,3 @@ def _floor(theta: Theta, run: RunData):
     return jnp.exp(theta.log_floor[run.index, :n_ch])[None, :]
 
 
-def tangent_summary(theta: Theta, model, ctx: Context, run: RunData) -> dict:
-    """Per-run tangent quantities for the report: backlash factors κ and freewheel stiffness factor."""
-    J, c, d = apply_base(model, theta)
-    loads = static_element_loads(model, run.motor_torque)
-    return {"freewheel_factor": float(_freewheel_factor(theta, loads[4]))}
-
-
-def ravel(theta: Theta):
-    return ravel_pytree(theta)
