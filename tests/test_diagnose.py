@@ -16,7 +16,7 @@ import scipy.stats
 import torsion_jax as tj
 from torsion_jax.diagnosis import campaign as cp
 from torsion_jax import freqresp as fr
-from torsion_jax.diagnosis import fdmodel as fd
+from torsion_jax.diagnosis import parameters as dp
 
 # --- the window kernel and the Welch statistics ---------------------------------------------------------------------
 
@@ -36,7 +36,7 @@ def test_hann_kernel_equals_scipy_welch_of_a_sinusoid():
 
 def _line_shape(f, f0, order, Dth, T):
     """The diagnosis's Welch-expected line shape (both images) of unit-power lines, on the uniform bins `f`: the
-    function `fdmodel.run_psd` calls (`freqresp.windowed_line_psd_uniform`), (n_f, n_lines)."""
+    function `freqresp.welch_psd_model` calls (`freqresp.windowed_line_psd_uniform`), (n_f, n_lines)."""
     from torsion_jax.freqresp import windowed_line_psd_uniform
 
     f0 = jnp.atleast_1d(jnp.asarray(f0))
@@ -48,8 +48,8 @@ def _line_shape(f, f0, order, Dth, T):
 
 def test_wandering_line_shape_without_wander_is_the_hann_kernel():
     """D_θ = 0: the lag-domain line shape (freqresp's Hann autocorrelation) is the DTFT Hann kernel over ±m/2 bins,
-    for the diagnosis's m (`fdmodel.LINE_LAGS`)."""
-    m = fd.LINE_LAGS
+    for the diagnosis's m (`freqresp.LINE_LAGS`)."""
+    m = fr.LINE_LAGS
     fs, L = 10240.0, 2048
     T = L / fs
     fk = jnp.asarray([1234.567, 300.3, 37.0])
@@ -68,7 +68,7 @@ def test_wandering_line_shape_of_a_wandering_speed_matches_welch():
     against the diagnosis's line shape, and its power. (Measured over seeds 5–7: bin ratios within 13 %, their mean
     within 1.7 %; a Wiener phase, D ∝ |τ|, would show the lag sampling's aliasing, +6–10 % at ±12 bins, but is not
     the model's case.)"""
-    m = fd.LINE_LAGS
+    m = fr.LINE_LAGS
     rng = np.random.default_rng(5)
     fs, L, f0, a, sw, tc = 2048.0, 512, 400.3, 1.0, 40.0, 0.05
     n = 600 * L
@@ -180,8 +180,8 @@ def test_frequency_domain_model_matches_the_transient(rdu1, linear_run):
     """The expected Welch PSD of the design model (frequency domain, lines through the window kernel) against the
     Welch PSD of the project's diffrax transient of the same linear model: band medians within 1.5 dB."""
     info, _ = cp.prepare_run(linear_run, rdu1, nperseg=2048)
-    ctx = fd.make_context(rdu1)
-    S = np.asarray(jax.jit(fd.run_psd)(fd.neutral_theta(len(ctx.emag)), rdu1, ctx, info.run))
+    ctx = dp.make_context(rdu1)
+    S = np.asarray(jax.jit(dp.run_psd)(dp.neutral_theta(len(ctx.emag)), rdu1, ctx, info.run))
     P = np.asarray(info.run.P)
     f = np.asarray(info.run.freqs)
     for lo, hi in ((20, 200), (200, 1000), (1000, 3000), (3000, 4500)):
@@ -212,14 +212,14 @@ def test_mesh_stiffness_variation_lines_match_the_transient(rdu1):
     meas = simulate(truth, 4.0, 1680.0, 1.0, seed=0, noise=False)
     info, _ = cp.prepare_run(meas, base, nperseg=2048)
     f_top = float(np.max(np.asarray(info.run.freqs)))
-    ctx = fd.make_context(base, f_max_hz=f_top, rotor_speed_min=float(info.run.rotor_speed))
-    th = fd.neutral_theta(len(ctx.emag))
+    ctx = dp.make_context(base, f_max_hz=f_top, rotor_speed_min=float(info.run.rotor_speed))
+    th = dp.neutral_theta(len(ctx.emag))
     p_msv = jnp.asarray([depth, math.log((eps - 1) / (2 - eps)), math.log(width), 0.0])
     th = eqx.tree_at(lambda t: (t.log_noise, t.msv), th, (jnp.asarray(-30.0), th.msv.at[0].set(p_msv)))
-    S = np.asarray(jax.jit(fd.run_psd)(th, base, ctx, info.run))
+    S = np.asarray(jax.jit(dp.run_psd)(th, base, ctx, info.run))
     P = np.asarray(info.run.P)
     f = np.asarray(info.run.freqs)
-    f_mesh = ctx.z_p1 * float(info.run.rotor_speed) / (2 * math.pi)
+    f_mesh = int(base.teeth.pinion1) * float(info.run.rotor_speed) / (2 * math.pi)
     df = f[1] - f[0]
     errs = []
     for h in range(1, int(f_top / f_mesh) + 1):

@@ -233,7 +233,7 @@ def test_wandering_lines_reduce_to_hann_lines_without_noise_and_keep_line_power(
     quiet = tj.set_params(rdu1, {"excitation.motor_torque_noise_Nm": 1e-12})
     fixed = fr.psd_from_plan(quiet, 0.03, 1680.0, fr.make_plan(f, 2.5))
     wander = fr.psd_from_plan(quiet, 0.03, 1680.0, fr.make_plan(f, 2.5, record_s=2.0))
-    # (the lag-domain shape is computed within ±32 bins of a line; the Hann tails beyond are < 1e-8 of its peak)
+    # (the lag-domain shape is computed within ±LINE_LAGS/2 bins of a line; the Hann tails beyond are < 1e-8 of its peak)
     np.testing.assert_allclose(np.asarray(wander), np.asarray(fixed), rtol=1e-6, atol=1e-8 * float(np.max(fixed)))
     bb = fr.psd_from_plan(rdu1, 0.03, 1680.0, fr.make_plan(f, 2.5), include_tones=False)
     fixed = fr.psd_from_plan(rdu1, 0.03, 1680.0, fr.make_plan(f, 2.5)) - bb
@@ -244,3 +244,59 @@ def test_wandering_lines_reduce_to_hann_lines_without_noise_and_keep_line_power(
     k = int(np.argmin(np.abs(f - f_mesh)))
     assert float(wander[k, 1]) < 0.9 * float(fixed[k, 1])
     assert float(wander[k + 6, 1]) > 10.0 * float(fixed[k + 6, 1])
+
+
+# --- one forward model: the fit's and the diagnosis's entry, extensions, topologies ------------------------------------
+
+
+def test_fit_and_diagnosis_entries_are_one_model(rdu1):
+    """The fit's entry (`psd_from_plan`, bins fixed in a plan) and the diagnosis's (`welch_psd_model`, bins as arrays)
+    compute the same expected Welch PSD on the same bins, with the measurement chain's noise shape and floors."""
+    f = np.arange(8, 3000) * 2.5
+    noise = jnp.asarray([0.1, -0.05, 1.4])
+    floor = jnp.asarray([1e-9, 3.5e-11])
+    for T in (0.03, 4.0):
+        a = fr.psd_from_plan(rdu1, T, 1680.0, fr.make_plan(f, 2.5, record_s=2.0), noise=noise, floor=floor)
+        b = fr.welch_psd_model(rdu1, T, 1680.0 * 2 * math.pi / 60, jnp.asarray(f), dofs=("rotor", "driveshaft"),
+                               quantities=("angular_velocity",) * 2, segment_s=0.4, record_s=2.0, noise=noise,
+                               floor=floor)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9)
+        # a band with a gap (the fit's `bands`) takes the same values on its bins
+        sel = (f < 1500) | (f > 2500)
+        c = fr.psd_from_plan(rdu1, T, 1680.0, fr.make_plan(f[sel], 2.5, record_s=2.0), noise=noise, floor=floor)
+        np.testing.assert_allclose(np.asarray(c), np.asarray(a)[sel], rtol=1e-9)
+
+
+def test_bearing_extension_equals_the_embd_model(rdu1):
+    """The diagnosis's `bearing_compliance` (bearings condensed exactly into the meshes, on the 8-DOF model) against
+    the lumped eMBD model with the same bearings along the line of action on ground (lateral DOFs kept in its full
+    matrices; its tone lines from its own coupling vectors): the expected PSD with every line, at rated and light
+    load. The condensed transmission-error force c_eff(ω)·e is what makes the lines agree."""
+    import equinox as eqx
+
+    from torsion_jax.model.embd import GEARS, ExtendedDriveUnit, make_bearings
+
+    k = 3e7
+    em = ExtendedDriveUnit(drive=rdu1, bearings=make_bearings(rdu1, {f"{g}_stiffness": k for g in GEARS}))
+    ext = fr.neutral_extension(rdu1)
+    ext = eqx.tree_at(lambda e: (e.bearing_on, e.bearing_k), ext, (jnp.ones(2), jnp.full(2, k)))
+    f = np.arange(8, 3600) * 2.5
+    plan = fr.make_plan(f, 2.5, record_s=2.0)
+    for T in (0.03, 4.0):
+        a = np.asarray(fr.psd_from_plan(em, T, 1680.0, plan))
+        b = np.asarray(fr.psd_from_plan(rdu1, T, 1680.0, plan, extension=ext))
+        np.testing.assert_allclose(b, a, rtol=1e-7)
+        # and the bearings matter here: the rigid-bearing model differs by more than 3 dB somewhere
+        c = np.asarray(fr.psd_from_plan(rdu1, T, 1680.0, plan))
+        pos = (a > 0) & (c > 0)
+        assert np.max(np.abs(10 * np.log10(c[pos] / a[pos]))) > 3.0
+
+
+def test_extension_is_neutral_at_its_defaults(rdu1):
+    """The neutral extension (every cause off, ripple lines of amplitude 0) changes nothing."""
+    f = np.arange(8, 2000) * 2.5
+    plan = fr.make_plan(f, 2.5, record_s=2.0)
+    ext = fr.neutral_extension(rdu1, ripple_orders=(24.0, 48.0))
+    a = np.asarray(fr.psd_from_plan(rdu1, 1.0, 1680.0, plan))
+    b = np.asarray(fr.psd_from_plan(rdu1, 1.0, 1680.0, plan, extension=ext))
+    np.testing.assert_allclose(b, a, rtol=1e-10)

@@ -5,8 +5,8 @@
 those whose held-out likelihood gain is statistically significant (see `diagnosis.search` for the test).
 `run_diagnose(args)` is the `torsion-jax diagnose` command: `DIR/diagnosis.json`, `DIR/report.md` and PNGs.
 
-The modules behind it (`torsion_jax.diagnosis`): `fdmodel` (frequency-domain model of a campaign with every
-candidate extension), `campaign` (Welch spectra and their statistics), `likelihood` (Whittle likelihood, optax fit),
+The modules behind it (`torsion_jax.diagnosis`): `parameters` (every candidate cause as parameters of the one
+frequency-domain model, `freqresp`), `campaign` (Welch spectra and their statistics), `likelihood` (Whittle likelihood, optax fit),
 `candidates`, `search` (the loop and the test), `discrepancies`.
 """
 

@@ -36,7 +36,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,6 +46,7 @@ from jaxtyping import Array, Float
 
 from . import linalg as _la
 from . import measurement_chain as _mc
+from .model.embd import DEFAULT_BEARING_DAMPING_RATIO as BEARING_DAMPING_RATIO
 from .model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -62,6 +65,10 @@ QUANTITIES = ("angular_velocity", "angle")
 HANN_BIN_CORRELATION = 1.0 + 2.0 * (4.0 / 9.0 + 1.0 / 36.0)
 # Pinion of each line-of-action element: (DOF index, teeth key) — the mesh order is z_p × pinion speed.
 _PINION = {"mesh1": (1, "pinion1"), "mesh2": (3, "pinion2"), "chain": (6, "chainring")}
+# lag samples per Welch segment of the line shapes (`windowed_line_psd_uniform`): each line is modelled over
+# ±LINE_LAGS/2 bins around it (high mesh harmonics at light load spread over more than ±32 bins: measured on the
+# calibration units' light-load runs)
+LINE_LAGS = 128
 _N_CYCLE = 32  # samples per mesh cycle for the harmonics of the mesh force (up to harmonic 15)
 
 
@@ -277,7 +284,7 @@ def dynamic_stiffness(M, C, D, omega):
 def known_tone_table(*, g, c, d, te_amps, n_harm, chain_polygon, order1_rel, motor_torque, e_rotor):
     """The design's known order excitations as one tone table in the A + iωB form: the force phasor of line k at its
     angular frequency ω_k is F_k = A_k + iω_k B_k on the DOFs. The one table behind the fit's lines (`tonal_forcing`
-    of a linear model) and the diagnosis's (`diagnosis.fdmodel.tone_table`, which adds its candidates' lines).
+    of a linear model) and the diagnosis's (`tone_table`, which adds an `Extension`'s lines: the diagnosis's candidates).
 
     Lines, in order: rotor order 1 (`order1_forcing`), the static transmission error of mesh1 and of mesh2 at
     harmonics h = 1 … n_harm[mesh] of its tooth order (`te_line_coefficients`; amplitudes beyond the design's list
@@ -314,84 +321,377 @@ def known_tone_table(*, g, c, d, te_amps, n_harm, chain_polygon, order1_rel, mot
     return keys, jnp.concatenate(A), jnp.concatenate(B), jnp.concatenate(te)
 
 
-def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics: int | None = None):
-    """Known order excitations as complex force phasors on the DOFs (convention f(t) = Re(F e^{i2πft})).
+# --- frequency-domain extensions: the diagnosis's candidate causes ----------------------------------------------------
 
-    - rotor order 1: torque T_in · `rotor_order1_torque_rel` on the rotor;
-    - per mesh (mesh1, mesh2) and harmonic h of its tooth order: the periodic part of the line-of-action force under
-      rigid rotation, F_h, acting as −g F_h along the mesh coupling vector g — the transmission error c·e + d·ė, and,
-      with `[mesh_variation]`, Δc(t)·δ_static; with `[backlash]` the contact law itself;
-    - chain polygon at the chainring tooth order likewise;
-    - `[torque_ripple]`: each ripple order A_k on the rotor.
+MESHES = ("mesh1", "mesh2")
+# the mesh-stiffness variation of an extension: a smoothed rectangle (single/double tooth contact alternating over the
+# mesh cycle), 4 parameters per mesh: depth (c_max − c_min)/c̄, logit of the double-contact fraction ε_α − 1, log of
+# the edge width [mesh cycles], and the phase of the pattern [rad]; all its harmonics inside the band are lines
+N_MSV_PARAMS = 4
+# the tangent law of the freewheel extension: k(T) = k0 (1 + |T|/T_s)^FREEWHEEL_EXPONENT
+FREEWHEEL_EXPONENT = 1.0
+# the damping ratio of condensed lateral bearing DOFs starts at the eMBD extension's generic value (rolling-element
+# bearings are lightly damped; not fitted to any data): BEARING_DAMPING_RATIO, imported from model.embd
 
-    **Arguments:**
-    - `motor_torque_Nm`: mean motor torque [N m]; `rotor_speed_rad_s`: mean rotor speed ω₁ [rad/s].
-    - `n_mesh_harmonics`: harmonics per mesh (default: as many as the design lists transmission-error amplitudes,
-      at least 2 with `[mesh_variation]`).
 
-    **Returns:** list of `(name, frequency_hz, F (N,) complex)`; its length is static (jit-safe).
+class Extension(eqx.Module):
+    """Extensions of the linear(ised) model in the frequency domain, each neutral at its default (`neutral_extension`).
+
+    The diagnosis's candidate causes are these fields; the fit and the spectra use the neutral extension (`None`).
+
+    **Fields:**
+    - `ripple` (n_e,) complex: motor-torque phasors on the rotor at the orders `ripple_orders` (static) [N m]
+      (sin convention as the design's `[torque_ripple]`; 0: no line).
+    - `msv` (2, 4): per mesh the rectangle mesh-stiffness variation (`msv_harmonics`): depth [-], logit of the
+      double-contact fraction [-], ln edge width [ln mesh cycles], phase [rad]; no effect at depth 0. Its force
+      −α_h F₀ g at every mesh harmonic adds coherently to the transmission-error line, and the lines couple through
+      the varying stiffness (Hill's harmonic balance, `_msv_coupled_forces`).
+    - `freewheel_ts` [N m], `freewheel_on` (0/1): tangent freewheel stiffness k(T) = k₀ (1 + |T|/T_s) at the run's
+      static freewheel torque.
+    - `bearing_k` (2,) [N/m], `bearing_zeta` (2,) [-], `bearing_on` (2,) (0/1): lateral bearing stiffness and damping
+      ratio per stage, condensed exactly into the mesh (`_bearing_condensed`); `lateral_mass` (4,) [kg] of
+      (pinion1, wheel1, pinion2, wheel2).
+    - `n_mesh_harmonics` (static): mesh harmonics modelled per mesh (at least the design's TE list).
+    """
+
+    ripple: Any
+    msv: Any
+    freewheel_ts: Any
+    freewheel_on: Any
+    bearing_k: Any
+    bearing_zeta: Any
+    bearing_on: Any
+    lateral_mass: Any
+    ripple_orders: tuple[float, ...] = eqx.field(static=True, default=())
+    n_mesh_harmonics: tuple[int, int] = eqx.field(static=True, default=(3, 3))
+
+
+def lateral_masses(model) -> np.ndarray:
+    """Lateral masses [kg] of (pinion1, wheel1, pinion2, wheel2) for the bearing extension: m = 2J/r² (a solid disc
+    of the part's inertia and pitch radius)."""
+    r = model.radius
+    return np.asarray([2.0 * float(getattr(model.inertia, g)) / float(getattr(r, g)) ** 2
+                       for g in ("pinion1", "wheel1", "pinion2", "wheel2")])
+
+
+def neutral_extension(model, ripple_orders=(), n_mesh_harmonics=None) -> Extension:
+    """The neutral `Extension` of `model` (no effect): ripple lines at `ripple_orders` of amplitude 0, depth-0 mesh
+    variation, freewheel and bearings off (bearings at 5e7 N/m, ζ = `BEARING_DAMPING_RATIO` when switched on)."""
+    n_te = tuple(int(jnp.atleast_1d(getattr(model.excitation, f"transmission_error_{m}_m")).shape[0])
+                 for m in MESHES)
+    n_h = (3, 3) if n_mesh_harmonics is None else tuple(int(v) for v in n_mesh_harmonics)
+    z = lambda *s: jnp.zeros(s, dtype=jnp.float64)  # noqa: E731
+    return Extension(
+        ripple=jnp.zeros(len(ripple_orders), dtype=jnp.complex128),
+        msv=z(2, N_MSV_PARAMS),
+        freewheel_ts=jnp.asarray(2.0),
+        freewheel_on=z(),
+        bearing_k=jnp.full((2,), 5e7),
+        bearing_zeta=jnp.full((2,), BEARING_DAMPING_RATIO),
+        bearing_on=z(2),
+        lateral_mass=jnp.asarray(lateral_masses(model)),
+        ripple_orders=tuple(float(o) for o in ripple_orders),
+        n_mesh_harmonics=tuple(max(a, b) for a, b in zip(n_h, n_te, strict=True)),
+    )
+
+
+def msv_harmonics(p, n_harm: int):
+    """Complex relative amplitudes α_h (h = 1 … n_harm) of the mesh-stiffness variation v(θ) = Re Σ α_h e^{ihθ}, θ
+    the mesh phase, of the smoothed rectangle with parameters `p` (4,) (see `N_MSV_PARAMS`):
+
+        v = depth · (w(θ − θ₀) − ε₁),  w = 1 on the double-contact fraction ε₁ = ε_α − 1 of the cycle, 0 elsewhere,
+
+    with tanh edges of width s [cycles] (the `smoothed_pulse` of model.elements, whose edge is ½(1 + tanh(Δθ/2πs))).
+    The sharp rectangle's coefficient 2·depth·(1 − e^{−i2πhε₁})/(i2πh) is multiplied by the tanh edge's transform
+    π²hs / sinh(π²hs) and by e^{−ihθ₀}: exact for the sharp rectangle, no aliasing, smooth in every parameter."""
+    depth = p[0]
+    duty = jax.nn.sigmoid(p[1])
+    width = jnp.exp(p[2])
+    h = jnp.arange(1, n_harm + 1, dtype=jnp.float64)
+    sharp = 2.0 * depth * (1.0 - jnp.exp(-1j * TWO_PI * h * duty)) / (1j * TWO_PI * h)
+    x = jnp.pi**2 * h * width
+    edge = jnp.where(x < 1e-6, 1.0, x / jnp.sinh(jnp.minimum(x, 700.0)))
+    return sharp * edge * jnp.exp(-1j * h * p[3])
+
+
+def _bearing_condensed(ext: Extension, s: int, c, d, omega):
+    """Mesh stiffness of stage `s` with its pinion and wheel centres on bearings, the two lateral DOFs eliminated
+    exactly: c_eff(ω) = 1 / (1/(c + iωd) + 1/z_p + 1/z_g), z = k_b − ω²m + iω 2ζ√(k_b m)."""
+    kb = ext.bearing_k[s]
+    zeta = ext.bearing_zeta[s]
+    mp, mg = ext.lateral_mass[2 * s], ext.lateral_mass[2 * s + 1]
+    zp = kb - omega**2 * mp + 1j * omega * 2.0 * zeta * jnp.sqrt(kb * mp)
+    zg = kb - omega**2 * mg + 1j * omega * 2.0 * zeta * jnp.sqrt(kb * mg)
+    return 1.0 / (1.0 / (c + 1j * omega * d) + 1.0 / zp + 1.0 / zg)
+
+
+class _Operator(eqx.Module):
+    """Z(ω) = C − ω²M + iωD + Σ_e Δk_e(ω) g_e g_eᵀ of one run: the model's tangent matrices with the bench load, and
+    the extension's element updates (rank one each, on the element's coupling vector g_e)."""
+
+    M: Any
+    C: Any
+    D: Any
+    g: Any  # (3, N): freewheel, mesh1, mesh2 coupling vectors
+    c: Any  # (3,) their stiffnesses [SI]
+    d: Any
+    fw_factor: Any
+    ext: Any
+
+    def __call__(self, omega):
+        Z = dynamic_stiffness(self.M + 0j, self.C + 0j, self.D + 0j, omega)
+        if self.ext is None:
+            return Z
+        ext = self.ext
+        dk_fw = jnp.where(ext.freewheel_on > 0, self.c[0] * (self.fw_factor - 1.0), 0.0) + 0j
+        Z = Z + dk_fw * jnp.outer(self.g[0], self.g[0])
+        for s in range(2):
+            e = s + 1
+            dk = _bearing_condensed(ext, s, self.c[e], self.d[e], omega) - (self.c[e] + 1j * omega * self.d[e])
+            dk = jnp.where(ext.bearing_on[s] > 0, dk, 0.0)
+            Z = Z + dk * jnp.outer(self.g[e], self.g[e])
+        return Z
+
+    def solve(self, omega, rhs):
+        return _la.solve(self(omega), rhs)
+
+    def te_force_update(self, omega, te):
+        """The change of a line's force by the extension at ω: a transmission error E (phasors `te` (2,) on mesh1,
+        mesh2) drives a mesh with condensed bearings through c_eff(ω), not c + iωd: ΔF = Σ_s Δk_s(ω) E_s g_s."""
+        if self.ext is None:
+            return jnp.zeros(self.M.shape[0], dtype=jnp.complex128)
+        out = jnp.zeros(self.M.shape[0], dtype=jnp.complex128)
+        for s in range(2):
+            e = s + 1
+            dk = _bearing_condensed(self.ext, s, self.c[e], self.d[e], omega) - (self.c[e] + 1j * omega * self.d[e])
+            out = out + jnp.where(self.ext.bearing_on[s] > 0, dk, 0.0) * te[s] * self.g[e]
+        return out
+
+
+def _element_values(model, name):
+    return getattr(model.stiffness, name), getattr(model.damping, name)
+
+
+def _run_matrices(model, motor_torque_Nm, rotor_speed_rad_s, matrices=None):
+    """(M, C_t, D_t) of the run: `linearized` at its load, the bench load damping of its speed on the sprocket."""
+    M, C, D = linearized(model, motor_torque_Nm, None) if matrices is None else matrices
+    b = load_damping(model, motor_torque_Nm, rotor_speed_rad_s)
+    j = _dof_index(model, "sprocket")
+    return M, C, D.at[j, j].add(b)
+
+
+def run_operator(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension | None = None, *, matrices=None,
+                 with_load: bool = True) -> _Operator:
+    """The dynamic-stiffness operator Z(ω) of a run (callable; `.solve(ω, rhs)`): the model linearised at the motor
+    torque [N m] with the bench load damping of the rotor speed [rad/s] (`with_load`; `matrices` replaces the
+    model's tangent matrices, load excluded), and the `extension`'s element updates."""
+    T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+    if with_load:
+        M, C, D = _run_matrices(model, T, rotor_speed_rad_s, matrices)
+    else:
+        M, C, D = linearized(model, T, None) if matrices is None else matrices
+    names = ("freewheel", "mesh1", "mesh2")
+    g = jnp.stack([_coupling_vector(model, n) for n in names]).astype(jnp.complex128)
+    cd = [_element_values(model, n) for n in names]
+    c = jnp.stack([v[0] for v in cd])
+    d = jnp.stack([v[1] for v in cd])
+    fw = jnp.ones(())
+    if extension is not None:
+        t_fw = static_element_loads(model, T)[ELEMENTS.index("freewheel")]
+        fw = (1.0 + jnp.abs(t_fw) / extension.freewheel_ts) ** FREEWHEEL_EXPONENT
+    return _Operator(M, C, D, g, c, d, fw, extension)
+
+
+class ToneTable(eqx.Module):
+    """The order lines of a run as arrays: line k has the angular frequency ω_k = `orders[k]` · ω₁ (ω₁ the rotor
+    speed) and the force phasor F_k = A_k + iω_k B_k on the DOFs [N m]; `te` (n_k, 2) is its transmission-error
+    phasor on (mesh1, mesh2) [m] (the mesh deflection is δ = gᵀq − e). `keys` (static) name the lines:
+    `("order", 1)`, `(mesh, h)` for mesh1, mesh2 and the chain, `("ripple", k)` for the design's `[torque_ripple]`,
+    `("emag", o)` for an extension's ripple line."""
+
+    A: Any
+    B: Any
+    te: Any
+    keys: tuple = eqx.field(static=True)
+    orders: tuple[float, ...] = eqx.field(static=True)
+
+    def rows(self, kind: str) -> np.ndarray:
+        """Indices of the lines whose key starts with `kind`."""
+        return np.asarray([k for k, key in enumerate(self.keys) if key[0] == kind], dtype=int)
+
+
+def _line_order(model, key) -> float:
+    t = model.teeth
+    s1 = t.pinion1 / t.wheel1
+    s2 = s1 * t.pinion2 / t.wheel2
+    kind, n = key
+    if kind == "mesh1":
+        return float(n * t.pinion1)
+    if kind == "mesh2":
+        return float(n * t.pinion2 * s1)
+    if kind == "chain":
+        return float(n * t.chainring * s2)
+    if kind == "order":
+        return float(n)
+    raise ValueError(key)
+
+
+def tone_table(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension | None = None, *,
+               n_mesh_harmonics: int | None = None) -> ToneTable:
+    """The known order excitations of a run, with the `extension`'s lines, as one `ToneTable`.
+
+    - rotor order 1: torque T_in · `rotor_order1_torque_rel` on the rotor (`order1_forcing`);
+    - per mesh (mesh1, mesh2) and harmonic h of its tooth order, and the chain polygon at the chainring tooth order:
+      for a linear model the static transmission error (`known_tone_table`); with `[backlash]`, `[mesh_variation]`
+      or `[freewheel_law]` the periodic part of the line-of-action force under rigid rotation at the static
+      deflection (`_mesh_force_harmonics`: TE, stiffness variation and contact law act coherently);
+    - `[torque_ripple]`: each ripple order on the rotor;
+    - the extension: its mesh-stiffness variation −α_h F₀ g at each harmonic of its mesh (coherent with the TE line)
+      and its ripple lines.
+
+    `n_mesh_harmonics`: harmonics per mesh (default: the extension's, else as many as the design lists TE amplitudes,
+    at least 2 with `[mesh_variation]`). Pure JAX in the arrays; the line set is static.
     """
     w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     N = len(dof_names(model))
-    rotor = _dof_index(model, "rotor")
-    out = []
-    e_rot = jnp.zeros(N, dtype=jnp.complex128).at[rotor].set(1.0)
+    e_rot = jnp.zeros(N, dtype=jnp.complex128).at[_dof_index(model, "rotor")].set(1.0)
+    ex = model.excitation
     speeds = _pinion_speeds(model, w1)
-    nonlinear = _has_nonlinear_sections(model)
-    if not nonlinear:
-        ex = model.excitation
-        n_harm = {m: (n_mesh_harmonics if n_mesh_harmonics is not None
-                      else getattr(ex, f"transmission_error_{m}_m").shape[0]) for m in ("mesh1", "mesh2")}
+    g = {m: _coupling_vector(model, m) for m in ("mesh1", "mesh2", "chain")}
+    n_te = {m: int(jnp.atleast_1d(getattr(ex, f"transmission_error_{m}_m")).shape[0]) for m in MESHES}
+    if not _has_nonlinear_sections(model):
+        if n_mesh_harmonics is not None:
+            n_harm = {m: int(n_mesh_harmonics) for m in MESHES}
+        elif extension is not None:
+            n_harm = {m: int(extension.n_mesh_harmonics[s]) for s, m in enumerate(MESHES)}
+        else:
+            n_harm = n_te
         meshes = ("mesh1", "mesh2", "chain")
-        keys, A, B, _ = known_tone_table(
-            g={m: _coupling_vector(model, m) for m in meshes}, c={m: getattr(model.stiffness, m) for m in meshes},
-            d={m: getattr(model.damping, m) for m in meshes},
-            te_amps={m: getattr(ex, f"transmission_error_{m}_m") for m in ("mesh1", "mesh2")}, n_harm=n_harm,
+        keys, A0, B0, te0 = known_tone_table(
+            g=g, c={m: getattr(model.stiffness, m) for m in meshes}, d={m: getattr(model.damping, m) for m in meshes},
+            te_amps={m: getattr(ex, f"transmission_error_{m}_m") for m in MESHES}, n_harm=n_harm,
             chain_polygon=ex.chain_polygon_m, order1_rel=ex.rotor_order1_torque_rel, motor_torque=T, e_rotor=e_rot,
         )
-        for k, key in enumerate(keys):
-            if key == 1.0:
-                name, w = "rotor order 1", w1
-            else:
-                mesh, h = key
-                name = f"{'chain' if mesh == 'chain' else mesh} x{h}"
-                w = h * getattr(model.teeth, _PINION[mesh][1]) * speeds[mesh]
-            out.append((name, w / TWO_PI, A[k] + 1j * w * B[k]))
+        keys = [("order", 1) if k == 1.0 else k for k in keys]
+        A, B, te = [A0], [B0], [te0]
     else:
-        out.append(("rotor order 1", w1 / TWO_PI, e_rot * order1_forcing(T, model.excitation.rotor_order1_torque_rel)))
-    delta0 = static_deflections(model, T) if nonlinear else None
-    for mesh in ("mesh1", "mesh2", "chain") if nonlinear else ():
-        z = getattr(model.teeth, _PINION[mesh][1])
-        if mesh == "chain":
-            n_h = 1
-        else:
-            n_h = getattr(model.excitation, f"transmission_error_{mesh}_m").shape[0]
-            if nonlinear and model.mesh_variation is not None:
-                n_h = max(n_h, 2)
-        if n_mesh_harmonics is not None and mesh != "chain":
-            n_h = n_mesh_harmonics
-        g = _coupling_vector(model, mesh).astype(jnp.complex128)
-        Fh = -_mesh_force_harmonics(model, mesh, delta0[ELEMENTS.index(mesh)], speeds[mesh], n_h)  # force −g F
-        label = "chain x" if mesh == "chain" else f"{mesh} x"
-        for h in range(n_h):
-            out.append((f"{label}{h + 1}", (h + 1) * z * speeds[mesh] / TWO_PI, g * Fh[h]))
+        keys = [("order", 1)]
+        A = [(e_rot * order1_forcing(T, ex.rotor_order1_torque_rel))[None]]
+        delta0 = static_deflections(model, T)
+        for mesh in ("mesh1", "mesh2", "chain"):
+            if mesh == "chain":
+                n_h = 1
+            else:
+                n_h = n_te[mesh]
+                if model.mesh_variation is not None:
+                    n_h = max(n_h, 2)
+                if n_mesh_harmonics is not None:
+                    n_h = int(n_mesh_harmonics)
+                elif extension is not None:
+                    n_h = max(n_h, int(extension.n_mesh_harmonics[MESHES.index(mesh)]))
+            Fh = -_mesh_force_harmonics(model, mesh, delta0[ELEMENTS.index(mesh)], speeds[mesh], n_h)  # force −g F
+            A.append(g[mesh].astype(jnp.complex128)[None, :] * Fh[:, None])
+            keys += [(mesh, h) for h in range(1, n_h + 1)]
+        B = [jnp.zeros((len(keys), N), dtype=jnp.complex128)]
+        te = [jnp.zeros((len(keys), 2), dtype=jnp.complex128)]
+        A = [jnp.concatenate(A)]
+    orders = [_line_order(model, k) for k in keys]
     tr = getattr(model, "torque_ripple", None)
     if tr is not None:
-        for k in range(tr.orders.shape[0]):
-            amp = tr.amplitude_Nm[k] * jnp.exp(1j * tr.phase_rad[k]) * -1j  # A sin(nφ + ψ)
-            out.append((f"ripple order {k}", tr.orders[k] * w1 / TWO_PI, e_rot * amp))
+        n_r = int(tr.orders.shape[0])
+        amp = tr.amplitude_Nm * jnp.exp(1j * tr.phase_rad) * -1j  # A sin(nφ + ψ)
+        A.append(amp[:, None] * e_rot[None, :])
+        B.append(jnp.zeros((n_r, N), dtype=jnp.complex128))
+        te.append(jnp.zeros((n_r, 2), dtype=jnp.complex128))
+        keys += [("ripple", k) for k in range(n_r)]
+        orders += [float(o) for o in np.asarray(tr.orders)]
+    A, B, te = jnp.concatenate(A), jnp.concatenate(B), jnp.concatenate(te)
+    if extension is not None:
+        loads = static_element_loads(model, T)
+        for s, mesh in enumerate(MESHES):
+            rows = np.asarray([k for k, key in enumerate(keys) if key[0] == mesh], dtype=int)
+            alphas = msv_harmonics(extension.msv[s], rows.size)
+            F0 = loads[ELEMENTS.index(mesh)]
+            A = A.at[rows].add(-(g[mesh] + 0j)[None, :] * (alphas * F0)[:, None])
+        n_e = len(extension.ripple_orders)
+        if n_e:
+            A = jnp.concatenate([A, extension.ripple[:, None] * e_rot[None, :]])
+            B = jnp.concatenate([B, jnp.zeros((n_e, N), dtype=jnp.complex128)])
+            te = jnp.concatenate([te, jnp.zeros((n_e, 2), dtype=jnp.complex128)])
+            keys += [("emag", o) for o in extension.ripple_orders]
+            orders += list(extension.ripple_orders)
+    return ToneTable(A=A, B=B, te=te, keys=tuple(keys), orders=tuple(orders))
+
+
+def _line_name(key) -> str:
+    kind, n = key
+    if kind == "order":
+        return "rotor order 1"
+    if kind == "ripple":
+        return f"ripple order {n}"
+    if kind == "emag":
+        return f"EMAG order {n:g}"
+    return f"{kind} x{n}"
+
+
+def tonal_forcing(model, motor_torque_Nm, rotor_speed_rad_s, *, n_mesh_harmonics: int | None = None,
+                  extension: Extension | None = None):
+    """The lines of `tone_table` as a list of `(name, frequency_hz, F (N,) complex)` (convention
+    f(t) = Re(F e^{i2πft})); its length is static (jit-safe)."""
+    w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
+    tab = tone_table(model, motor_torque_Nm, w1, extension, n_mesh_harmonics=n_mesh_harmonics)
+    out = []
+    for k, key in enumerate(tab.keys):
+        w = tab.orders[k] * w1
+        out.append((_line_name(key), w / TWO_PI, tab.A[k] + 1j * w * tab.B[k]))
     return out
 
 
+def _msv_coupled_forces(ext: Extension, tab: ToneTable, op: _Operator, w1):
+    """The mesh-harmonic line forces A with the coupling through the extension's varying mesh stiffness (Hill's
+    harmonic balance of the linear periodic system, truncated to the modelled harmonics).
+
+    With v(θ) = Σ_n α̂_n e^{inθ} (α̂_n = α_n/2, α̂_₋n = ᾱ_n/2) and the mesh deflection δ = δ₀ + Re Σ_h D_h e^{ihΩt},
+    the force −g c̄ v δ has at harmonic h the phasor −g c̄ P_h, P_h = α_h δ₀ + Σ_{m≠h} (α̂_{h−m} D_m + α̂_{h+m} D̄_m):
+    the first term is in `tone_table`'s forces A; the rest couples the lines. With the receptance H_h at hΩ,
+    r_h = gᵀH_h g and the uncoupled deflections d_h = gᵀH_h F_h − e_h (e the transmission error), the deflections
+    solve D_h + c̄ r_h Σ_{m≠h} (α̂_{h−m} D_m + α̂_{h+m} D̄_m) = d_h — real-linear in D (the conjugates), solved as a
+    2H × 2H real system per mesh; the forces become F_h − g c̄ P'_h. Exact at depth 0 (no coupling)."""
+    A = tab.A
+    wk = jnp.asarray(tab.orders) * w1
+    for s, mesh in enumerate(MESHES):
+        idx = tab.rows(mesh)
+        H = int(idx.size)
+        if H < 2:
+            continue
+        g = op.g[s + 1]
+        cbar = op.c[s + 1]
+        ix = jnp.asarray(idx)
+        alpha = msv_harmonics(ext.msv[s], 2 * H)  # α_1 … α_2H
+        ahat = jnp.concatenate([jnp.conj(alpha[::-1]), jnp.zeros(1, dtype=alpha.dtype), alpha]) / 2.0  # n = −2H … 2H
+
+        def solves(w, Fk, Bk, g=g):
+            X = _la.solve(op(w), jnp.stack([Fk + 1j * w * Bk, g], axis=-1))
+            return g @ X[:, 0], g @ X[:, 1]
+
+        gHF, r = jax.vmap(solves)(wk[ix], A[ix], tab.B[ix])
+        d_h = gHF - tab.te[ix, s]
+        hh = jnp.arange(1, H + 1)
+        diff = hh[:, None] - hh[None, :]  # h − m
+        summ = hh[:, None] + hh[None, :]
+        Am = jnp.where(diff == 0, 0.0, ahat[diff + 2 * H]) * (cbar * r)[:, None]
+        Bm = ahat[summ + 2 * H] * (cbar * r)[:, None]
+        I = jnp.eye(H)
+        Mh = jnp.block([[I + Am.real + Bm.real, -Am.imag + Bm.imag], [Am.imag + Bm.imag, I + Am.real - Bm.real]])
+        ab = _la.solve(Mh, jnp.concatenate([d_h.real, d_h.imag]))
+        D = ab[:H] + 1j * ab[H:]
+        Pc = jnp.where(diff == 0, 0.0, ahat[diff + 2 * H]) @ D + ahat[summ + 2 * H] @ jnp.conj(D)
+        A = A.at[ix].add(-(cbar * Pc)[:, None] * g[None, :])
+    return A
+
+
 # --- the response PSD -------------------------------------------------------------------------------------------------
-
-
-def _receptance(M, C, D, omega, rhs):
-    """X(ω) = (C − ω²M + iωD)⁻¹ rhs for a batch of ω (n,) and rhs (n, N) or (N,): returns (n, N) complex."""
-    A = dynamic_stiffness(M.astype(jnp.complex128), C.astype(jnp.complex128), D.astype(jnp.complex128), omega)
-    rhs = jnp.broadcast_to(rhs.astype(jnp.complex128), (omega.shape[0], A.shape[-1]))
-    return _la.solve(A, rhs)
 
 
 def _quantity_factor(quantities: tuple[str, ...], omega):
@@ -415,6 +715,90 @@ def _noise_psd(model, f, noise=None):
     return _mc.motor_noise_psd(ex.motor_torque_noise_Nm, ex.noise_bandwidth_hz, f, noise)
 
 
+class _Response(eqx.Module):
+    """The parts of a run's expected spectrum before the line shapes: the operator, the broadband PSD at the nodes
+    (n_n, n_ch), and the lines (frequencies f₀ [Hz], orders, mean squares (L, n_ch)) or None."""
+
+    op: Any
+    broadband: Any
+    f0: Any
+    orders: Any
+    power: Any
+
+
+def _response(model, T, w1, nodes, dofs, quantities, *, noise, extension, include_tones, matrices) -> _Response:
+    op = run_operator(model, T, w1, extension, matrices=matrices)
+    idx = jnp.asarray([d if isinstance(d, int) else _dof_index(model, d) for d in dofs])
+    N = op.M.shape[0]
+    b = jnp.zeros(N, dtype=jnp.complex128).at[_dof_index(model, "rotor")].set(1.0)
+    wn = TWO_PI * nodes
+    X = jax.vmap(lambda w: op.solve(w, b))(wn)[:, idx] * _quantity_factor(quantities, wn)
+    S = jnp.abs(X) ** 2 * _noise_psd(model, nodes, noise)[:, None]
+    if not include_tones:
+        return _Response(op, S, None, None, None)
+    tab = tone_table(model, T, w1, extension)
+    A = tab.A if extension is None else _msv_coupled_forces(extension, tab, op, w1)
+    order = jnp.asarray(tab.orders)
+    wk = order * w1
+    Y = jax.vmap(lambda w, a, bb, e: op.solve(w, a + 1j * w * bb + op.te_force_update(w, e)))(
+        wk, A, tab.B, tab.te)[:, idx] * _quantity_factor(quantities, wk)
+    return _Response(op, S, wk / TWO_PI, order, 0.5 * jnp.abs(Y) ** 2)
+
+
+def _line_structure(model, op: _Operator, segment_s, record_s, noise, m: int = LINE_LAGS):
+    """D_θ (m+1,) of the run's rotor angle at the lags j·T/m (`angle_structure` of the operator's rotor receptance)."""
+    r = _dof_index(model, "rotor")
+    b = jnp.zeros(op.M.shape[0], dtype=jnp.complex128).at[r].set(1.0)
+    tau = jnp.arange(m + 1) * (segment_s / m)
+    return angle_structure(lambda w: op.solve(w, b)[r], lambda f: _noise_psd(model, f, noise),
+                           model.excitation.noise_bandwidth_hz, tau, record_s)
+
+
+def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, quantities, segment_s, record_s,
+                    noise=None, floor=None, extension: Extension | None = None, include_tones: bool = True,
+                    matrices=None):
+    """Expected Welch PSD (n_b, n_ch) of a run on the uniform bin grid `freqs` (f_k = f₀ + k/T, may be traced):
+    broadband response at the bin frequencies plus the wandering order lines of a Hann segment T = `segment_s` [s]
+    over a record `record_s` [s] long, plus the sensor floors `floor` (n_ch,) [unit²/Hz]. The same model as
+    `psd_from_plan` (whose plan fixes the bins statically); `dofs` names or indices, `quantities` one per DOF."""
+    T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+    w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
+    res = _response(model, T, w1, freqs, dofs, tuple(quantities), noise=noise, extension=extension,
+                    include_tones=include_tones, matrices=matrices)
+    S = res.broadband
+    if include_tones:
+        Dth = _line_structure(model, res.op, segment_s, record_s, noise)
+        S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], res.f0, res.orders, Dth, segment_s, res.power)
+    if floor is not None:
+        S = S + jnp.asarray(floor)[None, :]
+    return S
+
+
+def mesh_force_statistics(model, motor_torque_Nm, rotor_speed_rad_s, sample_rate_hz, *, noise=None,
+                          extension: Extension | None = None, n_grid: int = 400):
+    """(2,) static mesh forces F₀ and (2,) standard deviations σ_F of the dynamic mesh forces c·δ̃ of mesh1, mesh2
+    [N] of a run under the linear(ised) model: the broadband part ∫ |c gᵀH e_rotor|² S_T df over the noise band
+    (trapezoid on `n_grid` points, up to min(2B, f_s/2)) plus the tonal lines' mean squares. The teeth lose contact
+    where the dynamic force exceeds the static one; for a Gaussian force that happens a fraction Φ(−F₀/σ_F)."""
+    T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+    w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
+    op = run_operator(model, T, w1, extension)
+    B = model.excitation.noise_bandwidth_hz
+    fgrid = jnp.linspace(1.0, jnp.minimum(2.0 * B, 0.5 * sample_rate_hz), n_grid)
+    g = op.g[1:]  # (2, N)
+    b = jnp.zeros(op.M.shape[0], dtype=jnp.complex128).at[_dof_index(model, "rotor")].set(1.0)
+    Hd = jax.vmap(lambda f: g @ op.solve(TWO_PI * f, b))(fgrid)
+    y = jnp.abs(Hd) ** 2 * _noise_psd(model, fgrid, noise)[:, None]  # (n, 2)
+    var_bb = jnp.sum(0.5 * (y[1:] + y[:-1]) * jnp.diff(fgrid)[:, None], axis=0)
+    tab = tone_table(model, T, w1, extension)
+    wk = jnp.asarray(tab.orders) * w1
+    dx = jax.vmap(lambda w, a, bb, e: g @ op.solve(w, a + 1j * w * bb) - e)(wk, tab.A, tab.B, tab.te)
+    var_t = 0.5 * jnp.sum(jnp.abs(dx) ** 2, axis=0)
+    loads = static_element_loads(model, T)
+    e1, e2 = ELEMENTS.index("mesh1"), ELEMENTS.index("mesh2")
+    return jnp.stack([loads[e1], loads[e2]]), op.c[1:] * jnp.sqrt(var_bb + var_t)
+
+
 @dataclass(frozen=True)
 class PsdPlan:
     """Static evaluation plan of a Welch-consistent model PSD on a grid of bins (built once, outside jit).
@@ -425,7 +809,7 @@ class PsdPlan:
     - `index` (n_b, J), `weight` (n_b, J): bin b is Σ_j weight[b, j] S(nodes[index[b, j]]) (weights sum to 1).
     - `line_shape`: `"hann"` (Welch leakage of a tone) or `"bin"` (power/df in the nearest bin).
     - `phase_noise`, `record_s`: with a record length [s] (and `line_shape="hann"`), the order lines are spread as the
-      rotor-speed fluctuation of the linearised model spreads them (`_wandering_lines`); None: fixed-frequency
+      rotor-speed fluctuation of the linearised model spreads them (`windowed_line_psd_uniform`); None: fixed-frequency
       lines.
     """
 
@@ -441,7 +825,6 @@ class PsdPlan:
 
 # --- order lines under speed fluctuation ----------------------------------------------------------------------------
 
-_TAU_PER_SEGMENT = 64  # lag samples per Welch segment length: the line shape is exact to ±32 bins around the line
 _N_WANDER_GRID = 600  # log-spaced frequencies for the rotor-angle structure function
 
 
@@ -454,7 +837,6 @@ def _hann_autocorrelation(m: int) -> np.ndarray:
     return c / c[0]
 
 
-_HANN_AC = _hann_autocorrelation(_TAU_PER_SEGMENT)
 
 
 def wander_grid(noise_bandwidth_hz):
@@ -477,7 +859,7 @@ def structure_from_angle_psd(fg, S, tau, record_s=None):
     return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
 
 
-_HANN_AC_BY_M = {_TAU_PER_SEGMENT: _HANN_AC}
+_HANN_AC_BY_M: dict[int, np.ndarray] = {}
 
 
 def hann_autocorrelation(m: int) -> np.ndarray:
@@ -491,7 +873,7 @@ def lag_line_weights(order, Dth, T):
     """Lags τ_j = j T/m (j = 0 … m, T the Welch segment length [s]) and the (L, m+1) weights of the Welch-expected
     wandering line, w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) (trapezoid: τ = 0 once, ±τ_j twice), so that the line shape at
     an offset ν is Σ_j weight_j cos(2πντ_j). `Dth` (m+1,) is D_θ at those lags (m = len(Dth) − 1, by default
-    `_TAU_PER_SEGMENT`), `order` (L,) the line orders."""
+    `LINE_LAGS`), `order` (L,) the line orders."""
     m = Dth.shape[0] - 1
     tau = jnp.arange(m + 1) * (T / m)
     wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)
@@ -509,49 +891,13 @@ def angle_structure(rotor_receptance, S_T_of, noise_bandwidth_hz, tau, record_s=
     return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T_of(fg), tau, record_s)
 
 
-def rotor_angle_structure(model, M, C, D, tau, *, record_s=None, noise=None):
-    """Structure function D_θ(τ) = E[(θ̃(t+τ) − θ̃(t))²] of the rotor-angle fluctuation θ̃ driven by the motor-torque
-    noise [rad²], for lags `tau` (n,) [s], with S_θ = |H_rotor(ω)|² S_T the one-sided angle PSD of the linearised
-    model (H the rotor angle per unit rotor torque; the rigid-body mode held by the bench load makes S_θ ∝ 1/f² at
-    low frequency: the speed wanders and the phase of every order line diffuses). See `structure_from_angle_psd`."""
-    N = M.shape[0]
-    r = _dof_index(model, "rotor")
-    b = jnp.zeros(N).at[r].set(1.0)
-
-    def rotor_h(omega):  # angle per unit torque
-        return _receptance(M, C, D, omega[None], b)[0, r]
-
-    return angle_structure(rotor_h, lambda f: _noise_psd(model, f, noise), model.excitation.noise_bandwidth_hz, tau,
-                           record_s)
-
-
-def _wandering_lines(model, M, C, D, f, f0, order, df, power, record_s=None, noise=None):
-    """(n_b, n_ch) Welch-expected PSD of order lines of mean-square `power` (L, n_ch) whose phase follows o·θ̃(t).
-
-    For a line A cos(2πf₀t + o θ̃(t)) with Gaussian θ̃ the autocorrelation is (A²/2) cos(2πf₀τ) exp(−o² D_θ(τ)/2);
-    a Welch (Hann) estimate sees it multiplied by the window autocorrelation c(τ/T), T = 1/df, so the expected line is
-    (A²/2) ∫ c(τ/T) exp(−o² D_θ(τ)/2) cos(2π(f − f₀)τ) dτ (+ its negative-frequency image). Without speed
-    fluctuation (D_θ = 0) this is exactly the Hann kernel K((f − f₀)/df)/df; with it, the line keeps its power and
-    spreads into skirts whose width grows with the order and with the speed wander (light bench load).
-
-    The lags are sampled at T/m, which makes the computed shape periodic in m·df: it is evaluated only on the bins
-    within ±m/2 bins of each line (and of its image), found by `searchsorted`, and scattered into the bins.
-    """
-    m = _TAU_PER_SEGMENT
-    T = 1.0 / df
-    tau = jnp.arange(m + 1) * (T / m)  # 0 … T
-    Dth = rotor_angle_structure(model, M, C, D, tau[1:], record_s=record_s, noise=noise)
-    Dth = jnp.concatenate([jnp.zeros(1), Dth])
-    return windowed_line_psd(f, f0, order, Dth, T, power)
-
-
 def windowed_line_psd(f, f0, order, Dth, T, power):
     """(n_b, n_ch) sum over the L lines at `f0` (L,) [Hz], of orders `order` (L,) and mean-square `power` (L, n_ch),
     of their Welch-expected wandering shapes (`lag_line_weights` with the structure function `Dth` (m+1,) at the
     lags j T/m, T the segment length [s]) on the sorted bin frequencies `f` (n_b,). Each line (and its
     negative-frequency image) is evaluated only on the bins within ±m/2 bins of it (the lag sampling makes the
     shape periodic beyond), found by `searchsorted`, and scattered into the bins: O(L m²) whatever n_b."""
-    m = _TAU_PER_SEGMENT
+    m = Dth.shape[0] - 1
     tau, gw = lag_line_weights(order, Dth, T)  # (L, m+1)
     half = 0.5 * m / T
     n_b = f.shape[0]
@@ -666,57 +1012,58 @@ def psd_from_plan(
     matrices=None,
     noise=None,
     floor=None,
+    extension: Extension | None = None,
 ):
     """Model PSD on the bins of `plan` (see `response_psd`), shape (n_b, n_ch) [(rad/s)²/Hz or rad²/Hz].
 
-    `matrices`: optional `(M, C_t, D_t)` of the run (default `linearized(model, T, rpm)`), for per-run linearisations.
-    `noise`: the measurement chain's excitation shape (ln g, ln(f_c/B), ln n) or None (the design's flat noise up to
-    B); `floor`: (n_ch,) white sensor floors added to each channel [unit²/Hz] or None (see `measurement_chain`).
+    `matrices`: optional tangent `(M, C_t, D_t)` of the run without the bench load (default `linearized(model, T)`;
+    the load damping of the operating point is added). `noise`: the measurement chain's excitation shape
+    (ln g, ln(f_c/B), ln n) or None (the design's flat noise up to B); `floor`: (n_ch,) white sensor floors added to
+    each channel [unit²/Hz] or None (see `measurement_chain`); `extension`: an `Extension` (the diagnosis's causes)
+    or None.
     """
     quantities = (quantity,) * len(dofs) if isinstance(quantity, str) else tuple(quantity)
     if len(quantities) != len(dofs):
         raise ValueError("quantity must be one string or one per DOF")
-    idx = jnp.asarray([_dof_index(model, d) for d in dofs])
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     rpm = jnp.asarray(rotor_speed_rpm, dtype=jnp.float64)
-    M, C, D = linearized(model, T, rpm) if matrices is None else matrices
-    N = M.shape[0]
-    b = jnp.zeros(N).at[_dof_index(model, "rotor")].set(1.0)
-    fn = jnp.asarray(plan.nodes_hz)
-    wn = TWO_PI * fn
-    X = _receptance(M, C, D, wn, b)[:, idx] * _quantity_factor(quantities, wn)  # (n_n, n_ch)
-    Sn = (jnp.abs(X) ** 2) * _noise_psd(model, fn, noise)[:, None]
-    S = jnp.einsum("bj,bjc->bc", jnp.asarray(plan.weight), Sn[jnp.asarray(plan.index)])
+    w1 = rpm * (TWO_PI / 60.0)
+    res = _response(model, T, w1, jnp.asarray(plan.nodes_hz), tuple(dofs), quantities, noise=noise,
+                    extension=extension, include_tones=include_tones, matrices=matrices)
+    S = jnp.einsum("bj,bjc->bc", jnp.asarray(plan.weight), res.broadband[jnp.asarray(plan.index)])
     if include_tones:
-        S = S + _tone_psd(model, T, rpm, plan, idx, quantities, M, C, D, noise)
+        S = S + _plan_lines(model, plan, res, noise)
     if floor is not None:
         S = S + jnp.asarray(floor)[None, :]
     return S
 
 
-def _tone_psd(model, T, rpm, plan: PsdPlan, idx, quantities, M, C, D, noise=None):
+def _uniform_positions(f: np.ndarray, df: float) -> np.ndarray | None:
+    """Bin numbers k with f = f[0] + k·df when every frequency sits on that grid (Welch bins, any band mask)."""
+    k = np.rint((f - f[0]) / df)
+    if np.all(np.abs(f[0] + k * df - f) <= 1e-9 * max(df, 1.0)) and np.all(np.diff(k) > 0):
+        return k.astype(int)
+    return None
+
+
+def _plan_lines(model, plan: PsdPlan, res: _Response, noise=None):
+    """(n_b, n_ch) PSD of the lines of `res` on the plan's bins: wandering Welch lines (`plan.record_s` given), fixed
+    Hann-leakage lines, or power/df in the nearest bin (`line_shape="bin"` or no `df_hz`)."""
     f = jnp.asarray(plan.freqs_hz)
-    lines = tonal_forcing(model, T, rpm * (TWO_PI / 60.0))
-    if not lines:
-        return jnp.zeros((f.shape[0], idx.shape[0]))
-    f0 = jnp.stack([jnp.asarray(fl, dtype=jnp.float64) for _, fl, _ in lines])  # (L,)
-    F = jnp.stack([Fl for _, _, Fl in lines])  # (L, N)
-    w0 = TWO_PI * f0
-    A = dynamic_stiffness(M.astype(jnp.complex128), C.astype(jnp.complex128), D.astype(jnp.complex128), w0)
-    Y = _la.solve(A, F.astype(jnp.complex128))[:, idx] * _quantity_factor(quantities, w0)  # (L, n_ch)
-    power = 0.5 * jnp.abs(Y) ** 2  # mean square of each sinusoid
-    if plan.df_hz is not None:
-        df = plan.df_hz
-    else:
-        df = float(np.median(np.diff(plan.freqs_hz))) if plan.freqs_hz.size > 1 else 1.0
+    df = plan.df_hz if plan.df_hz is not None else (
+        float(np.median(np.diff(plan.freqs_hz))) if plan.freqs_hz.size > 1 else 1.0)
+    f0, power = res.f0, res.power
     if plan.line_shape == "hann" and plan.df_hz is not None:
         if plan.phase_noise and plan.record_s is not None:
-            order = f0 / (rpm / 60.0)  # every known line is an order of the rotor speed
-            return _wandering_lines(model, M, C, D, f, f0, order, df, power, plan.record_s, noise)
-        else:
-            u = (f[:, None] - f0[None, :]) / df
-            ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
-            shape = (hann_kernel(u) + hann_kernel(ui)) / df  # (n_b, L)
+            Dth = _line_structure(model, res.op, 1.0 / df, plan.record_s, noise)
+            pos = _uniform_positions(plan.freqs_hz, df)
+            if pos is None:
+                return windowed_line_psd(f, f0, res.orders, Dth, 1.0 / df, power)
+            full = windowed_line_psd_uniform(f[0], int(pos[-1]) + 1, f0, res.orders, Dth, 1.0 / df, power)
+            return full[jnp.asarray(pos)]
+        u = (f[:, None] - f0[None, :]) / df
+        ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
+        shape = (hann_kernel(u) + hann_kernel(ui)) / df  # (n_b, L)
     else:
         nearest = jnp.argmin(jnp.abs(f[:, None] - f0[None, :]), axis=0)  # (L,)
         inside = (f0 >= f[0] - 0.5 * df) & (f0 <= f[-1] + 0.5 * df)
@@ -789,7 +1136,17 @@ def tangent_modes(model, motor_torque_Nm=0.0, rotor_speed_rpm=None):
 
 
 __all__ = [
+    "Extension",
     "HANN_BIN_CORRELATION",
+    "LINE_LAGS",
+    "ToneTable",
+    "mesh_force_statistics",
+    "msv_harmonics",
+    "neutral_extension",
+    "run_operator",
+    "tone_table",
+    "welch_psd_model",
+    "windowed_line_psd_uniform",
     "PsdPlan",
     "element_tangents",
     "hann_kernel",

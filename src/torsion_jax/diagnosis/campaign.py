@@ -25,7 +25,7 @@ from .. import measurement_chain as _mc
 from ..errors import InputError
 from ..model.drive_unit import DOFS
 from ..model.orders import shaft_speed_ratios
-from .fdmodel import RunData
+from .parameters import RunData
 
 # the frequency resolution the diagnosis aims at: at least this many Welch averages, and a bin no wider than this
 MIN_AVERAGES = 15

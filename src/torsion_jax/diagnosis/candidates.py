@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..model.drive_unit import ELEMENTS
-from . import fdmodel as fd
+from . import parameters as dp
 from .likelihood import layout
 
 # candidate parameter ranges of the start grids (not fitted to any data: generic physical ranges)
@@ -67,7 +67,7 @@ def build_candidates(n_emag: int, emag_orders: tuple[float, ...], *, accepted: s
                          describe="torque ripple at EMAG orders " + ", ".join(f"{o:g}" for o in emag_orders)))
     # mesh stiffness variation: the smoothed rectangle of single/double tooth contact (depth, contact ratio, edge
     # width, phase), every harmonic of the mesh frequency in the band
-    for s, mesh in enumerate(fd.MESHES):
+    for s, mesh in enumerate(dp.MESHES):
         idx = [int(x) for x in L["msv"][s]]
         starts = []
         for lv in MSV_LEVELS:
@@ -84,12 +84,12 @@ def build_candidates(n_emag: int, emag_orders: tuple[float, ...], *, accepted: s
     out.append(Candidate("freewheel_nonlinear_stiffness", "freewheel", [i_ts, i_k], switches={int(L["fw_on"]): 1.0},
                          starts=starts, n_params=2, describe="the freewheel stiffens with its torque"))
     # bearing compliance per stage
-    for s, mesh in enumerate(fd.MESHES):
+    for s, mesh in enumerate(dp.MESHES):
         i = int(L["log_bearing"][s])
         iz = int(L["log_bearing_zeta"][s])
         # stiffness and damping ratio of the stage's bearings (the ratio starts at the eMBD default)
         out.append(Candidate("bearing_compliance", mesh, [i, iz], switches={int(L["bearing_on"][s]): 1.0},
-                             starts=[{i: math.log(k), iz: math.log(fd.BEARING_DAMPING_RATIO)} for k in BEARING_GRID],
+                             starts=[{i: math.log(k), iz: math.log(dp.BEARING_DAMPING_RATIO)} for k in BEARING_GRID],
                              n_params=2, describe=f"the bearings of the {mesh} stage are compliant"))
     out = [c for c in out if c.key not in accepted]
     # a parameter already freed by an accepted extension (the freewheel law frees stiffness.freewheel) stays a

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
-from . import fdmodel as fd
+from . import parameters as dp
 from . import likelihood as lk
 from .campaign import prepare_run
 from .search import SearchResult, run_search
@@ -49,10 +49,10 @@ def build_problem(model, measurements, *, nperseg=None):
     n_ch = max((len(i.channels) for i in infos), default=0)
     floor_shape = (len(infos), n_ch)
     if infos:
-        ctx = fd.make_context(model, f_max_hz=max(float(np.max(np.asarray(i.run.freqs))) for i in infos),
+        ctx = dp.make_context(model, f_max_hz=max(float(np.max(np.asarray(i.run.freqs))) for i in infos),
                               rotor_speed_min=min(float(i.run.rotor_speed) for i in infos), floor_shape=floor_shape)
     else:
-        ctx = fd.make_context(model)
+        ctx = dp.make_context(model)
     floors = []
     for info in infos:
         floors.append(jnp.asarray(FLOOR_REL * np.median(np.asarray(info.run.P), axis=0)))

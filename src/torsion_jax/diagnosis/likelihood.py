@@ -1,6 +1,6 @@
 """The Whittle likelihood of a campaign under the frequency-domain model, and its optax L-BFGS fit.
 
-One flat parameter vector z (the `Theta` of `fdmodel`, raveled) describes the current model; a candidate frees a
+One flat parameter vector z (the `Theta` of `diagnosis.parameters`, raveled) describes the current model; a candidate frees a
 subset of its entries (a 0/1 mask). The likelihood is compiled once per campaign *shape* (runs, bins, channels) and
 model structure, and shared by every candidate, fold and start (`jax.vmap` over them).
 """
@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import fdmodel as fd
+from . import parameters as dp
 
 FIT_STEPS = 100  # Adam steps of a fit whose result is reported (the accepted candidate on the whole campaign)
 CV_STEPS = 50  # Adam steps of the cross-validation fits (from the best grid start; the grid spacing is ~0.15 in log)
@@ -27,7 +27,7 @@ def theta_sizes(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> list[tupl
     indices of every other field do not depend on the number of runs and channels (`floor_shape`)."""
     return [
         ("log_inertia", (8,)), ("log_stiffness", (7,)), ("log_damping", (7,)), ("log_noise", ()),
-        ("ripple", (n_emag, 2)), ("msv", (2, fd.N_MSV_PARAMS)), ("log_fw_ts", ()),
+        ("ripple", (n_emag, 2)), ("msv", (2, dp.N_MSV_PARAMS)), ("log_fw_ts", ()),
         ("log_bearing", (2,)), ("log_bearing_zeta", (2,)), ("fw_on", ()),
         ("bearing_on", (2,)), ("log_noise_cut", ()), ("log_noise_order", ()), ("log_floor", tuple(floor_shape)),
     ]
@@ -52,20 +52,20 @@ def layout(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> dict[str, np.n
     return out
 
 
-def to_flat(theta: fd.Theta) -> jnp.ndarray:
+def to_flat(theta: dp.Theta) -> jnp.ndarray:
     fs = tuple(theta.log_floor.shape)
     return jnp.concatenate(
         [jnp.ravel(jnp.asarray(getattr(theta, n))) for n, _ in theta_sizes(theta.ripple.shape[0], fs)]
     )
 
 
-def from_flat(z, n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> fd.Theta:
+def from_flat(z, n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> dp.Theta:
     vals, k = {}, 0
     for name, shape in theta_sizes(n_emag, floor_shape):
         n = int(np.prod(shape)) if shape else 1
         vals[name] = z[k : k + n].reshape(shape)
         k += n
-    return fd.Theta(**vals)
+    return dp.Theta(**vals)
 
 
 class Problem(eqx.Module):
@@ -76,7 +76,7 @@ class Problem(eqx.Module):
 
     runs: tuple
     model: object
-    ctx: fd.Context
+    ctx: dp.Context
     floors: tuple  # (n_ch,) per run: numerical floor added to model and measurement in the log [unit²/Hz]
     groups: tuple = ()
     group_index: tuple = eqx.field(static=True, default=())
@@ -105,14 +105,14 @@ def make_problem(runs, model, ctx, floors, log_floor0=None, noise0=None) -> "Pro
 
 def _group_psd(z, prob: "Problem", g: int):
     th = from_flat(z, len(prob.ctx.emag), prob.ctx.floor_shape)
-    return jax.vmap(lambda r: fd.run_psd(th, prob.model, prob.ctx, r))(prob.groups[g])
+    return jax.vmap(lambda r: dp.run_psd(th, prob.model, prob.ctx, r))(prob.groups[g])
 
 
 def run_terms(z, prob: Problem, i: int):
     """Per-bin Whittle terms K_eff (log S + P̂/S) of run i, shape (n_f, n_ch), and the model PSD."""
     run = prob.runs[i]
     th = from_flat(z, len(prob.ctx.emag), prob.ctx.floor_shape)
-    S = fd.run_psd(th, prob.model, prob.ctx, run) + prob.floors[i][None, :]
+    S = dp.run_psd(th, prob.model, prob.ctx, run) + prob.floors[i][None, :]
     P = run.P + prob.floors[i][None, :]
     return run.k_eff * (jnp.log(S) + P / S), S
 

@@ -294,11 +294,11 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
         amps = [math.hypot(float(z[L["ripple"][k, 0]]), float(z[L["ripple"][k, 1]])) * rms for k in range(len(emag_orders))]
         return {"orders": [float(o) for o in emag_orders], "amplitude_Nm": amps}
     if cand.cause == "mesh_stiffness_variation":
-        from . import fdmodel as fd
+        from .. import freqresp as fr
 
         s = 0 if cand.location == "mesh1" else 1
         p = np.asarray([float(z[i]) for i in L["msv"][s]])
-        alphas = np.asarray(fd.msv_harmonics(jnp.asarray(p), 3))
+        alphas = np.asarray(fr.msv_harmonics(jnp.asarray(p), 3))
         duty = 1.0 / (1.0 + math.exp(-float(p[1])))
         # the line amplitudes |α_h| ∝ |sin(πhε₁)|/h are the same for ε₁ and 1 − ε₁: only their phases against the
         # transmission-error lines tell the two apart, so both contact ratios are reported
@@ -323,10 +323,10 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
     """Measure the gear-backlash candidate of each mesh with the transient simulator (`diagnosis.simulated`), with
     the same held-out test as the other candidates: the clearance is chosen on one fold of bins (at the current
     model's fold fit) and scored on the other. Meshes whose teeth cannot lose contact in any run are skipped."""
-    from . import fdmodel as fd
+    from . import parameters as dp
 
     out: list[Finding] = []
-    meshes = [m for m in fd.MESHES if ("gear_backlash", m) not in accepted_keys]
+    meshes = [m for m in dp.MESHES if ("gear_backlash", m) not in accepted_keys]
     if not meshes:
         return out
     sep = _sim.separation_fraction(prob, z_cur)  # (runs, 2)
@@ -338,7 +338,7 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
     thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / (m_tests + len(meshes)), 1))
     thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
     for mesh in meshes:
-        s_idx = fd.MESHES.index(mesh)
+        s_idx = dp.MESHES.index(mesh)
         runs = [i for i in range(len(prob.runs)) if sep[i, s_idx] >= _sim.SEPARATION_MIN]
         if not runs:
             say(f"step {step}: gear_backlash {mesh}: the teeth stay in contact in every run (linear-model contact-loss "
@@ -404,9 +404,9 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     L = lk.layout(n_emag, ctx.floor_shape)
     i_noise = lk.nuisance_indices(n_emag, ctx.floor_shape)  # the measurement chain: refitted in every fit
     n = sum(int(np.prod(s)) if s else 1 for _, s in lk.theta_sizes(n_emag, ctx.floor_shape))
-    from . import fdmodel as fd
+    from . import parameters as dp
 
-    z0 = np.asarray(lk.to_flat(fd.neutral_theta(n_emag, prob.log_floor0, prob.noise0)))
+    z0 = np.asarray(lk.to_flat(dp.neutral_theta(n_emag, prob.log_floor0, prob.noise0)))
     W_all = lk.all_weights(prob)
     WA, WB = lk.fold_weights(prob)
     timing: dict[str, float] = {}

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.stats
 
 from ..model.drive_unit import DOFS, ELEMENTS, set_params
-from . import fdmodel as fd
+from . import parameters as dp
 from . import likelihood as lk
 from .campaign import welch_psd
 
@@ -41,9 +41,9 @@ SEED = 0
 
 def separation_fraction(prob: lk.Problem, z) -> np.ndarray:
     """(n_runs, 2) Φ(−F₀/σ_F) per run and mesh: the fraction of time the linear model's (Gaussian) dynamic mesh force
-    exceeds the static one (`fdmodel.mesh_force_statistics`)."""
+    exceeds the static one (`freqresp.mesh_force_statistics`)."""
     th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag), prob.ctx.floor_shape)
-    stats = eqx.filter_jit(fd.mesh_force_statistics)
+    stats = eqx.filter_jit(dp.mesh_force_statistics)
     out = []
     for r in prob.runs:
         F0, sig = stats(th, prob.model, prob.ctx, r)

@@ -1,0 +1,241 @@
+"""The diagnosis's parameters and data: `Theta` (every candidate cause, neutral at zero), `RunData` (one steady run as
+arrays) and `Context` (what is static of the design), mapped onto the one frequency-domain model of the package.
+
+For every steady run of a campaign the diagnosis needs the *expected Welch estimate* of each measured channel under a
+model: the design model, or the design model extended by candidate causes. It is the frequency-domain model of
+`torsion_jax.freqresp` (`freqresp.welch_psd_model`, the fit's model too), linearised at each run's static load
+(docs/physics.md §5):
+
+    S_y(f) = |q(ω) H_j1(ω)|² S_T(f)  +  Σ_k (wandering Welch line of the order line k)  +  P_floor
+
+with the model's base parameters scaled by `Theta`'s log factors, the motor-noise shape of the measurement chain,
+and the candidate causes as a `freqresp.Extension`:
+
+| cause | enters as |
+| --- | --- |
+| `parameter_error` | log factors on the inertias, stiffnesses, dampings |
+| `motor_torque_ripple` | complex torque amplitude on the rotor at each EMAG order (`Extension.ripple`) [N m] |
+| `mesh_stiffness_variation` | a smoothed rectangle c̄(1 + v(θ)) per mesh (`Extension.msv`, `freqresp.msv_harmonics`), coupled through the varying stiffness |
+| `gear_backlash` | not here: contact loss and impacts are strongly nonlinear, so this candidate runs the transient simulator with the clearance (`diagnosis.simulated`) and enters as a per-bin factor `RunData.mult` |
+| `freewheel_nonlinear_stiffness` | tangent stiffness k(T) = k0 (1 + |T|/T_s) at the run's freewheel torque |
+| `bearing_compliance` | lateral bearing stiffness k_b per gear of the stage, condensed exactly into the mesh |
+
+All candidate causes are parameters of one fixed structure, neutral when switched off, so that one compiled
+likelihood serves every candidate and every test case of the same shape. The white sensor floor of each run and
+channel (`Theta.log_floor`) and the motor-noise shape are the measurement chain: nuisances, never causes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .. import freqresp as fr
+from .. import measurement_chain as _mc
+from ..model.drive_unit import DOFS, ELEMENTS, damping_vector, inertia_vector, stiffness_vector
+from ..model.orders import emag_orders
+
+TWO_PI = 2.0 * math.pi
+MESHES = fr.MESHES
+N_MSV_PARAMS = fr.N_MSV_PARAMS
+BEARING_DAMPING_RATIO = fr.BEARING_DAMPING_RATIO
+MAX_MESH_HARMONICS = 48  # a bound on the mesh harmonics modelled per mesh (the band decides, see `make_context`)
+
+
+# --- parameters -----------------------------------------------------------------------------------------------------
+
+
+class Theta(eqx.Module):
+    """All fit parameters of the diagnosis, unconstrained, neutral at zero (the design model).
+
+    **Fields:**
+    - `log_inertia` (8,), `log_stiffness` (7,), `log_damping` (7,): log factors on the design values [-].
+    - `log_noise`: log factor on the broadband motor-torque noise RMS (a nuisance parameter, always fitted) [-].
+    - `ripple` (n_e, 2): real and imaginary torque amplitude at each EMAG order [units of the design's noise RMS].
+    - `msv` (2, 4): per mesh the rectangle mesh-stiffness variation (`freqresp.msv_harmonics`): depth [-], logit of
+      the double-contact fraction [-], log edge width [log mesh cycles], phase [rad]; no effect at depth 0.
+    - `log_fw_ts`: log of the freewheel stiffening torque T_s [log N m]; used where `fw_on` is 1.
+    - `log_bearing` (2,): log of the lateral bearing stiffness per stage [log N/m]; used where `bearing_on` is 1.
+    - `log_bearing_zeta` (2,): log of the bearings' damping ratio per stage (d_b = 2ζ√(k_b m)) [-].
+    - `fw_on` (), `bearing_on` (2,): 0/1 switches (never fitted).
+    - `log_noise_cut`, `log_noise_order`: the motor-noise edge of the measurement chain, ln(f_c/B) and ln n
+      (`measurement_chain.noise_shape`; with `log_noise`, a nuisance always fitted) [-].
+    - `log_floor` (n_runs, n_ch): ln of the white sensor floor of each run and channel [ln unit²/Hz] (nuisance,
+      always fitted; never a cause).
+    """
+
+    log_inertia: Any
+    log_stiffness: Any
+    log_damping: Any
+    log_noise: Any
+    ripple: Any
+    msv: Any
+    log_fw_ts: Any
+    log_bearing: Any
+    log_bearing_zeta: Any
+    fw_on: Any
+    bearing_on: Any
+    log_noise_cut: Any
+    log_noise_order: Any
+    log_floor: Any
+
+
+def neutral_theta(n_emag: int, log_floor=None, noise=None) -> Theta:
+    """The design model (every cause off) with the measurement chain at its start: the floors `log_floor`
+    (n_runs, n_ch) (default: none, shape (0, 0)) and the excitation shape `noise` = (ln g, ln(f_c/B), ln n) (default:
+    the design's motor-noise level with a 4th-order edge at the noise bandwidth)."""
+    z = lambda *s: jnp.zeros(s, dtype=jnp.float64)  # noqa: E731
+    nz = _mc.NOISE_START if noise is None else np.asarray(noise, dtype=float)
+    return Theta(
+        log_inertia=z(8),
+        log_stiffness=z(7),
+        log_damping=z(7),
+        log_noise=jnp.asarray(0.5 * float(nz[0])),  # ln of the RMS factor: half the PSD's ln g
+        ripple=z(n_emag, 2),
+        msv=z(2, N_MSV_PARAMS),
+        log_fw_ts=jnp.asarray(math.log(2.0)),
+        log_bearing=jnp.full((2,), math.log(5e7)),
+        log_bearing_zeta=jnp.full((2,), math.log(BEARING_DAMPING_RATIO)),
+        fw_on=z(),
+        bearing_on=z(2),
+        log_noise_cut=jnp.asarray(float(nz[1])),
+        log_noise_order=jnp.asarray(float(nz[2])),
+        log_floor=z(0, 0) if log_floor is None else jnp.asarray(log_floor, dtype=jnp.float64),
+    )
+
+
+def noise_params(theta: Theta):
+    """The measurement chain's excitation shape (ln g, ln(f_c/B), ln n) of `theta` (g on the PSD: 2·log_noise)."""
+    return jnp.stack([2.0 * theta.log_noise, theta.log_noise_cut, theta.log_noise_order])
+
+
+# --- the campaign as arrays -----------------------------------------------------------------------------------------
+
+
+class RunData(eqx.Module):
+    """One steady run, prepared for the likelihood (arrays only; static channel layout).
+
+    **Fields:**
+    - `freqs` (n_f,): Welch bin frequencies inside the analysis band, contiguous [Hz].
+    - `P` (n_f, n_ch): measured Welch PSD [(rad/s)²/Hz or rad²/Hz].
+    - `k_eff`: effective number of independent averages of the Welch estimate [-].
+    - `motor_torque`: mean motor torque T_in [N m]; `rotor_speed`: mean rotor speed ω1 [rad/s].
+    - `fs`: sample rate [Hz]; `record_s`: record length n/f_s [s] (the slowest speed fluctuation that is not part
+      of the measured mean speed, see `freqresp.angle_structure`); `nperseg`: Welch segment length (static).
+    - `mult` (n_f, n_ch): factor on the model PSD from accepted simulated extensions (`diagnosis.simulated`),
+      ones otherwise.
+    - `index`: the run's row in `Theta.log_floor` (its sensor floors).
+    - `out_dofs`, `velocity`: static channel DOF indices (of the 8-DOF order) and whether each channel is an
+      angular velocity.
+    """
+
+    freqs: Any
+    P: Any
+    k_eff: Any
+    motor_torque: Any
+    rotor_speed: Any
+    fs: Any
+    record_s: Any
+    mult: Any
+    index: Any
+    nperseg: int = eqx.field(static=True)
+    out_dofs: tuple[int, ...] = eqx.field(static=True)
+    velocity: tuple[bool, ...] = eqx.field(static=True)
+
+
+class Context(eqx.Module):
+    """What the likelihood needs of the design besides its parameters: the noise RMS (the unit of `Theta.ripple`), the
+    lateral masses of the bearing candidate, the EMAG orders and mesh harmonics modelled, the floors' shape."""
+
+    noise_rms: Any
+    lat_mass: Any  # (4,)
+    emag: tuple[float, ...] = eqx.field(static=True)
+    n_mesh_harmonics: tuple[int, int] = eqx.field(static=True, default=(3, 3))
+    floor_shape: tuple[int, int] = eqx.field(static=True, default=(0, 0))  # (runs, channels) of Theta.log_floor
+
+
+def make_context(model, *, f_max_hz: float | None = None, rotor_speed_min: float | None = None,
+                 floor_shape: tuple[int, int] = (0, 0)) -> Context:
+    """The static context of `model`. `f_max_hz` (the top of the analysis band) and `rotor_speed_min` (the slowest
+    run's rotor speed [rad/s]) set how many harmonics of each mesh frequency are modelled: all that fall in the band
+    (at most `MAX_MESH_HARMONICS`); without them 3, or as many as the design lists transmission-error amplitudes."""
+    t = model.teeth
+    s_inter = t.pinion1 / t.wheel1
+    if f_max_hz is not None and rotor_speed_min is not None:
+        f_mesh = (int(t.pinion1) * rotor_speed_min / TWO_PI, int(t.pinion2) * float(s_inter) * rotor_speed_min / TWO_PI)
+        n_h = tuple(int(min(MAX_MESH_HARMONICS, max(1, math.ceil(f_max_hz / fm)))) for fm in f_mesh)
+    else:
+        n_h = (3, 3)
+    ext = fr.neutral_extension(model, n_mesh_harmonics=n_h)
+    return Context(
+        noise_rms=model.excitation.motor_torque_noise_Nm,
+        lat_mass=ext.lateral_mass,
+        emag=tuple(float(o.order) for o in emag_orders(model)),
+        n_mesh_harmonics=ext.n_mesh_harmonics,
+        floor_shape=tuple(int(v) for v in floor_shape),
+    )
+
+
+# --- onto the frequency-domain model ----------------------------------------------------------------------------------
+
+
+def scaled_model(model, theta: Theta):
+    """`model` with `theta`'s log factors applied to its inertias, stiffnesses and dampings (an eMBD model: to its
+    torsional part)."""
+    J = inertia_vector(model) * jnp.exp(theta.log_inertia)
+    c = stiffness_vector(model) * jnp.exp(theta.log_stiffness)
+    d = damping_vector(model) * jnp.exp(theta.log_damping)
+    drive = model.drive if hasattr(model, "drive") else model
+    new = (type(drive.inertia)(**{n: J[i] for i, n in enumerate(DOFS)}),
+           type(drive.stiffness)(**{n: c[i] for i, n in enumerate(ELEMENTS)}),
+           type(drive.damping)(**{n: d[i] for i, n in enumerate(ELEMENTS)}))
+    drive = eqx.tree_at(lambda m: (m.inertia, m.stiffness, m.damping), drive, new)
+    return eqx.tree_at(lambda m: m.drive, model, drive) if hasattr(model, "drive") else drive
+
+
+def extension(theta: Theta, ctx: Context) -> fr.Extension:
+    """The candidate causes of `theta` as the frequency-domain model's `Extension`."""
+    return fr.Extension(
+        ripple=(theta.ripple[:, 0] + 1j * theta.ripple[:, 1]) * ctx.noise_rms,
+        msv=theta.msv,
+        freewheel_ts=jnp.exp(theta.log_fw_ts),
+        freewheel_on=theta.fw_on,
+        bearing_k=jnp.exp(theta.log_bearing),
+        bearing_zeta=jnp.exp(theta.log_bearing_zeta),
+        bearing_on=theta.bearing_on,
+        lateral_mass=ctx.lat_mass,
+        ripple_orders=ctx.emag,
+        n_mesh_harmonics=ctx.n_mesh_harmonics,
+    )
+
+
+def _floor(theta: Theta, run: RunData):
+    """(1, n_ch) white sensor floors of the run (the measurement chain; added after the unit's model)."""
+    n_ch = len(run.out_dofs)
+    if theta.log_floor.size == 0:
+        return jnp.zeros((1, n_ch))
+    return jnp.exp(theta.log_floor[run.index, :n_ch])[None, :]
+
+
+def run_psd(theta: Theta, model, ctx: Context, run: RunData):
+    """Expected Welch PSD (n_f, n_ch) of the run's channels under the model `theta` (`freqresp.welch_psd_model`),
+    times the run's correction `run.mult` (ones unless a simulated extension was accepted), plus its floors."""
+    S = fr.welch_psd_model(
+        scaled_model(model, theta), run.motor_torque, run.rotor_speed, run.freqs,
+        dofs=tuple(DOFS[i] for i in run.out_dofs),
+        quantities=tuple("angular_velocity" if v else "angle" for v in run.velocity),
+        segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise_params(theta),
+        extension=extension(theta, ctx),
+    )
+    return S * run.mult + _floor(theta, run)
+
+
+def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_grid: int = 400):
+    """(2,) static mesh forces and (2,) standard deviations of the dynamic mesh forces of mesh1, mesh2 [N] in this
+    run under the linear model `theta` (`freqresp.mesh_force_statistics`)."""
+    return fr.mesh_force_statistics(scaled_model(model, theta), run.motor_torque, run.rotor_speed, run.fs,
+                                    noise=noise_params(theta), extension=extension(theta, ctx), n_grid=n_grid)
