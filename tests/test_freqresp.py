@@ -233,7 +233,7 @@ def test_wandering_lines_reduce_to_hann_lines_without_noise_and_keep_line_power(
     quiet = tj.set_params(rdu1, {"excitation.motor_torque_noise_Nm": 1e-12})
     fixed = fr.psd_from_plan(quiet, 0.03, 1680.0, fr.make_plan(f, 2.5))
     wander = fr.psd_from_plan(quiet, 0.03, 1680.0, fr.make_plan(f, 2.5, record_s=2.0))
-    # (the lag-domain shape is computed within ±LINE_LAGS/2 bins of a line; the Hann tails beyond are < 1e-8 of its peak)
+    # (the lag-domain shape is computed within ±LINE_LAGS/2 bins of a line; the Hann tails beyond are < 1e-8 of it)
     np.testing.assert_allclose(np.asarray(wander), np.asarray(fixed), rtol=1e-6, atol=1e-8 * float(np.max(fixed)))
     bb = fr.psd_from_plan(rdu1, 0.03, 1680.0, fr.make_plan(f, 2.5), include_tones=False)
     fixed = fr.psd_from_plan(rdu1, 0.03, 1680.0, fr.make_plan(f, 2.5)) - bb
@@ -246,7 +246,7 @@ def test_wandering_lines_reduce_to_hann_lines_without_noise_and_keep_line_power(
     assert float(wander[k + 6, 1]) > 10.0 * float(fixed[k + 6, 1])
 
 
-# --- one forward model: the fit's and the diagnosis's entry, extensions, topologies ------------------------------------
+# --- one forward model: the fit's and the diagnosis's entry, extensions, topologies ---------------------------------
 
 
 def test_fit_and_diagnosis_entries_are_one_model(rdu1):

@@ -46,7 +46,6 @@ from jaxtyping import Array, Float
 
 from . import linalg as _la
 from . import measurement_chain as _mc
-from .model.embd import DEFAULT_BEARING_DAMPING_RATIO as BEARING_DAMPING_RATIO
 from .model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -57,6 +56,7 @@ from .model.drive_unit import (
     model_matrices,
     static_element_loads,
 )
+from .model.embd import DEFAULT_BEARING_DAMPING_RATIO as BEARING_DAMPING_RATIO
 
 TWO_PI = 2.0 * math.pi
 QUANTITIES = ("angular_velocity", "angle")
@@ -283,8 +283,8 @@ def dynamic_stiffness(M, C, D, omega):
 
 def known_tone_table(*, g, c, d, te_amps, n_harm, chain_polygon, order1_rel, motor_torque, e_rotor):
     """The design's known order excitations as one tone table in the A + iωB form: the force phasor of line k at its
-    angular frequency ω_k is F_k = A_k + iω_k B_k on the DOFs. The one table behind the fit's lines (`tonal_forcing`
-    of a linear model) and the diagnosis's (`tone_table`, which adds an `Extension`'s lines: the diagnosis's candidates).
+    angular frequency ω_k is F_k = A_k + iω_k B_k on the DOFs: the linear model's part of `tone_table` (which adds
+    an `Extension`'s lines, the diagnosis's candidates).
 
     Lines, in order: rotor order 1 (`order1_forcing`), the static transmission error of mesh1 and of mesh2 at
     harmonics h = 1 … n_harm[mesh] of its tooth order (`te_line_coefficients`; amplitudes beyond the design's list
