@@ -57,7 +57,8 @@ def main() -> None:
         acc = set(accepted)
         row = dict(unit=unit, expected=sorted(expected), accepted=accepted, exact=acc == expected,
                    missed=sorted(expected - acc), false=sorted(acc - expected), seconds=round(wall, 1),
-                   misfit_db=[round(d.baseline_misfit_db, 2), round(d.final_misfit_db, 2)])
+                   misfit_db=[round(d.baseline_misfit_db, 2), round(d.final_misfit_db, 2)],
+                   findings=[f.as_json() for f in d.search.findings])
         rows.append(row)
         print(f"{unit:<36} expected {sorted(expected)}  accepted {accepted}  {'EXACT' if row['exact'] else ''}"
               f"  ({wall:.0f} s, misfit {row['misfit_db'][0]} → {row['misfit_db'][1]} dB)", flush=True)

@@ -75,10 +75,7 @@ def test_spectrum_on_the_campaign(spectrum_run, short_campaign):
             assert abs(r["deviation_pct"]) < 1.0 + 100 * 1.5 * df / r["measured_hz"]
     for u in obj["unmatched"]:
         assert u["side"] in ("measured", "simulated") and u["measurement"] == "rated"
-    assert obj["runs"][0]["simulated"]["source"] in (
-        "simulate.simulate_like",
-        "freqresp.response_psd (linear model, frequency domain)",
-    )
+    assert obj["runs"][0]["simulated"]["source"] == "simulate.simulate_like"
 
 
 def test_spectrum_pngs(spectrum_run):

@@ -57,18 +57,10 @@ def _optional_section_parsers() -> dict[str, Callable[[dict, "Ctx"], Any]]:
     Each extension module owns the validation of its own section; the parser returns `(field_name, value)`.
     """
     parsers: dict[str, Callable] = {}
-    try:
-        from .model import elements
+    from .model import elements, embd
 
-        parsers.update(getattr(elements, "SECTION_PARSERS", {}))
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from .model import embd
-
-        parsers.update(getattr(embd, "SECTION_PARSERS", {}))
-    except ImportError:  # pragma: no cover
-        pass
+    parsers.update(elements.SECTION_PARSERS)
+    parsers.update(embd.SECTION_PARSERS)
     return parsers
 
 

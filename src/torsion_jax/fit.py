@@ -162,16 +162,11 @@ def default_nperseg(n_samples: int) -> int:
 
 
 def _welch(x: np.ndarray, fs: float, nperseg: int):
-    """One-sided Welch PSD (Hann, 50 % overlap, mean detrend): the package's JAX Welch when available, else scipy."""
-    try:
-        from .spectra import welch as jwelch
+    """One-sided Welch PSD (Hann, 50 % overlap, mean detrend): the package's JAX Welch (`spectra.welch`)."""
+    from .spectra import welch as jwelch
 
-        f, P = jwelch(jnp.asarray(x).T, fs, nperseg)
-        return np.asarray(f), np.asarray(P).T
-    except ImportError:
-        from scipy.signal import welch
-
-        return welch(x, fs=fs, window="hann", nperseg=nperseg, noverlap=nperseg // 2, axis=0)
+    f, P = jwelch(jnp.asarray(x).T, fs, nperseg)
+    return np.asarray(f), np.asarray(P).T
 
 
 def _k_eff(n_samples: int, nperseg: int) -> tuple[int, float]:
@@ -905,7 +900,7 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
         r = np.asarray(logf_j(theta)) - logt
         J = np.asarray(jac(theta))
         A = J.T @ J + mu * np.eye(len(theta))
-        step = -np.linalg.solve(A, J.T @ r + mu * (theta - theta0) * 0.0)
+        step = -np.linalg.solve(A, J.T @ r)
         step = np.clip(step, -0.5, 0.5)  # at most a factor e^0.5 per step
         theta = theta + step
     return theta, iters

@@ -396,7 +396,7 @@ def build_measurement(
     provenance: dict | None = None,
 ) -> Measurement:
     """Convert raw signals (columns in `specs` order, in the specs' units) to a validated SI `Measurement`."""
-    from .measurement import MIN_SAMPLES, _check_samples
+    from .measurement import MIN_SAMPLES, check_samples
 
     _check_specs(specs, source)
     if not (isinstance(motor_torque_Nm, (int, float)) and math.isfinite(motor_torque_Nm) and motor_torque_Nm >= 0):
@@ -413,7 +413,7 @@ def build_measurement(
                 f"imported from column {s.column!r} in {s.unit}")
         for s in specs
     )
-    _check_samples(Path(source), si, channels, float(sample_rate_hz))
+    check_samples(Path(source), si, channels, float(sample_rate_hz))
     if design is not None:
         from .design import load_design
 

@@ -135,9 +135,9 @@ def sensitivities(model, names: Sequence[str] | None = None, *, method: str = "c
         try:
             get_param(model, n)
         except ValueError:
-            from .model.drive_unit import _unknown_param
+            from .model.drive_unit import unknown_param
 
-            raise _unknown_param(model, n) from None
+            raise unknown_param(model, n) from None
     if method == "closed_form":
         S = sensitivity_closed_form(model, names)
     elif method == "autodiff":

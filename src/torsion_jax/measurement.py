@@ -488,7 +488,7 @@ def read_measurement(
             f"{dp}: holds {n} samples per channel; expected {sc.n_expected} (duration_s = {sc.meta['duration']:g} s "
             f"at sample_rate_hz = {sc.fs:g} Hz in {path.name}); the file may be truncated."
         )
-    _check_samples(dp, data, sc.channels, sc.fs)
+    check_samples(dp, data, sc.channels, sc.fs)
     if min_duration_s is not None and n / sc.fs < min_duration_s * (1 - 1e-12):
         raise _fail(path, "duration_s", n / sc.fs, f"a record of at least {min_duration_s:g} s")
     m = sc.meta
@@ -555,7 +555,7 @@ def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
         )
 
 
-def _check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: float) -> None:
+def check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: float) -> None:
     n = data.shape[0]
     for j, ch in enumerate(channels):
         x = data[:, j]

@@ -121,11 +121,11 @@ def sensitivity_closed_form(model, names: list[str] | None = None, m: Modes | No
     """
     names = tuple(param_names(model, ("inertia", "stiffness")) if names is None else names)
     m = modes(model) if m is None else m
-    return _sensitivity_closed_form(model, names, m)
+    return sensitivity_closed_form(model, names, m)
 
 
 @eqx.filter_jit
-def _sensitivity_closed_form(model, names: tuple[str, ...], m: Modes):
+def sensitivity_closed_form(model, names: tuple[str, ...], m: Modes):
     p0 = jnp.stack([get_param(model, n) for n in names])
 
     def mats(p):

@@ -852,27 +852,10 @@ def _speed_stats(meas, model=None, nperseg: int | None = None) -> tuple[float, f
 
 
 def _simulate_side(model, meas, duration_s):
-    """The simulated twin of a run: `simulate.simulate_like` if the simulator is there, else None."""
-    try:
-        from . import simulate as sim_mod
-    except ImportError:
-        return None
-    fn = getattr(sim_mod, "simulate_like", None)
-    if fn is None:
-        return None
-    return fn(model, meas, seed=0, duration_s=duration_s)
+    """The simulated twin of a run (`simulate.simulate_like`, seed 0)."""
+    from .simulate import simulate_like
 
-
-def _frequency_domain_side(model, meas, f, df):
-    """Fallback simulated PSD: the linear model's S_y = |H|² S_T plus order lines (freqresp.response_psd)."""
-    try:
-        from .freqresp import response_psd
-    except ImportError:
-        return None
-    dofs = tuple(c.dof for c in meas.channels)
-    q = tuple(c.quantity for c in meas.channels)
-    P = response_psd(model, meas.motor_torque_Nm, meas.mean_rotor_speed_rpm, np.asarray(f), dofs, q, df_hz=df)
-    return np.asarray(P)
+    return simulate_like(model, meas, seed=0, duration_s=duration_s)
 
 
 def run_spectrum(args) -> str:
@@ -957,23 +940,9 @@ def run_spectrum(args) -> str:
         sim_chans = sim = None
         if model is not None:
             sim = _simulate_side(model, m, sim_duration)
-            if sim is not None:
-                snper = min(nper, default_nperseg(sim.sample_rate_hz, sim.duration_s, where="simulated run"))
-                sim_chans = _spectrum_of(sim, snper, sim_lines)
-                run["simulated"] = dict(
-                    source="simulate.simulate_like", seed=0, duration_s=sim.duration_s, nperseg=snper
-                )
-            else:
-                Pf = _frequency_domain_side(model, m, chans[0].f, df)
-                if Pf is not None:
-                    sim_chans = []
-                    for j, c in enumerate(chans):
-                        pk = pick_peaks(c.f, Pf[:, j], m.n_samples, nper)
-                        des = [
-                            designate_with(p.frequency_hz, sim_lines, p.kind) if sim_lines else "unknown" for p in pk
-                        ]
-                        sim_chans.append(ChannelSpectrum(c.name, c.quantity, c.f, Pf[:, j], pk, des))
-                    run["simulated"] = dict(source="freqresp.response_psd (linear model, frequency domain)")
+            snper = min(nper, default_nperseg(sim.sample_rate_hz, sim.duration_s, where="simulated run"))
+            sim_chans = _spectrum_of(sim, snper, sim_lines)
+            run["simulated"] = dict(source="simulate.simulate_like", seed=0, duration_s=sim.duration_s, nperseg=snper)
             if sim_chans is not None:
                 run["simulated"]["channels"] = [dict(name=c.name, peaks=_peaks_json(c)) for c in sim_chans]
                 if m.run != "ramp":

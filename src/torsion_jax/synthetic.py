@@ -118,10 +118,6 @@ def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4
         return eqx.tree_at(lambda m: m.freewheel_law, model, law, is_leaf=none_leaf), dict(
             law="exponential", torque_ref_Nm=t_ref, stiffening_at_rated=factor)
     if cause == "bearing_compliance":
-        try:
-            from .model import embd  # noqa: F401
-        except ImportError:
-            raise InputError("bearing_compliance needs the eMBD extension (torsion_jax.model.embd), which is not installed.") from None
         kb = _loguniform(rng, *RANGES[cause])
         return _with_bearings(model, location, kb), dict(bearing_stiffness_N_per_m=kb)
     raise InputError(f"hidden effect cause {cause!r}; expected one of {', '.join(CAUSES)}.")

@@ -34,17 +34,12 @@ MIN_BIN_HZ = 1.0
 
 
 def welch_psd(x: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
-    """One-sided Welch PSD (Hann, 50 % overlap, mean removed per segment) [unit²/Hz]; uses the project's
-    `spectra.welch` when present, else scipy's (they agree to 1e-10 by the spectra module's own tests)."""
-    try:  # the project's JAX Welch
-        from .. import spectra as _sp
+    """One-sided Welch PSD (Hann, 50 % overlap, mean removed per segment) [unit²/Hz]: the package's one Welch
+    estimator, `spectra.welch` (equal to SciPy's to 1e-10, tested), on the last axis."""
+    from .. import spectra as _sp
 
-        f, P = _sp.welch(np.asarray(x), fs, nperseg)
-        return np.asarray(f), np.asarray(P)
-    except Exception:  # noqa: BLE001 — module not present yet or different signature
-        f, P = scipy.signal.welch(x, fs=fs, window="hann", nperseg=nperseg, noverlap=nperseg // 2, detrend="constant")
-        return f, P
-
+    f, P = _sp.welch(np.asarray(x), fs, nperseg)
+    return np.asarray(f), np.asarray(P)
 
 def choose_nperseg(fs: float, n_samples: int) -> int:
     """Segment length: a power of two giving ≥ MIN_AVERAGES averages, a bin ≤ MAX_BIN_HZ wide where the record

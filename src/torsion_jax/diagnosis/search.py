@@ -41,6 +41,10 @@ DM_FORM = "demeaned"  # the variance form the accept decision uses (see `hac_sta
 # bearing compliance, a bearing compliance after backlash), while every true effect there gained ≥ 0.19 dB. A change
 # this small alters no conclusion drawn from the spectra. Not fitted to any campaign's result.
 MIN_GAIN_DB = 0.05
+# a candidate acts on a bin where it changes the log model by more than this many standard deviations of one Welch
+# bin's log estimate (√ψ₁(K)): half the scatter of one bin (first principles, not fitted; see `local_evidence`)
+LOCAL_CHANGE = 0.5
+_DB = 10.0 / math.log(10.0)
 N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
 MAX_STEPS = 4
 
@@ -68,14 +72,20 @@ class Finding:
     step: int = 0
     seconds: float = 0.0
     mults: list | None = None  # a simulated candidate's per-bin factors on the model PSD, per run
+    local: dict | None = None  # `local_evidence`: what it explains where it acts
+    dm_z: float = 0.0  # campaign-wide Diebold–Mariano z (the accept decision's form)
 
     def as_json(self) -> dict:
-        return {
+        out = {
             "cause": self.cause, "location": self.location, "gain_db": round(self.gain_db, 3),
             "parameters": self.parameters, "evidence": self.evidence,
             "statistic": round(self.statistic, 2), "threshold": round(self.threshold, 2),
             "n_params": self.n_params, "significant": self.significant, "step": self.step,
+            "dm_z": round(self.dm_z, 2),
         }
+        if self.local is not None:
+            out["local"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in self.local.items()}
+        return out
 
 
 @dataclass
@@ -89,48 +99,27 @@ class SearchResult:
     problem: object = None  # the final problem (with the per-bin factors of accepted simulated extensions)
 
 
-FIT_BATCH = 1  # fits run one by one through one compiled program (no padding needed)
-EVAL_CHUNK = 1
-
-
 def _fit(prob, Z0, M, Ws, steps: int = lk.CV_STEPS):
-    """`likelihood.fit_batch` padded to FIT_BATCH (so the compiled program is shared by every call), `steps` Adam
-    steps (`likelihood.CV_STEPS` for the screening and cross-validation fits, `FIT_STEPS` for a reported one)."""
-    n = len(Z0)
-    Z0, M, Ws = list(Z0), list(M), list(Ws)
-    while len(Z0) % FIT_BATCH:
-        Z0.append(Z0[-1])
-        M.append(M[-1])
-        Ws.append(Ws[-1])
+    """`likelihood.fit_batch` of each start in turn (one compiled program serves every call), `steps` Adam steps
+    (`likelihood.CV_STEPS` for the screening and cross-validation fits, `FIT_STEPS` for a reported one)."""
     outz, outv = [], []
-    for k in range(0, len(Z0), FIT_BATCH):
-        z, v = lk.fit_batch(jnp.asarray(np.stack(Z0[k:k + FIT_BATCH])), jnp.asarray(np.stack(M[k:k + FIT_BATCH])),
-                            prob, lk.stack_weights(Ws[k:k + FIT_BATCH]), steps)
+    for z0, m, w in zip(Z0, M, Ws):
+        z, v = lk.fit_batch(jnp.asarray(np.asarray(z0)[None]), jnp.asarray(np.asarray(m)[None]), prob,
+                            lk.stack_weights([w]), steps)
         outz.append(np.asarray(z))
         outv.append(np.asarray(v))
-    return np.concatenate(outz)[:n], np.concatenate(outv)[:n]
+    return np.concatenate(outz), np.concatenate(outv)
 
 
 def _eval(prob, Z, W):
-    """`likelihood.nll_batch` padded to a multiple of EVAL_CHUNK."""
-    n = len(Z)
-    Z = list(Z)
-    while len(Z) % EVAL_CHUNK:
-        Z.append(Z[-1])
-    out = [np.asarray(lk.nll_batch(jnp.asarray(np.stack(Z[k:k + EVAL_CHUNK])), prob, W)) for k in range(0, len(Z), EVAL_CHUNK)]
-    return np.concatenate(out)[:n]
+    """Negative log-likelihood of each parameter vector of `Z` under the weights `W` (`likelihood.nll_batch`)."""
+    return np.concatenate([np.asarray(lk.nll_batch(jnp.asarray(np.asarray(z)[None]), prob, W)) for z in Z])
 
 
 def _eval_w(prob, Z, Ws):
-    """`likelihood.nll_batch_w` (paired weights) padded to FIT_BATCH."""
-    n = len(Z)
-    Z, Ws = list(Z), list(Ws)
-    while len(Z) % FIT_BATCH:
-        Z.append(Z[-1])
-        Ws.append(Ws[-1])
-    out = [np.asarray(lk.nll_batch_w(jnp.asarray(np.stack(Z[k:k + FIT_BATCH])), prob, lk.stack_weights(Ws[k:k + FIT_BATCH])))
-           for k in range(0, len(Z), FIT_BATCH)]
-    return np.concatenate(out)[:n]
+    """Negative log-likelihood of each `Z[k]` under its own weights `Ws[k]` (`likelihood.nll_batch_w`)."""
+    return np.concatenate([np.asarray(lk.nll_batch_w(jnp.asarray(np.asarray(z)[None]), prob, lk.stack_weights([w])))
+                           for z, w in zip(Z, Ws)])
 
 
 def _start_vector(z_cur: np.ndarray, cand: Candidate, start: dict) -> np.ndarray:
@@ -163,7 +152,7 @@ def _held_out_residuals(z, prob: lk.Problem):
 
 
 def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, form: str = "wald", *,
-                  prob_c_A=None, prob_c_B=None) -> tuple[float, float]:
+                  prob_c_A=None, prob_c_B=None, return_residuals: bool = False):
     """Diebold–Mariano test of equal held-out predictive loss, with a Newey–West (Bartlett) long-run variance.
 
     r_k = ℓ_current,k − ℓ_candidate,k per held-out bin (fold B bins scored by the fold-A fits and vice versa), in
@@ -183,7 +172,8 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, f
     parameter_error and bearing_compliance cases (model error of the frequency-domain surrogate, φ ≈ 4), which the
     demeaned form's conservatism suppresses. Both z are recorded in each finding's evidence.
 
-    **Returns:** (z statistic, held-out gain Σ r [nats]).
+    **Returns:** (z statistic, held-out gain Σ r [nats]); with `return_residuals` also the held-out residuals
+    `(e_current, e_candidate, ψ₁)` per run (for `local_evidence`).
     """
     from scipy.special import polygamma
 
@@ -201,7 +191,51 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, f
         wb = (np.asarray(WB[i]) > 0)[:, None]
         e_cur_all.append(np.where(wa, e_cur_A[i], np.where(wb, e_cur_B[i], 0.0)))
         e_c_all.append(np.where(wa, e_c_A[i], np.where(wb, e_c_B[i], 0.0)))
+    if return_residuals:
+        return dm_statistic(e_cur_all, e_c_all, psi1s, n_params, form), (e_cur_all, e_c_all, psi1s)
     return dm_statistic(e_cur_all, e_c_all, psi1s, n_params, form)
+
+
+def local_evidence(e_cur, e_c, psi1, n_params: int) -> dict:
+    """What a candidate explains where it acts, from the held-out residuals of `hac_statistic` (current model and
+    candidate, (n_f, n_ch) per run, frequency order).
+
+    The candidate *acts* on the bins where it changes the model by more than half the Welch scatter of one bin,
+    |Δ| = |log S_candidate − log S_current| > ½√ψ₁(K) (`LOCAL_CHANGE`; first principles: a smaller change is
+    invisible in one bin). On those bins: the RMS misfit before and after [dB] and the Diebold–Mariano z of the
+    held-out gain there (Wald form, HAC over neighbouring bins, the candidate's parameters as penalty); on the other
+    bins the z of the change (negative: the candidate makes the model worse elsewhere — it explains a discrepancy by
+    moving something else). A 20 dB line over a few bins has a large local gain; a 0.02 dB change spread over every
+    bin acts nowhere.
+
+    **Returns:** dict `bins` (count), `misfit_before_db`, `misfit_after_db`, `gain_db`, `z`, `elsewhere_z`.
+    """
+    inside, outside = [], []  # (e_current, e_candidate, ψ₁) per run and channel
+    for ecur, ec, p1 in zip(e_cur, e_c, psi1):
+        ecur, ec = np.asarray(ecur, dtype=np.float64), np.asarray(ec, dtype=np.float64)
+        act = np.abs(ecur - ec) > LOCAL_CHANGE * math.sqrt(p1)
+        held = ecur != 0.0  # bins outside both folds carry zeros
+        for c in range(ecur.shape[1]):
+            sel = act[:, c] & held[:, c]
+            rest = ~act[:, c] & held[:, c]
+            inside.append((ecur[sel, c], ec[sel, c], p1))
+            outside.append((ecur[rest, c], ec[rest, c], p1))
+    n_in = int(sum(x[0].size for x in inside))
+    if n_in == 0:
+        return dict(bins=0, misfit_before_db=0.0, misfit_after_db=0.0, gain_db=0.0, z=0.0, elsewhere_z=0.0)
+
+    def z_of(parts, n_p):
+        parts = [t for t in parts if t[0].size > 1]
+        if not parts:
+            return 0.0
+        return float(dm_statistic([t[0] for t in parts], [t[1] for t in parts], [t[2] for t in parts], n_p,
+                                  "wald")[0])
+
+    before = _DB * math.sqrt(sum(float(np.sum(t[0] ** 2)) for t in inside) / n_in)
+    after = _DB * math.sqrt(sum(float(np.sum(t[1] ** 2)) for t in inside) / n_in)
+    z_in, z_out = z_of(inside, n_params), z_of(outside, 0)
+    return dict(bins=n_in, misfit_before_db=before, misfit_after_db=after, gain_db=before - after, z=z_in,
+                elsewhere_z=z_out)
 
 
 def dm_statistic(e_cur, e_c, psi1, n_params: int, form: str = "wald") -> tuple[float, float]:
@@ -230,6 +264,13 @@ def dm_statistic(e_cur, e_c, psi1, n_params: int, form: str = "wald") -> tuple[f
             lrv = g0 + 2.0 * sum((1.0 - m / (M + 1)) * float(np.dot(x[m:], x[:-m]) / n) for m in range(1, M + 1))
             var += n * max(lrv, g0 / n)
     return (total - n_params) / math.sqrt(max(var, 1e-300)), total
+
+
+def _local_text(loc: dict) -> str:
+    if not loc["bins"]:
+        return "it changes no bin by more than half a bin's Welch scatter"
+    return (f"where it acts ({loc['bins']} bins) misfit {loc['misfit_before_db']:.2f} → {loc['misfit_after_db']:.2f} dB, "
+            f"z = {loc['z']:.1f}; elsewhere z = {loc['elsewhere_z']:.1f}")
 
 
 def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
@@ -374,8 +415,10 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
         cand_held = float(_eval(pA, [z_cur_A], WB)[0]) + float(_eval(pB, [z_cur_B], WA)[0])
         phi = 0.5 * (_dispersion(z_cur_A, pA, WB) + _dispersion(z_cur_B, pB, WA))
         lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
-        zdm, _ = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, DM_FORM, prob_c_A=pA, prob_c_B=pB)
-        zdm_w, _ = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, "wald", prob_c_A=pA, prob_c_B=pB)
+        (zdm, _), res = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, DM_FORM, prob_c_A=pA,
+                                      prob_c_B=pB, return_residuals=True)
+        zdm_w, _ = dm_statistic(*res, 1, "wald")
+        loc = local_evidence(*res, 1)
         mis_c = 0.5 * (lk.misfit_db(z_cur_A, pA, WB) + lk.misfit_db(z_cur_B, pB, WA))
         gain = mis_cur - mis_c
         b_best = ok_b[kAll]
@@ -388,8 +431,8 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
                 f"clearance in {mesh}: contact loss and impacts at light load, simulated (diffrax transient, runs "
                 f"{', '.join(infos[i].name for i in runs)}); held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out "
                 f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
-                f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (Wald-form z = {zdm_w:.1f})"),
-            mults=_sim.current_mults(probs[kAll]),
+                f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (Wald-form z = {zdm_w:.1f}); {_local_text(loc)}"),
+            mults=_sim.current_mults(probs[kAll]), local=loc, dm_z=float(zdm),
         )
         out.append(f)
         say(f"step {step}: gear_backlash {mesh} (simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} "
@@ -507,8 +550,10 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             cand_held = held[2 * k] + held[2 * k + 1]
             phi = 0.5 * (_dispersion(zf[2 * k], prob, WB) + _dispersion(zf[2 * k + 1], prob, WA))
             lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
-            zdm, _ = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params, DM_FORM)
-            zdm_w, _ = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params, "wald")
+            (zdm, _), res = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params,
+                                          DM_FORM, return_residuals=True)
+            zdm_w, _ = dm_statistic(*res, c.n_params, "wald")
+            loc = local_evidence(*res, c.n_params)
             zstat = lam
             thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
             thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
@@ -523,11 +568,13 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
                 evidence=(
                     f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
                     f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
-                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}; Wald-form z = {zdm_w:.1f})"
+                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}; Wald-form z = {zdm_w:.1f}); "
+                    + _local_text(loc)
                 ),
+                local=loc, dm_z=float(zdm),
             )
             step_findings.append(f)
-            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (Wald form {zdm_w:.2f})")
+            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (Wald form {zdm_w:.2f}); {_local_text(loc)}")
         timing[f"step{step}_crossval"] = time.time() - t0
         # --- simulated candidates (gear backlash): the clearance changes the transient, not z
         if infos is not None:

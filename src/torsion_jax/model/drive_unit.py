@@ -265,7 +265,7 @@ def _check_param_value(model, name: str, sec: str, value: Any) -> None:
         raise InputError(f"set_params: parameter '{name}' has value {v!r}; expected a non-negative number.")
 
 
-def _unknown_param(model, name: str) -> InputError:
+def unknown_param(model, name: str) -> InputError:
     valid = param_names(model, tuple(_sections_of(model)))
     close = difflib.get_close_matches(name, valid, n=1)
     hint = f" (did you mean '{close[0]}'?)" if close else ""
@@ -291,11 +291,11 @@ def set_params(model, values: dict[str, Any]):
     """
     for name, value in values.items():
         if not isinstance(name, str) or name.count(".") != 1:
-            raise _unknown_param(model, str(name))
+            raise unknown_param(model, str(name))
         sec, key = name.split(".")
         obj = getattr(model, sec, None)
         if obj is None or not dataclasses.is_dataclass(obj) or not hasattr(obj, key):
-            raise _unknown_param(model, name)
+            raise unknown_param(model, name)
         _check_param_value(model, name, sec, value)
         model = eqx.tree_at(
             lambda m, s=sec, k=key: getattr(getattr(m, s), k), model, jnp.asarray(value, dtype=jnp.float64)
