@@ -692,6 +692,12 @@ class FitResult:
     expected_misfit_db: float = float("nan")
     noise_bandwidth_hz: float = float("nan")
 
+    def run_psds(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per run, the expected Welch PSDs (n_b, n_ch) of the design model and of the fitted model on the fit's bins,
+        each with its measurement chain (the design's fitted with the unit fixed), as the misfits are computed."""
+        return [(np.asarray(model_psd(self.initial_model, run, True, None, self.chain_before, i)),
+                 np.asarray(model_psd(self.model, run, True, None, self.chain, i))) for i, run in enumerate(self.runs)]
+
     def measurement_chain(self) -> dict:
         """The fitted nuisance parameters: `{run: {channel: {noise_floor, noise_floor_db, std_error_db, resolved}}}`
         [unit²/Hz, dB re 1 unit²/Hz]. `resolved`: the floor is seen in the band (standard error below 1 dB). A floor

@@ -56,6 +56,7 @@ from .model.drive_unit import (
     model_matrices,
     static_element_loads,
 )
+from .model.elements import N_CYCLE, element_tangents, static_deflections
 from .model.embd import DEFAULT_BEARING_DAMPING_RATIO as BEARING_DAMPING_RATIO
 
 TWO_PI = 2.0 * math.pi
@@ -69,7 +70,6 @@ _PINION = {"mesh1": (1, "pinion1"), "mesh2": (3, "pinion2"), "chain": (6, "chain
 # ±LINE_LAGS/2 bins around it (high mesh harmonics at light load spread over more than ±32 bins: measured on the
 # calibration units' light-load runs)
 LINE_LAGS = 128
-_N_CYCLE = 32  # samples per mesh cycle for the harmonics of the mesh force (up to harmonic 15)
 
 
 # --- the Hann kernel -----------------------------------------------------------------------------------------------
@@ -122,66 +122,6 @@ def _dof_index(model, name: str) -> int:
     if hasattr(model, "output_dof_index"):
         return int(model.output_dof_index(name))
     return tuple(dof_names(model)).index(name)
-
-
-def _cycle_angles(model, mesh: str):
-    """Pinion angles spanning one mesh cycle (tooth pitch 2π/z_p) [rad], shape (_N_CYCLE,)."""
-    z = getattr(model.teeth, _PINION[mesh][1])
-    return jnp.arange(_N_CYCLE, dtype=jnp.float64) * (TWO_PI / z / _N_CYCLE)
-
-
-def static_deflections(model: DriveUnit, motor_torque_Nm) -> Float[Array, " 7"]:
-    """Static deflection of each element under the mean motor torque [rad or m], element order.
-
-    Each element's load follows from the torque balance of the chain (`static_element_loads`); its law is inverted
-    (cycle-averaged force for a mesh with `[mesh_variation]`). Linear elements: load / stiffness.
-    """
-    from .model import elements as el
-
-    loads = static_element_loads(model, motor_torque_Nm)
-    out = []
-    for k, name in enumerate(ELEMENTS):
-        stiff = getattr(model.stiffness, name)
-        scale = jnp.abs(loads[k]) / stiff + 1e-12
-        if name in _PINION:
-            th = _cycle_angles(model, name)
-
-            def fmean(d, name=name, th=th):
-                return jnp.mean(el.mesh_force(model, name, d, 0.0, th))
-
-            if model.backlash is None and model.mesh_variation is None:
-                out.append(loads[k] / stiff)
-            else:
-                out.append(el.invert_monotone(fmean, loads[k], scale))
-        else:
-            if name == "freewheel" and model.freewheel_law is not None:
-                out.append(el.invert_monotone(lambda x: el.shaft_torque(model, "freewheel", x, 0.0), loads[k], scale))
-            else:
-                out.append(loads[k] / stiff)
-    return jnp.stack(out)
-
-
-def element_tangents(model: DriveUnit, motor_torque_Nm) -> tuple[Float[Array, " 7"], Float[Array, " 7"]]:
-    """Tangent stiffness ∂F/∂δ and tangent damping ∂F/∂δ̇ of each element at its static load, element order.
-
-    Meshes: averaged over one mesh cycle (mean stiffness of a varying mesh; contact state of a backlash mesh).
-    """
-    from .model import elements as el
-
-    delta0 = static_deflections(model, motor_torque_Nm)
-    ks, ds = [], []
-    for k, name in enumerate(ELEMENTS):
-        d0 = delta0[k]
-        if name in _PINION:
-            th = _cycle_angles(model, name)
-            kf = jax.grad(lambda d: jnp.mean(el.mesh_force(model, name, d, 0.0, th)))(d0)
-            df = jax.grad(lambda v: jnp.mean(el.mesh_force(model, name, d0, v, th)))(jnp.zeros(()))
-        else:
-            kf = jax.grad(lambda x: el.shaft_torque(model, name, x, 0.0))(d0)
-            df = jax.grad(lambda v: el.shaft_torque(model, name, d0, v))(jnp.zeros(()))
-        ks.append(kf)
-        ds.append(df)
-    return jnp.stack(ks), jnp.stack(ds)
 
 
 def linearized(model, motor_torque_Nm, rotor_speed_rpm=None):
@@ -242,14 +182,14 @@ def _mesh_force_harmonics(model, mesh: str, delta0, pinion_speed, n_harm: int):
     from .model import excitation as ex
 
     z = getattr(model.teeth, _PINION[mesh][1])
-    phi = jnp.arange(_N_CYCLE, dtype=jnp.float64) * (TWO_PI / z / _N_CYCLE)
+    phi = jnp.arange(N_CYCLE, dtype=jnp.float64) * (TWO_PI / z / N_CYCLE)
     e = ex.transmission_error(model, mesh, phi)
     edot = ex.transmission_error_rate(model, mesh, phi, pinion_speed)
     F = el.mesh_force(model, mesh, delta0 - e, -edot, phi)
     h = jnp.arange(1, n_harm + 1, dtype=jnp.float64)
     theta = z * phi
     basis = jnp.exp(-1j * jnp.multiply.outer(h, theta))  # (H, K)
-    return 2.0 * (basis @ F.astype(jnp.complex128)) / _N_CYCLE
+    return 2.0 * (basis @ F.astype(jnp.complex128)) / N_CYCLE
 
 
 def te_line_coefficients(c, d, amps, g):

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..errors import InputError
+from .drive_unit import ELEMENTS, static_element_loads
 
 _f64 = dict(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
 _f64_opt = dict(converter=lambda x: None if x is None else jnp.asarray(x, dtype=jnp.float64))
@@ -479,6 +480,68 @@ def invert_monotone(fun, target, scale, iters: int = 80):
         step = jnp.where(df > 0, (f - target) / jnp.where(df > 0, df, 1.0), 0.0)
         x = jnp.clip(x - step, lo, hi)
     return x
+
+
+
+# --- tangents at the static load (the frequency-domain linearisation) ---------------------------------------------
+
+N_CYCLE = 32  # samples per mesh cycle for cycle averages and the harmonics of the mesh force (up to harmonic 15)
+
+
+def cycle_angles(model, mesh: str):
+    """Pinion angles spanning one mesh cycle (tooth pitch 2π/z_p) [rad], shape (N_CYCLE,)."""
+    z = getattr(model.teeth, PINION[mesh])
+    return jnp.arange(N_CYCLE, dtype=jnp.float64) * (2.0 * math.pi / z / N_CYCLE)
+
+
+def static_deflections(model, motor_torque_Nm) -> Float[Array, " 7"]:
+    """Static deflection of each element under the mean motor torque [rad or m], element order.
+
+    Each element's load follows from the torque balance of the chain (`static_element_loads`); its law is inverted
+    (cycle-averaged force for a mesh with `[mesh_variation]`). Linear elements: load / stiffness.
+    """
+    loads = static_element_loads(model, motor_torque_Nm)
+    out = []
+    for k, name in enumerate(ELEMENTS):
+        stiff = getattr(model.stiffness, name)
+        scale = jnp.abs(loads[k]) / stiff + 1e-12
+        if name in PINION:
+            th = cycle_angles(model, name)
+
+            def fmean(d, name=name, th=th):
+                return jnp.mean(mesh_force(model, name, d, 0.0, th))
+
+            if model.backlash is None and model.mesh_variation is None:
+                out.append(loads[k] / stiff)
+            else:
+                out.append(invert_monotone(fmean, loads[k], scale))
+        else:
+            if name == "freewheel" and model.freewheel_law is not None:
+                out.append(invert_monotone(lambda x: shaft_torque(model, "freewheel", x, 0.0), loads[k], scale))
+            else:
+                out.append(loads[k] / stiff)
+    return jnp.stack(out)
+
+
+def element_tangents(model, motor_torque_Nm) -> tuple[Float[Array, " 7"], Float[Array, " 7"]]:
+    """Tangent stiffness ∂F/∂δ and tangent damping ∂F/∂δ̇ of each element at its static load, element order.
+
+    Meshes: averaged over one mesh cycle (mean stiffness of a varying mesh; contact state of a backlash mesh).
+    """
+    delta0 = static_deflections(model, motor_torque_Nm)
+    ks, ds = [], []
+    for k, name in enumerate(ELEMENTS):
+        d0 = delta0[k]
+        if name in PINION:
+            th = cycle_angles(model, name)
+            kf = jax.grad(lambda d: jnp.mean(mesh_force(model, name, d, 0.0, th)))(d0)
+            df = jax.grad(lambda v: jnp.mean(mesh_force(model, name, d0, v, th)))(jnp.zeros(()))
+        else:
+            kf = jax.grad(lambda x: shaft_torque(model, name, x, 0.0))(d0)
+            df = jax.grad(lambda v: shaft_torque(model, name, d0, v))(jnp.zeros(()))
+        ks.append(kf)
+        ds.append(df)
+    return jnp.stack(ks), jnp.stack(ds)
 
 
 # --- design-file section parsers --------------------------------------------------------------------------------------

@@ -537,12 +537,12 @@ class ExtendedDriveUnit(eqx.Module):
 
     def linearized(self, motor_torque_Nm):
         """Tangent (M, C_t, D_t) at the static load of `motor_torque_Nm` [N m]: the torsional element tangents of the
-        nonlinear sections (`freqresp.element_tangents` on the torsional model, whose static element loads are the
+        nonlinear sections (`elements.element_tangents` on the torsional model, whose static element loads are the
         same) and the bearing tangents `bearing_tangent` at the static bearing loads. Load damping excluded."""
         ek = ed = None
         drv = self.drive
         if any(getattr(drv, f, None) is not None for f in ("backlash", "mesh_variation", "freewheel_law")):
-            from ..freqresp import element_tangents
+            from .elements import element_tangents
 
             ek, ed = element_tangents(drv, motor_torque_Nm)
         bk = None

@@ -21,14 +21,9 @@ def plot_fit(result, out_dir) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..fit import model_psd
-
     out_dir = Path(out_dir)
     written = []
-    for i, run in enumerate(result.runs):
-        # both models with their measurement chain (the design's fitted with the unit fixed), as the misfits are
-        S0 = np.asarray(model_psd(result.initial_model, run, True, None, result.chain_before, i))
-        S1 = np.asarray(model_psd(result.model, run, True, None, result.chain, i))
+    for run, (S0, S1) in zip(result.runs, result.run_psds(), strict=True):
         for c, ch in enumerate(run.channels):
             fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
             f = run.freqs_hz
