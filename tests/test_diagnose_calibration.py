@@ -1,9 +1,14 @@
-"""The diagnosis on independent data: the golden sample of the reference bench (not made by this project).
+"""The diagnosis on independent data: the seven calibration units of the reference bench (not made by this project).
 
-A unit built to drawing (`tests/data/calibration/none`, LABEL.json `expected: []`; three steady runs, the first 2 s
-of each) must get no cause and nothing left unexplained; its measurement chain must be what the record shows: the
-drive-shaft sensor floor within 1 dB of SciPy's Welch level at 6–9 kHz (where the unit's response is > 20 dB below
-it), the rotor floor under the rotor's response. A false cause here would send an engineer to change a good part.
+Each unit (`tests/data/calibration/<unit>`: three steady runs, the first 2 s of each, cut from the 4 s bench records
+by `studies/make_calibration_subset.py`) has a `LABEL.json` naming the causes a correct diagnosis accepts: nothing for
+the golden sample `none`, one cause at its location for the others. The expected answers come from the labels, never
+from the code under test. Every unit must get no false cause (a false cause sends an engineer to change a good part);
+every unit but the two known misses must be diagnosed exactly. The known misses are strict: a unit that starts to be
+found fails its xfail, so the list stays true.
+
+One class per unit (its diagnosis a class-scoped fixture), so that the test workers (`--dist loadscope`) share them
+out.
 """
 
 import json
@@ -16,35 +21,95 @@ import scipy.signal
 import torsion_jax as tj
 from torsion_jax.diagnose import diagnose, diagnosis_json
 
-DATA = Path(__file__).parent / "data" / "calibration" / "none"
+ROOT = Path(__file__).parent / "data" / "calibration"
+# measured with the first 2 s of each run (docs/diagnose.md): the rattle of the backlash unit and the EMAG lines of the
+# ripple unit do not pass the acceptance test (held-out gain 0.017 dB < 0.05 dB and Wald z 1.4 for the ripple; the
+# simulated backlash candidate makes the held-out likelihood worse); nothing false is accepted for either
+KNOWN_MISSES = {"gear_backlash-mesh1", "motor_torque_ripple"}
 
 
-@pytest.fixture(scope="module")
-def golden():
-    meas = [tj.read_measurement(p) for p in sorted(DATA.glob("*.json")) if p.name != "LABEL.json"]
-    d = diagnose(tj.load_design("rdu1"), meas)
-    return meas, d, diagnosis_json(d)
+class _Unit:
+    unit = ""
+
+    @pytest.fixture(scope="class")
+    def result(self):
+        folder = ROOT / self.unit
+        meas = [tj.read_measurement(p) for p in sorted(folder.glob("*.json")) if p.name != "LABEL.json"]
+        d = diagnose(tj.load_design("rdu1"), meas)
+        label = json.loads((folder / "LABEL.json").read_text())
+        return meas, d, diagnosis_json(d), {tuple(e) for e in label["expected"]}
+
+    def test_no_false_cause(self, result):
+        _, _, obj, expected = result
+        accepted = {(a["cause"], a["location"]) for a in obj["accepted"]}
+        assert accepted <= expected, (self.unit, accepted - expected)
+
+    def test_diagnosed_exactly(self, result, request):
+        if self.unit in KNOWN_MISSES:
+            request.applymarker(pytest.mark.xfail(strict=True, reason="known miss (docs/diagnose.md)"))
+        _, _, obj, expected = result
+        assert {(a["cause"], a["location"]) for a in obj["accepted"]} == expected
+
+    def test_findings_carry_local_evidence(self, result):
+        _, _, obj, _ = result
+        for f in obj["findings"]:
+            loc = f["local"]
+            assert loc["bins"] >= 0 and np.isfinite(loc["z"]) and np.isfinite(loc["elsewhere_z"])
+            if loc["bins"] == 0:
+                assert loc["misfit_before_db"] == loc["misfit_after_db"] == 0.0
 
 
-def test_golden_sample_gets_no_cause(golden):
-    _, d, obj = golden
-    assert json.loads((DATA / "LABEL.json").read_text())["expected"] == []
-    assert obj["accepted"] == [], obj["accepted"]
-    assert obj["unexplained"] == [], obj["unexplained"]
-    assert abs(obj["final_misfit_db"] - obj["baseline_misfit_db"]) < 1e-9
+class TestGoldenSample(_Unit):
+    unit = "none"
+
+    def test_nothing_unexplained(self, result):
+        _, _, obj, expected = result
+        assert expected == set()
+        assert obj["unexplained"] == [], obj["unexplained"]
+        assert abs(obj["final_misfit_db"] - obj["baseline_misfit_db"]) < 1e-9
+
+    def test_measurement_chain(self, result):
+        """The drive-shaft sensor floor within 1 dB of SciPy's Welch level at 6–9 kHz (where the unit's response is
+        > 20 dB below it), the rotor floor under the rotor's response, the motor-noise edge near the design's 5 kHz."""
+        meas, _, obj, _ = result
+        chain = obj["measurement_chain"]
+        assert set(chain) == {m.name for m in meas}
+        for m in meas:
+            f, P = scipy.signal.welch(m.channel("driveshaft_speed"), fs=m.sample_rate_hz, window="hann", nperseg=8192)
+            level = 10 * np.log10(np.mean(P[(f > 6000) & (f < 9000)]))
+            assert abs(chain[m.name]["driveshaft_speed"]["noise_floor_db"] - level) < 1.0
+            f, P = scipy.signal.welch(m.channel("rotor_speed"), fs=m.sample_rate_hz, window="hann", nperseg=8192)
+            top = 10 * np.log10(np.mean(P[(f > 8500) & (f < 9200)]))
+            assert chain[m.name]["rotor_speed"]["noise_floor_db"] < top - 3.0
+        ex = obj["excitation_nuisance"]
+        assert 0.9 < ex["noise_level_factor"] < 1.1 and 4500 < ex["noise_corner_hz"] < 5500
 
 
-def test_golden_sample_measurement_chain(golden):
-    meas, _, obj = golden
-    chain = obj["measurement_chain"]
-    assert set(chain) == {m.name for m in meas}
-    for m in meas:
-        f, P = scipy.signal.welch(m.channel("driveshaft_speed"), fs=m.sample_rate_hz, window="hann", nperseg=8192)
-        level = 10 * np.log10(np.mean(P[(f > 6000) & (f < 9000)]))
-        assert abs(chain[m.name]["driveshaft_speed"]["noise_floor_db"] - level) < 1.0
-        # the rotor's floor lies under its response: below the measured rotor level at the top of the band
-        f, P = scipy.signal.welch(m.channel("rotor_speed"), fs=m.sample_rate_hz, window="hann", nperseg=8192)
-        top = 10 * np.log10(np.mean(P[(f > 8500) & (f < 9200)]))
-        assert chain[m.name]["rotor_speed"]["noise_floor_db"] < top - 3.0
-    ex = obj["excitation_nuisance"]
-    assert 0.9 < ex["noise_level_factor"] < 1.1 and 4500 < ex["noise_corner_hz"] < 5500
+class TestRotorShaft(_Unit):
+    unit = "parameter_error-rotorshaft"
+
+    def test_the_stiffness_found(self, result):
+        """The label: the rotor shaft at 0.80× the design stiffness; the accepted factor within 5 % of it."""
+        _, _, obj, _ = result
+        (a,) = obj["accepted"]
+        assert abs(a["parameters"]["ratio"] - 0.80) < 0.04, a["parameters"]
+
+
+class TestBearingMesh1(_Unit):
+    unit = "bearing_compliance-mesh1"
+
+
+class TestFreewheel(_Unit):
+    unit = "freewheel_nonlinear_stiffness"
+
+
+class TestBacklashMesh1(_Unit):
+    unit = "gear_backlash-mesh1"
+
+
+class TestMeshStiffnessMesh2(_Unit):
+    unit = "mesh_stiffness_variation-mesh2"
+
+
+class TestMotorTorqueRipple(_Unit):
+    unit = "motor_torque_ripple"

@@ -132,7 +132,7 @@ def test_no_retrace_when_only_values_change(rdu1, names):
     @eqx.debug.assert_max_traces(max_traces=1)
     def analysis(model):
         m = tj.modes(model)
-        return m.frequency_hz, tj.energy_fractions(model, m), modal.sensitivity_closed_form(model, tuple(names), m)
+        return m.frequency_hz, tj.energy_fractions(model, m), modal.sensitivity_of_modes(model, tuple(names), m)
 
     for scale in (1.0, 1.1, 0.9):
         analysis(tj.set_params(rdu1, {"stiffness.chain": 1e6 * scale, "inertia.rotor": 1.5e-4 / scale}))

@@ -91,8 +91,10 @@ class FitOptions:
     - `n_starts`: initial guesses of the vmapped adam phase; `start_spread`: their log-normal spread [-].
     - `adam_steps`, `adam_lr`, `clip_norm`: the first-order phase; `peak_weight`, `wasserstein_weight`: its extra
       terms (annealed to zero over the phase).
-    - `lbfgs_steps`, `ftol`, `gtol`: L-BFGS phase and its convergence criteria (relative loss change over 3 steps,
-      gradient infinity norm).
+    - `lbfgs_steps`, `ftol`, `gtol`: L-BFGS phase and its convergence criteria: the loss changes by less than `ftol`
+      nats of log-likelihood (n_eff/(2ψ₁(K)) per unit of the mean squared log residual) over 3 consecutive steps —
+      0.01 nats is far below anything the data can tell apart (a parameter's 1-σ step is 0.5 nats) — or the
+      gradient's infinity norm falls below `gtol`.
     - `rel_se_max`, `corr_max`: identifiability thresholds.
     - `peak_prominence_db`: prominence of a picked peak.
     - `progress`: tqdm progress bar on stderr; `seed`: seed of the start perturbations.
@@ -113,7 +115,7 @@ class FitOptions:
     peak_weight: float = 1.0
     wasserstein_weight: float = 0.0
     lbfgs_steps: int = 150
-    ftol: float = 1e-9
+    ftol: float = 0.01
     gtol: float = 1e-6
     rel_se_max: float = 0.2
     corr_max: float = 0.95
@@ -1031,7 +1033,8 @@ def fit(
     f_total = obj.total
     vg = optax.value_and_grad_from_state(f_total)
     lchunk = 10
-    ftol, gtol = float(options.ftol), float(options.gtol)
+    # `ftol` nats of the log-likelihood in units of the loss (mean squared log residual): 2ψ₁(K)/n_eff per nat
+    ftol, gtol = float(options.ftol) * 2.0 * obj.sigma0_sq / obj.n_eff, float(options.gtol)
 
     @_AOT
     def lbfgs_chunk(carry):
@@ -1046,7 +1049,7 @@ def fit(
             theta_new = optax.apply_updates(theta, upd)
             ok = jnp.all(jnp.isfinite(theta_new))
             theta = jnp.where(ok, theta_new, theta)
-            rel = jnp.abs(prev - val) <= ftol * jnp.maximum(1.0, jnp.abs(val))
+            rel = jnp.abs(prev - val) <= ftol
             small = jnp.where(ok, jnp.where(rel, small + 1, 0), 3)
             evals = evals + 1 + optax.tree_utils.tree_get(state_new, "num_linesearch_steps")
             return (k + 1, theta, state_new, val, small, jnp.max(jnp.abs(g)), evals, bad | ~ok)

@@ -121,11 +121,12 @@ def sensitivity_closed_form(model, names: list[str] | None = None, m: Modes | No
     """
     names = tuple(param_names(model, ("inertia", "stiffness")) if names is None else names)
     m = modes(model) if m is None else m
-    return sensitivity_closed_form(model, names, m)
+    return sensitivity_of_modes(model, names, m)
 
 
 @eqx.filter_jit
-def sensitivity_closed_form(model, names: tuple[str, ...], m: Modes):
+def sensitivity_of_modes(model, names: tuple[str, ...], m: Modes):
+    """Eq. 9 for the given eigen-solution `m` (jit-compiled; traceable under vmap): ∂ln f/∂ln p of `names`."""
     p0 = jnp.stack([get_param(model, n) for n in names])
 
     def mats(p):
@@ -214,7 +215,7 @@ def modal_summary(model, load_damping: float = 0.0) -> dict:
     """Everything `torsion-jax modes` reports, as plain Python data (the `modes` object of docs/formats.md, less schema)."""
     m = modes(model)
     names = param_names(model, ("inertia", "stiffness"))
-    sens = np.asarray(sensitivity_closed_form(model, names, m))
+    sens = np.asarray(sensitivity_of_modes(model, tuple(names), m))
     frac = np.asarray(energy_fractions(model, m))
     fn, zeta = damped_modes(model, load_damping)
     fd = fn * np.sqrt(np.clip(1.0 - zeta**2, 0.0, None))  # damped oscillation frequency Im λ / 2π

@@ -528,14 +528,14 @@ class DesignEvaluator:
         return freq.T, jnp.transpose(sens, (2, 1, 0)), (None if y is None else jnp.transpose(y, (1, 2, 0)))
 
     def _modes_general(self, values_t):
-        from .modal import sensitivity_closed_form, modes
+        from .modal import modes, sensitivity_of_modes
 
         model, names, sens_names = self.model, self.config.names, self.sens_names
 
         def one(row):
             mdl = set_params(model, dict(zip(names, row, strict=True)))
             m = modes(mdl)
-            s = sensitivity_closed_form(mdl, sens_names, m)
+            s = sensitivity_of_modes(mdl, sens_names, m)
             M = _mass(mdl)
             y = jnp.sqrt(jnp.diag(M))[:, None] * m.shapes
             return m.frequency_hz, s, y

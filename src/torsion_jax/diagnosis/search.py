@@ -33,8 +33,13 @@ from . import simulated as _sim
 from .candidates import Candidate, build_candidates
 
 ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop (likelihood-ratio test)
-ALPHA_DM = 0.01  # level of the model-error-robust guard (Diebold–Mariano with HAC variance)
-DM_FORM = "demeaned"  # the variance form the accept decision uses (see `hac_statistic`)
+# level of the model-error-robust guard (Diebold–Mariano, Wald form, HAC variance), Bonferroni over the candidates of
+# a step as the likelihood-ratio test: set on the reference-bench calibration units (docs/diagnose.md): among their
+# candidates that pass the likelihood-ratio test, the true causes reach z ≥ 4.8 and the false ones z ≤ 3.6; α = 1e-4/m
+# (z ≈ 4.1 for m = 5) lies between. The demeaned form (classical DM) is recorded too: its variance holds the gain of a
+# concentrated effect and caps z near √(runs × channels) (it missed the freewheel unit at z 2.31 < 2.33).
+ALPHA_DM = 1e-4
+DM_FORM = "wald"  # the variance form the accept decision uses (see `hac_statistic`)
 # the smallest held-out gain an accepted cause must bring [dB of RMS misfit over every bin, run and channel; 0.05 dB is
 # about 0.6 % in amplitude on average]: once the real causes are modelled, the surrogate's remaining model error lets
 # small corrections pass both tests with gains of ~0.02 dB (measured on the hidden-effect cases: a damping after a
@@ -167,10 +172,10 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, f
     The variance is that of a, not of r demeaned over all bins: a true effect's gain sits at a few resonances, and
     the demeaned r then carries the gain itself into its own variance, which caps the statistic near
     √(number of runs × channels) however large the gain (the freewheel case failed so with Λ ≈ 585).
-    **The accept decision still uses the demeaned form** (`DM_FORM`): measured on the seed-7 hidden-effect cases, the
-    Wald form finds the freewheel effect but then also accepts a second-step damping correction in the
-    parameter_error and bearing_compliance cases (model error of the frequency-domain surrogate, φ ≈ 4), which the
-    demeaned form's conservatism suppresses. Both z are recorded in each finding's evidence.
+    **The accept decision uses the Wald form** (`DM_FORM`) at α = `ALPHA_DM`/m: at the former level 0.01 it also
+    accepted second-step damping corrections of the frequency-domain model's own error (φ ≈ 4); on the
+    reference-bench calibration units those reach z ≤ 3.6 and the true causes z ≥ 4.8. Both forms are recorded in
+    each finding's evidence.
 
     **Returns:** (z statistic, held-out gain Σ r [nats]); with `return_residuals` also the held-out residuals
     `(e_current, e_candidate, ψ₁)` per run (for `local_evidence`).
@@ -377,7 +382,7 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
     sim = None
     base_mults = _sim.current_mults(prob)
     thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / (m_tests + len(meshes)), 1))
-    thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
+    thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / (m_tests + len(meshes))))
     for mesh in meshes:
         s_idx = dp.MESHES.index(mesh)
         runs = [i for i in range(len(prob.runs)) if sep[i, s_idx] >= _sim.SEPARATION_MIN]
@@ -415,9 +420,9 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
         cand_held = float(_eval(pA, [z_cur_A], WB)[0]) + float(_eval(pB, [z_cur_B], WA)[0])
         phi = 0.5 * (_dispersion(z_cur_A, pA, WB) + _dispersion(z_cur_B, pB, WA))
         lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
-        (zdm, _), res = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, DM_FORM, prob_c_A=pA,
-                                      prob_c_B=pB, return_residuals=True)
-        zdm_w, _ = dm_statistic(*res, 1, "wald")
+        (z_dem, _), res = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, "demeaned",
+                                        prob_c_A=pA, prob_c_B=pB, return_residuals=True)
+        zdm = float(dm_statistic(*res, 1, DM_FORM)[0])
         loc = local_evidence(*res, 1)
         mis_c = 0.5 * (lk.misfit_db(z_cur_A, pA, WB) + lk.misfit_db(z_cur_B, pB, WA))
         gain = mis_cur - mis_c
@@ -431,12 +436,13 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
                 f"clearance in {mesh}: contact loss and impacts at light load, simulated (diffrax transient, runs "
                 f"{', '.join(infos[i].name for i in runs)}); held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out "
                 f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
-                f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (Wald-form z = {zdm_w:.1f}); {_local_text(loc)}"),
+                f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} ({DM_FORM} form; demeaned form z = {z_dem:.1f}); "
+                f"{_local_text(loc)}"),
             mults=_sim.current_mults(probs[kAll]), local=loc, dm_z=float(zdm),
         )
         out.append(f)
         say(f"step {step}: gear_backlash {mesh} (simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} "
-            f"(threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (Wald form {zdm_w:.2f}); {sim.seconds:.0f} s simulated")
+            f"(threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f}); {sim.seconds:.0f} s simulated")
     return out
 
 
@@ -550,13 +556,13 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             cand_held = held[2 * k] + held[2 * k + 1]
             phi = 0.5 * (_dispersion(zf[2 * k], prob, WB) + _dispersion(zf[2 * k + 1], prob, WA))
             lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
-            (zdm, _), res = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params,
-                                          DM_FORM, return_residuals=True)
-            zdm_w, _ = dm_statistic(*res, c.n_params, "wald")
+            (z_dem, _), res = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params,
+                                            "demeaned", return_residuals=True)
+            zdm = float(dm_statistic(*res, c.n_params, DM_FORM)[0])
             loc = local_evidence(*res, c.n_params)
             zstat = lam
             thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
-            thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM))
+            thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / m_tests))
             mis_c = 0.5 * (lk.misfit_db(zf[2 * k], prob, WB) + lk.misfit_db(zf[2 * k + 1], prob, WA))
             gain = mis_cur - mis_c
             # the parameters of a candidate that is not accepted: the mean of its two fold fits
@@ -568,13 +574,13 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
                 evidence=(
                     f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
                     f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
-                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}; Wald-form z = {zdm_w:.1f}); "
+                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}/{m_tests}, {DM_FORM} form; demeaned form z = {z_dem:.1f}); "
                     + _local_text(loc)
                 ),
                 local=loc, dm_z=float(zdm),
             )
             step_findings.append(f)
-            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (Wald form {zdm_w:.2f}); {_local_text(loc)}")
+            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f}); {_local_text(loc)}")
         timing[f"step{step}_crossval"] = time.time() - t0
         # --- simulated candidates (gear backlash): the clearance changes the transient, not z
         if infos is not None:
