@@ -17,7 +17,8 @@ ours includes every compile.
     .venv/bin/python studies/bench_fit.py [--max-nfev N] [--quick]
 
 `--quick`: only the first 2 steady runs and `max_nfev` 300 (a smoke run; not the issue's setup).
-Last line: `ratio: N` = scipy wall time / torsion-jax fit wall time.
+Last line: `ratio: N` = scipy wall time / torsion-jax fit wall time (cold: compile included); the line before it
+gives the same ratio for a second fit in the same process (warm).
 
 Uses `torsion_jax.fit` internals (`_theta0`, `_misfit_from_residuals`, `Objective`) because the baseline must see
 exactly the loss the fit sees; the public API does not expose the residual vector in θ.
@@ -70,6 +71,13 @@ def main():
     print(f"torsion-jax fit: {wall_ours:.1f} s wall (FitResult.wall_s {res.wall_s:.1f} s), "
           f"{res.n_loss_evals} loss(+gradient) evaluations, converged: {res.converged}")
     print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res.phases.items()))
+    # (a') the same fit again in this process (warm: what a second fit of the same shapes costs)
+    t = time.perf_counter()
+    res_w = tf.fit(model, None, names, opts, runs=runs)
+    wall_warm = time.perf_counter() - t
+    print(f"torsion-jax fit, second call (warm): {wall_warm:.1f} s wall, {res_w.n_loss_evals} evaluations, misfit "
+          f"{res_w.misfit_after_db:.3f} dB")
+    print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res_w.phases.items()))
 
     # (b) scipy least_squares, 2-point finite-difference Jacobian, on the jit-compiled residual
     obj = tf.Objective(model, names, runs, tf._theta0(model, names), opts)
@@ -107,11 +115,14 @@ def main():
     print(f"{'method':<44} {'wall s':>8} {'evals':>8}   misfit before -> after [dB]")
     print(f"{'torsion-jax fit (compile incl.)':<44} {wall_ours:8.1f} {res.n_loss_evals:8d}   "
           f"{res.misfit_before_db:.3f} -> {res.misfit_after_db:.3f}")
+    print(f"{'torsion-jax fit, second call (warm)':<44} {wall_warm:8.1f} {res_w.n_loss_evals:8d}   "
+          f"{res_w.misfit_before_db:.3f} -> {res_w.misfit_after_db:.3f}")
     print(f"{'scipy least_squares trf 2-point (jit resid.)':<44} {wall_sp:8.1f} {calls[0]:8d}   "
           f"{sp_before:.3f} -> {sp_after:.3f}")
     print(f"target: torsion-jax fit under 60 s on this 2-core machine: "
           f"{'met' if wall_ours < 60 else 'NOT met'} ({wall_ours:.1f} s)")
-    print(f"ratio: {wall_sp / wall_ours:.1f}")
+    print(f"ratio warm: {wall_sp / wall_warm:.2f} (target 3)")
+    print(f"ratio: {wall_sp / wall_ours:.2f}")
 
 
 if __name__ == "__main__":

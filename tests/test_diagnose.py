@@ -294,59 +294,90 @@ def _diagnose_case(truth):
     return diagnose(model, meas)
 
 
-_DIAGNOSED: dict = {}  # the hidden-effect diagnoses of this session, reused by the output test
-
 # Measured on this machine (seed 7, synthetic campaigns with the reference bench's sensor floor, band to 0.45 fs with
 # the measurement chain): every case but one is diagnosed exactly (the cause at its location and nothing else). The
-# miss names no false cause; it is the campaign-wide acceptance statistic diluting a change confined to a few
-# resonance bins (the local-evidence work of the diagnosis).
+# miss names no false cause.
 KNOWN_MISSES: dict[str, str] = {
     "freewheel_nonlinear_stiffness": (
-        "missed, nothing false: held-out gain 0.05 dB and Λ = 183 pass, but the demeaned Diebold–Mariano z is 1.3 "
-        "< 2.33 (2.55 with the band at 4.75 kHz before the measurement chain)"
+        "missed, nothing false: the freewheel candidate does not pass the acceptance test (2026-12-16, Wald-form "
+        "Diebold–Mariano guard at 1e-4/m; with the former demeaned guard its z was 1.3 < 2.33)"
     ),
 }
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[n])) if n in KNOWN_MISSES else n
-    for n in CASES
-])
-def test_hidden_effect_is_found(hidden_campaigns, name):
-    truth = hidden_campaigns(name)
-    d = _diagnose_case(truth)
-    _DIAGNOSED[name] = d
-    got = [(f.cause, f.location) for f in d.search.accepted]
-    assert got == [tuple(e) for e in CASES[name]], (got, [f.as_json() for f in d.search.findings])
-    if got:
-        assert d.final_misfit_db < d.baseline_misfit_db
+class _HiddenCase:
+    """One hidden-effect campaign per class (its diagnosis a class-scoped fixture), so that the test workers
+    (`--dist loadscope`) share the cases out."""
+
+    name = ""
+
+    @pytest.fixture(scope="class")
+    def diagnosed(self, hidden_campaigns):
+        truth = hidden_campaigns(self.name)
+        return truth, _diagnose_case(truth)
+
+    def test_hidden_effect_is_found(self, diagnosed, request):
+        if self.name in KNOWN_MISSES:
+            request.applymarker(pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[self.name]))
+        _, d = diagnosed
+        got = [(f.cause, f.location) for f in d.search.accepted]
+        assert got == [tuple(e) for e in CASES[self.name]], (got, [f.as_json() for f in d.search.findings])
+        if got:
+            assert d.final_misfit_db < d.baseline_misfit_db
 
 
-def test_diagnosis_outputs_follow_the_contract(hidden_campaigns, tmp_path):
-    """diagnosis.json (docs/formats.md), report.md with its tables and overlay PNGs, and the plain-words summary, from
-    the diagnosis of the parameter_error campaign (reused from the hidden-effect test when it ran)."""
-    from torsion_jax.diagnose import diagnosis_json, summary_text
-    from torsion_jax.report.diagnose import write_report
+class TestHiddenNoEffect(_HiddenCase):
+    name = "no_effect"
 
-    d = _DIAGNOSED.get("parameter_error") or _diagnose_case(hidden_campaigns("parameter_error"))
-    obj = diagnosis_json(d)
-    assert obj["schema"] == "torsion-jax/diagnosis/1"
-    assert obj["final_misfit_db"] < obj["baseline_misfit_db"]
-    assert obj["discrepancies"] and {"measurement", "channel", "kind", "designation"} <= set(obj["discrepancies"][0])
-    gains = [f["gain_db"] for f in obj["findings"]]
-    assert gains == sorted(gains, reverse=True)
-    assert all({"cause", "location", "gain_db", "parameters", "evidence"} <= set(f) for f in obj["findings"])
-    assert [(a["cause"], a["location"]) for a in obj["accepted"]] == [("parameter_error", "stiffness.chain")]
-    ratio = next(f for f in obj["findings"] if f["location"] == "stiffness.chain")["parameters"]["ratio"]
-    truth_ratio = hidden_campaigns("parameter_error")["effects"][0]["parameters"]["ratio"]
-    assert abs(ratio / truth_ratio - 1) < 0.1, (ratio, truth_ratio)
-    json.dumps(obj)  # serialisable
-    write_report(d, obj, tmp_path)
-    text = (tmp_path / "report.md").read_text()
-    for heading in ("Accepted causes", "Table 7"):
-        assert heading in text
-    assert len(list(tmp_path.glob("*.png"))) >= len(d.infos)
-    assert "stiffness.chain" in summary_text(d) or "chain" in summary_text(d)
+
+class TestHiddenMotorTorqueRipple(_HiddenCase):
+    name = "motor_torque_ripple"
+
+
+class TestHiddenGearBacklash(_HiddenCase):
+    name = "gear_backlash"
+
+
+class TestHiddenMeshStiffnessVariation(_HiddenCase):
+    name = "mesh_stiffness_variation"
+
+
+class TestHiddenFreewheel(_HiddenCase):
+    name = "freewheel_nonlinear_stiffness"
+
+
+class TestHiddenBearingCompliance(_HiddenCase):
+    name = "bearing_compliance"
+
+
+class TestHiddenParameterError(_HiddenCase):
+    name = "parameter_error"
+
+    def test_diagnosis_outputs_follow_the_contract(self, diagnosed, tmp_path):
+        """diagnosis.json (docs/formats.md), report.md with its tables and overlay PNGs, and the plain-words summary,
+        from the diagnosis of the parameter_error campaign."""
+        from torsion_jax.diagnose import diagnosis_json, summary_text
+        from torsion_jax.report.diagnose import write_report
+
+        truth, d = diagnosed
+        obj = diagnosis_json(d)
+        assert obj["schema"] == "torsion-jax/diagnosis/1"
+        assert obj["final_misfit_db"] < obj["baseline_misfit_db"]
+        assert obj["discrepancies"] and {"measurement", "channel", "kind", "designation"} <= set(obj["discrepancies"][0])
+        gains = [f["gain_db"] for f in obj["findings"]]
+        assert gains == sorted(gains, reverse=True)
+        assert all({"cause", "location", "gain_db", "parameters", "evidence", "local"} <= set(f) for f in obj["findings"])
+        assert [(a["cause"], a["location"]) for a in obj["accepted"]] == [("parameter_error", "stiffness.chain")]
+        ratio = next(f for f in obj["findings"] if f["location"] == "stiffness.chain")["parameters"]["ratio"]
+        truth_ratio = truth["effects"][0]["parameters"]["ratio"]
+        assert abs(ratio / truth_ratio - 1) < 0.1, (ratio, truth_ratio)
+        json.dumps(obj)  # serialisable
+        write_report(d, obj, tmp_path)
+        text = (tmp_path / "report.md").read_text()
+        for heading in ("Accepted causes", "Table 7"):
+            assert heading in text
+        assert len(list(tmp_path.glob("*.png"))) >= len(d.infos)
+        assert "stiffness.chain" in summary_text(d) or "chain" in summary_text(d)
 
 
 @pytest.mark.slow
