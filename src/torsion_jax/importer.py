@@ -31,6 +31,7 @@ from .measurement import (
     DEFAULT_DOFS,
     Channel,
     Measurement,
+    check_increasing_times,
     check_plausibility,
     speed_factors,
 )
@@ -232,14 +233,7 @@ def sample_rate_from_time(path: Path, where: str, t: np.ndarray, sample_rate_hz:
     """The sample rate of a time column [Hz], checked for a uniform, increasing time base (and against a given rate)."""
     if t.size < 2:
         raise InputError(f"{path}: {where} holds {t.size} time stamp(s); expected a record of many samples.")
-    dt = np.diff(t)
-    bad = np.flatnonzero(dt <= 0)
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise InputError(
-            f"{path}: {where} is not increasing at sample {i} ({t[i - 1]!r} then {t[i]!r} s); expected strictly "
-            "increasing times."
-        )
+    check_increasing_times(path, where, t)
     idx = np.arange(t.size, dtype=float)
     slope, t0 = np.polyfit(idx, t, 1)  # least squares: rounded stamps average out
     fs_est = 1.0 / slope

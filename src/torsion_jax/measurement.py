@@ -518,21 +518,25 @@ def read_measurement(
     )
 
 
-def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
-    """Time stamps strictly increasing, on a uniform grid at the sidecar's sample rate."""
+def check_increasing_times(dp: Path, where: str, t: np.ndarray) -> None:
+    """Time stamps finite and strictly increasing (one sentence naming the file, the column and the sample)."""
     if not np.all(np.isfinite(t)):
         i = int(np.flatnonzero(~np.isfinite(t))[0])
         raise InputError(
             f"{dp}: {where} has the non-finite value {float(t[i])!r} at sample {i}; expected finite times [s]."
         )
-    dt = np.diff(t)
-    bad = np.flatnonzero(dt <= 0)
+    bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
         raise InputError(
             f"{dp}: {where} is not increasing at sample {i} ({float(t[i - 1])!r} then {float(t[i])!r}); expected "
             "strictly increasing times [s]."
         )
+
+
+def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
+    """Time stamps strictly increasing, on a uniform grid at the sidecar's sample rate."""
+    check_increasing_times(dp, where, t)
     n = t.size
     idx = np.arange(n, dtype=float)
     # time step as the median of (t[i+k] - t[i]) / k over half-record spans k = n // 2: rounded time stamps enter
