@@ -382,29 +382,32 @@ class _Operator(eqx.Module):
         Z = dynamic_stiffness(self.M + 0j, self.C + 0j, self.D + 0j, omega)
         if self.ext is None:
             return Z
-        ext = self.ext
-        dk_fw = jnp.where(ext.freewheel_on > 0, self.c[0] * (self.fw_factor - 1.0), 0.0) + 0j
+        dk_fw = jnp.where(self.ext.freewheel_on > 0, self.c[0] * (self.fw_factor - 1.0), 0.0) + 0j
         Z = Z + dk_fw * jnp.outer(self.g[0], self.g[0])
-        for s in range(2):
-            e = s + 1
-            dk = _bearing_condensed(ext, s, self.c[e], self.d[e], omega) - (self.c[e] + 1j * omega * self.d[e])
-            dk = jnp.where(ext.bearing_on[s] > 0, dk, 0.0)
-            Z = Z + dk * jnp.outer(self.g[e], self.g[e])
+        for s, dk in enumerate(self.bearing_updates(omega)):
+            Z = Z + dk * jnp.outer(self.g[s + 1], self.g[s + 1])
         return Z
 
     def solve(self, omega, rhs):
         return _la.solve(self(omega), rhs)
 
+    def bearing_updates(self, omega):
+        """Δk_s(ω) = c_eff(ω) − (c + iωd) of mesh1, mesh2 (0 where the stage's bearings are off)."""
+        out = []
+        for s in range(2):
+            c, d = self.c[s + 1], self.d[s + 1]
+            dk = _bearing_condensed(self.ext, s, c, d, omega) - (c + 1j * omega * d)
+            out.append(jnp.where(self.ext.bearing_on[s] > 0, dk, 0.0))
+        return out
+
     def te_force_update(self, omega, te):
         """The change of a line's force by the extension at ω: a transmission error E (phasors `te` (2,) on mesh1,
         mesh2) drives a mesh with condensed bearings through c_eff(ω), not c + iωd: ΔF = Σ_s Δk_s(ω) E_s g_s."""
-        if self.ext is None:
-            return jnp.zeros(self.M.shape[0], dtype=jnp.complex128)
         out = jnp.zeros(self.M.shape[0], dtype=jnp.complex128)
-        for s in range(2):
-            e = s + 1
-            dk = _bearing_condensed(self.ext, s, self.c[e], self.d[e], omega) - (self.c[e] + 1j * omega * self.d[e])
-            out = out + jnp.where(self.ext.bearing_on[s] > 0, dk, 0.0) * te[s] * self.g[e]
+        if self.ext is None:
+            return out
+        for s, dk in enumerate(self.bearing_updates(omega)):
+            out = out + dk * te[s] * self.g[s + 1]
         return out
 
 
