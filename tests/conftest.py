@@ -9,6 +9,29 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+
+def _shared_compilation_cache() -> str:
+    """One JAX persistent compilation cache for the whole test session, shared by the pytest-xdist workers: the
+    controller makes a fresh folder (so every session starts cold, as CI does) and the workers, which inherit its
+    environment, find it in `TORSION_JAX_TEST_CACHE`. A program that one worker compiled (the diagnosis's likelihood,
+    fits and transients have the same shapes for every calibration unit) is loaded, not compiled, by the next
+    fixture that needs it, also after `_release_compiled_programs` dropped it from memory. Measured on a golden-sample
+    diagnosis (2 s records): 328 s cold, 206 s with its programs in the cache."""
+    import tempfile
+
+    path = os.environ.get("TORSION_JAX_TEST_CACHE")
+    if not path:
+        path = tempfile.mkdtemp(prefix="torsion-jax-test-cache-")
+        os.environ["TORSION_JAX_TEST_CACHE"] = path
+        os.environ["TORSION_JAX_TEST_CACHE_OWNER"] = str(os.getpid())
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+_CACHE = _shared_compilation_cache()
+
 import pytest  # noqa: E402
 
 import torsion_jax as tj  # noqa: E402
@@ -41,3 +64,11 @@ def _release_compiled_programs():
 
     jax.clear_caches()
     gc.collect()
+
+
+def pytest_unconfigure(config):
+    """The session's compilation cache is removed by the process that made it."""
+    if os.environ.get("TORSION_JAX_TEST_CACHE_OWNER") == str(os.getpid()):
+        import shutil
+
+        shutil.rmtree(_CACHE, ignore_errors=True)

@@ -3,7 +3,6 @@ test, bad input, and the hidden-effect campaigns (data made with an effect the t
 
 from __future__ import annotations
 
-import json
 import math
 
 import jax
@@ -264,8 +263,15 @@ CASES = {
     "mesh_stiffness_variation": [("mesh_stiffness_variation", "mesh1")],
     "freewheel_nonlinear_stiffness": [("freewheel_nonlinear_stiffness", "freewheel")],
     "bearing_compliance": [("bearing_compliance", "mesh1")],
+    # generator laws that differ from the candidate's (synthetic.FORMS)
+    "mesh_stiffness_trapezoid": [("mesh_stiffness_variation", "mesh1", "trapezoid")],
+    "freewheel_cubic": [("freewheel_nonlinear_stiffness", "freewheel", "cubic")],
 }
 SEED = 7
+
+
+def _expected(name):
+    return {(e[0], e[1]) for e in CASES[name]}
 
 
 @pytest.fixture(scope="session")
@@ -316,28 +322,49 @@ class _HiddenCase:
         truth = hidden_campaigns(self.name)
         return truth, _diagnose_case(truth)
 
+    def test_no_false_cause(self, diagnosed):
+        """Whatever is missed, nothing outside the hidden effects is accepted (also for a known miss, whose strict
+        xfail below would pass on a false cause as well)."""
+        _, d = diagnosed
+        got = {(f.cause, f.location) for f in d.search.accepted}
+        assert got <= _expected(self.name), [f.as_json() for f in d.search.findings]
+
     def test_hidden_effect_is_found(self, diagnosed, request):
         if self.name in KNOWN_MISSES:
             request.applymarker(pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[self.name]))
         _, d = diagnosed
         got = [(f.cause, f.location) for f in d.search.accepted]
-        assert got == [tuple(e) for e in CASES[self.name]], (got, [f.as_json() for f in d.search.findings])
+        assert set(got) == _expected(self.name) and len(got) == len(CASES[self.name]), (
+            got, [f.as_json() for f in d.search.findings])
         if got:
             assert d.final_misfit_db < d.baseline_misfit_db
 
 
+# The cases below whose generator has the very law of the candidate that must find it (ripple lines, the simulator's
+# own clearance, the same tanh-edged stiffness pulse, the eMBD bearings, a stiffness factor) check the diagnosis's
+# consistency with its own simulator, not diagnosis: they run with `-m slow`. The default set diagnoses the seven
+# independent calibration units instead (tests/test_diagnose_calibration.py: the same causes on the reference bench),
+# and the synthetic cases whose generator law differs from the candidate's: the exponential and the cubic freewheel
+# against the tangent law, the trapezoidal stiffness variation against the tanh-edged rectangle.
+CIRCULAR = pytest.mark.slow
+
+
+@CIRCULAR
 class TestHiddenNoEffect(_HiddenCase):
     name = "no_effect"
 
 
+@CIRCULAR
 class TestHiddenMotorTorqueRipple(_HiddenCase):
     name = "motor_torque_ripple"
 
 
+@CIRCULAR
 class TestHiddenGearBacklash(_HiddenCase):
     name = "gear_backlash"
 
 
+@CIRCULAR
 class TestHiddenMeshStiffnessVariation(_HiddenCase):
     name = "mesh_stiffness_variation"
 
@@ -346,38 +373,26 @@ class TestHiddenFreewheel(_HiddenCase):
     name = "freewheel_nonlinear_stiffness"
 
 
+class TestHiddenMeshStiffnessTrapezoid(_HiddenCase):
+    """Linear-ramped (trapezoidal) stiffness variation, 12 harmonics, against the tanh-edged rectangle candidate."""
+
+    name = "mesh_stiffness_trapezoid"
+
+
+class TestHiddenFreewheelCubic(_HiddenCase):
+    """A cubic torque–twist law against the candidate's tangent law."""
+
+    name = "freewheel_cubic"
+
+
+@CIRCULAR
 class TestHiddenBearingCompliance(_HiddenCase):
     name = "bearing_compliance"
 
 
+@CIRCULAR
 class TestHiddenParameterError(_HiddenCase):
     name = "parameter_error"
-
-    def test_diagnosis_outputs_follow_the_contract(self, diagnosed, tmp_path):
-        """diagnosis.json (docs/formats.md), report.md with its tables and overlay PNGs, and the plain-words summary,
-        from the diagnosis of the parameter_error campaign."""
-        from torsion_jax.diagnose import diagnosis_json, summary_text
-        from torsion_jax.report.diagnose import write_report
-
-        truth, d = diagnosed
-        obj = diagnosis_json(d)
-        assert obj["schema"] == "torsion-jax/diagnosis/1"
-        assert obj["final_misfit_db"] < obj["baseline_misfit_db"]
-        assert obj["discrepancies"] and {"measurement", "channel", "kind", "designation"} <= set(obj["discrepancies"][0])
-        gains = [f["gain_db"] for f in obj["findings"]]
-        assert gains == sorted(gains, reverse=True)
-        assert all({"cause", "location", "gain_db", "parameters", "evidence", "local"} <= set(f) for f in obj["findings"])
-        assert [(a["cause"], a["location"]) for a in obj["accepted"]] == [("parameter_error", "stiffness.chain")]
-        ratio = next(f for f in obj["findings"] if f["location"] == "stiffness.chain")["parameters"]["ratio"]
-        truth_ratio = truth["effects"][0]["parameters"]["ratio"]
-        assert abs(ratio / truth_ratio - 1) < 0.1, (ratio, truth_ratio)
-        json.dumps(obj)  # serialisable
-        write_report(d, obj, tmp_path)
-        text = (tmp_path / "report.md").read_text()
-        for heading in ("Accepted causes", "Table 7"):
-            assert heading in text
-        assert len(list(tmp_path.glob("*.png"))) >= len(d.infos)
-        assert "stiffness.chain" in summary_text(d) or "chain" in summary_text(d)
 
 
 @pytest.mark.slow

@@ -94,6 +94,29 @@ class TestRotorShaft(_Unit):
         (a,) = obj["accepted"]
         assert abs(a["parameters"]["ratio"] - 0.80) < 0.04, a["parameters"]
 
+    def test_diagnosis_outputs_follow_the_contract(self, result, tmp_path):
+        """diagnosis.json (docs/formats.md), report.md with its tables and overlay PNGs, and the plain-words summary,
+        from this unit's diagnosis."""
+        import json as _json
+
+        from torsion_jax.diagnose import summary_text
+        from torsion_jax.report.diagnose import write_report
+
+        _, d, obj, _ = result
+        assert obj["schema"] == "torsion-jax/diagnosis/1"
+        assert obj["final_misfit_db"] < obj["baseline_misfit_db"]
+        assert obj["discrepancies"] and {"measurement", "channel", "kind", "designation"} <= set(obj["discrepancies"][0])
+        gains = [f["gain_db"] for f in obj["findings"]]
+        assert gains == sorted(gains, reverse=True)
+        assert all({"cause", "location", "gain_db", "parameters", "evidence", "local"} <= set(f) for f in obj["findings"])
+        _json.dumps(obj)  # serialisable
+        write_report(d, obj, tmp_path)
+        text = (tmp_path / "report.md").read_text()
+        for heading in ("Accepted causes", "Table 7"):
+            assert heading in text
+        assert len(list(tmp_path.glob("*.png"))) >= len(d.infos)
+        assert "rotorshaft" in summary_text(d) or "rotor shaft" in summary_text(d)
+
 
 class TestBearingMesh1(_Unit):
     unit = "bearing_compliance-mesh1"

@@ -90,3 +90,34 @@ def test_ripple_effect_puts_lines_at_its_orders(tmp_path):
     assert json.loads((tmp_path / "rip" / "truth.txt").read_text())["effects"][0]["cause"] == "motor_torque_ripple"
     # the design handed to the diagnosis carries no trace of the effect
     assert "torque_ripple" not in (tmp_path / "rip" / "design.toml").read_text()
+
+
+def test_trapezoid_form_is_the_ramped_rectangle():
+    """The trapezoid's Fourier coefficients against closed forms: a sharp rectangle of the same depth and contact
+    ratio times the transform of a ramp of length r, sinc(π h r) (convolution of the rectangle with a box of width r)."""
+    depth, eps, ramp = 0.2, 1.55, 0.1
+    a, b = syn.trapezoid_fourier(depth, eps, ramp, n_harm=10)
+    h = np.arange(1, 11)
+    alpha = 2 * depth * (1 - np.exp(-2j * np.pi * h * (eps - 1))) / (2j * np.pi * h) * np.sinc(h * ramp)
+    np.testing.assert_allclose(a, alpha.real, atol=1e-6)
+    np.testing.assert_allclose(b, -alpha.imag, atol=1e-6)
+
+
+def test_cubic_freewheel_form_has_the_drawn_stiffening(rdu1):
+    """The cubic law's tangent stiffness at the rated freewheel torque is the drawn factor × k₀ (finite differences
+    of the law, a root found by SciPy)."""
+    import jax.numpy as jnp
+    import scipy.optimize
+
+    from torsion_jax.model import elements as el
+    from torsion_jax.model.drive_unit import static_element_loads
+
+    m, p = syn.add_effect(rdu1, "freewheel_nonlinear_stiffness", "freewheel", np.random.default_rng(3), form="cubic")
+    assert p["law"] == "cubic" and syn.RANGES["freewheel_nonlinear_stiffness"][0] <= p["stiffening_at_rated"] <= 3.0
+    t = float(static_element_loads(rdu1, 4.0)[ELEMENTS.index("freewheel")])
+    T = lambda x: float(el._drive_torque(m.freewheel_law, jnp.asarray(x)))  # noqa: E731
+    th = scipy.optimize.brentq(lambda x: T(x) - t, 1e-9, 1.0, xtol=1e-15)
+    k = (T(th * (1 + 1e-6)) - T(th * (1 - 1e-6))) / (2e-6 * th)
+    assert k / float(rdu1.stiffness.freewheel) == pytest.approx(p["stiffening_at_rated"], rel=1e-5)
+    with pytest.raises(tj.InputError, match="form 'square'"):
+        syn.add_effect(rdu1, "freewheel_nonlinear_stiffness", "freewheel", np.random.default_rng(3), form="square")

@@ -20,11 +20,24 @@ Realistic ranges (docs/physics.md §2–3, drawn log-uniformly unless stated):
 | `mesh_stiffness_variation` | `mesh1` / `mesh2` | rectangle depth 0.10–0.30 (uniform), contact ratio 1.4–1.8 (uniform) |
 | `freewheel_nonlinear_stiffness` | `freewheel` | exponential law, stiffness at the rated freewheel torque ×1.8–3 |
 | `bearing_compliance` | `mesh1` / `mesh2` | lateral bearing stiffness 1e7–1e8 N/m (needs the eMBD extension) |
+
+**Forms that differ from the diagnosis's candidates.** A hidden effect made with the very law of the candidate that
+must find it tests consistency, not diagnosis. Two causes can be made in another form (`FORMS`; an effect given as
+`(cause, location, form)`):
+
+| cause | form | law in the data | the diagnosis's candidate |
+| --- | --- | --- | --- |
+| `mesh_stiffness_variation` | `rectangle` (default) | tanh-edged rectangle | the same rectangle, 3 harmonics |
+| | `trapezoid` | linear ramps of 5–15 % of a mesh cycle (uniform) on each edge, 12 Fourier harmonics | as above |
+| `freewheel_nonlinear_stiffness` | `exponential` (default) | T = T_ref (e^{k₀θ/T_ref} − 1) | tangent law k(T) = k₀ (1 + \|T\|/T_ref) |
+| | `cubic` | T = k₀ θ (1 + (θ/θ_ref)²) | as above |
+
+The size of either form is drawn from the same range as the default (depth and contact ratio; the tangent stiffness
+at the rated freewheel torque).
 """
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -33,7 +46,7 @@ import numpy as np
 
 from .design import load_design
 from .errors import InputError
-from .model.drive_unit import DOFS, ELEMENTS, RADII, gear_ratio, static_element_loads
+from .model.drive_unit import DOFS, ELEMENTS, RADII, static_element_loads
 from .outputs import to_json, write_text_atomic
 
 TRUTH_FILE = "truth.txt"
@@ -50,6 +63,29 @@ RANGES = {
     "freewheel_nonlinear_stiffness": (1.8, 3.0),
     "bearing_compliance": (1e7, 1e8),
 }
+
+
+FORMS = {
+    "mesh_stiffness_variation": ("rectangle", "trapezoid"),
+    "freewheel_nonlinear_stiffness": ("exponential", "cubic"),
+}
+TRAPEZOID_RAMP = (0.05, 0.15)  # ramp length of the trapezoid form [mesh cycles], each edge
+TRAPEZOID_HARMONICS = 12
+
+
+def trapezoid_fourier(depth: float, contact_ratio: float, ramp: float, n_harm: int = TRAPEZOID_HARMONICS):
+    """Fourier coefficients (a_h, b_h), h = 1 … n_harm, of v(θ) = depth · (w(θ) − w̄): w = 1 on the double-contact
+    fraction ε_α − 1 of the mesh cycle (from θ = 0, its edges centred there as the rectangle's) with linear ramps of
+    `ramp` cycles, 0 elsewhere; by an FFT of 4096 samples of one cycle (exact to ~1e-12 for these harmonics)."""
+    n = 4096
+    u = np.arange(n) / n
+    duty = contact_ratio - 1.0
+    # the phase in cycles, wrapped onto one period centred on the double-contact interval's centre
+    uc = np.mod(u - 0.5 * duty + 0.5, 1.0) - 0.5 + 0.5 * duty
+    w = np.clip(np.minimum((uc + 0.5 * ramp) / ramp, (duty - uc + 0.5 * ramp) / ramp), 0.0, 1.0)
+    c = np.fft.rfft(depth * (w - w.mean())) / n
+    h = np.arange(1, n_harm + 1)
+    return 2.0 * c[h].real, -2.0 * c[h].imag
 
 
 def _loguniform(rng, lo, hi):
@@ -71,11 +107,15 @@ def perturbed_design(model, seed: int, spread: float = 0.15):
     return out
 
 
-def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4.0):
-    """`model` with one hidden effect of the given cause at `location`, its size drawn from `RANGES` with `rng`.
+def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4.0, form: str | None = None):
+    """`model` with one hidden effect of the given cause at `location`, its size drawn from `RANGES` with `rng`, in
+    the law `form` (`FORMS`; None: the default form).
 
-    **Returns:** `(model, truth)` with `truth` = {cause, location, parameters}.
+    **Returns:** `(model, parameters)`: the drawn sizes (and the form where it is not the default).
     """
+    if form is not None and form not in FORMS.get(cause, ()):
+        allowed = ", ".join(FORMS.get(cause, ())) or "none (this cause has one form)"
+        raise InputError(f"hidden effect {cause!r}: form {form!r}; expected one of {allowed}.")
     from .model import elements as el
     from .model.drive_unit import set_params
 
@@ -88,7 +128,6 @@ def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4
         v = float(getattr(getattr(model, location.split(".")[0]), location.split(".")[1]))
         return set_params(model, {location: v * f}), dict(ratio=f)
     if cause == "motor_torque_ripple":
-        from .model.orders import emag_orders
 
         p, s = model.motor.pole_pairs, model.motor.slots
         orders = [float(6 * p), float(2 * math.lcm(s, 2 * p))]
@@ -107,11 +146,26 @@ def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4
         (d0, d1), (e0, e1) = RANGES[cause]
         depth = float(rng.uniform(d0, d1))
         eps = float(rng.uniform(e0, e1))
+        if form == "trapezoid":
+            ramp = float(rng.uniform(*TRAPEZOID_RAMP))
+            a, b = trapezoid_fourier(depth, eps, ramp)
+            mv = el.MeshVariation(**{f"{location}_fourier_cos": a, f"{location}_fourier_sin": b})
+            return eqx.tree_at(lambda m: m.mesh_variation, model, mv, is_leaf=none_leaf), dict(
+                form="trapezoid", depth=depth, contact_ratio=eps, ramp_cycles=ramp)
         mv = el.MeshVariation(**{f"{location}_depth": depth, f"{location}_contact_ratio": eps})
         return eqx.tree_at(lambda m: m.mesh_variation, model, mv, is_leaf=none_leaf), dict(depth=depth, contact_ratio=eps)
     if cause == "freewheel_nonlinear_stiffness":
         factor = _loguniform(rng, *RANGES[cause])
         t_fw = float(static_element_loads(model, rated_torque)[ELEMENTS.index("freewheel")])
+        k0 = float(model.stiffness.freewheel)
+        if form == "cubic":
+            # T = k0 θ (1 + (θ/θ_ref)²): tangent k0 (1 + 3 (θ/θ_ref)²) = factor · k0 at the rated torque's twist
+            theta = t_fw / (k0 * (1.0 + (factor - 1.0) / 3.0))
+            theta_ref = theta * math.sqrt(3.0 / (factor - 1.0))
+            law = el.FreewheelLaw(kind="power", k0=k0, theta_ref_rad=theta_ref, exponent=2.0,
+                                  smoothing_rad=0.01 * theta_ref)
+            return eqx.tree_at(lambda m: m.freewheel_law, model, law, is_leaf=none_leaf), dict(
+                law="cubic", theta_ref_rad=theta_ref, stiffening_at_rated=factor)
         t_ref = t_fw / (factor - 1.0)
         law = el.FreewheelLaw(kind="exponential", k0=float(model.stiffness.freewheel), torque_ref_Nm=t_ref,
                               smoothing_rad=0.01 * t_ref / float(model.stiffness.freewheel))
@@ -170,7 +224,8 @@ def make_campaign(
     """Write a synthetic campaign with hidden `effects` (a sequence of `(cause, location)`) to `out_dir`.
 
     **Arguments:**
-    - `effects`: the hidden effects, e.g. `[("gear_backlash", "mesh1")]`; empty for a campaign without effect.
+    - `effects`: the hidden effects, e.g. `[("gear_backlash", "mesh1")]`, each optionally with its form
+      (`[("mesh_stiffness_variation", "mesh2", "trapezoid")]`, `FORMS`); empty for a campaign without effect.
     - `seed`: seeds the perturbation of the design, the effect sizes and the motor noise of each run.
     - `base`: the design to start from (path or bundled name); `perturb`: the spread of the perturbation (0: none).
     - `duration_s`, `sample_rate_hz`, `rotor_speed_rpm`, `runs` ((name, motor torque [N m]) pairs), `data_format`.
@@ -195,8 +250,10 @@ def make_campaign(
     rng = np.random.default_rng(10_000 + seed)
     truth_model = design
     truths = []
-    for cause, location in effects:
-        truth_model, params = add_effect(truth_model, cause, location, rng)
+    for effect in effects:
+        cause, location = effect[0], effect[1]
+        form = effect[2] if len(effect) > 2 else None
+        truth_model, params = add_effect(truth_model, cause, location, rng, form=form)
         truths.append(dict(cause=cause, location=location, parameters=params))
     sidecars = []
     for k, (run, torque) in enumerate(runs):

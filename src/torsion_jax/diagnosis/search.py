@@ -9,9 +9,9 @@ frequency bins (`likelihood.fold_weights`), fit on one, score on the other, and 
     Λ = 2 Σ_folds (ℓ_current − ℓ_candidate) / (c_bins · φ)
 
 where c_bins corrects for the correlation of neighbouring Welch bins (`campaign.window_statistics`) and φ ≥ 1 is
-the dispersion of the candidate's held-out residuals: the robust (MAD) spread of log(P̂/S) over the spread that
-log χ²_{2K}/2K has, squared (quasi-likelihood: a model that does not explain the data to within Welch statistics has
-its likelihood ratio deflated accordingly). Under the hypothesis that the candidate adds nothing, Λ is at most a
+the dispersion of the candidate's held-out residuals: their mean square over the ψ₁(K) a perfect model leaves,
+times their neighbouring-bin autocorrelation beyond the window's own (`_dispersion`; quasi-likelihood: a model that
+does not explain the data to within Welch statistics has its likelihood ratio deflated accordingly). Under the hypothesis that the candidate adds nothing, Λ is at most a
 χ²_p variable (p the candidate's added parameters; held out, fitting noise lowers Λ). The candidate is significant
 when Λ exceeds the χ²_p quantile at 1 − α/m (Bonferroni over the m candidates measured). The best significant
 candidate — ranked by Λ minus its threshold, so that every added parameter costs — is accepted, and the loop repeats
@@ -52,14 +52,6 @@ LOCAL_CHANGE = 0.5
 _DB = 10.0 / math.log(10.0)
 N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
 MAX_STEPS = 4
-
-
-def chi2_log_mad(k_eff: float) -> float:
-    """MAD of log(χ²_{2K}/2K): the spread a perfect model leaves in log(P̂/S)."""
-    x = scipy.stats.chi2.ppf([0.25, 0.5, 0.75], 2 * k_eff) / (2 * k_eff)
-    lx = np.log(x)
-    # MAD of a unimodal near-symmetric law ≈ half its interquartile range
-    return float(0.5 * (lx[2] - lx[0]))
 
 
 @dataclass
@@ -283,16 +275,15 @@ def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     d = log P̂ − log S − β_K and c_res = 1 + 2 Σ_{m≤8} (1 − m/9) ρ_m / c_window, the Bartlett-weighted
     autocorrelation of d over neighbouring bins relative to what the window alone causes: a model whose errors are
     smooth across bins has fewer independent residuals than bins (quasi-likelihood with a HAC correction)."""
-    from scipy.special import digamma, polygamma
+    from scipy.special import digamma
 
     terms = lk.nll_terms_jit(jnp.asarray(z), prob)
-    num, den, rho_sum, nrc = 0.0, 0.0, 0.0, 0
-    for i, r in enumerate(prob.runs):
+    num, den = 0.0, 0.0
+    for i in range(len(prob.runs)):
         w = np.asarray(weights[i]) > 0
         t = np.asarray(terms[i])  # d²/(2ψ₁)
         num += float(np.sum(2.0 * t[w]))
         den += float(np.sum(w) * t.shape[1])
-        S = np.asarray(lk.psd_all(jnp.asarray(z), prob)[i]) if False else None
     # residual autocorrelation (all bins: the fold pattern is 2 bins, the lags of interest are longer)
     S_all = lk.psd_all(jnp.asarray(z), prob)
     c_res = []
@@ -308,21 +299,6 @@ def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     c_window = 1.0 + 2.0 * sum((1 - m / 9) * rh for m, rh in zip(range(1, 9), [4 / 9 * 0.5, 1 / 36 * 0.5]))
     phi = (num / max(den, 1.0)) * max(1.0, float(np.mean(c_res)) / c_window)
     return max(1.0, phi)
-
-
-def _dispersion_mad(z, prob: lk.Problem, weights: tuple) -> float:
-    """φ ≥ 1: robust spread of log(P̂/S) on the weighted bins over that of a perfect model."""
-    S = lk.psd_all(jnp.asarray(z), prob)
-    devs, ref = [], []
-    for i, r in enumerate(prob.runs):
-        w = np.asarray(weights[i]) > 0
-        fl = np.asarray(prob.floors[i])
-        d = np.log((np.asarray(r.P) + fl) / (np.asarray(S[i]) + fl))[w]
-        devs.append(d.ravel())
-        ref.append(chi2_log_mad(float(r.k_eff)))
-    d = np.concatenate(devs)
-    mad = float(np.median(np.abs(d - np.median(d))))
-    return max(1.0, (mad / float(np.mean(ref))) ** 2)
 
 
 def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_orders) -> dict:

@@ -141,7 +141,8 @@ def with_mults(prob: lk.Problem, mults) -> lk.Problem:
     """`prob` with the runs' model-PSD factors replaced by `mults` (a sequence of (n_f, n_ch) arrays)."""
     runs = [eqx.tree_at(lambda r: r.mult, r, jnp.asarray(m, dtype=jnp.float64))
             for r, m in zip(prob.runs, mults, strict=True)]
-    return lk.make_problem(runs, prob.model, prob.ctx, prob.floors)
+    # the same pytree as `prob` (its chain starts kept), so that every compiled likelihood is reused
+    return lk.make_problem(runs, prob.model, prob.ctx, prob.floors, prob.log_floor0, prob.noise0)
 
 
 def current_mults(prob: lk.Problem) -> list[np.ndarray]:
