@@ -19,31 +19,22 @@ import math
 import os
 import re
 import warnings
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from .errors import InputError
-from .measurement import (
-    DEFAULT_DOFS,
-    Channel,
-    Measurement,
+from .measurement import (  # noqa: F401  (ChannelSpec, parse_channel_spec, from_arrays: re-exported)
+    UNITS,
+    ChannelSpec,
+    build_measurement,
+    check_channel_specs,
     check_increasing_times,
-    check_plausibility,
-    speed_factors,
+    from_arrays,
+    parse_channel_spec,
 )
 
-# unit as the user types it -> (quantity, factor to SI)
-UNITS: dict[str, tuple[str, float]] = {
-    "rpm": ("angular_velocity", 2.0 * math.pi / 60.0),
-    "rad/s": ("angular_velocity", 1.0),
-    "deg/s": ("angular_velocity", math.pi / 180.0),
-    "rad": ("angle", 1.0),
-    "deg": ("angle", math.pi / 180.0),
-}
 DELIMITERS = (";", "\t", ",", "|")
 # A time stamp may sit at most this fraction of a sample period off the uniform grid (rounded stamps in text files);
 # a missing or repeated sample is a whole period off.
@@ -52,54 +43,6 @@ TIME_TOLERANCE_PERIODS = 0.45
 SAMPLE_RATE_AGREEMENT = 1e-3
 _TIME_NAME = re.compile(r"^\s*(time|t|zeit|temps|tiempo)\b", re.IGNORECASE)
 _TIME_UNITS = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "min": 60.0}
-
-
-@dataclass(frozen=True)
-class ChannelSpec:
-    """One entry of the channel map: `column` (name or 1-based number) → `dof`, in `unit`, written as `name`."""
-
-    column: str
-    dof: str
-    unit: str
-    name: str
-
-    @property
-    def quantity(self) -> str:
-        return UNITS[self.unit][0]
-
-
-def parse_channel_spec(text: str, dofs: Sequence[str] = DEFAULT_DOFS, *, where: str = "--channel") -> ChannelSpec:
-    """Parse `COLUMN=DOF:UNIT` (the column may itself hold `=` or `:`; the last `=` and the last `:` split).
-
-    The written channel is named `<dof>_speed` or `<dof>_angle`.
-    """
-    if "=" not in text or ":" not in text.rsplit("=", 1)[1]:
-        raise InputError(f"{where}: value {text!r}; expected COLUMN=DOF:UNIT, e.g. 'Motor speed [rpm]=rotor:rpm'.")
-    column, rhs = text.rsplit("=", 1)
-    dof, unit = (s.strip() for s in rhs.rsplit(":", 1))
-    column = column.strip()
-    if not column:
-        raise InputError(f"{where}: value {text!r} names no column; expected COLUMN=DOF:UNIT.")
-    if dof not in dofs:
-        raise InputError(f"{where}: value {text!r} has DOF {dof!r}; expected one of: {', '.join(dofs)}.")
-    if unit not in UNITS:
-        raise InputError(f"{where}: value {text!r} has unit {unit!r}; expected one of: {', '.join(UNITS)}.")
-    suffix = "speed" if UNITS[unit][0] == "angular_velocity" else "angle"
-    return ChannelSpec(column, dof, unit, f"{dof}_{suffix}")
-
-
-def _check_specs(specs: Sequence[ChannelSpec], where: str) -> None:
-    if not specs:
-        raise InputError(f"{where}: no channel mapped; expected at least one --channel COLUMN=DOF:UNIT.")
-    names = [s.name for s in specs]
-    for n in names:
-        if names.count(n) > 1:
-            raise InputError(f"{where}: two channels map to {n!r}; expected each DOF and quantity once.")
-    if not any(s.dof == "rotor" for s in specs):
-        raise InputError(
-            f"{where}: no channel is mapped to the rotor (mapped: {', '.join(s.column for s in specs)}); expected "
-            "one COLUMN=rotor:UNIT, the speed reference of every analysis."
-        )
 
 
 # --- CSV exports ------------------------------------------------------------------------------------------------------
@@ -359,143 +302,6 @@ def _signals_from_uff(path: Path, specs: Sequence[ChannelSpec], sample_rate_hz: 
 # --- building the measurement -----------------------------------------------------------------------------------------
 
 
-def _rpm(value: Any, where: str) -> tuple[str, float | tuple[float, float]]:
-    """A steady speed or a `START:END` ramp [rpm], validated."""
-    text = str(value)
-    try:
-        parts = [float(p) for p in text.split(":")] if isinstance(value, str) else list(np.atleast_1d(value))
-    except ValueError:
-        raise InputError(f"{where}: value {text!r}; expected a speed in rpm or START:END for a ramp.") from None
-    if len(parts) not in (1, 2) or not all(math.isfinite(float(p)) and float(p) > 0 for p in parts):
-        raise InputError(f"{where}: value {text!r}; expected one positive speed in rpm or START:END for a ramp.")
-    if len(parts) == 2:
-        if float(parts[0]) == float(parts[1]):
-            raise InputError(f"{where}: value {text!r}; expected two different speeds START:END for a ramp.")
-        return "ramp", (float(parts[0]), float(parts[1]))
-    return "steady", float(parts[0])
-
-
-def build_measurement(
-    data: np.ndarray,
-    specs: Sequence[ChannelSpec],
-    *,
-    sample_rate_hz: float,
-    motor_torque_Nm: float,
-    rotor_speed_rpm: Any,
-    design: str | Path | None = None,
-    name: str = "run",
-    unit_under_test: str = "",
-    notes: str = "",
-    source: str = "arrays",
-    provenance: dict | None = None,
-) -> Measurement:
-    """Convert raw signals (columns in `specs` order, in the specs' units) to a validated SI `Measurement`."""
-    from .measurement import MIN_SAMPLES, check_samples
-
-    _check_specs(specs, source)
-    if not (isinstance(motor_torque_Nm, (int, float)) and math.isfinite(motor_torque_Nm) and motor_torque_Nm >= 0):
-        raise InputError(f"{source}: motor torque {motor_torque_Nm!r}; expected a non-negative number [N m].")
-    if not (isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
-        raise InputError(f"{source}: sample rate {sample_rate_hz!r}; expected a positive number [Hz].")
-    run, rpm = _rpm(rotor_speed_rpm, f"{source}: rotor speed")
-    data = np.asarray(data, dtype=np.float64)
-    if data.shape[0] < MIN_SAMPLES:
-        raise InputError(f"{source}: holds {data.shape[0]} samples; expected at least {MIN_SAMPLES}.")
-    si = data * np.array([UNITS[s.unit][1] for s in specs])
-    channels = tuple(
-        Channel(s.name, s.dof, s.quantity, "rad/s" if s.quantity == "angular_velocity" else "rad",
-                f"imported from column {s.column!r} in {s.unit}")
-        for s in specs
-    )
-    check_samples(Path(source), si, channels, float(sample_rate_hz))
-    if design is not None:
-        from .design import load_design
-
-        design_model = load_design(design)  # a bad design file is its own one-sentence error, before anything else
-        dofs = tuple(getattr(design_model, "dof_names", lambda: DEFAULT_DOFS)())
-        for c in channels:
-            if c.dof not in dofs:
-                raise InputError(f"{source}: channel {c.name!r} names DOF {c.dof!r}; expected one of the design's "
-                                 f"DOFs: {', '.join(dofs)}.")
-    op = "--rpm" if source != "signals" else "rotor_speed_rpm"
-    check_plausibility(si, channels, run, rpm, speed_factors(design), where=source, sidecar=op)
-    return Measurement(
-        name=name,
-        unit_under_test=unit_under_test,
-        arrangement="test_bench",
-        run=run,
-        motor_torque_Nm=float(motor_torque_Nm),
-        rotor_speed_rpm=rpm,
-        sample_rate_hz=float(sample_rate_hz),
-        channels=channels,
-        data=np.ascontiguousarray(si),
-        design=Path(design) if design is not None else None,
-        notes=notes,
-        provenance=dict(provenance or {}),
-    )
-
-
-def from_arrays(
-    signals: Mapping[str, Any],
-    channels: Mapping[str, str],
-    *,
-    sample_rate_hz: float,
-    motor_torque_Nm: float,
-    rotor_speed_rpm: float | str | tuple[float, float],
-    design: str | Path | None = None,
-    name: str = "run",
-    unit_under_test: str = "",
-    notes: str = "",
-) -> Measurement:
-    """A validated `Measurement` from arrays in bench units (the Python twin of `torsion-jax import`).
-
-    **Arguments:**
-    - `signals`: `{column: samples}`, 1-D arrays of equal length.
-    - `channels`: `{column: "DOF:UNIT"}` for the signals to keep, e.g. `{"motor": "rotor:rpm"}`; units `rpm`,
-      `rad/s`, `deg/s`, `rad`, `deg`. Signals not listed are ignored.
-    - `sample_rate_hz`: [Hz].
-    - `motor_torque_Nm`: mean motor torque [N m]; `rotor_speed_rpm`: the steady rotor speed [rpm], or `(start, end)`
-      of a ramp.
-    - `design`: design path or bundled name, for the sidecar and for the plausibility check through the gear ratios.
-
-    **Returns:** a `Measurement` in SI (channels named `<dof>_speed` / `<dof>_angle`); `write_measurement` writes it.
-
-    **Raises:** `InputError` for an unknown unit or DOF, a missing or non-numeric signal, unequal lengths, non-finite
-    or constant samples, or a mean speed more than 5 % off the operating point.
-    """
-    dofs = DEFAULT_DOFS
-    specs = [parse_channel_spec(f"{col}={spec}", dofs, where=f"channels[{col!r}]") for col, spec in channels.items()]
-    cols = []
-    for s in specs:
-        if s.column not in signals:
-            raise InputError(
-                f"signals: no signal {s.column!r}; expected one of: {', '.join(repr(k) for k in signals)}."
-            )
-        try:
-            x = np.asarray(signals[s.column], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InputError(f"signals[{s.column!r}]: not numeric; expected a 1-D array of numbers.") from None
-        if x.ndim != 1:
-            raise InputError(f"signals[{s.column!r}]: shape {x.shape}; expected a 1-D array.")
-        if cols and x.size != cols[0].size:
-            raise InputError(f"signals[{s.column!r}]: {x.size} samples; expected {cols[0].size} like the first signal.")
-        cols.append(x)
-    if isinstance(rotor_speed_rpm, tuple | list):
-        rotor_speed_rpm = f"{rotor_speed_rpm[0]}:{rotor_speed_rpm[1]}"
-    return build_measurement(
-        np.column_stack(cols) if cols else np.zeros((0, 0)),
-        specs,
-        sample_rate_hz=sample_rate_hz,
-        motor_torque_Nm=motor_torque_Nm,
-        rotor_speed_rpm=rotor_speed_rpm,
-        design=design,
-        name=name,
-        unit_under_test=unit_under_test,
-        notes=notes,
-        source="signals",
-    )
-
-
 def import_export(
     data_path: str | Path,
     channel_specs: Sequence[str],
@@ -525,7 +331,7 @@ def import_export(
     if sample_rate_hz is not None and not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
         raise InputError(f"--sample-rate: value {sample_rate_hz!r}; expected a positive rate [Hz].")
     specs = [parse_channel_spec(s) for s in channel_specs]
-    _check_specs(specs, str(src))
+    check_channel_specs(specs, str(src))
     is_uff = _looks_like_uff(src)
     if is_uff:
         data, fs = _signals_from_uff(src, specs, sample_rate_hz)
