@@ -14,6 +14,7 @@ import scipy.stats
 
 import torsion_jax as tj
 from torsion_jax.diagnosis import campaign as cp
+from torsion_jax.spectra import window_statistics
 from torsion_jax import freqresp as fr
 from torsion_jax.diagnosis import parameters as dp
 
@@ -90,7 +91,7 @@ def test_wandering_line_shape_of_a_wandering_speed_matches_welch():
 
 def test_window_statistics_match_monte_carlo_and_closed_form():
     L, n = 256, 256 * 16
-    k_eff, c_bins, K = cp.window_statistics(L, n)
+    k_eff, c_bins, K = window_statistics(L, n)
     assert K == 31
     # Hann: neighbouring-bin periodogram correlations (2/3)² and (1/6)²
     assert abs(c_bins - (1 + 2 * (4 / 9 + 1 / 36))) < 1e-9

@@ -60,6 +60,7 @@ import scipy.special as _sps
 from . import freqresp as fr
 from . import measurement_chain as mc
 from .errors import InputError
+from .spectra import welch_numpy, window_statistics
 from .model.drive_unit import dof_names, get_param, param_names, set_params
 
 TWO_PI = 2.0 * math.pi
@@ -163,22 +164,6 @@ def default_nperseg(n_samples: int) -> int:
     return 1 << int(math.floor(math.log2(n_samples / 4.0)))
 
 
-def _welch(x: np.ndarray, fs: float, nperseg: int):
-    """One-sided Welch PSD (Hann, 50 % overlap, mean detrend): the package's JAX Welch (`spectra.welch`)."""
-    from .spectra import welch as jwelch
-
-    f, P = jwelch(jnp.asarray(x).T, fs, nperseg)
-    return np.asarray(f), np.asarray(P).T
-
-
-def _k_eff(n_samples: int, nperseg: int) -> tuple[int, float]:
-    K = 1 + (n_samples - nperseg) // (nperseg // 2)
-    # Welch (1967): variance reduction with 50 % overlapped Hann segments; ρ(50 %) = 1/6 for the Hann window.
-    rho2 = (1.0 / 6.0) ** 2
-    k_eff = K / (1.0 + 2.0 * rho2 * (K - 1) / K) if K > 1 else 1.0
-    return K, k_eff
-
-
 def _band_mask(f: np.ndarray, bands) -> np.ndarray:
     mask = np.zeros(f.shape, bool)
     for lo, hi in bands:
@@ -252,7 +237,8 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
                 f"length nperseg = {nperseg}."
             )
         df = fs / nperseg
-        f, P = _welch(meas.data, fs, nperseg)
+        f, P = welch_numpy(meas.data.T, fs, nperseg)
+        P = P.T
         top = 0.45 * fs if options.measurement_chain else min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)
         bands = options.bands or ((2.0 * df, top),)
         mask = _band_mask(f, bands) & (f > 0)
@@ -261,7 +247,7 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
                 f"{meas.path or meas.name}: the bands {list(bands)} hold {int(mask.sum())} bins at df = {df:.3g} Hz; "
                 "expected at least 8 (a longer record or wider bands)."
             )
-        K, k_eff = _k_eff(n, nperseg)
+        k_eff, _, K = window_statistics(nperseg, n)
         Pb = P[mask]
         floor0 = None
         if options.measurement_chain:

@@ -129,6 +129,41 @@ def welch(x, fs: float, nperseg: int, noverlap: int | None = None, window="hann"
     return np.fft.rfftfreq(nperseg, 1.0 / float(fs)), P
 
 
+def welch_numpy(x, fs: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
+    """`welch` (Hann, 50 % overlap, mean removed per segment) on the last axis of a NumPy array, NumPy out: the
+    measured spectrum of the fit, the diagnosis and the diagnosis's simulated candidates."""
+    f, P = welch(np.asarray(x, dtype=np.float64), fs, nperseg)
+    return np.asarray(f), np.asarray(P)
+
+
+def window_statistics(nperseg: int, n_samples: int) -> tuple[float, float, int]:
+    """(K_eff, c_bins, K) of a Hann Welch estimate with 50 % overlap of `n_samples` in segments of `nperseg`: the
+    statistics every consumer of a measured Welch spectrum (fit, diagnosis) uses.
+
+    A Welch estimate with K segments is, per bin, P̂ ≈ S · χ²_{2K_eff} / (2 K_eff), with K_eff < K because
+    overlapping segments are correlated (Welch 1967): 1/K_eff = (1/K) [1 + 2 Σ_{j=1}^{K−1} (1 − j/K) ρ_j],
+    ρ_j = (Σ_n w_n w_{n+jR})² / (Σ_n w_n²)², R the hop (ρ₁ = 1/36 for Hann at 50 %). Neighbouring bins correlate through
+    the window's leakage, |Σ w_n² e^{−i2πmn/L}|² / (Σ w²)² for bins m apart (4/9 for m = 1 with Hann): a sum over n
+    bins carries the information of n / c_bins independent ones, c_bins = 1 + 2 Σ_{m≤4} ρ_bin(m).
+    """
+    import scipy.signal
+
+    w = scipy.signal.get_window("hann", nperseg)
+    hop = nperseg - nperseg // 2
+    K = 1 + (n_samples - nperseg) // hop
+    s2 = np.sum(w**2)
+    rho = []
+    for j in range(1, K):
+        sh = j * hop
+        if sh >= nperseg:
+            break
+        rho.append((np.sum(w[: nperseg - sh] * w[sh:]) / s2) ** 2)
+    var = (1.0 + 2.0 * sum((1 - (j + 1) / K) * r for j, r in enumerate(rho))) / K
+    n = np.arange(nperseg)
+    c_bins = 1.0 + 2.0 * sum(abs(np.sum(w**2 * np.exp(-2j * np.pi * m * n / nperseg))) ** 2 / s2**2 for m in range(1, 5))
+    return float(1.0 / var), float(c_bins), int(K)
+
+
 def n_segments(n: int, nperseg: int, noverlap: int | None = None) -> int:
     noverlap = nperseg // 2 if noverlap is None else noverlap
     return (n - nperseg) // (nperseg - noverlap) + 1

@@ -1,15 +1,10 @@
-"""Measured spectra of a campaign, the statistics of Welch estimates, and the Whittle likelihood.
+"""Measured spectra of a campaign for the diagnosis: each steady run's Welch estimate on the analysis band, its
+statistics and its starting sensor floors (`prepare_run` → `RunInfo` with the likelihood's `RunData`).
 
-A Welch estimate with K Hann segments at 50 % overlap is, per bin, P̂ ≈ S · χ²_{2K_eff} / (2 K_eff), with K_eff < K
-because overlapping segments are correlated (Welch 1967):
-
-    1/K_eff = (1/K) [1 + 2 Σ_{j=1}^{K−1} (1 − j/K) ρ_j],   ρ_j = (Σ_n w_n w_{n+jR})² / (Σ_n w_n²)²,
-
-R the hop. Its negative log-likelihood (Whittle) is K_eff Σ_bins [log S + P̂/S] up to a constant. Neighbouring bins
-are correlated through the window's spectral leakage: for white noise the periodograms of bins m apart correlate as
-|Σ w_n² e^{−i2πmn/L}|² / (Σ w²)² (4/9 for m = 1 with Hann). A likelihood summed over n correlated bins carries the
-information of n / c_bins independent ones, c_bins = 1 + 2 Σ_m ρ_bin(m); the likelihood-ratio statistic is divided
-by c_bins before it is compared with a χ² quantile.
+The Welch estimate and its statistics are the package's one measured-spectrum pipeline, `spectra.welch_numpy` and
+`spectra.window_statistics` (K_eff of overlapping Hann segments, Welch 1967, and the neighbouring-bin correlation
+c_bins by which the likelihood-ratio statistic is divided), shared with the fit. What is the diagnosis's own here is
+the choice of segment length (`choose_nperseg`) and of the band.
 """
 
 from __future__ import annotations
@@ -19,10 +14,10 @@ from dataclasses import dataclass, field
 
 import jax.numpy as jnp
 import numpy as np
-import scipy.signal
 
 from .. import measurement_chain as _mc
 from ..errors import InputError
+from ..spectra import welch_numpy, window_statistics
 from ..model.drive_unit import DOFS
 from ..model.orders import shaft_speed_ratios
 from .parameters import RunData
@@ -32,14 +27,6 @@ MIN_AVERAGES = 15
 MAX_BIN_HZ = 5.0
 MIN_BIN_HZ = 1.0
 
-
-def welch_psd(x: np.ndarray, fs: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
-    """One-sided Welch PSD (Hann, 50 % overlap, mean removed per segment) [unit²/Hz]: the package's one Welch
-    estimator, `spectra.welch` (equal to SciPy's to 1e-10, tested), on the last axis."""
-    from .. import spectra as _sp
-
-    f, P = _sp.welch(np.asarray(x), fs, nperseg)
-    return np.asarray(f), np.asarray(P)
 
 def choose_nperseg(fs: float, n_samples: int) -> int:
     """Segment length: a power of two giving ≥ MIN_AVERAGES averages, a bin ≤ MAX_BIN_HZ wide where the record
@@ -51,24 +38,6 @@ def choose_nperseg(fs: float, n_samples: int) -> int:
     while fs / L < MIN_BIN_HZ and L > 64:
         L //= 2
     return int(L)
-
-
-def window_statistics(nperseg: int, n_samples: int) -> tuple[float, float, int]:
-    """(K_eff, c_bins, K) of a Hann Welch estimate with 50 % overlap (see the module docstring)."""
-    w = scipy.signal.get_window("hann", nperseg)
-    hop = nperseg - nperseg // 2
-    K = 1 + (n_samples - nperseg) // hop
-    s2 = np.sum(w**2)
-    rho = []
-    for j in range(1, K):
-        sh = j * hop
-        if sh >= nperseg:
-            break
-        rho.append((np.sum(w[: nperseg - sh] * w[sh:]) / s2) ** 2)
-    var = (1.0 + 2.0 * sum((1 - (j + 1) / K) * r for j, r in enumerate(rho))) / K
-    n = np.arange(nperseg)
-    c_bins = 1.0 + 2.0 * sum(abs(np.sum(w**2 * np.exp(-2j * np.pi * m * n / nperseg))) ** 2 / s2**2 for m in range(1, 5))
-    return float(1.0 / var), float(c_bins), int(K)
 
 
 @dataclass
@@ -145,7 +114,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
             skipped.append((ch.name, f"quantity '{ch.quantity}' is not modelled by the diagnosis"))
             continue
         x = np.asarray(meas.data[:, i], dtype=np.float64)
-        f_all, P = welch_psd(x - x.mean(), fs, L)
+        f_all, P = welch_numpy(x - x.mean(), fs, L)
         names.append(ch.name)
         dofs.append(ch.dof)
         qs.append(ch.quantity)

@@ -8,7 +8,7 @@ frequency bins (`likelihood.fold_weights`), fit on one, score on the other, and 
 
     Λ = 2 Σ_folds (ℓ_current − ℓ_candidate) / (c_bins · φ)
 
-where c_bins corrects for the correlation of neighbouring Welch bins (`campaign.window_statistics`) and φ ≥ 1 is
+where c_bins corrects for the correlation of neighbouring Welch bins (`spectra.window_statistics`) and φ ≥ 1 is
 the dispersion of the candidate's held-out residuals: their mean square over the ψ₁(K) a perfect model leaves,
 times their neighbouring-bin autocorrelation beyond the window's own (`_dispersion`; quasi-likelihood: a model that
 does not explain the data to within Welch statistics has its likelihood ratio deflated accordingly). Under the hypothesis that the candidate adds nothing, Λ is at most a

@@ -25,7 +25,7 @@ import scipy.stats
 from ..model.drive_unit import DOFS, ELEMENTS, set_params
 from . import parameters as dp
 from . import likelihood as lk
-from .campaign import welch_psd
+from ..spectra import welch_numpy
 
 # half clearances of the grid [m]: fine-pitch gears (a few µm) to worn or loose ones (0.2 mm); once the teeth lose
 # contact the rattle depends on the clearance only weakly, so a coarse grid suffices
@@ -111,7 +111,7 @@ class BacklashSimulator:
         Ps = []
         for k in range(len(chans)):
             x = np.asarray(m.data[:, k], dtype=np.float64)
-            f, P = welch_psd(x - x.mean(), fs, int(run.nperseg))
+            f, P = welch_numpy(x - x.mean(), fs, int(run.nperseg))
             Ps.append(P[(f >= lo) & (f <= hi)])
         return np.stack(Ps, axis=1)
 
