@@ -13,12 +13,9 @@ speeds, `measurement.check_plausibility`) have passed.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
-import os
 import re
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -33,6 +30,7 @@ from .measurement import (  # noqa: F401  (ChannelSpec, parse_channel_spec, from
     check_increasing_times,
     from_arrays,
     parse_channel_spec,
+    read_uff_sets,
 )
 
 DELIMITERS = (";", "\t", ",", "|")
@@ -232,18 +230,7 @@ def _signals_from_csv(path: Path, specs: Sequence[ChannelSpec], sample_rate_hz: 
 
 
 def _signals_from_uff(path: Path, specs: Sequence[ChannelSpec], sample_rate_hz: float | None):
-    import pyuff
-
-    try:
-        with warnings.catch_warnings(), contextlib.redirect_stdout(open(os.devnull, "w")):
-            warnings.simplefilter("ignore")
-            uff = pyuff.UFF(str(path))
-            types = [int(t) for t in uff.get_set_types()]
-            sets = uff.read_sets() if types else []
-    except Exception as exc:  # pyuff raises bare Exceptions on malformed input
-        raise InputError(f"{path}: not a readable UFF file ({exc}); expected datasets 58.") from None
-    if isinstance(sets, dict):
-        sets = [sets]
+    types, sets = read_uff_sets(path, "datasets 58")
     if not sets:
         raise InputError(f"{path}: holds no UFF dataset; expected datasets 58 (time responses).")
     ids = [str(ds.get("id1", "")).strip() for ds in sets]

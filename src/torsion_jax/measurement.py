@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
+from .names import DOFS
 from .schemas import load_schema
 
 # Keys, enums and units come from the sidecar's JSON Schema shipped in the package (schemas/, docs/formats.md).
@@ -44,17 +45,8 @@ RUNS = tuple(_PROPS["run"]["enum"])
 QUANTITY_UNITS: dict[str, str] = dict(
     zip(_CHANNEL_SCHEMA["properties"]["quantity"]["enum"], _CHANNEL_SCHEMA["properties"]["unit"]["enum"], strict=True)
 )
-# The 8 DOFs of the torsional model (model/drive_unit.py: DOFS); repeated here so that reading a file needs no JAX.
-DEFAULT_DOFS: tuple[str, ...] = (
-    "rotor",
-    "pinion1",
-    "wheel1",
-    "pinion2",
-    "wheel2",
-    "driveshaft",
-    "chainring",
-    "sprocket",
-)
+# the 8 DOFs of the torsional model, the default DOF names of a sidecar (no JAX needed to read a file)
+DEFAULT_DOFS: tuple[str, ...] = DOFS
 
 _TOP_REQUIRED = tuple(_SCHEMA["required"])
 _TOP_OPTIONAL = tuple(k for k in _PROPS if k not in _TOP_REQUIRED)
@@ -760,22 +752,25 @@ def _csv_locate_error(dp: Path, body: list[str], expected: list[str]) -> None:
 # --- UFF58 ------------------------------------------------------------------------------------------------------------
 
 
-def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
+def read_uff_sets(path: Path, expected: str) -> tuple[list[int], list[dict]]:
+    """(dataset types, datasets) of a UFF file read by pyuff (its console output and warnings silenced); a file that
+    pyuff cannot read is an `InputError` naming `expected` (what the caller wanted the file to hold)."""
     import pyuff
 
-    nch = len(sc.channels)
     try:
         with warnings.catch_warnings(), contextlib.redirect_stdout(open(os.devnull, "w")):
             warnings.simplefilter("ignore")
-            uff = pyuff.UFF(str(dp))
+            uff = pyuff.UFF(str(path))
             types = [int(t) for t in uff.get_set_types()]
             sets = uff.read_sets() if types else []
     except Exception as exc:  # pyuff raises bare Exceptions on malformed input
-        raise InputError(
-            f"{dp}: not a readable UFF file ({exc}); expected {nch} datasets 58 (one per channel)."
-        ) from None
-    if isinstance(sets, dict):
-        sets = [sets]
+        raise InputError(f"{path}: not a readable UFF file ({exc}); expected {expected}.") from None
+    return types, [sets] if isinstance(sets, dict) else list(sets)
+
+
+def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
+    nch = len(sc.channels)
+    types, sets = read_uff_sets(dp, f"{nch} datasets 58 (one per channel)")
     if len(sets) != nch:
         raise InputError(
             f"{dp}: holds {len(sets)} complete UFF datasets; expected {nch} datasets 58 (one per channel in "

@@ -522,32 +522,39 @@ def _solve_impl(
     **Returns:** `TransientSolution`.
     """
     ctx = prepare_context(model, ctx)
-    term = diffrax.ODETerm(vector_field)
-    idx = jnp.asarray(save_index)
-    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, args: y[idx])
-    # PI(D) coefficients as recommended for high-order explicit RK in diffrax's docs: fewer rejected steps than I-only
-    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4)
-    sol = diffrax.diffeqsolve(
-        term,
-        _make_solver(solver),
-        t0=0.0,
-        t1=ts[-1],
-        dt0=None,
-        y0=y0,
-        args=(model, ctx),
-        saveat=saveat,
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        throw=False,
-        # a forward simulation: a plain while loop (no checkpointing for reverse mode); jvp/jacfwd still work
-        adjoint=diffrax.ForwardMode(),
-    )
+    sol = _diffeqsolve(vector_field, y0, (model, ctx), ts, save_index, solver=solver, rtol=rtol, atol=atol,
+                       max_steps=max_steps)
     return TransientSolution(
         ts=sol.ts,
         ys=sol.ys,
         result=sol.result,
         num_steps=sol.stats["num_steps"],
         num_rejected=sol.stats["num_rejected_steps"],
+    )
+
+
+def _diffeqsolve(field, y0, args, ts, save_index, *, solver, rtol, atol, max_steps, norm=None):
+    """The one diffrax call of `solve` and `solve_batch`: from t = 0 to ts[-1], the entries `save_index` of the state
+    saved at `ts`, a PID step controller (error norm `norm`, diffrax's RMS norm by default)."""
+    idx = jnp.asarray(save_index)
+    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, args: y[idx])
+    # PI(D) coefficients as recommended for high-order explicit RK in diffrax's docs: fewer rejected steps than I-only
+    kw = {} if norm is None else {"norm": norm}
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4, **kw)
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        _make_solver(solver),
+        t0=0.0,
+        t1=ts[-1],
+        dt0=None,
+        y0=y0,
+        args=args,
+        saveat=saveat,
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+        # a forward simulation: a plain while loop (no checkpointing for reverse mode); jvp/jacfwd still work
+        adjoint=diffrax.ForwardMode(),
     )
 
 
@@ -579,23 +586,8 @@ def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e
     (measured: a step of 16 members costs about a third less).
     """
     bctx = jax.vmap(lambda c: prepare_context(model, c))(bctx)
-    idx = jnp.asarray(save_index)
-    saveat = diffrax.SaveAt(ts=ts, fn=lambda t, Y, args: Y[idx])
-    controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4, norm=_max_member_rms_norm)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_batched_vector_field),
-        _make_solver(solver),
-        t0=0.0,
-        t1=ts[-1],
-        dt0=None,
-        y0=Y0.T,
-        args=(model, bctx),
-        saveat=saveat,
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        throw=False,
-        adjoint=diffrax.ForwardMode(),
-    )
+    sol = _diffeqsolve(_batched_vector_field, Y0.T, (model, bctx), ts, save_index, solver=solver, rtol=rtol,
+                       atol=atol, max_steps=max_steps, norm=_max_member_rms_norm)
     return TransientSolution(
         ts=sol.ts,
         ys=jnp.transpose(sol.ys, (2, 0, 1)),  # (n, k, B) -> (B, n, k)

@@ -35,26 +35,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..errors import InputError
+from ..names import DOFS, ELEMENTS
 
-DOFS: tuple[str, ...] = (
-    "rotor",
-    "pinion1",
-    "wheel1",
-    "pinion2",
-    "wheel2",
-    "driveshaft",
-    "chainring",
-    "sprocket",
-)
-ELEMENTS: tuple[str, ...] = (
-    "rotorshaft",
-    "mesh1",
-    "intermediate_shaft",
-    "mesh2",
-    "freewheel",
-    "driveshaft",
-    "chain",
-)
 # (driving DOF, driven DOF, radius key of the driving DOF or None, radius key of the driven DOF or None)
 ELEMENT_TOPOLOGY: tuple[tuple[int, int, str | None, str | None], ...] = (
     (0, 1, None, None),
@@ -106,28 +88,24 @@ class Teeth(eqx.Module):
     sprocket: int = eqx.field(static=True)
 
 
-class Stiffness(eqx.Module):
+class _ElementValues(eqx.Module):
+    """One value per element of `ELEMENTS`, in its order (the fields of `Stiffness` and `Damping`)."""
+
+    rotorshaft: Float[Array, ""] = eqx.field(**_f64)
+    mesh1: Float[Array, ""] = eqx.field(**_f64)
+    intermediate_shaft: Float[Array, ""] = eqx.field(**_f64)
+    mesh2: Float[Array, ""] = eqx.field(**_f64)
+    freewheel: Float[Array, ""] = eqx.field(**_f64)
+    driveshaft: Float[Array, ""] = eqx.field(**_f64)
+    chain: Float[Array, ""] = eqx.field(**_f64)
+
+
+class Stiffness(_ElementValues):
     """Element stiffnesses: shafts and freewheel [N m/rad]; mesh1, mesh2, chain along the line of action [N/m]."""
 
-    rotorshaft: Float[Array, ""] = eqx.field(**_f64)
-    mesh1: Float[Array, ""] = eqx.field(**_f64)
-    intermediate_shaft: Float[Array, ""] = eqx.field(**_f64)
-    mesh2: Float[Array, ""] = eqx.field(**_f64)
-    freewheel: Float[Array, ""] = eqx.field(**_f64)
-    driveshaft: Float[Array, ""] = eqx.field(**_f64)
-    chain: Float[Array, ""] = eqx.field(**_f64)
 
-
-class Damping(eqx.Module):
+class Damping(_ElementValues):
     """Element dampings: shafts and freewheel [N m s/rad]; mesh1, mesh2, chain [N s/m]."""
-
-    rotorshaft: Float[Array, ""] = eqx.field(**_f64)
-    mesh1: Float[Array, ""] = eqx.field(**_f64)
-    intermediate_shaft: Float[Array, ""] = eqx.field(**_f64)
-    mesh2: Float[Array, ""] = eqx.field(**_f64)
-    freewheel: Float[Array, ""] = eqx.field(**_f64)
-    driveshaft: Float[Array, ""] = eqx.field(**_f64)
-    chain: Float[Array, ""] = eqx.field(**_f64)
 
 
 class Motor(eqx.Module):
