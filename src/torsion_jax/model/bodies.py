@@ -125,6 +125,17 @@ def _rectangle(seats: dict[str, np.ndarray], margin: float):
     return lo, hi
 
 
+def _mount_nodes(points, mounts, what: str) -> list[int]:
+    """Indices of the `points` nearest to each mounting point; two mounts on one node are a `ValueError`."""
+    out: list[int] = []
+    for p in np.asarray(mounts, float):
+        j = int(_nearest(points, p, 1)[0])
+        if j in out:
+            raise ValueError(f"two mounting points snap to the same {what} node at {points[j]}")
+        out.append(j)
+    return out
+
+
 def _default_mounts(lo, hi) -> np.ndarray:
     # Three mounting points at three corners of the rectangle (a drive unit hangs on two frame plates with three or
     # more bolts; three corners keep the body held without symmetry).
@@ -197,13 +208,7 @@ def housing_fe(
             members.append((seat_nodes[names[a]], seat_nodes[names[b]], Ar, Ir))
     nodes = np.array(nodes)
     K, M = _assemble(nodes, members, youngs_modulus, density)
-    mp = _default_mounts(lo, hi) if mounts is None else np.asarray(mounts, float)
-    mount_nodes = []
-    for p in mp:
-        j = int(_nearest(wall, p, 1)[0])
-        if j in mount_nodes:
-            raise ValueError(f"two mounting points snap to the same wall node at {wall[j]}")
-        mount_nodes.append(j)
+    mount_nodes = _mount_nodes(wall, _default_mounts(lo, hi) if mounts is None else mounts, "wall")
     return _finish(nodes, K, M, seat_nodes, mount_nodes, seat_mass, youngs_modulus, density, "housing",
                    [(a, b) for a, b, _, _ in members])
 
@@ -260,13 +265,7 @@ def test_rig_fe(
             members.append((s, int(g), *strip(min(hx, hy))))
     nodes = np.array(nodes)
     K, M = _assemble(nodes, members, youngs_modulus, density)
-    mp = _default_mounts(lo, hi) if mounts is None else np.asarray(mounts, float)
-    mount_nodes = []
-    for p in mp:
-        j = int(_nearest(grid, p, 1)[0])
-        if j in mount_nodes:
-            raise ValueError(f"two mounting points snap to the same plate node at {grid[j]}")
-        mount_nodes.append(j)
+    mount_nodes = _mount_nodes(grid, _default_mounts(lo, hi) if mounts is None else mounts, "plate")
     return _finish(nodes, K, M, seat_nodes, mount_nodes, seat_mass, youngs_modulus, density, "test_rig",
                    [(a, b) for a, b, _, _ in members])
 
