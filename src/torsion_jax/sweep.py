@@ -833,15 +833,11 @@ def _concat_chunks(paths: list[Path], out: Path, fmt: str) -> None:
 
 
 def read_table(path: str | Path):
-    """Read a sweep table (`sweep.parquet` or `sweep.csv`) into a pandas DataFrame."""
-    import pandas as pd
+    """Read a sweep table (`sweep.parquet` or `sweep.csv`, or the folder holding it) into a pandas DataFrame
+    (`tables.read_sweep`)."""
+    from .tables import read_sweep
 
-    path = Path(path)
-    if path.is_dir():
-        path = path / ("sweep.parquet" if (path / "sweep.parquet").exists() else "sweep.csv")
-    if path.suffix == ".parquet":
-        return pd.read_parquet(path)
-    return pd.read_csv(path)
+    return read_sweep(path)
 
 
 # --- the chunked, resumable sweep -------------------------------------------------------------------------------------

@@ -87,6 +87,10 @@ def read_sweep(path: str | Path):
     p = Path(path)
     if p.suffix == ".parquet" or (p.is_dir() and (p / "sweep.parquet").exists()):
         require("pyarrow", "reading a Parquet table")
-    from .sweep import read_table
+    import pandas as pd
 
-    return read_table(path)
+    if p.is_dir():
+        p = p / ("sweep.parquet" if (p / "sweep.parquet").exists() else "sweep.csv")
+    if p.suffix == ".parquet":
+        return pd.read_parquet(p)
+    return pd.read_csv(p)
