@@ -30,7 +30,8 @@ def _shared_compilation_cache() -> str:
     return path
 
 
-_CACHE = _shared_compilation_cache()
+# TORSION_JAX_TEST_NO_CACHE=1 runs the session without it (to measure what it saves)
+_CACHE = None if os.environ.get("TORSION_JAX_TEST_NO_CACHE") else _shared_compilation_cache()
 
 import pytest  # noqa: E402
 
@@ -68,7 +69,7 @@ def _release_compiled_programs():
 
 def pytest_unconfigure(config):
     """The session's compilation cache is removed by the process that made it."""
-    if os.environ.get("TORSION_JAX_TEST_CACHE_OWNER") == str(os.getpid()):
+    if _CACHE and os.environ.get("TORSION_JAX_TEST_CACHE_OWNER") == str(os.getpid()):
         import shutil
 
         shutil.rmtree(_CACHE, ignore_errors=True)
