@@ -76,7 +76,7 @@ TRAPEZOID_HARMONICS = 12
 def trapezoid_fourier(depth: float, contact_ratio: float, ramp: float, n_harm: int = TRAPEZOID_HARMONICS):
     """Fourier coefficients (a_h, b_h), h = 1 … n_harm, of v(θ) = depth · (w(θ) − w̄): w = 1 on the double-contact
     fraction ε_α − 1 of the mesh cycle (from θ = 0, its edges centred there as the rectangle's) with linear ramps of
-    `ramp` cycles, 0 elsewhere; by an FFT of 4096 samples of one cycle (exact to ~1e-12 for these harmonics)."""
+    `ramp` cycles, 0 elsewhere; by an FFT of 4096 samples of one cycle (within 1e-6 of the closed form, tested)."""
     n = 4096
     u = np.arange(n) / n
     duty = contact_ratio - 1.0
