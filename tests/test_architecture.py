@@ -1,6 +1,5 @@
 """The package's layers (docs/ARCHITECTURE.md), checked on the source: no import cycle, module-level or inside a
-function, and no module importing a higher layer — except the command functions, `run_*` and their `_write_*` steps,
-which parse, call the library and write its report (they may reach the report layer)."""
+function, no module importing a higher layer, no analysis asking which model class it has."""
 
 from __future__ import annotations
 
@@ -13,7 +12,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "torsion_jax"
 LAYERS: list[tuple[str, ...]] = [
     ("errors", "names", "outputs", "progress", "jaxcache", "linalg", "schemas", "craig_bampton",
      "measurement_chain"),
-    ("model", "model.drive_unit", "model.elements", "model.excitation", "model.orders", "model.bodies", "model.embd",
+    ("model", "model.base", "model.chain", "model.drive_unit", "model.elements", "model.excitation", "model.orders", "model.bodies", "model.embd",
      "design"),
     ("measurement", "importer"),
     ("modal", "batched", "freqresp", "simulate", "labelled"),
@@ -23,6 +22,8 @@ LAYERS: list[tuple[str, ...]] = [
      "diagnosis.simulated", "diagnosis.search", "diagnosis.discrepancies", "diagnosis.core", "diagnose"),
     ("report", "report._layout", "report.spectra", "report.fit", "report.ladder", "report.sweep",
      "report.diagnose"),
+    ("commands", "commands.modes", "commands.simulate", "commands.spectrum", "commands.fit", "commands.diagnose",
+     "commands.ladder", "commands.import_", "commands.sweep"),
     ("cli",),
 ]
 
@@ -117,7 +118,54 @@ def test_no_module_imports_a_higher_layer():
         for t, func in imps:
             if t == "torsion_jax" or level[t] <= level[m]:
                 continue
-            if func is not None and func.startswith(("run_", "_write_")) and t.startswith("report"):
-                continue  # a command function writes its report
             bad.append(f"{m} ({func or 'module level'}) imports {t}")
+    assert bad == []
+
+
+def test_no_analysis_asks_which_model_class_it_has():
+    """Outside the model layer, no `isinstance(…, DriveUnit | ExtendedDriveUnit)` and no `hasattr(model, …)`: the
+    analyses use the `AbstractDriveModel` interface."""
+    bad = []
+    for name, path in _modules().items():
+        if name.startswith("model"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and len(node.args) == 2):
+                continue
+            a0, a1 = node.args
+            if node.func.id == "isinstance" and any(
+                isinstance(n, ast.Name) and n.id in ("DriveUnit", "ExtendedDriveUnit") for n in ast.walk(a1)
+            ):
+                bad.append(f"{name}:{node.lineno} isinstance(…, {ast.unparse(a1)})")
+            if node.func.id == "hasattr" and isinstance(a0, ast.Name) and a0.id in ("model", "design", "m"):
+                bad.append(f"{name}:{node.lineno} hasattr({a0.id}, {ast.unparse(a1)})")
+    assert bad == []
+
+
+def test_both_models_implement_the_interface():
+    """Equinox refuses to build a model that leaves an abstract method of `AbstractDriveModel` out."""
+    import equinox as eqx
+    import pytest
+
+    from torsion_jax.model.base import AbstractDriveModel
+    from torsion_jax.model.drive_unit import DriveUnit
+    from torsion_jax.model.embd import ExtendedDriveUnit
+
+    assert issubclass(DriveUnit, AbstractDriveModel) and issubclass(ExtendedDriveUnit, AbstractDriveModel)
+
+    class Incomplete(AbstractDriveModel):
+        drive: eqx.Module | None = None
+
+    with pytest.raises(TypeError, match="abstract"):
+        Incomplete()
+
+
+def test_no_private_name_imported_across_modules():
+    """`from .x import _name` would tie a module to another's internals: make the name public or move it."""
+    bad = []
+    for name, path in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith("torsion_jax")):
+                bad += [f"{name}:{node.lineno} {a.name}" for a in node.names
+                        if a.name.startswith("_") and not a.name.startswith("__")]
     assert bad == []

@@ -28,6 +28,7 @@ _EXPORTS = {
     "sensitivity_closed_form": (".modal", "sensitivity_closed_form"),
     "DOFS": (".model.drive_unit", "DOFS"),
     "ELEMENTS": (".model.drive_unit", "ELEMENTS"),
+    "AbstractDriveModel": (".model.base", "AbstractDriveModel"),
     "DriveUnit": (".model.drive_unit", "DriveUnit"),
     "damping_matrix": (".model.drive_unit", "damping_matrix"),
     "gear_ratio": (".model.drive_unit", "gear_ratio"),

@@ -168,86 +168,12 @@ def build_parser() -> argparse.ArgumentParser:
 # --- commands --------------------------------------------------------------------------------------------------------
 
 
-def _cmd_modes(args) -> int:
-    from .design import load_design
-    from .modal import modal_summary
-    from .outputs import to_json
+def _command(name: str):
+    """The `run_<name>` function of `commands/<module>.py`, imported when the command runs (a lazy CLI)."""
+    import importlib
 
-    model = load_design(args.design)
-    s = modal_summary(model)
-    if args.json:
-        obj = {"schema": "torsion-jax/modes/1", "design": s["design"], "rigid_body_modes": s["rigid_body_modes"]}
-        obj["modes"] = [
-            {k: m[k] for k in ("frequency_hz", "damping_ratio", "dominant_element", "energy_fraction", "sensitivity")}
-            | {"damped_frequency_hz": m["damped_frequency_hz"]}
-            for m in s["modes"]
-        ]
-        from .labelled import mode_shapes
-
-        obj["shape_normalisation"] = "largest |amplitude| of each mode is 1 (dimensionless)"
-        for m, shape in zip(obj["modes"], mode_shapes(model), strict=True):
-            m["shape"] = shape
-        if s["degenerate_pairs"]:
-            obj["degenerate_pairs"] = s["degenerate_pairs"]
-        print(to_json(obj))
-        return 0
-    print(f"{s['design']}: {len(s['modes'])} elastic modes, {s['rigid_body_modes']} rigid-body mode(s)")
-    print(f"{'mode':>4} {'f [Hz]':>10} {'zeta':>7}  {'dominant element':<20} {'share':>6}  largest sensitivities d ln f / d ln p")
-    for i, m in enumerate(s["modes"], 1):
-        dom = m["dominant_element"]
-        top = sorted(m["sensitivity"].items(), key=lambda kv: -abs(kv[1]))[:3]
-        tops = ", ".join(f"{k} {v:+.3f}" for k, v in top)
-        print(f"{i:>4} {m['frequency_hz']:>10.2f} {m['damping_ratio']:>7.4f}  {dom:<20} {m['energy_fraction'][dom]:>6.1%}  {tops}")
-    return 0
-
-
-def _cmd_simulate(args) -> int:
-    from .simulate import run_simulate
-
-    print(run_simulate(args))
-    return 0
-
-
-def _cmd_spectrum(args) -> int:
-    from .spectra import run_spectrum
-
-    print(run_spectrum(args))
-    return 0
-
-
-def _cmd_fit(args) -> int:
-    from .fit import run_fit
-
-    print(run_fit(args))
-    return 0
-
-
-def _cmd_diagnose(args) -> int:
-    from .diagnose import run_diagnose
-
-    print(run_diagnose(args))
-    return 0
-
-
-def _cmd_ladder(args) -> int:
-    from .ladder import run_ladder
-
-    print(run_ladder(args))
-    return 0
-
-
-def _cmd_import(args) -> int:
-    from .importer import run_import
-
-    print(run_import(args))
-    return 0
-
-
-def _cmd_sweep(args) -> int:
-    from .sweep import run_sweep
-
-    print(run_sweep(args))
-    return 0
+    module = {"import": "import_"}.get(name, name)
+    return getattr(importlib.import_module(f".commands.{module}", __package__), f"run_{name}")
 
 
 def _is_sidecar(path: Path) -> bool:
@@ -292,7 +218,6 @@ def main(argv: list[str] | None = None) -> int:
 
         enable_persistent_cache()
     args = build_parser().parse_args(argv)
-    handler = globals()[f"_cmd_{args.command}"]
     if getattr(args, "quiet", False):
         from .progress import set_quiet
 
@@ -307,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"{args.measurement}: names {len(found)} measurement sidecars; expected exactly one MEAS.json."
                 )
             (args.measurement,) = found
-        return int(handler(args) or 0)
+        print(_command(args.command)(args))
+        return 0
     except InputError as exc:
         print(f"torsion-jax {args.command}: {exc}", file=sys.stderr)
         return 2

@@ -90,7 +90,10 @@ class Ctx:
     def fail(self, key: str, value: Any, expected: str) -> InputError:
         return InputError(f"{self.path}: key '{key}' has value {value!r}; expected {expected}.")
 
-    def number(self, table: dict, section: str, key: str, *, positive=False, nonneg=False) -> float:
+    def number(self, table: dict, section: str, key: str, *, positive=False, nonneg=False, below=None,
+               expected: str | None = None) -> float:
+        """`table[key]` as a finite float; `positive`, `nonneg`: its sign; `below`: an exclusive upper bound, whose
+        message says `expected` (default "a number below {below}")."""
         name = f"{section}.{key}"
         if key not in table:
             raise InputError(f"{self.path}: key '{name}' is missing; expected a number.")
@@ -104,6 +107,8 @@ class Ctx:
             raise self.fail(name, v, "a positive number")
         if nonneg and v < 0:
             raise self.fail(name, v, "a non-negative number")
+        if below is not None and not v < below:
+            raise self.fail(name, v, expected or f"a number below {below:g}")
         return v
 
     def integer(self, table: dict, section: str, key: str, *, positive=True) -> int:

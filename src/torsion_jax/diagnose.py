@@ -3,7 +3,7 @@
 `diagnose(model, measurements)` compares the design model with a bench campaign run by run and channel by channel
 (the discrepancies), then runs the extend–fit–measure loop over the candidate causes of docs/formats.md and accepts
 those whose held-out likelihood gain is statistically significant (see `diagnosis.search` for the test).
-`run_diagnose(args)` is the `torsion-jax diagnose` command: `DIR/diagnosis.json`, `DIR/report.md` and PNGs.
+`commands.diagnose.run_diagnose(args)` is the `torsion-jax diagnose` command: `DIR/diagnosis.json`, `DIR/report.md` and PNGs.
 
 The modules behind it (`torsion_jax.diagnosis`): `parameters` (every candidate cause as parameters of the one
 frequency-domain model, `freqresp`), `campaign` (Welch spectra and their statistics), `likelihood` (Whittle likelihood, optax fit),
@@ -13,17 +13,14 @@ frequency-domain model, `freqresp`), `campaign` (Welch spectra and their statist
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 
 from .diagnosis.core import Diagnosis, diagnose_campaign
-from .errors import InputError
-from .outputs import atomic_dir, to_json
 
 SCHEMA = "torsion-jax/diagnosis/1"
 
-__all__ = ["diagnose", "diagnosis_json", "summary_text", "run_diagnose", "Diagnosis"]
+__all__ = ["diagnose", "diagnosis_json", "summary_text", "Diagnosis"]
 
 
 def diagnose(model, measurements, *, progress=None, log=None) -> Diagnosis:
@@ -144,27 +141,6 @@ def diagnosis_json(d: Diagnosis) -> dict:
     }
 
 
-def _write_psd_table(d: Diagnosis, out_dir) -> None:
-    """`psd.csv` (and `psd.parquet` with pyarrow): the measured PSD and the design and final models' expected PSDs
-    (measurement chain included) on the analysis band of each run, tidy (run, channel, frequency_hz, quantity,
-    value; see docs/formats.md)."""
-    import jax.numpy as jnp
-
-    from .diagnosis import likelihood as lk
-    from .tables import psd_rows, write_psd_table
-
-    S0 = lk.psd_all(jnp.asarray(d.search.z_design), d.problem)
-    S1 = lk.psd_all(jnp.asarray(d.search.z_final), d.search.problem)
-    rows = []
-    for i, info in enumerate(d.infos):
-        f = np.asarray(info.run.freqs)
-        for c, ch in enumerate(info.channels):
-            rows += psd_rows(info.name, ch, "psd_measured", f, np.asarray(info.run.P)[:, c])
-            rows += psd_rows(info.name, ch, "psd_design_model", f, np.asarray(S0[i])[:, c])
-            rows += psd_rows(info.name, ch, "psd_final_model", f, np.asarray(S1[i])[:, c])
-    write_psd_table(out_dir, rows)
-
-
 def _final_theta(d: Diagnosis):
     from .diagnosis import likelihood as lk
 
@@ -244,34 +220,3 @@ def summary_text(d: Diagnosis) -> str:
     return "\n".join(lines)
 
 
-def run_diagnose(args) -> str:
-    """`torsion-jax diagnose [--design DESIGN] MEAS.json… --out DIR` (docs/formats.md)."""
-    from .measurement import read_measurement, resolve_design_for
-
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder; expected an output folder for --out.")
-    # validate every input before computing anything
-    meas = [read_measurement(p) for p in args.measurements]
-    model = resolve_design_for(meas, getattr(args, "design", None))
-    if not any(m.run == "steady" for m in meas):
-        raise InputError(
-            f"{meas[0].path}: key 'run' is '{meas[0].run}' in every measurement; expected at least one steady run."
-        )
-    from .progress import Progress
-
-    bar = Progress("diagnose", total=None, unit="step")
-
-    def progress(msg):
-        bar.update(1, now=msg[:60])
-
-    d = diagnose(model, meas, progress=progress)
-    bar.close()
-    obj = diagnosis_json(d)
-    with atomic_dir(out) as tmp:
-        (tmp / "diagnosis.json").write_text(to_json(obj))
-        from .report.diagnose import write_report
-
-        write_report(d, obj, tmp)
-        _write_psd_table(d, tmp)
-    return summary_text(d) + f"\nwrote {out / 'diagnosis.json'} and {out / 'report.md'}"

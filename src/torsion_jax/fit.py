@@ -47,7 +47,6 @@ import fnmatch
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import equinox as eqx
@@ -253,7 +252,7 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
         if options.measurement_chain:
             floor0 = mc.estimate_floor(Pb, k_eff)
             mc.check_informative(str(where), meas.name, [c.name for c in meas.channels],
-                                 [c.quantity for c in meas.channels], Pb, floor0, f[mask])
+                                 [c.quantity for c in meas.channels], P=Pb, floor=floor0, f=f[mask])
             floor = floor0 * 1e-2
         else:
             floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
@@ -447,7 +446,7 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
     f0 = [np.log(np.asarray(r.sensor_floor0)) for r in runs]
     noise, lf = mc.fit_nuisances(
         S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], beta,
-        float(model.excitation.noise_bandwidth_hz), mc.NOISE_START, f0,
+        float(model.excitation.noise_bandwidth_hz), noise0=mc.NOISE_START, log_floor0=f0,
     )
     if forward is not None:
         noise = mc.NOISE_START
@@ -900,6 +899,130 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
     return theta, iters
 
 
+def _adam_multistart(obj: Objective, starts, peak_term, options: FitOptions, forward):
+    """Adam from every start at once (vmapped), the robust-start terms (peak matching, Wasserstein) annealed to zero
+    over the phase, in jit-compiled chunks of steps. **Returns:** (best start's parameters, loss history, loss
+    evaluations)."""
+    model, names, runs = obj.model, obj.names, obj.runs
+    P_unit = len(names)
+    S = int(starts.shape[0])
+    n_adam = int(options.adam_steps)
+
+    def start_loss(x, frac):
+        w = 1.0 - frac  # anneal the robust-start terms to zero over the phase
+        out = obj.total(x) + w * options.peak_weight * peak_term(x[:P_unit])
+        if options.wasserstein_weight:
+            out = out + w * options.wasserstein_weight * _wasserstein(
+                model_with(model, names, x[:P_unit]), runs, options.include_tones, forward
+            )
+        return out
+
+    adam = optax.chain(optax.clip_by_global_norm(options.clip_norm), optax.adam(options.adam_lr))
+    chunk = max(1, min(20, n_adam))
+
+    @_AOT
+    def adam_chunk(thetas, states, k0):
+        def one(theta, state, k0):
+            def body(carry, k):
+                th, st = carry
+                val, g = jax.value_and_grad(start_loss)(th, (k0 + k) / max(n_adam, 1))
+                upd, st = adam.update(g, st, th)
+                return (optax.apply_updates(th, upd), st), val
+
+            (theta, state), vals = jax.lax.scan(body, (theta, state), jnp.arange(chunk))
+            return theta, state, vals[-1]
+
+        return jax.vmap(one, in_axes=(0, 0, None))(thetas, states, k0)
+
+    history: list[float] = []
+    n_evals = 0
+    thetas = starts
+    if n_adam > 0:
+        states = jax.vmap(adam.init)(thetas)
+        bar = _progress(n_adam, options.progress, "fit: adam")
+        done = 0
+        while done < n_adam:
+            thetas, states, vals = adam_chunk(thetas, states, jnp.asarray(done))
+            done += chunk
+            n_evals += chunk * S
+            history.append(float(jnp.min(vals)))
+            bar.update(chunk, loss=history[-1])
+        bar.close()
+    final = np.asarray(_AOT(jax.vmap(obj.total))(thetas))
+    n_evals += S
+    final = np.where(np.isfinite(final), final, np.inf)
+    return thetas[int(np.argmin(final))], history, n_evals
+
+
+def _lbfgs(obj: Objective, theta, options: FitOptions):
+    """L-BFGS on the spectral loss (+ prior), in jit-compiled chunks of steps (a while_loop with the convergence test
+    on device); the host loop only drives the progress bar. **Returns:** (parameters, loss history, loss
+    evaluations, converged)."""
+    lbfgs = optax.lbfgs()
+    f_total = obj.total
+    vg = optax.value_and_grad_from_state(f_total)
+    lchunk = 10
+    # `ftol` nats of the log-likelihood in units of the loss (mean squared log residual): 2ψ₁(K)/n_eff per nat
+    ftol, gtol = float(options.ftol) * 2.0 * obj.sigma0_sq / obj.n_eff, float(options.gtol)
+
+    @_AOT
+    def lbfgs_chunk(carry):
+        def cond(c):
+            k, _, _, _, small, gnorm, _, _ = c
+            return (k < lchunk) & (small < 3) & (gnorm > gtol)
+
+        def body(c):
+            k, theta, state, prev, small, _, evals, bad = c
+            val, g = vg(theta, state=state)
+            upd, state_new = lbfgs.update(g, state, theta, value=val, grad=g, value_fn=f_total)
+            theta_new = optax.apply_updates(theta, upd)
+            ok = jnp.all(jnp.isfinite(theta_new))
+            theta = jnp.where(ok, theta_new, theta)
+            rel = jnp.abs(prev - val) <= ftol
+            small = jnp.where(ok, jnp.where(rel, small + 1, 0), 3)
+            evals = evals + 1 + optax.tree_utils.tree_get(state_new, "num_linesearch_steps")
+            return (k + 1, theta, state_new, val, small, jnp.max(jnp.abs(g)), evals, bad | ~ok)
+
+        return jax.lax.while_loop(cond, body, carry)
+
+    carry = (
+        jnp.asarray(0), theta, lbfgs.init(theta), jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf),
+        jnp.asarray(0), jnp.asarray(False),
+    )
+    bar = _progress(options.lbfgs_steps, options.progress, "fit: L-BFGS")
+    history: list[float] = []
+    converged, steps, n_evals = False, 0, 0
+    while steps < int(options.lbfgs_steps):
+        carry = lbfgs_chunk((jnp.asarray(0),) + carry[1:])
+        k = int(carry[0])
+        steps += k
+        n_evals += int(carry[6])
+        carry = carry[:6] + (jnp.asarray(0), carry[7])
+        history.append(float(carry[3]))
+        bar.update(k, loss=history[-1])
+        if int(carry[4]) >= 3 or float(carry[5]) <= gtol:
+            converged = not bool(carry[7])
+            break
+        if k < lchunk:
+            break
+    bar.close()
+    return carry[1], history, n_evals, converged
+
+
+def _identifiability(se_all, corr_all, all_names, P: int, options: FitOptions):
+    """Per unit parameter: identifiable (relative standard error ≤ `rel_se_max` and no correlation above
+    `corr_max`), and the parameter it is most correlated with when that correlation is too high."""
+    ident, partner = [], []
+    for i in range(P):
+        c = np.abs(corr_all[i]).copy()
+        c[i] = 0.0
+        j = int(np.argmax(c)) if len(all_names) > 1 else i
+        corr_bad = len(all_names) > 1 and c[j] > options.corr_max
+        ident.append(bool(se_all[i] <= options.rel_se_max and not corr_bad))
+        partner.append(all_names[j] if corr_bad else None)
+    return ident, partner
+
+
 def fit(
     model,
     measurements,
@@ -912,7 +1035,7 @@ def fit(
     """Fit the parameters `params` of `model` to the spectra of `measurements` (one shared parameter set).
 
     **Arguments:**
-    - `model`: initial model (`DriveUnit` or any model of the protocol); its values are the start and the prior mean.
+    - `model`: initial model (an `AbstractDriveModel`: `DriveUnit`, `ExtendedDriveUnit`); its values are the start and the prior mean.
     - `measurements`: `Measurement`s (steady runs are used, ramps are skipped with a reason).
     - `params`: names or shell patterns (`stiffness.*`, `damping.mesh1`, `freewheel_law.*`); default
       `stiffness.*`, `damping.*`.
@@ -966,103 +1089,14 @@ def fit(
         starts.append(theta_pk + options.start_spread * rng.standard_normal(theta0.shape))
     starts = jnp.asarray(np.stack([obj.join(t, chain0) for t in starts]))
     peak_term = _peak_term_fn(model, names, targets, T0)
-    n_adam = int(options.adam_steps)
-
-    def start_loss(x, frac):
-        w = 1.0 - frac  # anneal the robust-start terms to zero over the phase
-        out = obj.total(x) + w * options.peak_weight * peak_term(x[:P_unit])
-        if options.wasserstein_weight:
-            out = out + w * options.wasserstein_weight * _wasserstein(
-                model_with(model, names, x[:P_unit]), runs, options.include_tones, forward
-            )
-        return out
-
-    adam = optax.chain(optax.clip_by_global_norm(options.clip_norm), optax.adam(options.adam_lr))
-    chunk = max(1, min(20, n_adam))
-
-    @_AOT
-    def adam_chunk(thetas, states, k0):
-        def one(theta, state, k0):
-            def body(carry, k):
-                th, st = carry
-                val, g = jax.value_and_grad(start_loss)(th, (k0 + k) / max(n_adam, 1))
-                upd, st = adam.update(g, st, th)
-                return (optax.apply_updates(th, upd), st), val
-
-            (theta, state), vals = jax.lax.scan(body, (theta, state), jnp.arange(chunk))
-            return theta, state, vals[-1]
-
-        return jax.vmap(one, in_axes=(0, 0, None))(thetas, states, k0)
-
-    history: list[float] = []
-    thetas = starts
-    if n_adam > 0:
-        states = jax.vmap(adam.init)(thetas)
-        bar = _progress(n_adam, options.progress, "fit: adam")
-        done = 0
-        while done < n_adam:
-            thetas, states, vals = adam_chunk(thetas, states, jnp.asarray(done))
-            done += chunk
-            n_evals += chunk * S
-            history.append(float(jnp.min(vals)))
-            bar.update(chunk, loss=history[-1])
-        bar.close()
-    final = np.asarray(_AOT(jax.vmap(obj.total))(thetas))
-    n_evals += S
-    final = np.where(np.isfinite(final), final, np.inf)
-    theta = thetas[int(np.argmin(final))]
+    theta, history, n_adam_evals = _adam_multistart(obj, starts, peak_term, options, forward)
+    n_evals += n_adam_evals
     mark("adam")
 
-    # (4) L-BFGS on the spectral loss (+ prior), in jit-compiled chunks of steps (a while_loop with the convergence
-    # test on device); the host loop only drives the progress bar.
-    lbfgs = optax.lbfgs()
-    f_total = obj.total
-    vg = optax.value_and_grad_from_state(f_total)
-    lchunk = 10
-    # `ftol` nats of the log-likelihood in units of the loss (mean squared log residual): 2ψ₁(K)/n_eff per nat
-    ftol, gtol = float(options.ftol) * 2.0 * obj.sigma0_sq / obj.n_eff, float(options.gtol)
-
-    @_AOT
-    def lbfgs_chunk(carry):
-        def cond(c):
-            k, _, _, _, small, gnorm, _, _ = c
-            return (k < lchunk) & (small < 3) & (gnorm > gtol)
-
-        def body(c):
-            k, theta, state, prev, small, _, evals, bad = c
-            val, g = vg(theta, state=state)
-            upd, state_new = lbfgs.update(g, state, theta, value=val, grad=g, value_fn=f_total)
-            theta_new = optax.apply_updates(theta, upd)
-            ok = jnp.all(jnp.isfinite(theta_new))
-            theta = jnp.where(ok, theta_new, theta)
-            rel = jnp.abs(prev - val) <= ftol
-            small = jnp.where(ok, jnp.where(rel, small + 1, 0), 3)
-            evals = evals + 1 + optax.tree_utils.tree_get(state_new, "num_linesearch_steps")
-            return (k + 1, theta, state_new, val, small, jnp.max(jnp.abs(g)), evals, bad | ~ok)
-
-        return jax.lax.while_loop(cond, body, carry)
-
-    carry = (
-        jnp.asarray(0), theta, lbfgs.init(theta), jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf),
-        jnp.asarray(0), jnp.asarray(False),
-    )
-    bar = _progress(options.lbfgs_steps, options.progress, "fit: L-BFGS")
-    converged, steps = False, 0
-    while steps < int(options.lbfgs_steps):
-        carry = lbfgs_chunk((jnp.asarray(0),) + carry[1:])
-        k = int(carry[0])
-        steps += k
-        n_evals += int(carry[6])
-        carry = carry[:6] + (jnp.asarray(0), carry[7])
-        history.append(float(carry[3]))
-        bar.update(k, loss=history[-1])
-        if int(carry[4]) >= 3 or float(carry[5]) <= gtol:
-            converged = not bool(carry[7])
-            break
-        if k < lchunk:
-            break
-    bar.close()
-    theta = carry[1]
+    # (4) L-BFGS on the spectral loss (+ prior)
+    theta, lbfgs_history, n_lbfgs_evals, converged = _lbfgs(obj, theta, options)
+    history += lbfgs_history
+    n_evals += n_lbfgs_evals
     mark("lbfgs")
 
     x = np.asarray(theta)
@@ -1073,14 +1107,7 @@ def fit(
     mark("uncertainty")
     all_names = list(names) + chain_names(runs) if options.measurement_chain else list(names)
     P = len(names)
-    ident, partner = [], []
-    for i in range(P):
-        c = np.abs(corr_all[i]).copy()
-        c[i] = 0.0
-        j = int(np.argmax(c)) if len(all_names) > 1 else i
-        corr_bad = len(all_names) > 1 and c[j] > options.corr_max
-        ident.append(bool(se_all[i] <= options.rel_se_max and not corr_bad))
-        partner.append(all_names[j] if corr_bad else None)
+    ident, partner = _identifiability(se_all, corr_all, all_names, P, options)
     se, corr = se_all[:P], corr_all[:P, :P]
     fitted = np.exp(theta)
     chain_fit = obj.split(jnp.asarray(x))[1]
@@ -1136,42 +1163,3 @@ def expected_misfit_of(runs) -> float:
 # --- command line --------------------------------------------------------------------------------------------------------
 
 
-def _load_measurements(paths, model_dofs=None):
-    from .measurement import read_measurement
-
-    return [read_measurement(p, dofs=model_dofs) for p in paths]
-
-
-def run_fit(args) -> str:
-    """`torsion-jax fit [--design D] MEAS.json… [--params …] --out DIR`: fit, write `DIR/fit.json` and PNG overlays,
-    return the printed table. Validates everything before computing; writes atomically."""
-    from .measurement import resolve_design_for
-    from .outputs import atomic_dir, to_json
-
-    paths = list(args.measurements)
-    design_arg = getattr(args, "design", None)
-    meas = _load_measurements(paths, None)
-    if design_arg is None:
-        units = {m.unit_under_test for m in meas}
-        if len(units) > 1:
-            first = meas[0]
-            other = next(m for m in meas if m.unit_under_test != first.unit_under_test)
-            raise InputError(
-                f"{other.path}: key 'unit_under_test' is {other.unit_under_test!r} but {first.path} is "
-                f"{first.unit_under_test!r}; expected one unit per campaign, or --design to fit them to one design."
-            )
-    model = resolve_design_for(meas, design_arg)
-    names = expand_params(model, getattr(args, "params", None))
-    opts = FitOptions(progress=True)  # a bar on a terminal, periodic lines otherwise; --quiet silences it
-    runs, skipped = prepare_runs(model, meas, opts)
-    res = fit(model, None, names, opts, runs=runs)
-    res.skipped = skipped
-    out = Path(args.out)
-    with atomic_dir(out) as tmp:
-        (tmp / "fit.json").write_text(to_json(res.to_json()))
-        from .report.fit import plot_fit
-
-        pngs = plot_fit(res, tmp)
-    text = res.format_table()
-    text += f"\nwrote {out / 'fit.json'} and {len(pngs)} overlay plot(s) in {out}"
-    return text

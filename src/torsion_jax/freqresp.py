@@ -29,7 +29,7 @@ the element laws of `model/elements.py`. The bench load damping b (`load_damping
 the sprocket.
 
 Everything here is pure JAX, float64, jit-able and differentiable in every array of the model; frequencies are
-batched (no Python loop over frequencies). Works on any model of the protocol (`model_matrices`, `dof_names`).
+batched (no Python loop over frequencies). Works on any `AbstractDriveModel` (`DriveUnit`, `ExtendedDriveUnit`).
 """
 
 from __future__ import annotations
@@ -47,13 +47,9 @@ from jaxtyping import Array, Float
 from . import linalg as _la
 from . import measurement_chain as _mc
 from .model.drive_unit import (
-    DOFS,
     ELEMENTS,
-    DriveUnit,
-    coupling_matrix,
     dof_names,
     load_damping,
-    model_matrices,
     static_element_loads,
 )
 from .model.elements import N_CYCLE, element_tangents, static_deflections
@@ -110,43 +106,30 @@ def _hann_kernel_np(u):
 # --- linearisation ---------------------------------------------------------------------------------------------------
 
 
-def _has_nonlinear_sections(model) -> bool:
-    return isinstance(model, DriveUnit) and any(
-        getattr(model, f, None) is not None for f in ("backlash", "mesh_variation", "freewheel_law")
-    )
+def _nonlinear_tones(model) -> bool:
+    """Whether the tonal lines take the mesh-force harmonics of nonlinear sections at the static deflections. They
+    are derived for the 8-DOF chain (its own static deflections); an eMBD model takes the linear tone table."""
+    return model.drive is model and model.drive.has_nonlinear_sections()
 
 
 def _dof_index(model, name: str) -> int:
-    if isinstance(model, DriveUnit):
-        return DOFS.index(name)
-    if hasattr(model, "output_dof_index"):
-        return int(model.output_dof_index(name))
-    return tuple(dof_names(model)).index(name)
+    return int(model.output_dof_index(name))
 
 
 def linearized(model, motor_torque_Nm, rotor_speed_rpm=None):
     """Tangent matrices (M, C_t, D_t) of `model` at the static load of the motor torque.
 
     **Arguments:**
-    - `model`: a `DriveUnit` or any model of the protocol (`model_matrices`).
+    - `model`: an `AbstractDriveModel` (`DriveUnit`, `ExtendedDriveUnit`).
     - `motor_torque_Nm`: mean motor torque T_in [N m].
     - `rotor_speed_rpm`: mean rotor speed [rpm]; when given, the bench load damping b = T_in G²/ω₁ of that operating
       point is added on the sprocket (`load_damping`), so D_t is the damping of the run.
 
     **Returns:** `(M, C_t, D_t)`, each (N, N) [SI]. Without nonlinear sections these are the model's M, C, D; with
     `[freewheel_law]`, `[backlash]` or `[mesh_variation]`, C_t = Gᵀ diag(∂F/∂δ) G and D_t = Gᵀ diag(∂F/∂δ̇) G at the
-    static deflections (docs/physics.md §2). An extended model may define `model.linearized(motor_torque_Nm)`.
+    static deflections (docs/physics.md §2): `model.linearized`.
     """
-    if hasattr(model, "linearized") and not isinstance(model, DriveUnit):
-        M, C, D = model.linearized(motor_torque_Nm)
-    elif _has_nonlinear_sections(model):
-        G = coupling_matrix(model)
-        k_t, d_t = element_tangents(model, motor_torque_Nm)
-        M = jnp.diag(jnp.diag(model_matrices(model)[0]))
-        C = G.T @ (k_t[:, None] * G)
-        D = G.T @ (d_t[:, None] * G)
-    else:
-        M, C, D = model_matrices(model)
+    M, C, D = model.linearized(motor_torque_Nm)
     if rotor_speed_rpm is not None:
         omega1 = jnp.asarray(rotor_speed_rpm, dtype=jnp.float64) * (TWO_PI / 60.0)
         b = load_damping(model, motor_torque_Nm, omega1)
@@ -159,10 +142,8 @@ def linearized(model, motor_torque_Nm, rotor_speed_rpm=None):
 
 
 def _coupling_vector(model, element: str) -> Float[Array, " N"]:
-    """g_e with δ_e = g_eᵀ q (a method `coupling_vector(name)` of an extended model, else the 8-DOF row)."""
-    if hasattr(model, "coupling_vector"):
-        return model.coupling_vector(element)
-    return coupling_matrix(model)[ELEMENTS.index(element)]
+    """g_e with δ_e = g_eᵀ q (`model.coupling_vector`)."""
+    return model.coupling_vector(element)
 
 
 def _pinion_speeds(model, rotor_speed) -> dict[str, Float[Array, ""]]:
@@ -503,7 +484,7 @@ def tone_table(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension |
     speeds = _pinion_speeds(model, w1)
     g = {m: _coupling_vector(model, m) for m in ("mesh1", "mesh2", "chain")}
     n_te = {m: int(jnp.atleast_1d(getattr(ex, f"transmission_error_{m}_m")).shape[0]) for m in MESHES}
-    if not _has_nonlinear_sections(model):
+    if not _nonlinear_tones(model):
         if n_mesh_harmonics is not None:
             n_harm = {m: int(n_mesh_harmonics) for m in MESHES}
         elif extension is not None:
@@ -1038,7 +1019,7 @@ def response_psd(
     power/spacing in the nearest bin.
 
     **Arguments:**
-    - `model`: a `DriveUnit` or any model of the protocol.
+    - `model`: an `AbstractDriveModel` (`DriveUnit`, `ExtendedDriveUnit`).
     - `motor_torque_Nm` [N m], `rotor_speed_rpm` [rpm]: the operating point (mean values).
     - `freqs_hz`: frequencies [Hz], shape (n_f,), concrete (a NumPy array or list).
     - `dofs`: DOF names of the output channels; `quantity`: `"angular_velocity"` or `"angle"`, or one per DOF.

@@ -20,7 +20,7 @@ step uses the package defaults (`model/embd.py`: catalogue-range bearing stiffne
 the shipped bodies) or, for a missing torque-ripple table, adds nothing; the variant's description says so. Nothing
 is fitted to a measurement.
 
-`run_ladder(args)`: each variant's spectrum at the measurement's operating point by the frequency-domain fast path
+`commands.ladder.run_ladder(args)`: each variant's spectrum at the measurement's operating point by the frequency-domain fast path
 (`freqresp` — the exact steady-state PSD of the linearised model; no transient), its misfit against the measurement
 (`fit.misfit_db`, RMS of the log-PSD difference over the band [dB]) and its modes; `DIR/ladder.json`
 (docs/formats.md §4, schema `torsion-jax/ladder/1`), `DIR/ladder.png` (every step against the measurement, like
@@ -31,7 +31,6 @@ step.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 
@@ -47,12 +46,6 @@ VARIANTS: dict[str, str] = {
     "G": "as E, with the flexible housing structure carrying the bearing seats",
 }
 RIGID_SHAFTS = ("rotorshaft", "intermediate_shaft", "driveshaft")
-
-
-def _drive_of(model):
-    from .model.embd import ExtendedDriveUnit
-
-    return model.drive if isinstance(model, ExtendedDriveUnit) else model
 
 
 def _without_ripple(drive):
@@ -79,8 +72,8 @@ def ladder_model(model, name: str, *, analysis_band_hz: float | None = None):
 
     if name not in VARIANTS:
         raise ValueError(f"ladder variant {name!r}; expected one of {', '.join(VARIANTS)}")
-    drive = _drive_of(model)
-    ext = model if isinstance(model, ExtendedDriveUnit) else None
+    drive = model.drive
+    bearings = getattr(model, "bearings", None)  # an eMBD model's own bearings, if any
     notes: list[str] = []
     if name in "ABCD":
         drv = _without_ripple(drive)
@@ -94,16 +87,14 @@ def ladder_model(model, name: str, *, analysis_band_hz: float | None = None):
         return ExtendedDriveUnit(drive=drv, rigid_elements=RIGID_SHAFTS), notes
     if name == "C":
         return drv, notes
-    if ext is not None and ext.bearings is not None:
-        bearings = ext.bearings
-    else:
+    if bearings is None:
         bearings = make_bearings(drive, defaults=True)
         notes.append("no [bearings] in the design: package-default bearings")
     seats = {"D": "ground", "E": "ground", "F": "test_rig", "G": "housing"}[name]
     bearings = dataclasses.replace(bearings, seats=seats)
     bodies = {}
     if seats in BODY_KINDS:
-        body = getattr(ext, seats, None) if ext is not None else None
+        body = getattr(model, seats, None)  # an eMBD model's own body, if any
         if body is None:
             centres, _ = stage_geometry(drive, bearings)
             band = float(drive.excitation.noise_bandwidth_hz) if analysis_band_hz is None else analysis_band_hz
@@ -182,43 +173,3 @@ def table7_last(result, measurement, *, min_prominence_db: float = 6.0) -> list[
     return rows
 
 
-def run_ladder(args) -> str:
-    """`torsion-jax ladder DESIGN MEAS.json --out DIR` (docs/formats.md §4)."""
-    from .design import load_design
-    from .measurement import read_measurement
-    from .model.drive_unit import DOFS
-    from .outputs import atomic_dir, to_json
-
-    model = load_design(args.design)
-    meas = read_measurement(args.measurement, dofs=DOFS)
-    band = getattr(args, "band_hz", None)
-    res = ladder(model, meas, band_hz=band)
-    rows = table7_last(res, meas)
-    obj = {
-        "schema": "torsion-jax/ladder/1",
-        "measurement": meas.name,
-        "design": model.name,
-        "operating_point": {"motor_torque_Nm": float(meas.motor_torque_Nm),
-                            "rotor_speed_rpm": float(meas.mean_rotor_speed_rpm)},
-        "method": "frequency-domain steady-state PSD of each linearised variant (freqresp); misfit as fit.misfit_db",
-        "variants": [{k: v[k] for k in ("name", "description", "misfit_db", "modes_hz")} for v in res["variants"]],
-        "table7": {"variant": res["variants"][-1]["name"], "rows": rows},
-    }
-    out = Path(args.out)
-    from .report.ladder import ladder_last_png, ladder_png
-
-    with atomic_dir(out) as tmp:
-        (tmp / "ladder.json").write_text(to_json(obj))
-        ladder_png(tmp / "ladder.png", res, title=f"{model.name}: model ladder vs {meas.name}")
-        ladder_last_png(tmp / "ladder_last.png", res, title=f"{model.name}: variant G vs {meas.name}")
-    op = f"{meas.motor_torque_Nm:g} N m, {meas.mean_rotor_speed_rpm:.0f} rpm"
-    lines = [f"{model.name} ladder at {op} vs {meas.name}:"]
-    for v in res["variants"]:
-        n_modes = len(v["modes_hz"])
-        lines.append(f"  {v['name']}  misfit {v['misfit_db']:6.2f} dB  {n_modes:3d} modes  {v['description']}")
-    lines.append(f"Table 7 ({res['variants'][-1]['name']}): {len(rows)} paired peaks")
-    for r in rows[:20]:
-        lines.append(f"  {r['channel']:<18} {r['designation']:<32} {r['measured_hz']:9.1f} {r['simulated_hz']:9.1f} "
-                     f"{r['deviation_pct']:+7.2f} %")
-    lines.append(f"wrote {out / 'ladder.json'}, {out / 'ladder.png'}, {out / 'ladder_last.png'}")
-    return "\n".join(lines)

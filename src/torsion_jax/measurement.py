@@ -614,10 +614,8 @@ def speed_factors(design: str | Path | Any | None) -> dict[str, float]:
     out = {"rotor": 1.0, "pinion1": 1.0}
     if design is None:
         return out
-    if hasattr(design, "radius"):
-        r = {k: float(getattr(design.radius, k)) for k in ("pinion1", "wheel1", "pinion2", "wheel2", "chainring",
-                                                           "sprocket")}
-    else:
+    keys = ("pinion1", "wheel1", "pinion2", "wheel2", "chainring", "sprocket")
+    if isinstance(design, (str, Path)):
         import tomllib
 
         from .design import resolve_design_path
@@ -625,11 +623,13 @@ def speed_factors(design: str | Path | Any | None) -> dict[str, float]:
         try:
             with open(resolve_design_path(design), "rb") as fh:
                 radius = tomllib.load(fh).get("radius", {})
-            r = {k: float(radius[k]) for k in ("pinion1", "wheel1", "pinion2", "wheel2", "chainring", "sprocket")}
+            r = {k: float(radius[k]) for k in keys}
         except (OSError, ValueError, KeyError, TypeError, tomllib.TOMLDecodeError):
             return out
         if not all(math.isfinite(v) and v > 0 for v in r.values()):
             return out
+    else:  # a model
+        r = {k: float(getattr(design.radius, k)) for k in keys}
     s1 = r["pinion1"] / r["wheel1"]
     s2 = s1 * r["pinion2"] / r["wheel2"]
     s3 = s2 * r["chainring"] / r["sprocket"]

@@ -97,7 +97,7 @@ def informative_fraction(P: np.ndarray, floor: np.ndarray) -> np.ndarray:
     return np.mean(rm > np.asarray(floor)[None, :] * 10.0 ** (INFORMATIVE_DB / 10.0), axis=0)
 
 
-def check_informative(where: str, run: str, channels, quantities, P: np.ndarray, floor: np.ndarray, f: np.ndarray):
+def check_informative(where: str, run: str, channels, quantities, *, P: np.ndarray, floor: np.ndarray, f: np.ndarray):
     """Raise `InputError` for the first channel whose measured PSD `P` (n, c) on the band `f` (n,) stays within
     `INFORMATIVE_DB` of its floor on all but `INFORMATIVE_FRACTION` of the bins: the sensor floor covers the band,
     the channel holds no response of the unit to fit (one sentence naming the file, the run and the channel)."""
@@ -121,7 +121,7 @@ def expected_misfit_db(k_eff: float) -> float:
     return _LN10_10 * math.sqrt(float(_sps.polygamma(1, max(float(k_eff), 1.0))))
 
 
-def fit_nuisances(S_bb, S_lines, f, P, beta, bandwidth_hz, noise0=None, log_floor0=None):
+def fit_nuisances(S_bb, S_lines, f, P, beta, bandwidth_hz, *, noise0=None, log_floor0=None):
     """Nuisance-only fit with the unit fixed: (noise (3,), log_floor per run) minimising the log residuals
     ln P̂ − ln(S_bb·shape + S_lines + N) − β over all runs (SciPy least squares on NumPy arrays: no compile).
 

@@ -50,15 +50,7 @@ except ImportError:  # pragma: no cover - another diffrax layout: "auto" falls b
 
 from .errors import InputError
 from .model import elements, excitation
-from .model.drive_unit import (
-    DOFS,
-    DriveUnit,
-    gear_ratio,
-    load_damping,
-    model_matrices,
-    static_element_loads,
-)
-from .model.drive_unit import rigid_mode as _rigid_mode_8
+from .model.drive_unit import load_damping, model_matrices
 
 RPM = 2.0 * math.pi / 60.0
 RAMP_CONTROLLER_HZ = 2.0
@@ -104,30 +96,17 @@ class TransientContext(eqx.Module):
 
 def output_dof_index(model, name: str) -> int:
     """Index in q of the DOF `name` (static int)."""
-    if isinstance(model, DriveUnit):
-        if name not in DOFS:
-            raise ValueError(f"unknown DOF {name!r}; expected one of {', '.join(DOFS)}")
-        return DOFS.index(name)
     return int(model.output_dof_index(name))
 
 
 def rigid_mode(model):
     """Speed of each DOF per unit rotor speed, shape (N,)."""
-    if isinstance(model, DriveUnit):
-        return _rigid_mode_8(model)
     return jnp.asarray(model.rigid_mode())
-
-
-def _mass_is_diagonal(model) -> bool:
-    if isinstance(model, DriveUnit):
-        return True
-    f = getattr(model, "mass_is_diagonal", None)
-    return bool(f()) if callable(f) else False
 
 
 def _inv_mass(model):
     M = model_matrices(model)[0]
-    if _mass_is_diagonal(model):
+    if model.mass_is_diagonal():
         return 1.0 / jnp.diagonal(M)
     return jnp.linalg.inv(M)
 
@@ -188,7 +167,7 @@ def make_context(
         inv_mass=_inv_mass(model),
         noise=coeffs,
         noise_dt=dt,
-        ratio=gear_ratio(model) if isinstance(model, DriveUnit) else 1.0 / rigid_mode(model)[i8],
+        ratio=model.gear_ratio(),
         load_inertia=jeq,
         # the ramp's position loop starts from the sprocket angle of the static equilibrium (the start state)
         load_angle0=static_equilibrium(model, tin)[i8] if ramp else jnp.zeros(()),
@@ -203,47 +182,9 @@ def make_context(
 # --- forces --------------------------------------------------------------------------------------------------------
 
 
-def _drive_unit_forces(model: DriveUnit, t, q, qd, fw_slopes=None, mv_means=None):
-    """The 8-DOF element chain: generalised forces on the DOFs [N m] (M q̈ = this + external torques)."""
-    r = model.radius
-    T_rs = elements.shaft_torque(model, "rotorshaft", q[0] - q[1], qd[0] - qd[1])
-    e1, de1 = excitation.transmission_error_and_rate(model, "mesh1", q[1], qd[1])
-    d1 = r.pinion1 * q[1] - r.wheel1 * q[2] - e1
-    dd1 = r.pinion1 * qd[1] - r.wheel1 * qd[2] - de1
-    mv = mv_means or {}
-    F1 = elements.mesh_force(model, "mesh1", d1, dd1, q[1], mv.get("mesh1"))
-    T_is = elements.shaft_torque(model, "intermediate_shaft", q[2] - q[3], qd[2] - qd[3])
-    e2, de2 = excitation.transmission_error_and_rate(model, "mesh2", q[3], qd[3])
-    d2 = r.pinion2 * q[3] - r.wheel2 * q[4] - e2
-    dd2 = r.pinion2 * qd[3] - r.wheel2 * qd[4] - de2
-    F2 = elements.mesh_force(model, "mesh2", d2, dd2, q[3], mv.get("mesh2"))
-    T_fw = elements.shaft_torque(model, "freewheel", q[4] - q[5], qd[4] - qd[5], fw_slopes)
-    T_ds = elements.shaft_torque(model, "driveshaft", q[5] - q[6], qd[5] - qd[6])
-    ec, dec = excitation.transmission_error_and_rate(model, "chain", q[6], qd[6])
-    dc = r.chainring * q[6] - r.sprocket * q[7] - ec
-    ddc = r.chainring * qd[6] - r.sprocket * qd[7] - dec
-    Fc = elements.mesh_force(model, "chain", dc, ddc, q[6])
-    return jnp.stack(
-        [
-            -T_rs,
-            T_rs - r.pinion1 * F1,
-            r.wheel1 * F1 - T_is,
-            T_is - r.pinion2 * F2,
-            r.wheel2 * F2 - T_fw,
-            T_fw - T_ds,
-            T_ds - r.chainring * Fc,
-            r.sprocket * Fc,
-        ]
-    )
-
-
 def internal_forces(model, t, q, qd, ctx):
-    """Generalised forces of all elements [N m or N], shape (N,): `M q̈ = internal_forces + external`.
-
-    A `DriveUnit` uses the built-in element chain; any other model supplies `model.internal_forces(t, q, qd, ctx)`.
-    """
-    if isinstance(model, DriveUnit):
-        return _drive_unit_forces(model, t, q, qd, getattr(ctx, "fw_slopes", None), getattr(ctx, "mv_means", None))
+    """Generalised forces of all elements [N m or N], shape (N,): `M q̈ = internal_forces + external`
+    (`model.internal_forces`; the 8-DOF chain is model/chain.py)."""
     return model.internal_forces(t, q, qd, ctx)
 
 
@@ -299,105 +240,25 @@ def vector_field(t, y, args):
 # --- starting state ------------------------------------------------------------------------------------------------
 
 
-def _invert_shaft(model, element, torque):
-    k = getattr(model.stiffness, element)
-    if element == "freewheel" and (model.freewheel_law is not None or not model.test_bench.freewheel_locked):
-        return elements.invert_monotone(
-            lambda x: elements.freewheel_torque(model, x), torque, jnp.abs(torque) / k + 1e-9
-        )
-    return torque / k
-
-
-def _invert_mesh(model, mesh, force, pinion_angle):
-    c = elements.mesh_stiffness(model, mesh, pinion_angle)
-    bl = model.backlash
-    b = None if (bl is None or mesh == "chain") else getattr(bl, mesh)
-    if b is None:
-        return force / c
-    fun = lambda d: elements.mesh_force(model, mesh, d, jnp.zeros_like(d), pinion_angle)  # noqa: E731
-    return elements.invert_monotone(fun, force, jnp.abs(force) / c + 2.0 * b)
-
-
-@eqx.filter_jit
-def _static_equilibrium_drive_unit(model: DriveUnit, motor_torque):
-    r = model.radius
-    t1, f1, t2, f2, t3, _, fc = static_element_loads(model, motor_torque)
-    q1 = jnp.zeros(())
-    q2 = q1 - _invert_shaft(model, "rotorshaft", t1)
-    d1 = _invert_mesh(model, "mesh1", f1, q2)
-    q3 = (r.pinion1 * q2 - excitation.transmission_error(model, "mesh1", q2) - d1) / r.wheel1
-    q4 = q3 - _invert_shaft(model, "intermediate_shaft", t2)
-    d2 = _invert_mesh(model, "mesh2", f2, q4)
-    q5 = (r.pinion2 * q4 - excitation.transmission_error(model, "mesh2", q4) - d2) / r.wheel2
-    q6 = q5 - _invert_shaft(model, "freewheel", t3)
-    q7 = q6 - _invert_shaft(model, "driveshaft", t3)
-    dc = _invert_mesh(model, "chain", fc, q7)
-    q8 = (r.chainring * q7 - excitation.transmission_error(model, "chain", q7) - dc) / r.sprocket
-    return jnp.stack([q1, q2, q3, q4, q5, q6, q7, q8])
-
-
-def _static_equilibrium_newton(model, motor_torque, iters: int = 40):
-    """Damped Newton solve of internal_forces(q) + f_static = 0 with q[rotor] = 0 (generic models)."""
-    n = len(rigid_mode(model))
-    ctx = make_context(model, motor_torque, 1000.0, 1.0, noise=False)
-    im, il = ctx.motor_dof, ctx.load_dof
-    G = ctx.ratio
-    fs = jnp.zeros(n).at[im].add(motor_torque).at[il].add(-motor_torque * G)
-    zero = jnp.zeros(n)
-
-    def residual(q):
-        res = internal_forces(model, 0.0, q, zero, ctx) + fs
-        return res.at[im].set(q[im])
-
-    def step(_, q):
-        J = jax.jacfwd(residual)(q)
-        return q - jnp.linalg.solve(J, residual(q))
-
-    return jax.lax.fori_loop(0, iters, step, zero)
-
-
 def static_equilibrium(model, motor_torque_Nm):
     """Static equilibrium q0 under the mean motor torque T_in, nonlinear elements included, q0[rotor] = 0 [rad, m].
 
-    For a `DriveUnit` every element's load follows from the torque balance (`static_element_loads`), so each law is
-    inverted on its own along the chain (exact for linear elements, bisection + Newton for nonlinear laws). The
-    angles include the transmission error at the starting position. Other models: `model.static_equilibrium` if
-    present, else a Newton solve.
+    `model.static_equilibrium`: for a `DriveUnit` each element's law is inverted on its own along the chain, from the
+    torque balance (model/chain.py); the angles include the transmission error at the starting position.
     """
-    tin = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
-    if isinstance(model, DriveUnit):
-        return _static_equilibrium_drive_unit(model, tin)
-    if hasattr(model, "static_equilibrium"):
-        return model.static_equilibrium(tin)
-    return _static_equilibrium_newton(model, tin)
-
-
-@eqx.filter_jit
-def _rigid_rotation_drive_unit(model: DriveUnit, q0, w1):
-    """Speeds with every element rate zero, δ̇ = 0, the transmission-error rate included: ω2 = ω1,
-    ω3 = (r2 ω2 − ė1)/r3, ω4 = ω3, ω5 = (r4 ω4 − ė2)/r5, ω6 = ω7 = ω5, ω8 = (r7 ω7 − ėc)/r8."""
-    r = model.radius
-    w2 = w1
-    w3 = (r.pinion1 * w2 - excitation.transmission_error_rate(model, "mesh1", q0[1], w2)) / r.wheel1
-    w4 = w3
-    w5 = (r.pinion2 * w4 - excitation.transmission_error_rate(model, "mesh2", q0[3], w4)) / r.wheel2
-    w6 = w7 = w5
-    w8 = (r.chainring * w7 - excitation.transmission_error_rate(model, "chain", q0[6], w7)) / r.sprocket
-    return jnp.stack([w1, w2, w3, w4, w5, w6, w7, w8])
+    return model.static_equilibrium(jnp.asarray(motor_torque_Nm, dtype=jnp.float64))
 
 
 def initial_state(model, motor_torque_Nm, rotor_speed_rpm):
-    """y0 = (static equilibrium, rigid rotation at the (start) speed).
+    """y0 = (static equilibrium, the start velocities at the (start) speed: `model.start_velocity`).
 
     For a `DriveUnit` the rotation is kinematically consistent with the transmission error at the start position
-    (every element rate δ̇ = 0), so no element starts with a spurious damping force; other models: ω1 · rigid_mode.
+    (every element rate δ̇ = 0), so no element starts with a spurious damping force; the eMBD model: ω1 · rigid_mode.
     """
     w0 = rotor_speed_rpm[0] if isinstance(rotor_speed_rpm, (tuple, list)) else rotor_speed_rpm
     q0 = static_equilibrium(model, motor_torque_Nm)
     w1 = jnp.asarray(w0, dtype=jnp.float64) * RPM
-    if isinstance(model, DriveUnit):
-        return jnp.concatenate([q0, _rigid_rotation_drive_unit(model, q0, w1)])
-    return jnp.concatenate([q0, w1 * rigid_mode(model)])
+    return jnp.concatenate([q0, model.start_velocity(q0, w1)])
 
 
 # --- solve ---------------------------------------------------------------------------------------------------------
@@ -497,10 +358,9 @@ def prepare_context(model, ctx):
         ctx = eqx.tree_at(
             lambda c: c.fw_slopes, ctx, elements.pchip_slopes(law.twist_rad, law.torque_Nm), is_leaf=lambda x: x is None
         )
-    if isinstance(model, DriveUnit) and model.mesh_variation is not None:
-        means = elements.mesh_variation_means(model)
-        if means:
-            ctx = eqx.tree_at(lambda c: c.mv_means, ctx, means, is_leaf=lambda x: x is None)
+    means = model.mesh_variation_means()
+    if means:
+        ctx = eqx.tree_at(lambda c: c.mv_means, ctx, means, is_leaf=lambda x: x is None)
     return ctx
 
 
@@ -513,7 +373,7 @@ def _solve_impl(
     values, operating point, seed and tolerances are traced (no retrace).
 
     **Arguments:**
-    - `model`: a `DriveUnit` (or a model with the extended-model hook); `ctx`: from `make_context`.
+    - `model`: an `AbstractDriveModel` (`DriveUnit`, `ExtendedDriveUnit`); `ctx`: from `make_context`.
     - `y0`: (2N,) initial state; `ts`: (n,) output times [s], increasing, ts[0] ≥ 0.
     - `save_index`: (k,) integer indices into y to store (lean output).
     - `solver`: "auto" (= "dopri8"), "tsit5", "dopri5" or "kvaerno5" (implicit); `rtol`, `atol`: PID tolerances;
@@ -771,70 +631,3 @@ def simulate_like(model, meas, *, seed: int = 0, duration_s: float | None = None
     )
 
 
-def _parse_rpm_arg(text: str):
-    parts = str(text).split(":")
-    try:
-        vals = [float(p) for p in parts]
-    except ValueError:
-        raise InputError(
-            f"--rpm {text!r}; expected a rotor speed RPM or a ramp START:END in rpm (positive numbers)."
-        ) from None
-    if len(vals) not in (1, 2) or not all(math.isfinite(v) and v > 0 for v in vals):
-        raise InputError(f"--rpm {text!r}; expected a rotor speed RPM or a ramp START:END in rpm (positive numbers).")
-    if len(vals) == 2 and vals[1] == vals[0]:
-        raise InputError(f"--rpm {text!r}; expected a ramp with different start and end speeds (or one speed).")
-    return vals[0] if len(vals) == 1 else (vals[0], vals[1])
-
-
-def run_simulate(args) -> str:
-    """`torsion-jax simulate DESIGN --torque NM --rpm RPM[:END] --duration S [--seed N] [--sample-rate HZ]
-    [--format csv|uff58] --out RUN.json`: validates, simulates, writes the run atomically, returns a summary."""
-    from pathlib import Path
-
-    from .design import load_design
-    from .measurement import write_measurement
-
-    out = Path(args.out)
-    if out.suffix.lower() != ".json":
-        raise InputError(f"--out {args.out!r}; expected a sidecar path ending in .json.")
-    if out.exists() and out.is_dir():
-        raise InputError(f"--out {args.out!r} is a directory; expected a sidecar path RUN.json.")
-    torque = float(args.torque)
-    if not (math.isfinite(torque) and torque > 0):
-        raise InputError(f"--torque {args.torque!r}; expected a positive motor torque in N m.")
-    rpm = _parse_rpm_arg(args.rpm)
-    dur = float(args.duration)
-    if not (math.isfinite(dur) and 0 < dur <= 600):
-        raise InputError(f"--duration {args.duration!r}; expected a record length in seconds, 0 < S ≤ 600.")
-    fs = float(getattr(args, "sample_rate", 20480.0))
-    if not (math.isfinite(fs) and 0 < fs <= 1e6):
-        raise InputError(f"--sample-rate {fs!r}; expected a positive rate in Hz up to 1e6.")
-    seed = int(getattr(args, "seed", 0))
-    if seed < 0:
-        raise InputError(f"--seed {seed!r}; expected a non-negative integer.")
-    fmt = getattr(args, "format", "csv") or "csv"
-    if fmt not in ("csv", "uff58"):
-        raise InputError(f"--format {fmt!r}; expected csv or uff58.")
-    model = load_design(args.design)
-    bw = float(model.excitation.noise_bandwidth_hz)
-    meas = simulate(model, torque, rpm, dur, sample_rate_hz=fs, seed=seed, name=out.stem)
-    from .design import resolve_design_path
-
-    meas.design = resolve_design_path(args.design).resolve()
-    path = write_measurement(meas, out, data_format=fmt)
-    rms = np.sqrt(np.mean((meas.data - meas.data.mean(axis=0)) ** 2, axis=0))
-    lines = [
-        f"simulated {meas.unit_under_test}: {torque:g} N m, "
-        + (f"ramp {rpm[0]:g} -> {rpm[1]:g} rpm" if isinstance(rpm, tuple) else f"{rpm:g} rpm")
-        + f", {dur:g} s at {fs:g} Hz (seed {seed}, {meas.provenance['num_steps']} solver steps, "
-        f"{meas.provenance['settle_s']:.3f} s settling discarded)",
-    ]
-    if fs < 2 * bw:
-        lines.append(
-            f"note: the sample rate {fs:g} Hz is below twice the noise bandwidth {bw:g} Hz "
-            "(no anti-alias filter is applied)."
-        )
-    for c, m, s in zip(meas.channels, meas.data.mean(axis=0), rms, strict=True):
-        lines.append(f"  {c.name:<20} mean {m:10.4f} {c.unit}  rms fluctuation {s:.4g} {c.unit}")
-    lines.append(f"wrote {path}")
-    return "\n".join(lines)

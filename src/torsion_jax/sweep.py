@@ -909,6 +909,10 @@ def sweep(model, ranges: Sequence[ParamRange], samples: int, *, method: str = "l
 
         bar = Progress("sweep", total=samples, unit="design")
     stats = _Stats(columns)
+    run = _SweepRun(evaluator=evaluator, ranges=ranges, samples=samples, method=method, seed=seed, rpm=rpm,
+                    columns=columns, stats=stats, args=args, args_hash=args_hash, n_chunks=n_chunks,
+                    chunk_values=chunk_values, mesh=mesh, chunk_eff=chunk_eff, nd=nd, fmt=fmt, bar=bar, t0=t0,
+                    label=design_label or model.name)
     try:
         if out is None:
             parts = []
@@ -921,19 +925,44 @@ def sweep(model, ranges: Sequence[ParamRange], samples: int, *, method: str = "l
                     bar.update(len(vals))
             table = {k: np.concatenate([p[k] for p in parts]) for k in columns}
             elapsed = time.perf_counter() - t0
-            return table, _summary(evaluator, ranges, samples, method, seed, rpm, columns, stats, args_hash,
-                                   nd, elapsed, None, design_label or model.name)
-        out = Path(out)
-        return _sweep_to_dir(out, evaluator, ranges, samples, method, seed, rpm, columns, stats, args, args_hash,
-                             n_chunks, chunk_values, mesh, chunk_eff, nd, fmt, bar, t0, design_label or model.name)
+            return table, _summary(run, elapsed, None)
+        return _sweep_to_dir(Path(out), run)
     finally:
         if bar is not None:
             bar.close()
 
 
-def _sweep_to_dir(out, evaluator, ranges, samples, method, seed, rpm, columns, stats, args, args_hash, n_chunks,
-                  chunk_values, mesh, chunk_eff, nd, fmt, bar, t0, label):
+@dataclasses.dataclass
+class _SweepRun:
+    """One sweep's settings and running state, shared by the in-memory and the folder paths of `sweep`."""
+
+    evaluator: Any
+    ranges: Any
+    samples: int
+    method: str
+    seed: int
+    rpm: tuple[float, float]
+    columns: list[str]
+    stats: Any
+    args: dict
+    args_hash: str
+    n_chunks: int
+    chunk_values: Callable
+    mesh: Any
+    chunk_eff: int
+    nd: int
+    fmt: str
+    bar: Any
+    t0: float
+    label: str
+
+
+def _sweep_to_dir(out: Path, run: _SweepRun):
+    """The sweep into the folder `out`: chunk files, resumable from its manifest, then the table and summary."""
     from .outputs import to_json, write_text_atomic
+
+    stats, args, args_hash, n_chunks, fmt, bar = run.stats, run.args, run.args_hash, run.n_chunks, run.fmt, run.bar
+    samples, chunk_eff = run.samples, run.chunk_eff
 
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: '{out}' exists and is not a folder; expected an output folder.")
@@ -976,16 +1005,15 @@ def _sweep_to_dir(out, evaluator, ranges, samples, method, seed, rpm, columns, s
             if bar is not None:
                 bar.update(min(samples, (c + 1) * chunk_eff) - c * chunk_eff)
             continue
-        vals = chunk_values(c)
-        cols = evaluate_sharded(evaluator, vals, mesh, pad_to=chunk_eff)
+        vals = run.chunk_values(c)
+        cols = evaluate_sharded(run.evaluator, vals, run.mesh, pad_to=chunk_eff)
         stats.update(cols)
         if lead:
             _write_chunk(cols, paths[c], fmt)
         if bar is not None:
             bar.update(len(vals))
-    elapsed = time.perf_counter() - t0
-    summary = _summary(evaluator, ranges, samples, method, seed, rpm, columns, stats, args_hash, nd, elapsed,
-                       table_path.name, label)
+    elapsed = time.perf_counter() - run.t0
+    summary = _summary(run, elapsed, table_path.name)
     summary["resumed_chunks"] = resumed
     if lead:
         _concat_chunks(paths, table_path, fmt)
@@ -1061,17 +1089,18 @@ class _Stats:
                 for k in self.columns if k in self.sum and not k.startswith("dlnf")}
 
 
-def _summary(ev: DesignEvaluator, ranges, samples, method, seed, rpm, columns, stats, args_hash, nd, elapsed,
-             table_name, label):
+def _summary(run: _SweepRun, elapsed: float, table_name: str | None) -> dict:
+    """summary.json of a finished sweep (docs/sweeps.md)."""
+    ev, stats, rpm = run.evaluator, run.stats, run.rpm
     return {
         "schema": SCHEMA,
-        "design": label,
-        "designs": int(samples),
-        "columns": columns,
+        "design": run.label,
+        "designs": int(run.samples),
+        "columns": run.columns,
         "table": table_name,
-        "parameters": [r.to_dict() for r in ranges],
-        "method": method,
-        "seed": seed,
+        "parameters": [r.to_dict() for r in run.ranges],
+        "method": run.method,
+        "seed": run.seed,
         "rpm_range": list(rpm),
         "orders": [{"name": o.name, "order": o.order, "family": o.family} for o in ev.orders],
         "nominal_frequencies_hz": ev.nominal_hz.tolist(),
@@ -1080,36 +1109,11 @@ def _summary(ev: DesignEvaluator, ranges, samples, method, seed, rpm, columns, s
         "fraction_with_crossings": stats.crossing / max(stats.n, 1),
         "best_design": stats.best,
         "statistics": stats.as_dict(),
-        "devices": int(nd),
+        "devices": int(run.nd),
         "processes": int(jax.process_count()),
         "elapsed_s": elapsed,
-        "args_hash": args_hash,
+        "args_hash": run.args_hash,
     }
-
-
-def run_sweep(args) -> str:
-    """`torsion-jax sweep` (docs/formats.md): validate, sweep chunk by chunk with a progress bar, write DIR."""
-    from .design import load_design
-
-    maybe_initialize_distributed()
-    model = load_design(args.design)
-    ranges = parse_param_ranges(args.param, model)
-    rpm = parse_rpm(getattr(args, "rpm", None), model)
-    ops = parse_operating_points(getattr(args, "op", None))
-    show = getattr(args, "progress", None)
-    show = True if show is None else show
-    path, s = sweep(model, ranges, int(args.samples), method=args.method, seed=int(args.seed), rpm=rpm,
-                    chunk=int(args.chunk), out=args.out, operating_points=ops, progress=show)
-    best = s.get("best_design") or {}
-    lines = [
-        f"{s['design']}: {s['designs']} designs ({s['method']}) over {', '.join(r.name for r in ranges)}, "
-        f"rotor speed {rpm[0]:.0f}-{rpm[1]:.0f} rpm, {s['devices']} device(s)",
-        f"  designs with a Campbell crossing: {100 * s['fraction_with_crossings']:.1f} %",
-        f"  best min_margin_pct {best.get('min_margin_pct', float('nan')):.2f} at "
-        + ", ".join(f"{r.name}={best.get(r.name, float('nan')):.4g}" for r in ranges),
-        f"  wrote {Path(args.out) / str(s['table'])} and {Path(args.out) / 'summary.json'}",
-    ]
-    return "\n".join(lines)
 
 
 # --- design changes that buy margin -----------------------------------------------------------------------------------

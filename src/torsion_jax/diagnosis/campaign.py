@@ -124,7 +124,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
     P_all = np.stack(Ps, axis=1)
     sel = (f_all >= lo) & (f_all <= hi)
     floor0 = _mc.estimate_floor(P_all[sel], k_eff)
-    _mc.check_informative(str(meas.path or meas.name), meas.name, names, qs, P_all[sel], floor0, f_all[sel])
+    _mc.check_informative(str(meas.path or meas.name), meas.name, names, qs, P=P_all[sel], floor=floor0, f=f_all[sel])
     w1 = mean_rotor_speed(meas, model)
     run = RunData(
         freqs=jnp.asarray(f_all[sel]),

@@ -189,12 +189,12 @@ def scaled_model(model, theta: Theta):
     J = inertia_vector(model) * jnp.exp(theta.log_inertia)
     c = stiffness_vector(model) * jnp.exp(theta.log_stiffness)
     d = damping_vector(model) * jnp.exp(theta.log_damping)
-    drive = model.drive if hasattr(model, "drive") else model
+    drive = model.drive
     new = (type(drive.inertia)(**{n: J[i] for i, n in enumerate(DOFS)}),
            type(drive.stiffness)(**{n: c[i] for i, n in enumerate(ELEMENTS)}),
            type(drive.damping)(**{n: d[i] for i, n in enumerate(ELEMENTS)}))
     drive = eqx.tree_at(lambda m: (m.inertia, m.stiffness, m.damping), drive, new)
-    return eqx.tree_at(lambda m: m.drive, model, drive) if hasattr(model, "drive") else drive
+    return model.with_drive(drive)
 
 
 def extension(theta: Theta, ctx: Context) -> fr.Extension:

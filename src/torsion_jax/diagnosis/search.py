@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -148,8 +149,8 @@ def _held_out_residuals(z, prob: lk.Problem):
     return out
 
 
-def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, form: str = "wald", *,
-                  prob_c_A=None, prob_c_B=None, return_residuals: bool = False):
+def hac_statistic(z_cur: tuple, z_c: tuple, prob, weights: tuple, n_params: int, form: str = "wald", *,
+                  prob_c: tuple | None = None, return_residuals: bool = False):
     """Diebold–Mariano test of equal held-out predictive loss, with a Newey–West (Bartlett) long-run variance.
 
     r_k = ℓ_current,k − ℓ_candidate,k per held-out bin (fold B bins scored by the fold-A fits and vice versa), in
@@ -169,10 +170,17 @@ def hac_statistic(z_cur_A, z_cur_B, z_c_A, z_c_B, prob, WA, WB, n_params: int, f
     reference-bench calibration units those reach z ≤ 3.6 and the true causes z ≥ 4.8. Both forms are recorded in
     each finding's evidence.
 
+    **Arguments:** `z_cur`, `z_c`: the (fold-A, fold-B) fits of the current model and of the candidate; `weights`:
+    the (fold-A, fold-B) bin weights; `prob_c`: a simulated candidate's (fold-A, fold-B) problems (its per-bin
+    factors change the problem instead of z; default: `prob`).
+
     **Returns:** (z statistic, held-out gain Σ r [nats]); with `return_residuals` also the held-out residuals
     `(e_current, e_candidate, ψ₁)` per run (for `local_evidence`).
     """
     from scipy.special import polygamma
+
+    (z_cur_A, z_cur_B), (z_c_A, z_c_B), (WA, WB) = z_cur, z_c, weights
+    prob_c_A, prob_c_B = (None, None) if prob_c is None else prob_c
 
     # fold-A bins are scored by the fold-B fits and vice versa
     e_cur_A, e_cur_B = _held_out_residuals(z_cur_B, prob), _held_out_residuals(z_cur_A, prob)
@@ -340,12 +348,32 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
     return {}
 
 
-def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, WB, W_all, cur_held, mis_cur,
-                        c_bins, m_tests, accepted_keys, step, say, sim_cache) -> list[Finding]:
+@dataclass(frozen=True)
+class _Step:
+    """The current model of one step of the search: its whole-campaign and fold fits, the fold weights, its held-out
+    likelihood and misfit, and how many candidates the step tests (the Bonferroni count)."""
+
+    step: int
+    z_cur: Any
+    z_cur_A: Any
+    z_cur_B: Any
+    WA: Any
+    WB: Any
+    W_all: Any
+    cur_held: float
+    mis_cur: float
+    m_tests: int
+
+
+def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepted_keys, say,
+                        sim_cache) -> list[Finding]:
     """Measure the gear-backlash candidate of each mesh with the transient simulator (`diagnosis.simulated`), with
     the same held-out test as the other candidates: the clearance is chosen on one fold of bins (at the current
     model's fold fit) and scored on the other. Meshes whose teeth cannot lose contact in any run are skipped."""
     from . import parameters as dp
+
+    step, z_cur, z_cur_A, z_cur_B = st.step, st.z_cur, st.z_cur_A, st.z_cur_B
+    WA, WB, W_all, cur_held, mis_cur, m_tests = st.WA, st.WB, st.W_all, st.cur_held, st.mis_cur, st.m_tests
 
     out: list[Finding] = []
     meshes = [m for m in dp.MESHES if ("gear_backlash", m) not in accepted_keys]
@@ -396,8 +424,8 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
         cand_held = float(_eval(pA, [z_cur_A], WB)[0]) + float(_eval(pB, [z_cur_B], WA)[0])
         phi = 0.5 * (_dispersion(z_cur_A, pA, WB) + _dispersion(z_cur_B, pB, WA))
         lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
-        (z_dem, _), res = hac_statistic(z_cur_A, z_cur_B, z_cur_A, z_cur_B, prob, WA, WB, 1, "demeaned",
-                                        prob_c_A=pA, prob_c_B=pB, return_residuals=True)
+        (z_dem, _), res = hac_statistic((z_cur_A, z_cur_B), (z_cur_A, z_cur_B), prob, (WA, WB), 1, "demeaned",
+                                        prob_c=(pA, pB), return_residuals=True)
         zdm = float(dm_statistic(*res, 1, DM_FORM)[0])
         loc = local_evidence(*res, 1)
         mis_c = 0.5 * (lk.misfit_db(z_cur_A, pA, WB) + lk.misfit_db(z_cur_B, pB, WA))
@@ -420,6 +448,83 @@ def _simulated_findings(prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, 
         say(f"step {step}: gear_backlash {mesh} (simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} "
             f"(threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f}); {sim.seconds:.0f} s simulated")
     return out
+
+
+def _screen(prob, cands, z_cur, W_all):
+    """The in-sample profile of every candidate on its start grid (forward evaluations only). **Returns:**
+    ({candidate: best start}, {candidate: its negative log-likelihood}, the current model's, number of starts)."""
+    starts, owner = [], []
+    for ci, c in enumerate(cands):
+        for st in c.starts:
+            starts.append(_start_vector(z_cur, c, st))
+            owner.append(ci)
+    vals = _eval(prob, starts + [z_cur], W_all)
+    nll_cur = float(vals[-1])
+    vals = vals[:-1]
+    owner = np.asarray(owner)
+    best_start, best_val = {}, {}
+    for ci in range(len(cands)):
+        sel = np.where(owner == ci)[0]
+        v = vals[sel]
+        v = np.where(np.isfinite(v), v, np.inf)
+        j = sel[int(np.argmin(v))]
+        best_start[ci] = starts[j]
+        best_val[ci] = float(vals[j])
+    return best_start, best_val, nll_cur, len(starts)
+
+
+def _shortlist(cands, best_val, nll_cur) -> list[int]:
+    """The candidates to cross-validate: those that lower the likelihood at a start, best first, at most
+    `N_SHORTLIST`; the best candidate of each cause first, so one cause cannot crowd out the others."""
+    order = sorted(range(len(cands)), key=lambda ci: best_val[ci] - nll_cur)
+    short, seen = [], set()
+    for ci in order:
+        if cands[ci].cause not in seen and best_val[ci] < nll_cur:
+            short.append(ci)
+            seen.add(cands[ci].cause)
+    for ci in order:
+        if len(short) >= N_SHORTLIST:
+            break
+        if ci not in short and best_val[ci] < nll_cur:
+            short.append(ci)
+    return short[:N_SHORTLIST]
+
+
+def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _Step, *, c_bins: float,
+                       design_model) -> tuple[Finding, str]:
+    """The held-out test of one candidate from its (fold-A, fold-B) fits `z_c` and held-out score `cand_held`,
+    against the current model of the step `st`. **Returns:** (the finding, its line for the log)."""
+    WA, WB, mis_cur, m_tests = st.WA, st.WB, st.mis_cur, st.m_tests
+    ctx = prob.ctx
+    phi = 0.5 * (_dispersion(z_c[0], prob, WB) + _dispersion(z_c[1], prob, WA))
+    lam = 2.0 * (st.cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
+    (z_dem, _), res = hac_statistic((st.z_cur_A, st.z_cur_B), z_c, prob, (WA, WB), c.n_params, "demeaned",
+                                    return_residuals=True)
+    zdm = float(dm_statistic(*res, c.n_params, DM_FORM)[0])
+    loc = local_evidence(*res, c.n_params)
+    thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
+    thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / m_tests))
+    mis_c = 0.5 * (lk.misfit_db(z_c[0], prob, WB) + lk.misfit_db(z_c[1], prob, WA))
+    gain = mis_cur - mis_c
+    # the parameters of a candidate that is not accepted: the mean of its two fold fits
+    z_full = 0.5 * (z_c[0] + z_c[1])
+    L = lk.layout(len(ctx.emag), ctx.floor_shape)
+    f = Finding(
+        cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(lam), threshold=thr,
+        n_params=c.n_params, significant=bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB), z=z_full,
+        step=st.step, parameters=parameters_of(c, z_full, L, design_model, ctx.emag),
+        evidence=(
+            f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
+            f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
+            f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}/{m_tests}, "
+            f"{DM_FORM} form; demeaned form z = {z_dem:.1f}); "
+            + _local_text(loc)
+        ),
+        local=loc, dm_z=float(zdm),
+    )
+    line = (f"gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} "
+            f"(demeaned {z_dem:.2f}); {_local_text(loc)}")
+    return f, line
 
 
 def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, log=None, infos=None) -> SearchResult:
@@ -461,38 +566,10 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         cands = build_candidates(n_emag, ctx.emag, accepted=accepted_keys, z_current=z_cur)
         # --- screening: the in-sample profile on each candidate's start grid (forward evaluations only)
         t0 = time.time()
-        starts, owner = [], []
-        for ci, c in enumerate(cands):
-            for st in c.starts:
-                starts.append(_start_vector(z_cur, c, st))
-                owner.append(ci)
-        vals = _eval(prob, starts + [z_cur], W_all)
-        nll_cur = float(vals[-1])
-        vals = vals[:-1]
-        owner = np.asarray(owner)
-        best_start, best_val = {}, {}
-        for ci in range(len(cands)):
-            sel = np.where(owner == ci)[0]
-            v = vals[sel]
-            v = np.where(np.isfinite(v), v, np.inf)
-            j = sel[int(np.argmin(v))]
-            best_start[ci] = starts[j]
-            best_val[ci] = float(vals[j])
+        best_start, best_val, nll_cur, n_starts = _screen(prob, cands, z_cur, W_all)
         timing[f"step{step}_screen"] = time.time() - t0
-        say(f"step {step}: screened {len(starts)} starts of {len(cands)} candidates in {timing[f'step{step}_screen']:.1f} s")
-        order = sorted(range(len(cands)), key=lambda ci: best_val[ci] - nll_cur)
-        # keep the best candidate of each cause in the shortlist first, so one cause cannot crowd out the others
-        short, seen = [], set()
-        for ci in order:
-            if cands[ci].cause not in seen and best_val[ci] < nll_cur:
-                short.append(ci)
-                seen.add(cands[ci].cause)
-        for ci in order:
-            if len(short) >= N_SHORTLIST:
-                break
-            if ci not in short and best_val[ci] < nll_cur:
-                short.append(ci)
-        short = short[:N_SHORTLIST]
+        say(f"step {step}: screened {n_starts} starts of {len(cands)} candidates in {timing[f'step{step}_screen']:.1f} s")
+        short = _shortlist(cands, best_val, nll_cur)
         if progress:
             progress(f"step {step}: {len(cands)} candidates screened, {len(short)} cross-validated")
         if not short:
@@ -525,45 +602,20 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         held = _eval_w(prob, Zs, Ws)
         cur_held = held[-2] + held[-1]
         mis_cur = 0.5 * (lk.misfit_db(z_cur_A, prob, WB) + lk.misfit_db(z_cur_B, prob, WA))
-        m_tests = len(short)
+        st = _Step(step=step, z_cur=z_cur, z_cur_A=z_cur_A, z_cur_B=z_cur_B, WA=WA, WB=WB, W_all=W_all,
+                   cur_held=cur_held, mis_cur=mis_cur, m_tests=len(short))
         step_findings = []
         for k, ci in enumerate(short):
-            c = cands[ci]
-            cand_held = held[2 * k] + held[2 * k + 1]
-            phi = 0.5 * (_dispersion(zf[2 * k], prob, WB) + _dispersion(zf[2 * k + 1], prob, WA))
-            lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
-            (z_dem, _), res = hac_statistic(z_cur_A, z_cur_B, zf[2 * k], zf[2 * k + 1], prob, WA, WB, c.n_params,
-                                            "demeaned", return_residuals=True)
-            zdm = float(dm_statistic(*res, c.n_params, DM_FORM)[0])
-            loc = local_evidence(*res, c.n_params)
-            zstat = lam
-            thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
-            thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / m_tests))
-            mis_c = 0.5 * (lk.misfit_db(zf[2 * k], prob, WB) + lk.misfit_db(zf[2 * k + 1], prob, WA))
-            gain = mis_cur - mis_c
-            # the parameters of a candidate that is not accepted: the mean of its two fold fits
-            z_full = 0.5 * (zf[2 * k] + zf[2 * k + 1])
-            f = Finding(
-                cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(zstat), threshold=thr,
-                n_params=c.n_params, significant=bool(zstat > thr and zdm > thr_dm and gain >= MIN_GAIN_DB), z=z_full, step=step,
-                parameters=parameters_of(c, z_full, L, design_model, ctx.emag),
-                evidence=(
-                    f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
-                    f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
-                    f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}/{m_tests}, {DM_FORM} form; demeaned form z = {z_dem:.1f}); "
-                    + _local_text(loc)
-                ),
-                local=loc, dm_z=float(zdm),
-            )
+            f, line = _candidate_finding(prob, cands[ci], (zf[2 * k], zf[2 * k + 1]), held[2 * k] + held[2 * k + 1],
+                                         st, c_bins=c_bins, design_model=design_model)
             step_findings.append(f)
-            say(f"step {step}: {c.cause} {c.location}: gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f}); {_local_text(loc)}")
+            say(f"step {step}: {f.cause} {f.location}: {line}")
         timing[f"step{step}_crossval"] = time.time() - t0
         # --- simulated candidates (gear backlash): the clearance changes the transient, not z
         if infos is not None:
             t0 = time.time()
-            step_findings += _simulated_findings(
-                prob, design_model, infos, z_cur, z_cur_A, z_cur_B, WA, WB, W_all, cur_held, mis_cur, c_bins, m_tests,
-                accepted_keys, step, say, sim_cache)
+            step_findings += _simulated_findings(prob, design_model, infos, st, c_bins=c_bins,
+                                                 accepted_keys=accepted_keys, say=say, sim_cache=sim_cache)
             timing[f"step{step}_simulated"] = time.time() - t0
         findings += step_findings
         sig = [f for f in step_findings if f.significant]

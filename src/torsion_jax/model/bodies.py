@@ -142,7 +142,7 @@ def _default_mounts(lo, hi) -> np.ndarray:
     return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
 
 
-def _finish(nodes, K, M, seat_nodes, mount_nodes, seat_mass, E, rho, kind, elements) -> FEBody:
+def _finish(nodes, K, M, *, seat_nodes, mount_nodes, seat_mass, E, rho, kind, elements) -> FEBody:
     for s in seat_nodes.values():
         M[3 * s, 3 * s] += seat_mass
         M[3 * s + 1, 3 * s + 1] += seat_mass
@@ -209,8 +209,8 @@ def housing_fe(
     nodes = np.array(nodes)
     K, M = _assemble(nodes, members, youngs_modulus, density)
     mount_nodes = _mount_nodes(wall, _default_mounts(lo, hi) if mounts is None else mounts, "wall")
-    return _finish(nodes, K, M, seat_nodes, mount_nodes, seat_mass, youngs_modulus, density, "housing",
-                   [(a, b) for a, b, _, _ in members])
+    return _finish(nodes, K, M, seat_nodes=seat_nodes, mount_nodes=mount_nodes, seat_mass=seat_mass,
+                   E=youngs_modulus, rho=density, kind="housing", elements=[(a, b) for a, b, _, _ in members])
 
 
 def test_rig_fe(
@@ -266,8 +266,8 @@ def test_rig_fe(
     nodes = np.array(nodes)
     K, M = _assemble(nodes, members, youngs_modulus, density)
     mount_nodes = _mount_nodes(grid, _default_mounts(lo, hi) if mounts is None else mounts, "plate")
-    return _finish(nodes, K, M, seat_nodes, mount_nodes, seat_mass, youngs_modulus, density, "test_rig",
-                   [(a, b) for a, b, _, _ in members])
+    return _finish(nodes, K, M, seat_nodes=seat_nodes, mount_nodes=mount_nodes, seat_mass=seat_mass,
+                   E=youngs_modulus, rho=density, kind="test_rig", elements=[(a, b) for a, b, _, _ in members])
 
 
 BODY_BUILDERS = {"housing": housing_fe, "test_rig": test_rig_fe}

@@ -36,6 +36,9 @@ from jaxtyping import Array, Float
 
 from ..errors import InputError
 from ..names import DOFS, ELEMENTS
+from . import chain, elements
+from .base import AbstractDriveModel
+from .elements import static_element_loads  # noqa: F401 - public here too (the chain's torque balance)
 
 # (driving DOF, driven DOF, radius key of the driving DOF or None, radius key of the driven DOF or None)
 ELEMENT_TOPOLOGY: tuple[tuple[int, int, str | None, str | None], ...] = (
@@ -144,7 +147,7 @@ class TestBench(eqx.Module):
     freewheel_locked: bool = eqx.field(static=True, default=True)
 
 
-class DriveUnit(eqx.Module):
+class DriveUnit(AbstractDriveModel):
     """The 8-DOF torsional drive unit: parameters as float64 arrays, topology static.
 
     Optional extensions (`backlash`, `mesh_variation`, `freewheel_law`, `torque_ripple`) are `None` when the design
@@ -170,6 +173,74 @@ class DriveUnit(eqx.Module):
     @property
     def n_dof(self) -> int:
         return len(DOFS)
+
+    # -- AbstractDriveModel -----------------------------------------------------------------------------------------
+    def dof_names(self) -> tuple[str, ...]:
+        return DOFS
+
+    def output_dof_index(self, name: str) -> int:
+        if name not in DOFS:
+            raise ValueError(f"unknown DOF {name!r}; expected one of {', '.join(DOFS)}")
+        return DOFS.index(name)
+
+    def element_names(self) -> tuple[str, ...]:
+        return ELEMENTS
+
+    @property
+    def n_rigid(self) -> int:
+        return 1
+
+    @property
+    def drive(self) -> DriveUnit:
+        return self
+
+    def with_drive(self, drive) -> DriveUnit:
+        return drive
+
+    def matrices(self):
+        return mass_matrix(self), stiffness_matrix(self), damping_matrix(self)
+
+    def has_nonlinear_sections(self) -> bool:
+        """Whether a `[backlash]`, `[mesh_variation]` or `[freewheel_law]` section makes the tangent load dependent."""
+        return any(getattr(self, f) is not None for f in ("backlash", "mesh_variation", "freewheel_law"))
+
+    def linearized(self, motor_torque_Nm):
+        """M, and C_t = Gᵀ diag(∂F/∂δ) G, D_t = Gᵀ diag(∂F/∂δ̇) G at the static deflections (the zero-load C, D
+        without nonlinear sections)."""
+        if not self.has_nonlinear_sections():
+            return self.matrices()
+        G = coupling_matrix(self)
+        k_t, d_t = elements.element_tangents(self, motor_torque_Nm)
+        return jnp.diag(jnp.diag(mass_matrix(self))), G.T @ (k_t[:, None] * G), G.T @ (d_t[:, None] * G)
+
+    def element_energies(self, V):
+        """2·U_e = k_e (g_eᵀ v)² of each element for shapes V (8, m) → (7, m)."""
+        return stiffness_vector(self)[:, None] * (coupling_matrix(self) @ V) ** 2
+
+    def coupling_vector(self, element: str):
+        return coupling_matrix(self)[ELEMENTS.index(element)]
+
+    def mass_is_diagonal(self) -> bool:
+        return True
+
+    def rigid_mode(self):
+        return rigid_mode(self)
+
+    def gear_ratio(self):
+        return gear_ratio(self)
+
+    def static_equilibrium(self, motor_torque_Nm):
+        return chain.static_equilibrium(self, jnp.asarray(motor_torque_Nm, dtype=jnp.float64))
+
+    def start_velocity(self, q0, rotor_speed):
+        """The rigid rotation with every element rate zero, the transmission-error rate at q0 included."""
+        return chain.rigid_rotation(self, q0, rotor_speed)
+
+    def internal_forces(self, t, q, qd, ctx=None):
+        return chain.forces(self, t, q, qd, getattr(ctx, "fw_slopes", None), getattr(ctx, "mv_means", None))
+
+    def mesh_variation_means(self):
+        return elements.mesh_variation_means(self) if self.mesh_variation is not None else None
 
 
 # --- parameter access by `section.key` -------------------------------------------------------------------------------
@@ -367,54 +438,29 @@ def force_vector(motor_torque, load_torque) -> Float[Array, " 8"]:
     return f.at[0].set(motor_torque).at[7].set(load_torque)
 
 
-def static_element_loads(model: DriveUnit, motor_torque) -> Float[Array, " 7"]:
-    """Mean element loads transmitted at steady state under motor torque T_in: torque [N m] in shafts and the
-    freewheel, force [N] along the line of action in meshes and chain."""
-    r = model.radius
-    t1 = motor_torque
-    f1 = t1 / r.pinion1
-    t2 = f1 * r.wheel1
-    f2 = t2 / r.pinion2
-    t3 = f2 * r.wheel2
-    fc = t3 / r.chainring
-    return jnp.stack([t1, f1, t2, f2, t3, t3, fc])
-
-
-# --- the model protocol ----------------------------------------------------------------------------------------------
-# Every model (the 8-DOF DriveUnit and the extended eMBD model) offers these functions, so modes, sensitivities,
-# frequency responses, fits and sweeps work on either. `model_matrices` is the entry point used by the analyses.
+# --- the model interface as functions ----------------------------------------------------------------------------
+# Every model implements `AbstractDriveModel` (model/base.py); these keep the analyses' call sites short.
 
 
 def element_names(model) -> tuple[str, ...]:
     """Names of the elements whose strain energy `element_energies` reports."""
-    if hasattr(model, "element_names"):
-        return model.element_names()
-    return ELEMENTS
+    return model.element_names()
 
 
 def model_matrices(model):
     """(M, C, D) of the model at zero load [SI], the load damping excluded."""
-    if hasattr(model, "matrices"):
-        return model.matrices()
-    return mass_matrix(model), stiffness_matrix(model), damping_matrix(model)
+    return model.matrices()
 
 
 def element_energies(model, v):
-    """Strain energy 2·U_e = k_e (g_eᵀ v)² of each element for mode shapes `v` of shape (N, m) → (E, m)."""
-    if hasattr(model, "element_energies"):
-        return model.element_energies(v)
-    G = coupling_matrix(model)
-    return stiffness_vector(model)[:, None] * (G @ v) ** 2
+    """Twice the strain energy of each element in the mode shapes `v` (N, m) → (E, m)."""
+    return model.element_energies(v)
 
 
 def n_rigid_modes(model) -> int:
     """Number of rigid-body modes (static: 1 for the free torsional chain)."""
-    if hasattr(model, "n_rigid"):
-        return model.n_rigid
-    return 1
+    return model.n_rigid
 
 
 def dof_names(model) -> tuple[str, ...]:
-    if hasattr(model, "dof_names"):
-        return model.dof_names()
-    return DOFS
+    return model.dof_names()

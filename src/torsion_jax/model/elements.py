@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..errors import InputError
-from .drive_unit import ELEMENTS, static_element_loads
+from ..names import ELEMENTS
 
 _f64 = dict(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
 _f64_opt = dict(converter=lambda x: None if x is None else jnp.asarray(x, dtype=jnp.float64))
@@ -494,6 +494,19 @@ def cycle_angles(model, mesh: str):
     return jnp.arange(N_CYCLE, dtype=jnp.float64) * (2.0 * math.pi / z / N_CYCLE)
 
 
+def static_element_loads(model, motor_torque) -> Float[Array, " 7"]:
+    """Mean element loads transmitted at steady state under motor torque T_in: torque [N m] in shafts and the
+    freewheel, force [N] along the line of action in meshes and chain."""
+    r = model.radius
+    t1 = motor_torque
+    f1 = t1 / r.pinion1
+    t2 = f1 * r.wheel1
+    f2 = t2 / r.pinion2
+    t3 = f2 * r.wheel2
+    fc = t3 / r.chainring
+    return jnp.stack([t1, f1, t2, f2, t3, t3, fc])
+
+
 def static_deflections(model, motor_torque_Nm) -> Float[Array, " 7"]:
     """Static deflection of each element under the mean motor torque [rad or m], element order.
 
@@ -646,10 +659,8 @@ def _parse_freewheel_law(table: dict, ctx, model) -> tuple[str, Any]:
     ctx.check_keys(table, "freewheel_law", req, opt + common + ("law",))
     kw: dict[str, Any] = {}
     if "overrun_stiffness_rel" in table:
-        v = ctx.number(table, "freewheel_law", "overrun_stiffness_rel", nonneg=True)
-        if v >= 1.0:
-            raise ctx.fail("freewheel_law.overrun_stiffness_rel", v, "a relative overrun stiffness in [0, 1)")
-        kw["overrun_stiffness_rel"] = v
+        kw["overrun_stiffness_rel"] = ctx.number(table, "freewheel_law", "overrun_stiffness_rel", nonneg=True,
+                                                 below=1.0, expected="a relative overrun stiffness in [0, 1)")
     if "smoothing_rad" in table:
         kw["smoothing_rad"] = ctx.number(table, "freewheel_law", "smoothing_rad", positive=True)
     if kind == "table":

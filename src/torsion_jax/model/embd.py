@@ -44,6 +44,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..errors import InputError
+from . import elements, excitation
+from .base import AbstractDriveModel
 from .drive_unit import (
     DOFS,
     ELEMENT_TOPOLOGY,
@@ -397,7 +399,7 @@ class _Layout:
         self.dof_group = {DOFS[i]: col[find(i)] for i in range(8)}
 
 
-class ExtendedDriveUnit(eqx.Module):
+class ExtendedDriveUnit(AbstractDriveModel):
     """The torsional drive unit with gear-centre lateral DOFs, bearings and a flexible seat structure.
 
     **Fields:**
@@ -406,9 +408,8 @@ class ExtendedDriveUnit(eqx.Module):
     - `housing`, `test_rig`: `Structure` or None; the one named by `bearings.seats` carries the seats.
     - `rigid_elements`: torsional elements treated as rigid (static; the model ladder's variants A, B).
 
-    Implements the model protocol (`matrices`, `element_energies`, `element_names`, `dof_names`, `n_rigid`) and the
-    transient hook of docs/ARCHITECTURE.md (`internal_forces`, `output_dof_index`, `mass_is_diagonal`,
-    `rigid_mode`, `static_equilibrium`).
+    Implements `AbstractDriveModel` (model/base.py): the linear matrices in reduced coordinates, the element energies,
+    and the transient's `internal_forces`, `static_equilibrium` and start state.
     """
 
     drive: Any
@@ -541,10 +542,8 @@ class ExtendedDriveUnit(eqx.Module):
         same) and the bearing tangents `bearing_tangent` at the static bearing loads. Load damping excluded."""
         ek = ed = None
         drv = self.drive
-        if any(getattr(drv, f, None) is not None for f in ("backlash", "mesh_variation", "freewheel_law")):
-            from .elements import element_tangents
-
-            ek, ed = element_tangents(drv, motor_torque_Nm)
+        if drv.has_nonlinear_sections():
+            ek, ed = elements.element_tangents(drv, motor_torque_Nm)
         bk = None
         if self.bearings is not None and self.bearings.stiffening:
             loads = self.static_bearing_loads(motor_torque_Nm)
@@ -568,7 +567,7 @@ class ExtendedDriveUnit(eqx.Module):
     def full_dof_names(self) -> tuple[str, ...]:
         return tuple(self._layout().names)
 
-    # -- the model protocol -----------------------------------------------------------------------------------------
+    # -- AbstractDriveModel -----------------------------------------------------------------------------------------
     def dof_names(self) -> tuple[str, ...]:
         return self._layout().reduced_names
 
@@ -616,6 +615,17 @@ class ExtendedDriveUnit(eqx.Module):
     def mass_is_diagonal(self) -> bool:
         return self.structure is None
 
+    def with_drive(self, drive) -> ExtendedDriveUnit:
+        return eqx.tree_at(lambda m: m.drive, self, drive)
+
+    def gear_ratio(self):
+        """Rotor speed over sprocket speed, from the rigid rotation of the reduced coordinates."""
+        return 1.0 / self.rigid_mode()[self.output_dof_index("sprocket")]
+
+    def start_velocity(self, q0, rotor_speed):
+        """ω1 · rigid_mode (lateral and structure DOFs at rest)."""
+        return rotor_speed * self.rigid_mode()
+
     def rigid_mode(self):
         """Rigid rotation (N,): each coordinate's rate per unit rotor speed (lateral and structure DOFs 0)."""
         L = self._layout()
@@ -629,8 +639,6 @@ class ExtendedDriveUnit(eqx.Module):
     def internal_forces(self, t, q, qd, ctx=None):
         """Generalised internal forces (N,) in reduced coordinates: −(element restoring forces), with the element laws
         of `model/elements.py` on the extended deflections δ = hᵀz − e(φ_p) and the bearing law `bearing_force`."""
-        from . import elements, excitation
-
         L = self._layout()
         T = jnp.asarray(L.T)
         z = T @ q
@@ -802,10 +810,8 @@ def _parse_bearings(table: dict, ctx, model):
     if "clearance" in table:
         out["clearance"] = ctx.number(table, "bearings", "clearance", nonneg=True)
     if "stiffening_exponent" in table:
-        n = ctx.number(table, "bearings", "stiffening_exponent", nonneg=True)
-        if n >= 1.0:
-            raise ctx.fail("bearings.stiffening_exponent", n, "a number in [0, 1) (1/3 for ball bearings)")
-        out["stiffening_exponent"] = n
+        out["stiffening_exponent"] = ctx.number(table, "bearings", "stiffening_exponent", nonneg=True, below=1.0,
+                                                expected="a number in [0, 1) (1/3 for ball bearings)")
     if "reference_load" in table:
         out["reference_load"] = ctx.number(table, "bearings", "reference_load", positive=True)
     _sections(ctx)["bearings"] = (out, static)
@@ -886,7 +892,7 @@ def bearing_compliance_model(model, stage: str, stiffness: float | None = None, 
     """
     if stage not in STAGES:
         raise ValueError(f"stage {stage!r}; expected one of {STAGES}")
-    drive = model.drive if isinstance(model, ExtendedDriveUnit) else model
+    drive = model.drive
     other = tuple(g for g in GEARS if GEAR_STAGE[g] != stage)
     if isinstance(model, ExtendedDriveUnit) and model.bearings is not None:
         b = dataclasses.replace(model.bearings, rigid=tuple(sorted(set(other))), seats="ground", directions=directions)

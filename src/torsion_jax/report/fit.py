@@ -1,6 +1,6 @@
 """Plots of a fit: measured / design-model / fitted-model PSD per run and channel (matplotlib, Agg).
 
-Imported lazily by `fit.run_fit`; the library's import path never loads matplotlib.
+Imported lazily by `commands.fit.run_fit`; the library's import path never loads matplotlib.
 """
 
 from __future__ import annotations

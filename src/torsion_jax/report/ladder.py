@@ -1,5 +1,5 @@
 """PNG figures of the model ladder (paper Figures 23–24): every variant's spectrum against the measurement, and the
-last step against the measurement per channel. matplotlib (Agg), imported lazily by `ladder.run_ladder`."""
+last step against the measurement per channel. matplotlib (Agg), imported lazily by `commands.ladder.run_ladder`."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """PNG figures of the spectrum command: PSD overlays, Campbell diagrams, order spectra (matplotlib, Agg).
 
-Imported lazily by `spectra.run_spectrum`; nothing else in the library imports matplotlib.
+Imported lazily by `commands.spectrum.run_spectrum`; nothing else in the library imports matplotlib.
 """
 
 from __future__ import annotations

@@ -1,0 +1,95 @@
+"""`AbstractDriveModel`: the interface every drive-unit model implements.
+
+Modes, sensitivities, frequency responses, transients, fits, sweeps and the diagnosis work on any model through these
+methods and nothing else: the 8-DOF torsional `DriveUnit` (model/drive_unit.py) and the eMBD `ExtendedDriveUnit`
+(model/embd.py) implement them. A new model (another topology, a different reduction) implements them too; no analysis
+asks which class it has.
+
+The torsional parameter sections (`inertia`, `radius`, `teeth`, `stiffness`, `damping`, `motor`, `excitation`,
+`test_bench` and the optional `backlash`, `mesh_variation`, `freewheel_law`, `torque_ripple`) are attributes of every
+model: the element laws of model/elements.py and model/excitation.py read them.
+"""
+
+
+import abc
+from typing import Any
+
+import equinox as eqx
+
+
+class AbstractDriveModel(eqx.Module):
+    """A drive-unit model: linear matrices, its DOFs and elements, the transient vector field's internal forces."""
+
+    # -- structure --------------------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def dof_names(self) -> tuple[str, ...]:
+        """Names of the coordinates q, in order."""
+
+    @abc.abstractmethod
+    def output_dof_index(self, name: str) -> int:
+        """Index in q of the DOF `name` (static int); a `ValueError` naming the DOFs for an unknown name."""
+
+    @abc.abstractmethod
+    def element_names(self) -> tuple[str, ...]:
+        """Names of the elements whose strain energy `element_energies` reports."""
+
+    @property
+    @abc.abstractmethod
+    def n_rigid(self) -> int:
+        """Number of rigid-body modes (static)."""
+
+    # the torsional `DriveUnit` inside the model: a field of the eMBD model, the model itself for the 8-DOF model
+    # (no `from __future__ import annotations` in this module: equinox must see the AbstractVar itself)
+    drive: eqx.AbstractVar[Any]
+
+    @abc.abstractmethod
+    def with_drive(self, drive) -> "AbstractDriveModel":
+        """The model with its torsional `DriveUnit` replaced by `drive`."""
+
+    # -- linear matrices --------------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def matrices(self):
+        """(M, C, D) at zero load [SI], the bench load damping excluded."""
+
+    @abc.abstractmethod
+    def linearized(self, motor_torque_Nm):
+        """Tangent (M, C_t, D_t) at the static load of the motor torque [N m], the bench load damping excluded."""
+
+    @abc.abstractmethod
+    def element_energies(self, V):
+        """Twice the strain energy of each element in the shapes V (N, m) → (E, m); their sum is vᵀ C v."""
+
+    @abc.abstractmethod
+    def coupling_vector(self, element: str):
+        """g_e (N,) with δ_e = g_eᵀ q for the torsional element `element`."""
+
+    @abc.abstractmethod
+    def mass_is_diagonal(self) -> bool:
+        """Whether M is diagonal (static): the transient then divides by its diagonal."""
+
+    # -- kinematics and statics -------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def rigid_mode(self):
+        """Speed of each coordinate per unit rotor speed, shape (N,)."""
+
+    @abc.abstractmethod
+    def gear_ratio(self):
+        """Rotor speed over sprocket speed."""
+
+    @abc.abstractmethod
+    def static_equilibrium(self, motor_torque_Nm):
+        """Static deflection q0 (N,) under the mean motor torque, nonlinear elements included, q0[rotor] = 0."""
+
+    @abc.abstractmethod
+    def start_velocity(self, q0, rotor_speed):
+        """Velocities (N,) of the start state at the rotor speed [rad/s] from the static state q0."""
+
+    # -- transient --------------------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def internal_forces(self, t, q, qd, ctx=None):
+        """Generalised element forces (N,): M q̈ = internal_forces + external torques. `ctx` is the transient
+        context (simulate.TransientContext) with the tables computed once per solve, or None."""
+
+    def mesh_variation_means(self):
+        """Means of the mesh-variation pulses that `internal_forces` reads from the context (None: not used)."""
+        return None
