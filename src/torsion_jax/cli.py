@@ -74,6 +74,7 @@ def _design_arg(p, optional=False):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The parser of every sub-command. Long by nature: one declaration per option, in the order `--help` shows."""
     ap = _Parser(
         prog="torsion-jax",
         description="Structural dynamics of e-bike drive units.",

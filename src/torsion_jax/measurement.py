@@ -300,6 +300,8 @@ class _Sidecar:
 
 
 def _parse_sidecar(path: Path, obj: dict, dofs: Sequence[str]) -> _Sidecar:
+    """Validate a sidecar's keys and build its `_Sidecar`. Long by nature: one check per key of the format, in the
+    order of docs/formats.md §2, each with its own one-sentence message."""
     if "format" not in obj:
         raise InputError(f"{path}: key 'format' is missing; expected \"{FORMAT}\".")
     if obj["format"] != FORMAT:

@@ -123,7 +123,8 @@ def _num(v, where: str, key: str, src) -> float:
 
 
 def parse_tolerances(data: dict, model, source: str | Path = "<tolerances>") -> ToleranceSpec:
-    """Validate a parsed tolerance table against `model` (see the module docstring); raises `InputError`."""
+    """Validate a parsed tolerance table against `model` (see the module docstring); raises `InputError`. Long by
+    nature: one check per key and distribution kind, each with its own one-sentence message."""
     from .sweep import sweepable_names
 
     src = str(source)

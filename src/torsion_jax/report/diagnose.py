@@ -52,7 +52,7 @@ def _final_problem(d):
 
 
 def write_report(d, obj: dict, out: Path) -> None:
-    """Write `report.md` and its PNGs into `out`."""
+    """Write `report.md` and its PNGs into `out`: one section after another, in the order the report shows them."""
     import matplotlib
 
     matplotlib.use("Agg")
