@@ -353,28 +353,20 @@ def modes_8dof(inertia, radius, stiffness, shapes: bool = False):
     return freq, sens
 
 
-def _fast_batched_modes(shapes: bool = False) -> Callable | None:
-    """The foundation's `batched.batched_modes` (or, with `shapes`, `batched_modes_eigh`, which also returns the
-    mass-normalised shapes v), when the module exists."""
-    try:
-        from . import batched
-    except ImportError:
-        return None
-    return getattr(batched, "batched_modes_eigh" if shapes else "batched_modes", None)
+def _fast_batched_modes(shapes: bool = False) -> Callable:
+    """`batched.batched_modes` (or, with `shapes`, `batched_modes_eigh`, which also returns the mass-normalised
+    shapes v)."""
+    from . import batched
+
+    return batched.batched_modes_eigh if shapes else batched.batched_modes
 
 
-def _fast_batched_soa() -> Callable | None:
-    """`batched.batched_modes_soa_fs` (design axis last: (8, B), (6, B), (7, B) → (7, B), (15, 7, B), converged (B,);
-    no eigenvectors formed), else `batched.batched_modes_soa`, if present."""
-    try:
-        from . import batched
-    except ImportError:
-        return None
-    fs = getattr(batched, "batched_modes_soa_fs", None)
-    if fs is not None:
-        return lambda *a: fs(*a)[:2]
-    soa = getattr(batched, "batched_modes_soa", None)
-    return None if soa is None else (lambda *a: soa(*a)[:2])
+def _fast_batched_soa() -> Callable:
+    """`batched.batched_modes_soa_fs` (design axis last: (8, B), (6, B), (7, B) → (7, B), (15, 7, B); no
+    eigenvectors formed)."""
+    from . import batched
+
+    return lambda *a: batched.batched_modes_soa_fs(*a)[:2]
 
 
 def _margins_soa(freq, orders: np.ndarray, n_lo: float, n_hi: float):

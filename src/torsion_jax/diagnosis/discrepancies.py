@@ -18,23 +18,13 @@ LEVEL_ERROR_DB = 3.0  # band level errors reported above this size (≈ 3× the 
 def _peaks(f, P, df):
     from .. import spectra
 
-    try:
-        return [(p.frequency_hz, p.level_db) for p in spectra.find_peaks(f, P, min_prominence_db=PEAK_PROMINENCE_DB)]
-    except Exception:  # noqa: BLE001
-        import scipy.signal
-
-        L = 10 * np.log10(np.maximum(P, 1e-300))
-        idx, _ = scipy.signal.find_peaks(L, prominence=PEAK_PROMINENCE_DB)
-        return [(float(f[i]), float(L[i])) for i in idx]
+    return [(p.frequency_hz, p.level_db) for p in spectra.find_peaks(f, P, min_prominence_db=PEAK_PROMINENCE_DB)]
 
 
 def _designate(freq, model, rpm, df):
     from .. import spectra
 
-    try:
-        return spectra.designate(freq, model, rpm, df_hz=df)
-    except Exception:  # noqa: BLE001
-        return "unknown"
+    return spectra.designate(freq, model, rpm, df_hz=df)
 
 
 def find_discrepancies(model, infos, prob: lk.Problem, z_design) -> list[dict]:

@@ -32,14 +32,11 @@ def _table7_rows(d, z, prob=None):
         f = np.asarray(info.run.freqs)
         df = float(info.run.fs) / info.run.nperseg
         for c, ch in enumerate(info.channels):
-            try:
-                pm = spectra.find_peaks(f, np.asarray(info.run.P)[:, c], min_prominence_db=10.0)
-                ps = spectra.find_peaks(f, np.asarray(S_all[i])[:, c], min_prominence_db=10.0)
-                des = lambda p: spectra.designate(p.frequency_hz, d.design_model, info.rotor_speed_rpm, df_hz=df)
-                t = spectra.table7([(p.frequency_hz, p.level_db, des(p)) for p in pm],
-                                   [(p.frequency_hz, p.level_db, des(p)) for p in ps])
-            except Exception:  # noqa: BLE001 — the spectra module is optional for the report
-                t = []
+            pm = spectra.find_peaks(f, np.asarray(info.run.P)[:, c], min_prominence_db=10.0)
+            ps = spectra.find_peaks(f, np.asarray(S_all[i])[:, c], min_prominence_db=10.0)
+            des = lambda p: spectra.designate(p.frequency_hz, d.design_model, info.rotor_speed_rpm, df_hz=df)  # noqa: E731,B023
+            t = spectra.table7([(p.frequency_hz, p.level_db, des(p)) for p in pm],
+                               [(p.frequency_hz, p.level_db, des(p)) for p in ps])
             for r in t:
                 rows.append(dict(measurement=info.name, channel=ch) | r)
     return rows
