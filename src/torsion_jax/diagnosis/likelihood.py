@@ -1,8 +1,9 @@
-"""The Whittle likelihood of a campaign under the frequency-domain model, and its optax L-BFGS fit.
+"""The Whittle likelihood of a campaign under the frequency-domain model, and its masked optax Adam fit.
 
-One flat parameter vector z (the `Theta` of `diagnosis.parameters`, raveled) describes the current model; a candidate frees a
-subset of its entries (a 0/1 mask). The likelihood is compiled once per campaign *shape* (runs, bins, channels) and
-model structure, and shared by every candidate, fold and start (`jax.vmap` over them).
+One flat parameter vector z (the `Theta` of `diagnosis.parameters`, raveled; `layout` names its slices) describes the
+current model; a candidate frees a subset of its entries (a 0/1 mask, applied to the gradient). The likelihood and the
+fit are compiled once per campaign *shape* (runs, bins, channels) and model structure, and the one compiled fit is
+called in a Python loop for every candidate, fold and start (`fit_batch`).
 """
 
 from __future__ import annotations
