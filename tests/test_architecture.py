@@ -11,7 +11,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "torsion_jax"
 # the layers, lowest first (docs/ARCHITECTURE.md): a module may import its own layer and those below it
 LAYERS: list[tuple[str, ...]] = [
     ("errors", "names", "outputs", "progress", "jaxcache", "linalg", "schemas", "craig_bampton",
-     "measurement_chain"),
+     "stats", "measurement_chain"),
     ("model", "model.base", "model.chain", "model.drive_unit", "model.elements", "model.excitation", "model.orders", "model.bodies", "model.embd",
      "design"),
     ("measurement", "importer"),
@@ -123,22 +123,25 @@ def test_no_module_imports_a_higher_layer():
 
 
 def test_no_analysis_asks_which_model_class_it_has():
-    """Outside the model layer, no `isinstance(…, DriveUnit | ExtendedDriveUnit)` and no `hasattr(model, …)`: the
-    analyses use the `AbstractDriveModel` interface."""
+    """Outside the model layer, no `isinstance(…, DriveUnit | ExtendedDriveUnit)`, no `hasattr(model, …)` and no
+    `getattr(model, "name", default)`: the analyses use the `AbstractDriveModel` interface."""
     bad = []
     for name, path in _modules().items():
         if name.startswith("model"):
             continue
         for node in ast.walk(ast.parse(path.read_text())):
-            if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and len(node.args) == 2):
+            if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and len(node.args) in (2, 3)):
                 continue
-            a0, a1 = node.args
+            a0, a1 = node.args[:2]
+            modelish = isinstance(a0, ast.Name) and a0.id in ("model", "design", "m", "mdl", "design_model")
             if node.func.id == "isinstance" and any(
                 isinstance(n, ast.Name) and n.id in ("DriveUnit", "ExtendedDriveUnit") for n in ast.walk(a1)
             ):
                 bad.append(f"{name}:{node.lineno} isinstance(…, {ast.unparse(a1)})")
-            if node.func.id == "hasattr" and isinstance(a0, ast.Name) and a0.id in ("model", "design", "m"):
+            if node.func.id == "hasattr" and modelish:
                 bad.append(f"{name}:{node.lineno} hasattr({a0.id}, {ast.unparse(a1)})")
+            if (node.func.id == "getattr" and modelish and len(node.args) == 3 and isinstance(a1, ast.Constant)):
+                bad.append(f"{name}:{node.lineno} getattr({a0.id}, {a1.value!r}, default)")
     assert bad == []
 
 

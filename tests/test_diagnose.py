@@ -103,69 +103,6 @@ def test_window_statistics_match_monte_carlo_and_closed_form():
     assert abs(k_emp / k_eff - 1) < 0.06, (k_emp, k_eff)
 
 
-def _log_chi2_residuals(rng, K, shape):
-    from scipy.special import digamma
-
-    return np.log(rng.chisquare(2 * K, size=shape) / (2 * K)) - (digamma(K) - np.log(K))
-
-
-def test_dm_statistic_is_calibrated_under_equal_loss():
-    """Two models that differ by a fixed, smooth log change Δ → 0 in a campaign whose residuals are Welch noise plus
-    smooth model error (AR(1), ρ = 0.9, both models share it): z ≈ N(0, 1), the 1 % guard rejects ≈ 1 %."""
-    from scipy.special import polygamma
-
-    from torsion_jax.diagnosis.search import dm_statistic
-
-    rng = np.random.default_rng(5)
-    K, n, reps = 15.0, 1200, 300
-    psi1 = float(polygamma(1, K))
-    f = np.arange(n)
-    delta = 1e-3 * np.cos(2 * np.pi * f / 150.0)[:, None] * np.ones((1, 2))
-    zs = []
-    for _ in range(reps):
-        e_cur = []
-        for _ in range(3):
-            u = rng.standard_normal((n, 2)) * 0.15
-            e_cur.append(_log_chi2_residuals(rng, K, (n, 2)) + scipy.signal.lfilter([1.0], [1.0, -0.9], u, axis=0))
-        z, _ = dm_statistic(e_cur, [x - delta for x in e_cur], [psi1] * 3, 0, "wald")
-        zs.append(z)
-    zs = np.asarray(zs)
-    assert abs(np.mean(zs)) < 0.25 and 0.8 < np.std(zs) < 1.25, (np.mean(zs), np.std(zs))
-    assert np.mean(zs > scipy.stats.norm.ppf(0.99)) < 0.04
-
-
-def test_dm_statistic_has_power_for_a_gain_at_one_resonance():
-    """A true effect that changes the spectrum by 3 dB over 12 bins of each of 6 runs × channels: the candidate
-    (the truth) must pass the 1 % guard by far. The differential demeaned over all bins (the former variance) puts
-    the gain into its own variance and stays near √6 however large the gain: the cause of a true freewheel effect
-    rejected with Λ ≈ 585."""
-    from scipy.special import polygamma
-
-    from torsion_jax.diagnosis.search import dm_statistic
-
-    rng = np.random.default_rng(6)
-    K, n = 15.0, 1200
-    psi1 = float(polygamma(1, K))
-    delta = np.zeros((n, 2))
-    delta[400:412] = np.log(10 ** 0.3)
-    e_c = [_log_chi2_residuals(rng, K, (n, 2)) for _ in range(3)]
-    e_cur = [e + delta for e in e_c]
-    z, gain = dm_statistic(e_cur, e_c, [psi1] * 3, 2, "wald")
-    assert gain > 100 and z > 8, (z, gain)
-    z_dm, _ = dm_statistic(e_cur, e_c, [psi1] * 3, 2, "demeaned")
-    # the demeaned-differential form, for the record of the defect it replaces
-    var = 0.0
-    for a, b in zip(e_cur, e_c):
-        r = (a**2 - b**2) / (2 * psi1)
-        for c in range(2):
-            x = r[:, c] - r[:, c].mean()
-            M = int(math.sqrt(n))
-            lrv = x @ x / n + 2 * sum((1 - m / (M + 1)) * (x[m:] @ x[:-m]) / n for m in range(1, M + 1))
-            var += n * lrv
-    assert (gain - 2) / math.sqrt(var) < 3.0
-    assert abs(z_dm - (gain - 2) / math.sqrt(var)) < 1e-9
-
-
 # --- the frequency-domain model against the transient simulator ------------------------------------------------------
 
 

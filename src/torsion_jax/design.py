@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
-from .errors import InputError
+from .errors import InputError, require_file
 from .model.drive_unit import (
     DOFS,
     ELEMENTS,
@@ -153,10 +153,8 @@ class Ctx:
 
 
 def read_toml(path: Path) -> dict:
-    if not path.exists():
-        raise InputError(f"{path}: design file not found; expected a TOML design file or a bundled name ({', '.join(BUNDLED)}).")
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory; expected a TOML design file.")
+    require_file(path, not_found=f"design file not found; expected a TOML design file or a bundled name "
+                 f"({', '.join(BUNDLED)}).", expected="a TOML design file")
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)

@@ -12,8 +12,6 @@ frequency-domain model, `freqresp`), `campaign` (Welch spectra and their statist
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .diagnosis.core import Diagnosis, diagnose_campaign
@@ -57,9 +55,7 @@ UNEXPLAINED_NOISE_FACTOR = 2.0
 
 
 def _beyond_noise(x: dict, infos, S_all) -> bool:
-    import scipy.special as sps
-
-    from . import measurement_chain as mc
+    from . import stats
 
     names = {i.name: k for k, i in enumerate(infos)}
     runs = [r for r in str(x["measurement"]).split(",") if r in names]
@@ -82,10 +78,9 @@ def _beyond_noise(x: dict, infos, S_all) -> bool:
         if sel.sum() < 3:
             continue
         k_eff = float(info.run.k_eff)
-        beta = float(sps.digamma(k_eff)) - math.log(k_eff)
-        r_log = np.log(np.asarray(info.run.P)[sel, c]) - np.log(np.asarray(S_all[names[r]])[sel, c]) - beta
-        rms_db = 10.0 / math.log(10.0) * float(np.sqrt(np.mean(r_log**2)))
-        if rms_db > UNEXPLAINED_NOISE_FACTOR * mc.expected_misfit_db(k_eff):
+        r_log = (np.log(np.asarray(info.run.P)[sel, c]) - np.log(np.asarray(S_all[names[r]])[sel, c])
+                 - stats.log_bias(k_eff))
+        if stats.rms_db(r_log) > UNEXPLAINED_NOISE_FACTOR * stats.expected_misfit_db(k_eff):
             return True
     return False
 

@@ -16,3 +16,15 @@ class InputError(ValueError):
 
     def __str__(self) -> str:  # one sentence, no repr noise
         return self.message
+
+
+def require_file(path, *, not_found: str, expected: str) -> None:
+    """Raise the one-sentence `InputError` for an input file that is missing (`"{path}: {not_found}"`) or a
+    directory (`"{path}: is a directory; expected {expected}."`)."""
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: {not_found}")
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; expected {expected}.")

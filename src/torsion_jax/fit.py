@@ -54,17 +54,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import scipy.special as _sps
 
 from . import freqresp as fr
 from . import measurement_chain as mc
+from . import stats
 from .errors import InputError
 from .spectra import welch_numpy, window_statistics
 from .model.drive_unit import dof_names, get_param, param_names, set_params
 
 TWO_PI = 2.0 * math.pi
 DEFAULT_PARAMS = ("stiffness.*", "damping.*")
-_LN10_10 = 10.0 / math.log(10.0)
 
 
 # --- options ---------------------------------------------------------------------------------------------------------
@@ -288,7 +287,7 @@ def parameter_sections(model) -> tuple[str, ...]:
     """All sections of `model` that hold scalar parameters (design sections and present extension sections)."""
     secs = []
     for f in dataclasses.fields(model):
-        v = getattr(model, f.name, None)
+        v = getattr(model, f.name)
         if v is not None and dataclasses.is_dataclass(v) and not isinstance(v, type):
             if param_names(model, (f.name,)):
                 secs.append(f.name)
@@ -308,13 +307,13 @@ def expand_params(model, patterns: Sequence[str] | None, *, source: str = "--par
             hit = [n for n in allp if fnmatch.fnmatchcase(n, pat)]
             if not hit:
                 raise InputError(
-                    f"{source}: pattern {pat!r} matches no parameter of design {getattr(model, 'name', '?')}; "
+                    f"{source}: pattern {pat!r} matches no parameter of design {model.name}; "
                     f"expected a pattern over section.key names such as 'stiffness.*'."
                 )
         else:
             if pat not in allp:
                 raise InputError(
-                    f"{source}: {pat!r} is not a parameter of design {getattr(model, 'name', '?')}; expected one of "
+                    f"{source}: {pat!r} is not a parameter of design {model.name}; expected one of "
                     f"{', '.join(allp)}."
                 )
             hit = [pat]
@@ -367,9 +366,7 @@ def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = Tr
     out = []
     for i, run in enumerate(runs):
         S = model_psd(model, run, include_tones, forward, chain, i)
-        fl = jnp.asarray(run.floor)[None, :]
-        beta = float(_sps.digamma(run.k_eff)) - math.log(run.k_eff)
-        out.append((jnp.log(jnp.asarray(run.psd) + fl) - jnp.log(S + fl) - beta).reshape(-1))
+        out.append(stats.log_residual(run.psd, S, run.floor, stats.log_bias(run.k_eff), xp=jnp).reshape(-1))
     return jnp.concatenate(out)
 
 
@@ -378,20 +375,20 @@ def _whittle(model, runs, include_tones, forward, chain=None):
     for i, run in enumerate(runs):
         S = model_psd(model, run, include_tones, forward, chain, i) + jnp.asarray(run.floor)[None, :]
         Ph = jnp.asarray(run.psd) + jnp.asarray(run.floor)[None, :]
-        tot = tot + jnp.sum(jnp.log(S) + Ph / S - jnp.log(Ph) - 1.0)
+        tot = tot + jnp.sum(stats.whittle_terms(Ph, S) - jnp.log(Ph) - 1.0)
         n += run.psd.size
     return tot / n
 
 
 def _misfit_from_residuals(runs, r) -> tuple[float, dict]:
     r = np.asarray(r)
-    total = _LN10_10 * float(np.sqrt(np.mean(r**2)))
+    total = stats.rms_db(r)
     detail, i = {}, 0
     for run in runs:
         nb, nc = run.psd.shape
         rr = r[i : i + nb * nc].reshape(nb, nc)
         i += nb * nc
-        detail[run.name] = {ch: _LN10_10 * float(np.sqrt(np.mean(rr[:, c] ** 2))) for c, ch in enumerate(run.channels)}
+        detail[run.name] = {ch: stats.rms_db(rr[:, c]) for c, ch in enumerate(run.channels)}
     return total, detail
 
 
@@ -442,7 +439,7 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
     comps = eqx.filter_jit(parts)(model)
     S_bb = [np.asarray(a) for a, _ in comps]
     S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
-    beta = [float(_sps.digamma(r.k_eff)) - math.log(r.k_eff) for r in runs]
+    beta = [stats.log_bias(r.k_eff) for r in runs]
     f0 = [np.log(np.asarray(r.sensor_floor0)) for r in runs]
     noise, lf = mc.fit_nuisances(
         S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], beta,
@@ -478,7 +475,7 @@ class Objective:
     def __post_init__(self):
         self.n_res = int(sum(r.psd.size for r in self.runs))
         k = float(np.mean([r.k_eff for r in self.runs]))
-        self.sigma0_sq = float(_sps.polygamma(1, k))  # Welch log-variance trigamma(K_eff)
+        self.sigma0_sq = stats.log_variance(k)  # Welch log-variance trigamma(K_eff)
         self.n_eff = self.n_res / fr.HANN_BIN_CORRELATION
         self.n_unit = len(self.names)
         self.floor_slices = []
@@ -699,13 +696,13 @@ class FitResult:
             out[r.name] = {}
             for c, ch in enumerate(r.channels):
                 lf = float(self.chain[1][i][c])
-                sdb = _LN10_10 * float(se[k])
+                sdb = stats.DB_PER_NEPER * float(se[k])
                 resolved = bool(sdb < 1.0)
                 if resolved or r.sensor_floor0 is None:
-                    entry = {"noise_floor": math.exp(lf), "noise_floor_db": _LN10_10 * lf}
+                    entry = {"noise_floor": math.exp(lf), "noise_floor_db": stats.DB_PER_NEPER * lf}
                 else:
                     ub = float(r.sensor_floor0[c])
-                    entry = {"noise_floor": ub, "noise_floor_db": _LN10_10 * math.log(ub), "upper_bound": True,
+                    entry = {"noise_floor": ub, "noise_floor_db": stats.DB_PER_NEPER * math.log(ub), "upper_bound": True,
                              "fitted_floor": math.exp(lf)}
                 out[r.name][ch] = entry | {"std_error_db": sdb, "resolved": resolved}
                 k += 1
@@ -1154,9 +1151,9 @@ def chain_names(runs) -> list[str]:
 
 def expected_misfit_of(runs) -> float:
     """The misfit [dB] a right model reaches on these records: the Welch noise of each run's estimate, RMS over all
-    band bins of all runs (`measurement_chain.expected_misfit_db`)."""
+    band bins of all runs (`stats.expected_misfit_db`)."""
     n = np.asarray([r.psd.size for r in runs], float)
-    e = np.asarray([mc.expected_misfit_db(r.k_eff) for r in runs])
+    e = np.asarray([stats.expected_misfit_db(r.k_eff) for r in runs])
     return float(np.sqrt(np.sum(n * e**2) / np.sum(n)))
 
 

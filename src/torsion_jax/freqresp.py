@@ -521,7 +521,7 @@ def tone_table(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension |
         te = [jnp.zeros((len(keys), 2), dtype=jnp.complex128)]
         A = [jnp.concatenate(A)]
     orders = [_line_order(model, k) for k in keys]
-    tr = getattr(model, "torque_ripple", None)
+    tr = model.torque_ripple
     if tr is not None:
         n_r = int(tr.orders.shape[0])
         amp = tr.amplitude_Nm * jnp.exp(1j * tr.phase_rad) * -1j  # A sin(nφ + ψ)

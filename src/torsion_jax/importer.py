@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, require_file
 from .measurement import (  # noqa: F401  (ChannelSpec, parse_channel_spec, from_arrays: re-exported)
     UNITS,
     ChannelSpec,
@@ -308,10 +308,8 @@ def import_export(
     **Returns:** the sidecar path. Nothing is written unless every check passes; the export is never modified.
     """
     src = Path(data_path)
-    if not src.exists():
-        raise InputError(f"{src}: not found; expected a bench export (CSV or UFF).")
-    if src.is_dir():
-        raise InputError(f"{src}: is a directory; expected a bench export file (CSV or UFF).")
+    require_file(src, not_found="not found; expected a bench export (CSV or UFF).",
+                 expected="a bench export file (CSV or UFF)")
     out = Path(out)
     if out.suffix.lower() != ".json":
         raise InputError(f"--out: value {str(out)!r}; expected a sidecar path ending in .json.")

@@ -73,7 +73,7 @@ def ladder_model(model, name: str, *, analysis_band_hz: float | None = None):
     if name not in VARIANTS:
         raise ValueError(f"ladder variant {name!r}; expected one of {', '.join(VARIANTS)}")
     drive = model.drive
-    bearings = getattr(model, "bearings", None)  # an eMBD model's own bearings, if any
+    bearings = model.lateral_bearings()  # an eMBD model's own bearings, if any
     notes: list[str] = []
     if name in "ABCD":
         drv = _without_ripple(drive)
@@ -94,7 +94,7 @@ def ladder_model(model, name: str, *, analysis_band_hz: float | None = None):
     bearings = dataclasses.replace(bearings, seats=seats)
     bodies = {}
     if seats in BODY_KINDS:
-        body = getattr(model, seats, None)  # an eMBD model's own body, if any
+        body = model.elastic_body(seats)  # an eMBD model's own body, if any
         if body is None:
             centres, _ = stage_geometry(drive, bearings)
             band = float(drive.excitation.noise_bandwidth_hz) if analysis_band_hz is None else analysis_band_hz

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, require_file
 from .names import DOFS
 from .schemas import load_schema
 
@@ -254,10 +254,8 @@ class _DuplicateKey(Exception):
 
 
 def _load_sidecar(path: Path) -> dict:
-    if not path.exists():
-        raise InputError(f"{path}: measurement sidecar not found; expected a {FORMAT} JSON file.")
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory; expected a {FORMAT} JSON sidecar.")
+    require_file(path, not_found=f"measurement sidecar not found; expected a {FORMAT} JSON file.",
+                 expected=f"a {FORMAT} JSON sidecar")
     try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -1156,7 +1154,7 @@ def build_measurement(
         from .design import load_design
 
         design_model = load_design(design)  # a bad design file is its own one-sentence error, before anything else
-        dofs = tuple(getattr(design_model, "dof_names", lambda: DEFAULT_DOFS)())
+        dofs = tuple(design_model.dof_names())
         for c in channels:
             if c.dof not in dofs:
                 raise InputError(f"{source}: channel {c.name!r} names DOF {c.dof!r}; expected one of the design's "

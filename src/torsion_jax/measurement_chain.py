@@ -30,7 +30,7 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
-import scipy.special as _sps
+from .stats import welch_median_bias
 
 NOISE_PARAMS = ("noise_level", "noise_cutoff", "noise_order")
 NOISE_START = np.array([0.0, 0.0, math.log(4.0)])
@@ -40,7 +40,6 @@ NOISE_START = np.array([0.0, 0.0, math.log(4.0)])
 INFORMATIVE_DB = 6.0
 INFORMATIVE_FRACTION = 0.02
 RUNNING_BINS = 31
-_LN10_10 = 10.0 / math.log(10.0)
 
 
 def noise_shape(f, noise, bandwidth_hz):
@@ -77,12 +76,6 @@ def running_median(P: np.ndarray, bins: int = RUNNING_BINS) -> np.ndarray:
     return median_filter(P, size=size, mode="nearest")
 
 
-def welch_median_bias(k_eff: float) -> float:
-    """Median of a Welch estimate over its mean, for K_eff effective averages (χ²_{2K}/2K): ~1 − 2/(9·2K)·…"""
-    k = max(float(k_eff), 1.0)
-    return float(_sps.gammaincinv(k, 0.5) / k)
-
-
 def estimate_floor(P: np.ndarray, k_eff: float) -> np.ndarray:
     """Start value of each channel's white floor [unit²/Hz] from a measured PSD on the band (n, c): the lowest
     running median, corrected from median to mean. It is the floor where the unit's response dies out inside the
@@ -113,12 +106,6 @@ def check_informative(where: str, run: str, channels, quantities, *, P: np.ndarr
                 f"response above the sensor floor on at least {100 * INFORMATIVE_FRACTION:g} % of it (the floor covers "
                 "the band: a sensor or wiring fault?)."
             )
-
-
-def expected_misfit_db(k_eff: float) -> float:
-    """RMS of the bias-corrected log residual of a K_eff-average Welch estimate against its expectation [dB]:
-    (10/ln 10)·√ψ₁(K_eff) — the misfit a model that is right reaches on that record (Welch noise alone)."""
-    return _LN10_10 * math.sqrt(float(_sps.polygamma(1, max(float(k_eff), 1.0))))
 
 
 def fit_nuisances(S_bb, S_lines, f, P, beta, bandwidth_hz, *, noise0=None, log_floor0=None):
@@ -174,7 +161,6 @@ __all__ = [
     "NOISE_PARAMS",
     "NOISE_START",
     "estimate_floor",
-    "expected_misfit_db",
     "fit_nuisances",
     "informative_fraction",
     "motor_noise_psd",

@@ -353,7 +353,7 @@ def _make_solver(name: str):
 
 def prepare_context(model, ctx):
     """Hoist what depends on parameters only (not on t, y) out of the right-hand side: once per solve."""
-    law = getattr(model, "freewheel_law", None)
+    law = model.freewheel_law
     if law is not None and law.kind == "table":
         ctx = eqx.tree_at(
             lambda c: c.fw_slopes, ctx, elements.pchip_slopes(law.twist_rad, law.torque_Nm), is_leaf=lambda x: x is None
@@ -592,7 +592,7 @@ def simulate(
     )
     return Measurement(
         name=name,
-        unit_under_test=unit_under_test or f"{getattr(model, 'name', 'model')} (simulated)",
+        unit_under_test=unit_under_test or f"{model.name} (simulated)",
         arrangement="test_bench",
         run="ramp" if ramp else "steady",
         motor_torque_Nm=float(motor_torque_Nm),

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .. import stats
 from . import parameters as dp
 
 FIT_STEPS = 100  # Adam steps of a fit whose result is reported (the accepted candidate on the whole campaign)
@@ -115,7 +116,7 @@ def run_terms(z, prob: Problem, i: int):
     th = from_flat(z, len(prob.ctx.emag), prob.ctx.floor_shape)
     S = dp.run_psd(th, prob.model, prob.ctx, run) + prob.floors[i][None, :]
     P = run.P + prob.floors[i][None, :]
-    return run.k_eff * (jnp.log(S) + P / S), S
+    return run.k_eff * stats.whittle_terms(P, S), S
 
 
 def nll(z, prob: Problem, weights: tuple):
@@ -126,8 +127,6 @@ def nll(z, prob: Problem, weights: tuple):
     log error, so a handful of bins where the model has no line (a line smeared by speed wander, a leak) cannot
     dominate it the way the P̂/S term of the exact χ² likelihood does.
     """
-    from jax.scipy.special import digamma, polygamma
-
     total = 0.0
     for g, idx in enumerate(prob.group_index):
         grp = prob.groups[g]
@@ -136,8 +135,8 @@ def nll(z, prob: Problem, weights: tuple):
         S = _group_psd(z, prob, g) + fl
         P = grp.P + fl
         K = grp.k_eff[:, None, None]
-        beta = digamma(K) - jnp.log(K)
-        var = polygamma(1, K)
+        beta = stats.log_bias_jax(K)
+        var = stats.log_variance_jax(K)
         t = (jnp.log(P) - jnp.log(S) - beta) ** 2 / (2.0 * var)
         total = total + jnp.sum(w * t)
     return total
@@ -145,8 +144,6 @@ def nll(z, prob: Problem, weights: tuple):
 
 def nll_terms(z, prob: Problem):
     """Per-bin terms of `nll` (unweighted): a tuple over runs of (n_f, n_ch) arrays."""
-    from jax.scipy.special import digamma, polygamma
-
     out = [None] * len(prob.runs)
     for g, idx in enumerate(prob.group_index):
         grp = prob.groups[g]
@@ -154,7 +151,7 @@ def nll_terms(z, prob: Problem):
         S = _group_psd(z, prob, g) + fl
         P = grp.P + fl
         K = grp.k_eff[:, None, None]
-        t = (jnp.log(P) - jnp.log(S) - (digamma(K) - jnp.log(K))) ** 2 / (2.0 * polygamma(1, K))
+        t = (jnp.log(P) - jnp.log(S) - stats.log_bias_jax(K)) ** 2 / (2.0 * stats.log_variance_jax(K))
         for k, i in enumerate(idx):
             out[i] = t[k]
     return tuple(out)

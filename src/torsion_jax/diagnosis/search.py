@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.stats
 
+from .. import stats
+from ..stats import dm_statistic
 from . import likelihood as lk
 from . import simulated as _sim
 from .candidates import Candidate, build_candidates
@@ -50,7 +52,6 @@ MIN_GAIN_DB = 0.05
 # a candidate acts on a bin where it changes the log model by more than this many standard deviations of one Welch
 # bin's log estimate (√ψ₁(K)): half the scatter of one bin (first principles, not fitted; see `local_evidence`)
 LOCAL_CHANGE = 0.5
-_DB = 10.0 / math.log(10.0)
 N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
 MAX_STEPS = 4
 
@@ -138,15 +139,9 @@ def _mask(n: int, cand: Candidate, i_noise) -> np.ndarray:
 
 def _held_out_residuals(z, prob: lk.Problem):
     """log(P̂ + floor) − log(S + floor) − β_K per run, (n_f, n_ch): the standardised-mean residual of a model."""
-    from scipy.special import digamma
-
     S = lk.psd_all(jnp.asarray(z), prob)
-    out = []
-    for i, r in enumerate(prob.runs):
-        K = float(r.k_eff)
-        fl = np.asarray(prob.floors[i])
-        out.append(np.log(np.asarray(r.P) + fl) - np.log(np.asarray(S[i]) + fl) - (digamma(K) - np.log(K)))
-    return out
+    return [stats.log_residual(np.asarray(r.P), np.asarray(S[i]), np.asarray(prob.floors[i]), stats.log_bias(float(r.k_eff)))
+            for i, r in enumerate(prob.runs)]
 
 
 def hac_statistic(z_cur: tuple, z_c: tuple, prob, weights: tuple, n_params: int, form: str = "wald", *,
@@ -177,8 +172,6 @@ def hac_statistic(z_cur: tuple, z_c: tuple, prob, weights: tuple, n_params: int,
     **Returns:** (z statistic, held-out gain Σ r [nats]); with `return_residuals` also the held-out residuals
     `(e_current, e_candidate, ψ₁)` per run (for `local_evidence`).
     """
-    from scipy.special import polygamma
-
     (z_cur_A, z_cur_B), (z_c_A, z_c_B), (WA, WB) = z_cur, z_c, weights
     prob_c_A, prob_c_B = (None, None) if prob_c is None else prob_c
 
@@ -191,7 +184,7 @@ def hac_statistic(z_cur: tuple, z_c: tuple, prob, weights: tuple, n_params: int,
     e_c_A, e_c_B = _held_out_residuals(z_c_B, pB), _held_out_residuals(z_c_A, pA)
     e_cur_all, e_c_all, psi1s = [], [], []
     for i, run in enumerate(prob.runs):
-        psi1s.append(float(polygamma(1, float(run.k_eff))))
+        psi1s.append(stats.log_variance(float(run.k_eff)))
         wa = (np.asarray(WA[i]) > 0)[:, None]
         wb = (np.asarray(WB[i]) > 0)[:, None]
         e_cur_all.append(np.where(wa, e_cur_A[i], np.where(wb, e_cur_B[i], 0.0)))
@@ -236,39 +229,11 @@ def local_evidence(e_cur, e_c, psi1, n_params: int) -> dict:
         return float(dm_statistic([t[0] for t in parts], [t[1] for t in parts], [t[2] for t in parts], n_p,
                                   "wald")[0])
 
-    before = _DB * math.sqrt(sum(float(np.sum(t[0] ** 2)) for t in inside) / n_in)
-    after = _DB * math.sqrt(sum(float(np.sum(t[1] ** 2)) for t in inside) / n_in)
+    before = stats.DB_PER_NEPER * math.sqrt(sum(float(np.sum(t[0] ** 2)) for t in inside) / n_in)
+    after = stats.DB_PER_NEPER * math.sqrt(sum(float(np.sum(t[1] ** 2)) for t in inside) / n_in)
     z_in, z_out = z_of(inside, n_params), z_of(outside, 0)
     return dict(bins=n_in, misfit_before_db=before, misfit_after_db=after, gain_db=before - after, z=z_in,
                 elsewhere_z=z_out)
-
-
-def dm_statistic(e_cur, e_c, psi1, n_params: int, form: str = "wald") -> tuple[float, float]:
-    """The Diebold–Mariano statistic of `hac_statistic` from the held-out residuals: `e_cur`, `e_c` sequences of
-    (n_f, n_ch) arrays (current model, candidate) in frequency order, `psi1` the ψ₁(K) of each run.
-
-    `form`: `"wald"` — the HAC variance of the fluctuating part a = e_candidate Δ/ψ₁; `"demeaned"` — the HAC
-    variance of the differential r demeaned over all bins (classical Diebold–Mariano; its variance contains the
-    gain itself when the gain is concentrated at a few resonances, which caps z near √(runs × channels)).
-
-    **Returns:** (z statistic, held-out gain Σ r [nats]).
-    """
-    total, var = 0.0, 0.0
-    for ecur, ec, p1 in zip(e_cur, e_c, psi1):
-        ecur, ec = np.asarray(ecur, dtype=np.float64), np.asarray(ec, dtype=np.float64)
-        if ecur.ndim == 1:
-            ecur, ec = ecur[:, None], ec[:, None]
-        r = (ecur**2 - ec**2) / (2.0 * p1)
-        a = ec * (ecur - ec) / p1
-        for c in range(r.shape[1]):
-            x = a[:, c] if form == "wald" else r[:, c] - r[:, c].mean()
-            n = len(x)
-            total += float(np.sum(r[:, c]))
-            M = int(math.sqrt(n))
-            g0 = float(np.dot(x, x) / n)
-            lrv = g0 + 2.0 * sum((1.0 - m / (M + 1)) * float(np.dot(x[m:], x[:-m]) / n) for m in range(1, M + 1))
-            var += n * max(lrv, g0 / n)
-    return (total - n_params) / math.sqrt(max(var, 1e-300)), total
 
 
 def _local_text(loc: dict) -> str:
@@ -283,8 +248,6 @@ def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     d = log P̂ − log S − β_K and c_res = 1 + 2 Σ_{m≤8} (1 − m/9) ρ_m / c_window, the Bartlett-weighted
     autocorrelation of d over neighbouring bins relative to what the window alone causes: a model whose errors are
     smooth across bins has fewer independent residuals than bins (quasi-likelihood with a HAC correction)."""
-    from scipy.special import digamma
-
     terms = lk.nll_terms_jit(jnp.asarray(z), prob)
     num, den = 0.0, 0.0
     for i in range(len(prob.runs)):
@@ -296,15 +259,13 @@ def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     S_all = lk.psd_all(jnp.asarray(z), prob)
     c_res = []
     for i, r in enumerate(prob.runs):
-        K = float(r.k_eff)
-        fl = np.asarray(prob.floors[i])
-        d = np.log((np.asarray(r.P) + fl) / (np.asarray(S_all[i]) + fl)) - (digamma(K) - np.log(K))
+        d = stats.log_residual(np.asarray(r.P), np.asarray(S_all[i]), np.asarray(prob.floors[i]),
+                               stats.log_bias(float(r.k_eff)))
         for c in range(d.shape[1]):
             x = d[:, c] - d[:, c].mean()
-            g0 = float(np.dot(x, x))
-            rho = [float(np.dot(x[m:], x[:-m])) / g0 for m in range(1, 9)]
-            c_res.append(1.0 + 2.0 * sum((1 - m / 9) * rh for m, rh in zip(range(1, 9), rho)))
-    c_window = 1.0 + 2.0 * sum((1 - m / 9) * rh for m, rh in zip(range(1, 9), [4 / 9 * 0.5, 1 / 36 * 0.5]))
+            c_res.append(stats.bartlett_factor(stats.autocorrelation(x, 8), 8))
+    # the Hann window's own neighbouring-bin correlation at 50 % overlap (ρ₁ = 4/9·½, ρ₂ = 1/36·½)
+    c_window = stats.bartlett_factor([4 / 9 * 0.5, 1 / 36 * 0.5], 8)
     phi = (num / max(den, 1.0)) * max(1.0, float(np.mean(c_res)) / c_window)
     return max(1.0, phi)
 

@@ -84,6 +84,17 @@ class AbstractDriveModel(eqx.Module):
     def start_velocity(self, q0, rotor_speed):
         """Velocities (N,) of the start state at the rotor speed [rad/s] from the static state q0."""
 
+    # -- lateral structure ------------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def lateral_bearings(self):
+        """The model's bearings (`model.embd.Bearings`: gear-centre lateral DOFs and their seats), or None for a
+        model without lateral DOFs."""
+
+    @abc.abstractmethod
+    def elastic_body(self, kind: str):
+        """The model's Craig–Bampton body of `kind` (`"housing"`, `"test_rig"`; `model.embd.Structure`), or None when
+        it has none."""
+
     # -- transient --------------------------------------------------------------------------------------------------
     @abc.abstractmethod
     def internal_forces(self, t, q, qd, ctx=None):

@@ -242,6 +242,12 @@ class DriveUnit(AbstractDriveModel):
     def mesh_variation_means(self):
         return elements.mesh_variation_means(self) if self.mesh_variation is not None else None
 
+    def lateral_bearings(self):
+        return None  # torsional only
+
+    def elastic_body(self, kind: str):
+        return None
+
 
 # --- parameter access by `section.key` -------------------------------------------------------------------------------
 

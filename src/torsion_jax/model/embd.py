@@ -440,6 +440,14 @@ class ExtendedDriveUnit(AbstractDriveModel):
     freewheel_law = property(lambda self: self.drive.freewheel_law)
     torque_ripple = property(lambda self: self.drive.torque_ripple)
 
+    def lateral_bearings(self):
+        return self.bearings
+
+    def elastic_body(self, kind: str):
+        if kind not in BODY_KINDS:
+            raise ValueError(f"body kind {kind!r}; expected one of {BODY_KINDS}")
+        return getattr(self, kind)
+
     def __check_init__(self):
         for e in self.rigid_elements:
             if e not in RIGIDABLE:
