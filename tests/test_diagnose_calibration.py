@@ -4,7 +4,7 @@ Each unit (`tests/data/calibration/<unit>`: three steady runs, the first 2 s of 
 by `studies/make_calibration_subset.py`) has a `LABEL.json` naming the causes a correct diagnosis accepts: nothing for
 the golden sample `none`, one cause at its location for the others. The expected answers come from the labels, never
 from the code under test. Every unit must get no false cause (a false cause sends an engineer to change a good part);
-every unit but the two known misses must be diagnosed exactly. The known misses are strict: a unit that starts to be
+every unit must be diagnosed exactly, but for the known misses (`KNOWN_MISSES`, none at present). The known misses are strict: a unit that starts to be
 found fails its xfail, so the list stays true.
 
 One class per unit (its diagnosis a class-scoped fixture), so that the test workers (`--dist loadscope`) share them
@@ -22,10 +22,10 @@ import torsion_jax as tj
 from torsion_jax.diagnose import diagnose, diagnosis_json
 
 ROOT = Path(__file__).parent / "data" / "calibration"
-# measured with the first 2 s of each run (docs/diagnose.md): the rattle of the backlash unit and the EMAG lines of the
-# ripple unit do not pass the acceptance test (held-out gain 0.017 dB < 0.05 dB and Wald z 1.4 for the ripple; the
-# simulated backlash candidate makes the held-out likelihood worse); nothing false is accepted for either
-KNOWN_MISSES = {"gear_backlash-mesh1", "motor_torque_ripple"}
+# units the diagnosis misses on the first 2 s of each run (strict expected failures: a unit that starts to be found
+# fails its xfail, so the list stays true). Empty since the load-proportional torque-ripple law and the backlash
+# candidate's added rattle power (docs/diagnose.md): all seven units are diagnosed exactly.
+KNOWN_MISSES: set[str] = set()
 
 
 class _Unit:
@@ -129,6 +129,13 @@ class TestFreewheel(_Unit):
 class TestBacklashMesh1(_Unit):
     unit = "gear_backlash-mesh1"
 
+    def test_the_clearance_found(self, result):
+        """The label: a half clearance of about 30 µm; the accepted one on the candidate's grid (2–200 µm, steps of
+        √10) within one step of it."""
+        _, _, obj, _ = result
+        (a,) = obj["accepted"]
+        assert 30e-6 / 10**0.5 <= a["parameters"]["half_clearance_m"] <= 30e-6 * 10**0.5, a["parameters"]
+
 
 class TestMeshStiffnessMesh2(_Unit):
     unit = "mesh_stiffness_variation-mesh2"
@@ -136,3 +143,14 @@ class TestMeshStiffnessMesh2(_Unit):
 
 class TestMotorTorqueRipple(_Unit):
     unit = "motor_torque_ripple"
+
+    def test_the_ripple_found(self, result):
+        """The label: ripple at EMAG orders 24 and 48 of about 1.2 % and 0.5 % of the mean torque. The accepted law is
+        the load-proportional one, and its two largest lines are those orders, each within a factor 2 of the label."""
+        _, _, obj, _ = result
+        (a,) = obj["accepted"]
+        p = a["parameters"]
+        assert p["law"] == "proportional_to_torque", p
+        amp = dict(zip(p["orders"], p["amplitude_rel"]))
+        assert sorted(amp, key=amp.get)[-2:] in ([24.0, 48.0], [48.0, 24.0]), amp
+        assert 0.006 <= amp[24.0] <= 0.024 and 0.0025 <= amp[48.0] <= 0.01, amp

@@ -180,8 +180,12 @@ def _plain(f) -> str:
         pct = abs(r - 1) * 100
         return f"the {what} is {pct:.0f} % {word} than designed ({f.location} × {r:.2f})"
     if f.cause == "motor_torque_ripple":
+        if p.get("law") == "proportional_to_torque":
+            amps = ", ".join(f"order {o:g}: {100 * a:.2f} %" for o, a in zip(p["orders"], p["amplitude_rel"])
+                             if a > 1e-4)
+            return f"the motor has torque ripple proportional to its torque ({amps} of the mean torque)"
         amps = ", ".join(f"order {o:g}: {a * 1000:.1f} mN m" for o, a in zip(p["orders"], p["amplitude_Nm"]) if a > 1e-4)
-        return f"the motor has torque ripple ({amps})"
+        return f"the motor has torque ripple independent of load ({amps})"
     if f.cause == "gear_backlash":
         return f"{f.location} has backlash (half clearance {p['half_clearance_m'] * 1e6:.0f} µm)"
     if f.cause == "mesh_stiffness_variation":

@@ -20,7 +20,10 @@ DAMPING_LOG_GRID = np.linspace(math.log(0.2), math.log(5.0), 9)
 FREEWHEEL_TS_GRID = np.geomspace(1.0, 1000.0, 7)  # stiffening torque of the freewheel law [N m]
 FREEWHEEL_K0_LOG = np.log([0.5, 0.7, 1.0, 1.4])
 BEARING_GRID = np.geomspace(3e6, 3e9, 10)  # lateral bearing stiffness [N/m] (ball bearings 1e7–1e8, PHYSICS §3)
-RIPPLE_LEVELS = np.array([0.03, 0.1, 0.3, 1.0])  # start amplitudes relative to the noise RMS
+RIPPLE_LEVELS = np.array([0.03, 0.1, 0.3, 1.0])  # start amplitudes of the load-independent law [noise RMS]
+# start amplitudes of the load-proportional law [% of the mean motor torque]: 0.1–3 %, the span of current-harmonic
+# torque ripple of permanent-magnet motors under field-oriented control (first principles, not fitted)
+RIPPLE_REL_LEVELS = np.array([0.1, 0.3, 1.0, 3.0])
 MSV_LEVELS = np.array([0.03, 0.1, 0.3])  # rectangle depth (c_max − c_min)/c̄ (spur gears 0.1–0.4)
 MSV_CONTACT_RATIOS = np.array([1.3, 1.5, 1.7])  # spur-gear profile contact ratios
 MSV_EDGE_WIDTH = 0.02  # start edge width of the rectangle [mesh cycles] (fitted)
@@ -58,13 +61,19 @@ def build_candidates(n_emag: int, emag_orders: tuple[float, ...], *, accepted: s
         i = int(L["log_damping"][j])
         out.append(Candidate("parameter_error", f"damping.{e}", [i], starts=[{i: float(v)} for v in DAMPING_LOG_GRID],
                              n_params=1, describe=f"damping.{e} differs from its design value"))
-    # motor torque ripple at the EMAG orders
+    # motor torque ripple at the EMAG orders, under one of two laws: the same amplitude at every load (cogging) or
+    # one proportional to the mean motor torque (current harmonics). The law is a start value of the switch
+    # `ripple_law` (not fitted): the screening's best start chooses it, and it counts as one parameter more.
     rip = [int(x) for x in L["ripple"].ravel()]
+    i_law = int(L["ripple_law"])
     starts = []
-    for lv in RIPPLE_LEVELS:
-        starts.append({int(L["ripple"][k, 0]): float(lv) for k in range(n_emag)} | {int(L["ripple"][k, 1]): 0.0 for k in range(n_emag)})
-    out.append(Candidate("motor_torque_ripple", "motor", rip, starts=starts, n_params=len(rip),
-                         describe="torque ripple at EMAG orders " + ", ".join(f"{o:g}" for o in emag_orders)))
+    for law, levels in ((0.0, RIPPLE_LEVELS), (1.0, RIPPLE_REL_LEVELS)):
+        for lv in levels:
+            starts.append({int(L["ripple"][k, 0]): float(lv) for k in range(n_emag)}
+                          | {int(L["ripple"][k, 1]): 0.0 for k in range(n_emag)} | {i_law: law})
+    out.append(Candidate("motor_torque_ripple", "motor", rip, starts=starts, n_params=len(rip) + 1,
+                         describe="torque ripple at EMAG orders " + ", ".join(f"{o:g}" for o in emag_orders)
+                         + " (load-independent or proportional to the motor torque)"))
     # mesh stiffness variation: the smoothed rectangle of single/double tooth contact (depth, contact ratio, edge
     # width, phase), every harmonic of the mesh frequency in the band
     for s, mesh in enumerate(dp.MESHES):

@@ -31,7 +31,7 @@ def theta_sizes(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> list[tupl
         ("log_inertia", (8,)), ("log_stiffness", (7,)), ("log_damping", (7,)), ("log_noise", ()),
         ("ripple", (n_emag, 2)), ("msv", (2, dp.N_MSV_PARAMS)), ("log_fw_ts", ()),
         ("log_bearing", (2,)), ("log_bearing_zeta", (2,)), ("fw_on", ()),
-        ("bearing_on", (2,)), ("log_noise_cut", ()), ("log_noise_order", ()), ("log_floor", tuple(floor_shape)),
+        ("bearing_on", (2,)), ("ripple_law", ()), ("log_noise_cut", ()), ("log_noise_order", ()), ("log_floor", tuple(floor_shape)),
     ]
 
 

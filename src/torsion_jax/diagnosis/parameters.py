@@ -55,7 +55,11 @@ class Theta(eqx.Module):
     **Fields:**
     - `log_inertia` (8,), `log_stiffness` (7,), `log_damping` (7,): log factors on the design values [-].
     - `log_noise`: log factor on the broadband motor-torque noise RMS (a nuisance parameter, always fitted) [-].
-    - `ripple` (n_e, 2): real and imaginary torque amplitude at each EMAG order [units of the design's noise RMS].
+    - `ripple` (n_e, 2): real and imaginary torque amplitude at each EMAG order, in the unit that `ripple_law`
+      chooses: the design's noise RMS (law 0) or 1 % of the run's mean motor torque (law 1).
+    - `ripple_law` (): 0/1 switch (never fitted; the candidate's start grid chooses it): 0 — the same amplitude at
+      every load (cogging, at multiples of lcm(slots, 2·pole pairs)); 1 — an amplitude proportional to the mean motor
+      torque (current harmonics, at multiples of 6·pole pairs; docs/physics.md §2).
     - `msv` (2, 4): per mesh the rectangle mesh-stiffness variation (`freqresp.msv_harmonics`): depth [-], logit of
       the double-contact fraction [-], log edge width [log mesh cycles], phase [rad]; no effect at depth 0.
     - `log_fw_ts`: log of the freewheel stiffening torque T_s [log N m]; used where `fw_on` is 1.
@@ -73,6 +77,7 @@ class Theta(eqx.Module):
     log_damping: Any
     log_noise: Any
     ripple: Any
+    ripple_law: Any
     msv: Any
     log_fw_ts: Any
     log_bearing: Any
@@ -96,6 +101,7 @@ def neutral_theta(n_emag: int, log_floor=None, noise=None) -> Theta:
         log_damping=z(7),
         log_noise=jnp.asarray(0.5 * float(nz[0])),  # ln of the RMS factor: half the PSD's ln g
         ripple=z(n_emag, 2),
+        ripple_law=z(),
         msv=z(2, N_MSV_PARAMS),
         log_fw_ts=jnp.asarray(math.log(2.0)),
         log_bearing=jnp.full((2,), math.log(5e7)),
@@ -197,10 +203,20 @@ def scaled_model(model, theta: Theta):
     return model.with_drive(drive)
 
 
-def extension(theta: Theta, ctx: Context) -> fr.Extension:
-    """The candidate causes of `theta` as the frequency-domain model's `Extension`."""
+RIPPLE_REL_UNIT = 0.01  # the unit of `Theta.ripple` under the proportional law: 1 % of the mean motor torque
+
+
+def ripple_unit_Nm(theta: Theta, ctx: Context, motor_torque):
+    """The torque [N m] that one unit of `Theta.ripple` stands for in a run at mean motor torque `motor_torque`."""
+    law = theta.ripple_law
+    return (1.0 - law) * ctx.noise_rms + law * (RIPPLE_REL_UNIT * motor_torque)
+
+
+def extension(theta: Theta, ctx: Context, motor_torque) -> fr.Extension:
+    """The candidate causes of `theta` as the frequency-domain model's `Extension` in a run at mean motor torque
+    `motor_torque` [N m] (the torque ripple's amplitude may depend on it, `ripple_law`)."""
     return fr.Extension(
-        ripple=(theta.ripple[:, 0] + 1j * theta.ripple[:, 1]) * ctx.noise_rms,
+        ripple=(theta.ripple[:, 0] + 1j * theta.ripple[:, 1]) * ripple_unit_Nm(theta, ctx, motor_torque),
         msv=theta.msv,
         freewheel_ts=jnp.exp(theta.log_fw_ts),
         freewheel_on=theta.fw_on,
@@ -229,7 +245,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
         dofs=tuple(DOFS[i] for i in run.out_dofs),
         quantities=tuple("angular_velocity" if v else "angle" for v in run.velocity),
         segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise_params(theta),
-        extension=extension(theta, ctx),
+        extension=extension(theta, ctx, run.motor_torque),
     )
     return S * run.mult + _floor(theta, run)
 
@@ -238,4 +254,5 @@ def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_
     """(2,) static mesh forces and (2,) standard deviations of the dynamic mesh forces of mesh1, mesh2 [N] in this
     run under the linear model `theta` (`freqresp.mesh_force_statistics`)."""
     return fr.mesh_force_statistics(scaled_model(model, theta), run.motor_torque, run.rotor_speed, run.fs,
-                                    noise=noise_params(theta), extension=extension(theta, ctx), n_grid=n_grid)
+                                    noise=noise_params(theta), extension=extension(theta, ctx, run.motor_torque),
+                                    n_grid=n_grid)

@@ -32,6 +32,7 @@ import scipy.stats
 from .. import stats
 from ..stats import dm_statistic
 from . import likelihood as lk
+from . import parameters as dp
 from . import simulated as _sim
 from .candidates import Candidate, build_candidates
 
@@ -281,9 +282,12 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
         design = float(get_param(design_model, cand.location))
         return {"ratio": ratio, "design": design, "fitted": design * ratio}
     if cand.cause == "motor_torque_ripple":
+        mags = [math.hypot(float(z[L["ripple"][k, 0]]), float(z[L["ripple"][k, 1]])) for k in range(len(emag_orders))]
+        out = {"orders": [float(o) for o in emag_orders]}
+        if float(z[L["ripple_law"]]) > 0.5:
+            return out | {"law": "proportional_to_torque", "amplitude_rel": [dp.RIPPLE_REL_UNIT * a for a in mags]}
         rms = float(design_model.excitation.motor_torque_noise_Nm)
-        amps = [math.hypot(float(z[L["ripple"][k, 0]]), float(z[L["ripple"][k, 1]])) * rms for k in range(len(emag_orders))]
-        return {"orders": [float(o) for o in emag_orders], "amplitude_Nm": amps}
+        return out | {"law": "load_independent", "amplitude_Nm": [a * rms for a in mags]}
     if cand.cause == "mesh_stiffness_variation":
         from .. import freqresp as fr
 
@@ -331,8 +335,6 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
     """Measure the gear-backlash candidate of each mesh with the transient simulator (`diagnosis.simulated`), with
     the same held-out test as the other candidates: the clearance is chosen on one fold of bins (at the current
     model's fold fit) and scored on the other. Meshes whose teeth cannot lose contact in any run are skipped."""
-    from . import parameters as dp
-
     step, z_cur, z_cur_A, z_cur_B = st.step, st.z_cur, st.z_cur_A, st.z_cur_B
     WA, WB, W_all, cur_held, mis_cur, m_tests = st.WA, st.WB, st.W_all, st.cur_held, st.mis_cur, st.m_tests
 
@@ -346,6 +348,11 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
     base_idx = np.concatenate([L["log_inertia"].ravel(), L["log_stiffness"].ravel(), L["log_damping"].ravel()])
     sim = None
     base_mults = _sim.current_mults(prob)
+    S_unit = _sim.unit_psds(prob, z_cur)  # the current model's unit PSDs, to which the rattle's power is added
+    i_noise = lk.nuisance_indices(n_emag, prob.ctx.floor_shape)
+    noise_mask = np.zeros(len(z_cur))
+    noise_mask[i_noise] = 1.0
+    i_noise_floor = np.ravel(lk.layout(n_emag, prob.ctx.floor_shape)["log_floor"]).astype(int)
     thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / (m_tests + len(meshes)), 1))
     thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / (m_tests + len(meshes))))
     for mesh in meshes:
@@ -366,35 +373,46 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
             mults = [m.copy() for m in base_mults]
             good = True
             for i in runs:
-                r = sim.ratio(i, mesh, float(b))
-                if r is None:
+                dP = sim.excess_power(i, mesh, float(b))
+                if dP is None:
                     good = False
                     break
-                mults[i] = mults[i] * r
+                mults[i] = mults[i] * _sim.excess_factor(dP, S_unit[i])
             if good:
                 probs.append(_sim.with_mults(prob, mults))
                 ok_b.append(float(b))
         if not probs:
             say(f"step {step}: gear_backlash {mesh}: simulation failed ({'; '.join(sim.failures[-2:])}); not measured")
             continue
+        # the clearance of each fold: the best of the grid on that fold's bins at the current model's fold fit
         nA = [float(_eval(p, [z_cur_A], WA)[0]) for p in probs]
         nB = [float(_eval(p, [z_cur_B], WB)[0]) for p in probs]
         nAll = [float(_eval(p, [z_cur], W_all)[0]) for p in probs]
         kA, kB, kAll = int(np.argmin(nA)), int(np.argmin(nB)), int(np.argmin(nAll))
         pA, pB = probs[kA], probs[kB]
-        cand_held = float(_eval(pA, [z_cur_A], WB)[0]) + float(_eval(pB, [z_cur_B], WA)[0])
-        phi = 0.5 * (_dispersion(z_cur_A, pA, WB) + _dispersion(z_cur_B, pB, WA))
+        # every model refits its measurement chain, this one too: with the clearance's power in place, the
+        # nuisances are fitted on each fold (from the campaign's floor start: the current model's floors may have
+        # risen to cover the very rattle the clearance explains)
+        z_c_A = _fit_nuisances([pA], _chain_start(z_cur_A, prob, i_noise_floor), noise_mask, WA)[0][0]
+        z_c_B = _fit_nuisances([pB], _chain_start(z_cur_B, prob, i_noise_floor), noise_mask, WB)[0][0]
+        cand_held = float(_eval(pA, [z_c_A], WB)[0]) + float(_eval(pB, [z_c_B], WA)[0])
+        phi = 0.5 * (_dispersion(z_c_A, pA, WB) + _dispersion(z_c_B, pB, WA))
         lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
-        (z_dem, _), res = hac_statistic((z_cur_A, z_cur_B), (z_cur_A, z_cur_B), prob, (WA, WB), 1, "demeaned",
+        (z_dem, _), res = hac_statistic((z_cur_A, z_cur_B), (z_c_A, z_c_B), prob, (WA, WB), 1, "demeaned",
                                         prob_c=(pA, pB), return_residuals=True)
         zdm = float(dm_statistic(*res, 1, DM_FORM)[0])
         loc = local_evidence(*res, 1)
-        mis_c = 0.5 * (lk.misfit_db(z_cur_A, pA, WB) + lk.misfit_db(z_cur_B, pB, WA))
+        mis_c = 0.5 * (lk.misfit_db(z_c_A, pA, WB) + lk.misfit_db(z_c_B, pB, WA))
         gain = mis_cur - mis_c
         b_best = ok_b[kAll]
+        significant = bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB)
+        z_f = np.array(z_cur)
+        if significant:  # the accepted model: its measurement chain fitted to the whole campaign with the clearance
+            zs_full, _ = _fit_nuisances([probs[kAll]], _chain_start(z_cur, prob, i_noise_floor), noise_mask, W_all)
+            z_f = zs_full[0]
         f = Finding(
             cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
-            significant=bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB), z=np.array(z_cur), step=step,
+            significant=significant, z=z_f, step=step,
             parameters={"half_clearance_m": b_best,
                         "contact_loss_fraction_linear": {infos[i].name: float(sep[i, s_idx]) for i in runs}},
             evidence=(
@@ -409,6 +427,24 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
         say(f"step {step}: gear_backlash {mesh} (simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} "
             f"(threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f}); {sim.seconds:.0f} s simulated")
     return out
+
+
+def _chain_start(z, prob, i_floor) -> np.ndarray:
+    """`z` with its sensor floors reset to the campaign's start (`Problem.log_floor0`, the lowest running medians)."""
+    z = np.array(z, dtype=np.float64)
+    z[i_floor] = np.ravel(np.asarray(prob.log_floor0))
+    return z
+
+
+def _fit_nuisances(probs, z0, noise_mask, W):
+    """The measurement chain of `z0` fitted under each problem of `probs` on the bin weights `W` (the unit fixed).
+    **Returns:** (fitted vectors, their negative log-likelihoods on `W`)."""
+    zs, vs = [], []
+    for p in probs:
+        z, v = _fit(p, [z0], [noise_mask], [W])
+        zs.append(np.asarray(z[0]))
+        vs.append(float(v[0]))
+    return zs, vs
 
 
 def _screen(prob, cands, z_cur, W_all):
@@ -495,8 +531,6 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     L = lk.layout(n_emag, ctx.floor_shape)
     i_noise = lk.nuisance_indices(n_emag, ctx.floor_shape)  # the measurement chain: refitted in every fit
     n = sum(int(np.prod(s)) if s else 1 for _, s in lk.theta_sizes(n_emag, ctx.floor_shape))
-    from . import parameters as dp
-
     z0 = np.asarray(lk.to_flat(dp.neutral_theta(n_emag, prob.log_floor0, prob.noise0)))
     W_all = lk.all_weights(prob)
     WA, WB = lk.fold_weights(prob)

@@ -5,8 +5,13 @@ each other again (rattle). A Gaussian (statistical) linearisation of the dead zo
 drift across the clearance, far outside the Gaussian deflection of the linear model, and every re-contact is an
 impact. So the candidate runs the project's diffrax simulator (`simulate.simulate`) of the current model with and
 without the clearance, at each run's operating point, sample rate and channels, *with the same motor-noise seed*
-(common random numbers), and takes the ratio of the two Welch spectra, smoothed over a few bins, as a per-bin factor
-on the frequency-domain model (`RunData.mult`). Where the teeth cannot lose contact (the linear model's dynamic mesh
+(common random numbers), and adds the difference of the two Welch spectra — the power the rattle adds (or, where
+a mode softens, moves), smoothed over a few bins — to the frequency-domain model, as a per-bin factor on it
+(`RunData.mult`, `excess_factor`). The difference, not the ratio: where the linear response is weak (above the motor
+noise's band edge, in a channel far from the mesh) the simulated reference is small and its ratio meaningless,
+while the impacts' power is what the record carries there (measured on the backlash calibration unit: the ratio
+form made the held-out likelihood worse at every clearance, Λ −1786; the difference form lowers the negative
+log-likelihood from 22,100 to 7,100 at the labelled ~30 µm). Where the teeth cannot lose contact (the linear model's dynamic mesh
 force stays far below the static one, `separation_fraction`), the clearance does nothing and the run is not simulated.
 
 The candidate's one parameter, the half clearance b, is chosen on a log grid (`BACKLASH_GRID_M`) by the likelihood
@@ -33,9 +38,12 @@ BACKLASH_GRID_M = np.geomspace(2e-6, 2e-4, 5)
 # a run is simulated where the linear model's Gaussian mesh force would fall below zero at least this fraction of
 # the time (1e-4: the teeth lose contact about once a second at a 1 kHz mode); below it backlash cannot act
 SEPARATION_MIN = 1e-4
-MIN_SIM_SECONDS = 2.0  # simulated record at least this long (the ratio's Welch noise), at most the record if longer
+MIN_SIM_SECONDS = 2.0  # simulated record at least this long (the difference's Welch noise), at most the record if longer
 MAX_SIM_SECONDS = 8.0
-SMOOTH_BINS = 2  # the log ratio is averaged over ±SMOOTH_BINS bins
+SMOOTH_BINS = 2  # the excess power is averaged over ±SMOOTH_BINS bins
+# the factor on the model is bounded below: a clearance can move power away from a softened resonance, but the
+# Welch noise of the simulated difference must not drive the model towards zero (−10 dB; first principles)
+MIN_FACTOR = 0.1
 SEED = 0
 
 
@@ -64,7 +72,7 @@ def model_at(model, z, n_emag: int):
     return set_params(model, vals)
 
 
-def _smooth_log(x: np.ndarray, k: int) -> np.ndarray:
+def _smooth(x: np.ndarray, k: int) -> np.ndarray:
     """Moving average of x (n, c) over ±k rows (edges: the available rows)."""
     if k <= 0:
         return x
@@ -115,8 +123,9 @@ class BacklashSimulator:
             Ps.append(P[(f >= lo) & (f <= hi)])
         return np.stack(Ps, axis=1)
 
-    def ratio(self, i: int, mesh: str, half_clearance: float) -> np.ndarray | None:
-        """(n_f, n_ch) smoothed ratio of the run's simulated Welch spectra with and without the clearance."""
+    def excess_power(self, i: int, mesh: str, half_clearance: float) -> np.ndarray | None:
+        """(n_f, n_ch) the run's simulated Welch spectrum with the clearance minus the one without, smoothed over
+        ±`SMOOTH_BINS` bins [unit²/Hz]; None where a simulation failed."""
         key = (i, mesh, float(half_clearance))
         if key in self._cache:
             return self._cache[key]
@@ -131,10 +140,27 @@ class BacklashSimulator:
                             is_leaf=lambda x: x is None)
             P = self._spectrum(m, i)
             if P is not None and P.shape == ref.shape:
-                tiny = 1e-300
-                out = np.exp(_smooth_log(np.log(np.maximum(P, tiny)) - np.log(np.maximum(ref, tiny)), SMOOTH_BINS))
+                out = _smooth(P - ref, SMOOTH_BINS)
         self._cache[key] = out
         return out
+
+
+def excess_factor(excess: np.ndarray, S_unit: np.ndarray) -> np.ndarray:
+    """The per-bin factor on a model PSD `S_unit` (n_f, n_ch; the unit's part, without the sensor floors) that adds
+    the simulated `excess` power: max(1 + excess/S_unit, `MIN_FACTOR`)."""
+    return np.maximum(1.0 + excess / np.maximum(S_unit, 1e-300), MIN_FACTOR)
+
+
+def unit_psds(prob: lk.Problem, z) -> list[np.ndarray]:
+    """The model PSD of each run without its sensor floors (the unit's response, times the runs' factors)."""
+    th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag), prob.ctx.floor_shape)
+    S = lk.psd_all(jnp.asarray(z), prob)
+    out = []
+    for i, r in enumerate(prob.runs):
+        n_ch = len(r.out_dofs)
+        fl = np.exp(np.asarray(th.log_floor)[i, :n_ch]) if th.log_floor.size else np.zeros(n_ch)
+        out.append(np.asarray(S[i]) - fl[None, :])
+    return out
 
 
 def with_mults(prob: lk.Problem, mults) -> lk.Problem:
