@@ -229,7 +229,7 @@ def extension(theta: Theta, ctx: Context, motor_torque) -> fr.Extension:
     )
 
 
-def _floor(theta: Theta, run: RunData):
+def sensor_floor(theta: Theta, run: RunData):
     """(1, n_ch) white sensor floors of the run (the measurement chain; added after the unit's model)."""
     n_ch = len(run.out_dofs)
     if theta.log_floor.size == 0:
@@ -247,7 +247,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
         segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise_params(theta),
         extension=extension(theta, ctx, run.motor_torque),
     )
-    return S * run.mult + _floor(theta, run)
+    return S * run.mult + sensor_floor(theta, run)
 
 
 def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_grid: int = 400):

@@ -393,8 +393,8 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
         # every model refits its measurement chain, this one too: with the clearance's power in place, the
         # nuisances are fitted on each fold (from the campaign's floor start: the current model's floors may have
         # risen to cover the very rattle the clearance explains)
-        z_c_A = _fit_nuisances([pA], _chain_start(z_cur_A, prob, i_noise_floor), noise_mask, WA)[0][0]
-        z_c_B = _fit_nuisances([pB], _chain_start(z_cur_B, prob, i_noise_floor), noise_mask, WB)[0][0]
+        z_c_A = _fit_nuisances(pA, _chain_start(z_cur_A, prob, i_noise_floor), noise_mask, WA)
+        z_c_B = _fit_nuisances(pB, _chain_start(z_cur_B, prob, i_noise_floor), noise_mask, WB)
         cand_held = float(_eval(pA, [z_c_A], WB)[0]) + float(_eval(pB, [z_c_B], WA)[0])
         phi = 0.5 * (_dispersion(z_c_A, pA, WB) + _dispersion(z_c_B, pB, WA))
         lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
@@ -408,8 +408,7 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
         significant = bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB)
         z_f = np.array(z_cur)
         if significant:  # the accepted model: its measurement chain fitted to the whole campaign with the clearance
-            zs_full, _ = _fit_nuisances([probs[kAll]], _chain_start(z_cur, prob, i_noise_floor), noise_mask, W_all)
-            z_f = zs_full[0]
+            z_f = _fit_nuisances(probs[kAll], _chain_start(z_cur, prob, i_noise_floor), noise_mask, W_all)
         f = Finding(
             cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
             significant=significant, z=z_f, step=step,
@@ -436,15 +435,10 @@ def _chain_start(z, prob, i_floor) -> np.ndarray:
     return z
 
 
-def _fit_nuisances(probs, z0, noise_mask, W):
-    """The measurement chain of `z0` fitted under each problem of `probs` on the bin weights `W` (the unit fixed).
-    **Returns:** (fitted vectors, their negative log-likelihoods on `W`)."""
-    zs, vs = [], []
-    for p in probs:
-        z, v = _fit(p, [z0], [noise_mask], [W])
-        zs.append(np.asarray(z[0]))
-        vs.append(float(v[0]))
-    return zs, vs
+def _fit_nuisances(prob_c, z0, noise_mask, W) -> np.ndarray:
+    """The measurement chain of `z0` fitted under the problem `prob_c` on the bin weights `W` (the unit fixed)."""
+    z, _ = _fit(prob_c, [z0], [noise_mask], [W])
+    return np.asarray(z[0])
 
 
 def _screen(prob, cands, z_cur, W_all):

@@ -155,12 +155,7 @@ def unit_psds(prob: lk.Problem, z) -> list[np.ndarray]:
     """The model PSD of each run without its sensor floors (the unit's response, times the runs' factors)."""
     th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag), prob.ctx.floor_shape)
     S = lk.psd_all(jnp.asarray(z), prob)
-    out = []
-    for i, r in enumerate(prob.runs):
-        n_ch = len(r.out_dofs)
-        fl = np.exp(np.asarray(th.log_floor)[i, :n_ch]) if th.log_floor.size else np.zeros(n_ch)
-        out.append(np.asarray(S[i]) - fl[None, :])
-    return out
+    return [np.asarray(S[i]) - np.asarray(dp.sensor_floor(th, r)) for i, r in enumerate(prob.runs)]
 
 
 def with_mults(prob: lk.Problem, mults) -> lk.Problem:
