@@ -26,7 +26,9 @@ def test_stored_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, f"{path.name} has stored outputs"
 
 
-# Every notebook runs in the default set, on its small sizes (the fit notebook fits one run: ~20 s).
+# Every notebook runs in the default set, on its small sizes. The fit notebook takes 63 s alone (2026-12-21, most of it
+# the fit's compilation) and passed 120 s in a CI run beside a diagnosis: the cell timeout (900 s) guards against a
+# hang, it is no speed test.
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: getattr(p, "stem", str(p)))
@@ -36,7 +38,7 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     for k, v in SMALL_ENV.items():
         monkeypatch.setenv(k, v)
     nb = nbformat.read(path, as_version=4)
-    client = NotebookClient(nb, timeout=120, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    client = NotebookClient(nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
     client.execute()  # raises CellExecutionError on any failing cell
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors
