@@ -4,6 +4,22 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+
+def _single_threaded_workers() -> None:
+    """Each pytest-xdist worker runs XLA on one thread (before JAX starts its CPU backend; the notebook kernels and
+    CLI subprocesses inherit it). With one worker per core, XLA's own thread pool per worker oversubscribes the
+    cores: two golden-sample diagnoses side by side on this 2-core machine took 381 s and 373 s with XLA's default
+    threads, 231 s and 236 s with one thread each (2026-12-21; one alone, default threads: 178–238 s). A single
+    process (`-n 0`) keeps XLA's threads; `TORSION_JAX_TEST_THREADS=default` keeps them in the workers too."""
+    if not os.environ.get("PYTEST_XDIST_WORKER") or os.environ.get("TORSION_JAX_TEST_THREADS") == "default":
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1".strip()
+
+
+_single_threaded_workers()
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
