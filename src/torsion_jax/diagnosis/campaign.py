@@ -134,7 +134,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
         rotor_speed=jnp.asarray(w1),
         fs=jnp.asarray(fs),
         record_s=jnp.asarray(n / fs),
-        mult=jnp.ones(P_all[sel].shape),
+        excess=jnp.zeros(P_all[sel].shape),
         index=jnp.asarray(int(index)),
         nperseg=L,
         out_dofs=tuple(DOFS.index(d) for d in dofs),

@@ -16,7 +16,7 @@ and the candidate causes as a `freqresp.Extension`:
 | `parameter_error` | log factors on the inertias, stiffnesses, dampings |
 | `motor_torque_ripple` | complex torque amplitude on the rotor at each EMAG order (`Extension.ripple`) [N m] |
 | `mesh_stiffness_variation` | a smoothed rectangle c̄(1 + v(θ)) per mesh (`Extension.msv`, `freqresp.msv_harmonics`), coupled through the varying stiffness |
-| `gear_backlash` | not here: contact loss and impacts are strongly nonlinear, so this candidate runs the transient simulator with the clearance (`diagnosis.simulated`) and enters as a per-bin factor `RunData.mult` |
+| `gear_backlash` | not here: contact loss and impacts are strongly nonlinear, so this candidate runs the transient simulator with the clearance (`diagnosis.simulated`) and enters as the power it adds per bin, `RunData.excess` |
 | `freewheel_nonlinear_stiffness` | tangent stiffness k(T) = k0 (1 + |T|/T_s) at the run's freewheel torque |
 | `bearing_compliance` | lateral bearing stiffness k_b per gear of the stage, condensed exactly into the mesh |
 
@@ -132,8 +132,8 @@ class RunData(eqx.Module):
     - `motor_torque`: mean motor torque T_in [N m]; `rotor_speed`: mean rotor speed ω1 [rad/s].
     - `fs`: sample rate [Hz]; `record_s`: record length n/f_s [s] (the slowest speed fluctuation that is not part
       of the measured mean speed, see `freqresp.angle_structure`); `nperseg`: Welch segment length (static).
-    - `mult` (n_f, n_ch): factor on the model PSD from accepted simulated extensions (`diagnosis.simulated`),
-      ones otherwise.
+    - `excess` (n_f, n_ch): power added to the model PSD by accepted simulated extensions (`diagnosis.simulated`)
+      [unit²/Hz], zeros otherwise.
     - `index`: the run's row in `Theta.log_floor` (its sensor floors).
     - `out_dofs`, `velocity`: static channel DOF indices (of the 8-DOF order) and whether each channel is an
       angular velocity.
@@ -146,7 +146,7 @@ class RunData(eqx.Module):
     rotor_speed: Any
     fs: Any
     record_s: Any
-    mult: Any
+    excess: Any
     index: Any
     nperseg: int = eqx.field(static=True)
     out_dofs: tuple[int, ...] = eqx.field(static=True)
@@ -229,6 +229,12 @@ def extension(theta: Theta, ctx: Context, motor_torque) -> fr.Extension:
     )
 
 
+# a simulated extension may take power away (a clearance softens a resonance and moves it), but the Welch noise of
+# the simulated difference must not drive the model towards zero: the model with it stays ≥ 0.1 of the model without
+# (−10 dB; first principles)
+EXCESS_MIN_FACTOR = 0.1
+
+
 def sensor_floor(theta: Theta, run: RunData):
     """(1, n_ch) white sensor floors of the run (the measurement chain; added after the unit's model)."""
     n_ch = len(run.out_dofs)
@@ -239,7 +245,8 @@ def sensor_floor(theta: Theta, run: RunData):
 
 def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     """Expected Welch PSD (n_f, n_ch) of the run's channels under the model `theta` (`freqresp.welch_psd_model`),
-    times the run's correction `run.mult` (ones unless a simulated extension was accepted), plus its floors."""
+    plus the power `run.excess` of simulated extensions (zeros unless one is measured or accepted; the sum bounded
+    below by `EXCESS_MIN_FACTOR` times the model), plus its floors."""
     S = fr.welch_psd_model(
         scaled_model(model, theta), run.motor_torque, run.rotor_speed, run.freqs,
         dofs=tuple(DOFS[i] for i in run.out_dofs),
@@ -247,7 +254,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
         segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise_params(theta),
         extension=extension(theta, ctx, run.motor_torque),
     )
-    return S * run.mult + sensor_floor(theta, run)
+    return jnp.maximum(S + run.excess, EXCESS_MIN_FACTOR * S) + sensor_floor(theta, run)
 
 
 def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_grid: int = 400):

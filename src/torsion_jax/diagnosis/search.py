@@ -71,7 +71,7 @@ class Finding:
     z: np.ndarray | None = None
     step: int = 0
     seconds: float = 0.0
-    mults: list | None = None  # a simulated candidate's per-bin factors on the model PSD, per run
+    excess: list | None = None  # a simulated candidate's power added to the model PSD, per run
     local: dict | None = None  # `local_evidence`: what it explains where it acts
     dm_z: float = 0.0  # campaign-wide Diebold–Mariano z (the accept decision's form)
 
@@ -96,7 +96,7 @@ class SearchResult:
     accepted: list[Finding]
     timing: dict = field(default_factory=dict)
     log: list[str] = field(default_factory=list)
-    problem: object = None  # the final problem (with the per-bin factors of accepted simulated extensions)
+    problem: object = None  # the final problem (with the power that accepted simulated extensions add)
 
 
 def _fit(prob, Z0, M, Ws, steps: int = lk.CV_STEPS):
@@ -167,8 +167,8 @@ def hac_statistic(z_cur: tuple, z_c: tuple, prob, weights: tuple, n_params: int,
     each finding's evidence.
 
     **Arguments:** `z_cur`, `z_c`: the (fold-A, fold-B) fits of the current model and of the candidate; `weights`:
-    the (fold-A, fold-B) bin weights; `prob_c`: a simulated candidate's (fold-A, fold-B) problems (its per-bin
-    factors change the problem instead of z; default: `prob`).
+    the (fold-A, fold-B) bin weights; `prob_c`: a simulated candidate's (fold-A, fold-B) problems (the power they
+    add changes the problem instead of z; default: `prob`).
 
     **Returns:** (z statistic, held-out gain Σ r [nats]); with `return_residuals` also the held-out residuals
     `(e_current, e_candidate, ψ₁)` per run (for `local_evidence`).
@@ -178,7 +178,7 @@ def hac_statistic(z_cur: tuple, z_c: tuple, prob, weights: tuple, n_params: int,
 
     # fold-A bins are scored by the fold-B fits and vice versa
     e_cur_A, e_cur_B = _held_out_residuals(z_cur_B, prob), _held_out_residuals(z_cur_A, prob)
-    # a simulated candidate changes the problem (its per-bin factors) instead of z: `prob_c_A`/`prob_c_B` are the
+    # a simulated candidate changes the problem (the power it adds) instead of z: `prob_c_A`/`prob_c_B` are the
     # candidate's problems of the fold-A and fold-B choices
     pA = prob if prob_c_A is None else prob_c_A
     pB = prob if prob_c_B is None else prob_c_B
@@ -347,8 +347,7 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
     L = lk.layout(n_emag)
     base_idx = np.concatenate([L["log_inertia"].ravel(), L["log_stiffness"].ravel(), L["log_damping"].ravel()])
     sim = None
-    base_mults = _sim.current_mults(prob)
-    S_unit = _sim.unit_psds(prob, z_cur)  # the current model's unit PSDs, to which the rattle's power is added
+    base_excess = _sim.current_excess(prob)  # what accepted simulated extensions add already
     i_noise = lk.nuisance_indices(n_emag, prob.ctx.floor_shape)
     noise_mask = np.zeros(len(z_cur))
     noise_mask[i_noise] = 1.0
@@ -370,16 +369,16 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
                 sim_cache["sim"] = sim
         probs, ok_b = [], []
         for b in _sim.BACKLASH_GRID_M:
-            mults = [m.copy() for m in base_mults]
+            excess = [m.copy() for m in base_excess]
             good = True
             for i in runs:
                 dP = sim.excess_power(i, mesh, float(b))
                 if dP is None:
                     good = False
                     break
-                mults[i] = mults[i] * _sim.excess_factor(dP, S_unit[i])
+                excess[i] = excess[i] + dP
             if good:
-                probs.append(_sim.with_mults(prob, mults))
+                probs.append(_sim.with_excess(prob, excess))
                 ok_b.append(float(b))
         if not probs:
             say(f"step {step}: gear_backlash {mesh}: simulation failed ({'; '.join(sim.failures[-2:])}); not measured")
@@ -420,7 +419,7 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
                 f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
                 f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} ({DM_FORM} form; demeaned form z = {z_dem:.1f}); "
                 f"{_local_text(loc)}"),
-            mults=_sim.current_mults(probs[kAll]), local=loc, dm_z=float(zdm),
+            excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm),
         )
         out.append(f)
         say(f"step {step}: gear_backlash {mesh} (simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} "
@@ -612,7 +611,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             say(f"step {step}: nothing significant; stop")
             break
         best = max(sig, key=lambda f: f.statistic - f.threshold)
-        if best.mults is None:  # the accepted extension fitted to the whole campaign
+        if best.excess is None:  # the accepted extension fitted to the whole campaign
             ci = next(ci for ci in short if cands[ci].key == (best.cause, best.location))
             t0 = time.time()
             zb, _ = _fit(prob, [best_start[ci]], [_mask(n, cands[ci], i_noise)], [W_all], lk.FIT_STEPS)
@@ -622,8 +621,8 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         accepted.append(best)
         accepted_keys.add((best.cause, best.location))
         z_cur = np.array(best.z)
-        if best.mults is not None:
-            prob = _sim.with_mults(prob, best.mults)
+        if best.excess is not None:
+            prob = _sim.with_excess(prob, best.excess)
         say(f"step {step}: accepted {best.cause} {best.location}")
     # findings: each candidate once, its latest measurement, ranked by gain
     latest: dict = {}

@@ -6,8 +6,11 @@ drift across the clearance, far outside the Gaussian deflection of the linear mo
 impact. So the candidate runs the project's diffrax simulator (`simulate.simulate`) of the current model with and
 without the clearance, at each run's operating point, sample rate and channels, *with the same motor-noise seed*
 (common random numbers), and adds the difference of the two Welch spectra — the power the rattle adds (or, where
-a mode softens, moves), smoothed over a few bins — to the frequency-domain model, as a per-bin factor on it
-(`RunData.mult`, `excess_factor`). The difference, not the ratio: where the linear response is weak (above the motor
+a mode softens, moves), smoothed over a few bins — to the frequency-domain model's PSD (`RunData.excess`: added to
+the unit's model, before the sensor floors; the sum bounded below by `parameters.EXCESS_MIN_FACTOR` of the model).
+Added, not a per-bin factor 1 + ΔP/S at the current model: where the unit's model lies far under the sensor floor
+(above the motor-noise edge) that S cancels against the floor and the factor overflowed, and the refitted noise edge
+changes S there by orders of magnitude. The difference, not the ratio: where the linear response is weak (above the motor
 noise's band edge, in a channel far from the mesh) the simulated reference is small and its ratio meaningless,
 while the impacts' power is what the record carries there (measured on the backlash calibration unit: the ratio
 form made the held-out likelihood worse at every clearance, Λ −1786; the difference form lowers the negative
@@ -41,9 +44,6 @@ SEPARATION_MIN = 1e-4
 MIN_SIM_SECONDS = 2.0  # simulated record at least this long (the difference's Welch noise), at most the record if longer
 MAX_SIM_SECONDS = 8.0
 SMOOTH_BINS = 2  # the excess power is averaged over ±SMOOTH_BINS bins
-# the factor on the model is bounded below: a clearance can move power away from a softened resonance, but the
-# Welch noise of the simulated difference must not drive the model towards zero (−10 dB; first principles)
-MIN_FACTOR = 0.1
 SEED = 0
 
 
@@ -145,26 +145,13 @@ class BacklashSimulator:
         return out
 
 
-def excess_factor(excess: np.ndarray, S_unit: np.ndarray) -> np.ndarray:
-    """The per-bin factor on a model PSD `S_unit` (n_f, n_ch; the unit's part, without the sensor floors) that adds
-    the simulated `excess` power: max(1 + excess/S_unit, `MIN_FACTOR`)."""
-    return np.maximum(1.0 + excess / np.maximum(S_unit, 1e-300), MIN_FACTOR)
-
-
-def unit_psds(prob: lk.Problem, z) -> list[np.ndarray]:
-    """The model PSD of each run without its sensor floors (the unit's response, times the runs' factors)."""
-    th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag), prob.ctx.floor_shape)
-    S = lk.psd_all(jnp.asarray(z), prob)
-    return [np.asarray(S[i]) - np.asarray(dp.sensor_floor(th, r)) for i, r in enumerate(prob.runs)]
-
-
-def with_mults(prob: lk.Problem, mults) -> lk.Problem:
-    """`prob` with the runs' model-PSD factors replaced by `mults` (a sequence of (n_f, n_ch) arrays)."""
-    runs = [eqx.tree_at(lambda r: r.mult, r, jnp.asarray(m, dtype=jnp.float64))
-            for r, m in zip(prob.runs, mults, strict=True)]
+def with_excess(prob: lk.Problem, excess) -> lk.Problem:
+    """`prob` with the runs' added model power replaced by `excess` (a sequence of (n_f, n_ch) arrays)."""
+    runs = [eqx.tree_at(lambda r: r.excess, r, jnp.asarray(m, dtype=jnp.float64))
+            for r, m in zip(prob.runs, excess, strict=True)]
     # the same pytree as `prob` (its chain starts kept), so that every compiled likelihood is reused
     return lk.make_problem(runs, prob.model, prob.ctx, prob.floors, prob.log_floor0, prob.noise0)
 
 
-def current_mults(prob: lk.Problem) -> list[np.ndarray]:
-    return [np.asarray(r.mult) for r in prob.runs]
+def current_excess(prob: lk.Problem) -> list[np.ndarray]:
+    return [np.asarray(r.excess) for r in prob.runs]

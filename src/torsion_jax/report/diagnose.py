@@ -43,7 +43,7 @@ def _table7_rows(d, z, prob=None):
 
 
 def _final_problem(d):
-    """The final model's problem: the design's, with the per-bin factors of accepted simulated extensions."""
+    """The final model's problem: the design's, with the power that accepted simulated extensions add."""
     p = getattr(d.search, "problem", None)
     return d.problem if p is None else p
 
