@@ -128,6 +128,37 @@ def test_frequency_domain_model_matches_the_transient(rdu1, linear_run):
         assert np.all(np.abs(med) < 1.5), (lo, hi, med)
 
 
+def test_simulated_power_is_added_to_the_unit_model(rdu1):
+    """`RunData.excess` (the backlash candidate's simulated rattle power) is added to the unit's model before the
+    sensor floors, also where the unit's model lies far under the floor (a factor 1 + ΔP/S with S taken as model
+    minus floor cancelled to S = 0 there and overflowed); it is bounded below by `EXCESS_MIN_FACTOR` of the model."""
+    import equinox as eqx
+    from pathlib import Path
+
+    folder = Path(__file__).parent / "data" / "calibration" / "none"
+    meas = tj.read_measurement(next(p for p in sorted(folder.glob("*.json")) if p.name != "LABEL.json"))
+    info, _ = cp.prepare_run(meas, rdu1)
+    ctx = dp.make_context(rdu1)
+    psd = jax.jit(dp.run_psd)
+    th0 = dp.neutral_theta(len(ctx.emag))  # no sensor floors
+    S = np.asarray(psd(th0, rdu1, ctx, info.run))
+    assert np.all(S > 0) and not np.any(np.asarray(info.run.excess))
+
+    def with_excess(x):
+        return eqx.tree_at(lambda r: r.excess, info.run, jnp.asarray(x))
+
+    dP = 1e-3 * S * (1.0 + np.arange(S.shape[0]) % 3)[:, None]
+    np.testing.assert_allclose(np.asarray(psd(th0, rdu1, ctx, with_excess(dP))), S + dP, rtol=1e-12)
+    # a floor 20 decades above the unit's model everywhere: the total is still unit + excess + floor
+    floor = 1e20 * float(S.max())
+    th = dp.neutral_theta(len(ctx.emag), log_floor=jnp.full((1, S.shape[1]), math.log(floor)))
+    tot = np.asarray(psd(th, rdu1, ctx, with_excess(dP)))
+    np.testing.assert_allclose(tot, floor + S + dP, rtol=1e-12)
+    # a negative excess larger than the model: the model is kept at EXCESS_MIN_FACTOR of itself
+    np.testing.assert_allclose(np.asarray(psd(th0, rdu1, ctx, with_excess(-5.0 * S))), dp.EXCESS_MIN_FACTOR * S,
+                               rtol=1e-12)
+
+
 def test_mesh_stiffness_variation_lines_match_the_transient(rdu1):
     """A rectangle mesh-stiffness variation in mesh1 (depth 0.25, contact ratio 1.45, edges 0.02 of a cycle) and no
     transmission error or noise: the power of every mesh1 harmonic line in the band, frequency-domain model (the
