@@ -358,6 +358,7 @@ class _Operator(eqx.Module):
     d: Any
     fw_factor: Any
     ext: Any
+    tridiagonal: bool = eqx.field(static=True, default=False)  # the model's `operator_bandwidth() == 1`
 
     def __call__(self, omega):
         Z = dynamic_stiffness(self.M + 0j, self.C + 0j, self.D + 0j, omega)
@@ -370,6 +371,9 @@ class _Operator(eqx.Module):
         return Z
 
     def solve(self, omega, rhs):
+        """Z(ω)⁻¹ rhs: the O(N) banded elimination for a tridiagonal operator, the dense LU otherwise."""
+        if self.tridiagonal:
+            return _la.solve_tridiagonal(self(omega), rhs)
         return _la.solve(self(omega), rhs)
 
     def bearing_updates(self, omega):
@@ -408,7 +412,8 @@ def run_operator(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension
                  with_load: bool = True) -> _Operator:
     """The dynamic-stiffness operator Z(ω) of a run (callable; `.solve(ω, rhs)`): the model linearised at the motor
     torque [N m] with the bench load damping of the rotor speed [rad/s] (`with_load`; `matrices` replaces the
-    model's tangent matrices, load excluded), and the `extension`'s element updates."""
+    model's tangent matrices, load excluded, and must have their structure), and the `extension`'s element updates.
+    A model whose `operator_bandwidth()` is 1 gets the tridiagonal solve."""
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     if with_load:
         M, C, D = _run_matrices(model, T, rotor_speed_rad_s, matrices)
@@ -423,7 +428,7 @@ def run_operator(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension
     if extension is not None:
         t_fw = static_element_loads(model, T)[ELEMENTS.index("freewheel")]
         fw = (1.0 + jnp.abs(t_fw) / extension.freewheel_ts) ** FREEWHEEL_EXPONENT
-    return _Operator(M, C, D, g, c, d, fw, extension)
+    return _Operator(M, C, D, g, c, d, fw, extension, tridiagonal=model.operator_bandwidth() == 1)
 
 
 class ToneTable(eqx.Module):
@@ -596,7 +601,7 @@ def _msv_coupled_forces(ext: Extension, tab: ToneTable, op: _Operator, w1):
         ahat = jnp.concatenate([jnp.conj(alpha[::-1]), jnp.zeros(1, dtype=alpha.dtype), alpha]) / 2.0  # n = −2H … 2H
 
         def solves(w, Fk, Bk, g=g):
-            X = _la.solve(op(w), jnp.stack([Fk + 1j * w * Bk, g], axis=-1))
+            X = op.solve(w, jnp.stack([Fk + 1j * w * Bk, g], axis=-1))
             return g @ X[:, 0], g @ X[:, 1]
 
         gHF, r = jax.vmap(solves)(wk[ix], A[ix], tab.B[ix])

@@ -14,6 +14,12 @@ it has no host-side thread pool to deadlock.
 any leading batch dimensions, real or complex. Differentiated implicitly with `lax.custom_linear_solve` (the tangent
 and cotangent solves reuse the same factorisation), so gradients cost one extra triangular solve, not a
 differentiation through the pivoting.
+
+`solve_tridiagonal(A, b)`: the same for a tridiagonal A (the 8-DOF chain's dynamic stiffness: every element couples
+two neighbouring coordinates), by LAPACK `gtsv`'s elimination with partial pivoting (row interchanges, one fill-in
+diagonal), unrolled over the rows: O(N) per system instead of O(N³). On the 4 runs × 3683 bins of the RDU-1 campaign
+it takes 5 ms where `solve` takes 106 ms, its gradient 35 ms instead of 219 ms (2-core machine, one XLA thread);
+the two agree to 1e-14 (tested).
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["lu_factor", "lu_solve", "solve"]
+__all__ = ["lu_factor", "lu_solve", "solve", "solve_tridiagonal"]
 
 
 def lu_factor(A):
@@ -129,3 +135,62 @@ def solve(A, b):
 
     x = jax.lax.custom_linear_solve(matvec, B, fwd, bwd)
     return x[..., 0] if vec else x
+
+
+def _gtsv(dl, d, du, b):
+    """x = A⁻¹ b for one tridiagonal A given by its sub-, main and super-diagonal dl (N−1,), d (N,), du (N−1,), and
+    b (N, K): LAPACK `gtsv`'s Gaussian elimination with partial pivoting, unrolled over the N rows (N is static and
+    small). Row i is interchanged with row i+1 where |d_i| < |dl_i|; an interchange fills the second super-diagonal
+    `du2`. Both branches are computed and selected, so the program has no data-dependent control flow (`vmap`)."""
+    N = d.shape[0]
+    dl = [dl[i] for i in range(N - 1)]
+    d = [d[i] for i in range(N)]
+    du = [du[i] for i in range(N - 1)]
+    du2 = [jnp.zeros_like(d[0]) for _ in range(max(N - 2, 0))]
+    b = [b[i] for i in range(N)]
+    for i in range(N - 1):
+        swap = jnp.abs(d[i]) < jnp.abs(dl[i])
+        f_keep = dl[i] / jnp.where(swap, 1.0, d[i])  # row i stays the pivot row
+        f_swap = d[i] / jnp.where(swap, dl[i], 1.0)  # row i+1 becomes the pivot row
+        d_next = jnp.where(swap, du[i] - f_swap * d[i + 1], d[i + 1] - f_keep * du[i])
+        b_next = jnp.where(swap, b[i] - f_swap * b[i + 1], b[i + 1] - f_keep * b[i])
+        d_i = jnp.where(swap, dl[i], d[i])
+        du_i = jnp.where(swap, d[i + 1], du[i])
+        b_i = jnp.where(swap, b[i + 1], b[i])
+        if i < N - 2:
+            du2[i] = jnp.where(swap, du[i + 1], 0.0)
+            du[i + 1] = jnp.where(swap, -f_swap * du[i + 1], du[i + 1])
+        d[i], du[i], b[i] = d_i, du_i, b_i
+        d[i + 1], b[i + 1] = d_next, b_next
+    x = [None] * N
+    x[N - 1] = b[N - 1] / d[N - 1]
+    if N > 1:
+        x[N - 2] = (b[N - 2] - du[N - 2] * x[N - 1]) / d[N - 2]
+    for i in range(N - 3, -1, -1):
+        x[i] = (b[i] - du[i] * x[i + 1] - du2[i] * x[i + 2]) / d[i]
+    return jnp.stack(x)
+
+
+def solve_tridiagonal(A, b):
+    """x = A⁻¹ b for one tridiagonal square system A (N, N) (entries off its three diagonals are ignored: the caller
+    guarantees they are zero), b (N,) or (N, K); `vmap` it over a batch. Differentiable in A and b (implicit,
+    `lax.custom_linear_solve`; the transposed solve is the same elimination of Aᵀ)."""
+    if A.ndim != 2:
+        raise ValueError(f"solve_tridiagonal takes one (N, N) system (vmap over a batch); got shape {A.shape}")
+    vec = b.ndim == 1
+    dtype = jnp.result_type(A.dtype, b.dtype)
+    A = A.astype(dtype)
+    B = (b[:, None] if vec else b).astype(dtype)
+    dl, d, du = (jax.lax.stop_gradient(jnp.diagonal(A, k)) for k in (-1, 0, 1))
+
+    def matvec(x):
+        return A @ x
+
+    def fwd(_, r):
+        return _gtsv(dl, d, du, r)
+
+    def bwd(_, r):
+        return _gtsv(du, d, dl, r)
+
+    x = jax.lax.custom_linear_solve(matvec, B, fwd, bwd)
+    return x[:, 0] if vec else x

@@ -101,6 +101,11 @@ class AbstractDriveModel(eqx.Module):
         """Generalised element forces (N,): M q̈ = internal_forces + external torques. `ctx` is the transient
         context (simulate.TransientContext) with the tables computed once per solve, or None."""
 
+    def operator_bandwidth(self) -> int | None:
+        """Half-bandwidth of the dynamic stiffness Z(ω) = C − ω²M + iωD and of every element's g gᵀ (static), or None
+        for a dense one. 1 (tridiagonal) lets the frequency response use the O(N) banded solve."""
+        return None
+
     def mesh_variation_means(self):
         """Means of the mesh-variation pulses that `internal_forces` reads from the context (None: not used)."""
         return None

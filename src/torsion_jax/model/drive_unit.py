@@ -223,6 +223,10 @@ class DriveUnit(AbstractDriveModel):
     def mass_is_diagonal(self) -> bool:
         return True
 
+    def operator_bandwidth(self) -> int:
+        """1: M is diagonal and every element of the chain couples two neighbouring coordinates."""
+        return max(abs(a - b) for a, b, _, _ in ELEMENT_TOPOLOGY)
+
     def rigid_mode(self):
         return rigid_mode(self)
 
