@@ -110,15 +110,6 @@ def _group_psd(z, prob: "Problem", g: int):
     return jax.vmap(lambda r: dp.run_psd(th, prob.model, prob.ctx, r))(prob.groups[g])
 
 
-def run_terms(z, prob: Problem, i: int):
-    """Per-bin Whittle terms K_eff (log S + P̂/S) of run i, shape (n_f, n_ch), and the model PSD."""
-    run = prob.runs[i]
-    th = from_flat(z, len(prob.ctx.emag), prob.ctx.floor_shape)
-    S = dp.run_psd(th, prob.model, prob.ctx, run) + prob.floors[i][None, :]
-    P = run.P + prob.floors[i][None, :]
-    return run.k_eff * stats.whittle_terms(P, S), S
-
-
 def nll(z, prob: Problem, weights: tuple):
     """Negative log-likelihood of the log-periodogram: Σ w (log P̂ − log S − β_K)² / (2 ψ₁(K)).
 
@@ -142,35 +133,36 @@ def nll(z, prob: Problem, weights: tuple):
     return total
 
 
-def nll_terms(z, prob: Problem):
-    """Per-bin terms of `nll` (unweighted): a tuple over runs of (n_f, n_ch) arrays."""
-    out = [None] * len(prob.runs)
-    for g, idx in enumerate(prob.group_index):
-        grp = prob.groups[g]
-        fl = jnp.stack([prob.floors[i] for i in idx])[:, None, :]
-        S = _group_psd(z, prob, g) + fl
-        P = grp.P + fl
-        K = grp.k_eff[:, None, None]
-        t = (jnp.log(P) - jnp.log(S) - stats.log_bias_jax(K)) ** 2 / (2.0 * stats.log_variance_jax(K))
-        for k, i in enumerate(idx):
-            out[i] = t[k]
+def nll_terms(z, prob: Problem) -> tuple:
+    """Per-bin terms of `nll` (unweighted), (log P̂ − log S − β_K)² / (2 ψ₁(K)): a tuple over runs of (n_f, n_ch)
+    NumPy arrays. Evaluated on the host from `psd_all`, so that every forward evaluation of the search (screening,
+    held-out scores, dispersion, residuals) runs the one compiled model PSD: a separate compiled likelihood cost
+    11–13 s of XLA compilation each on the 2-core machine (RDU-1, 2026-12-21)."""
+    S = psd_all(jnp.asarray(z), prob)
+    out = []
+    for i, r in enumerate(prob.runs):
+        k = float(r.k_eff)
+        d = stats.log_residual(np.asarray(r.P), np.asarray(S[i]), np.asarray(prob.floors[i]), stats.log_bias(k))
+        out.append(d**2 / (2.0 * stats.log_variance(k)))
     return tuple(out)
 
 
-nll_terms_jit = eqx.filter_jit(nll_terms)
-nll_jit = eqx.filter_jit(nll)
+def nll_host(z, prob: Problem, weights: tuple) -> float:
+    """`nll` of one parameter vector, from `nll_terms` (the compiled model PSD, the sum on the host)."""
+    terms = nll_terms(z, prob)
+    return float(sum(np.sum(np.asarray(w)[:, None] * t) for w, t in zip(weights, terms)))
 
 
 def nll_batch(zs, prob: Problem, weights: tuple):
-    """`nll` for a batch of parameter vectors (n, P) → (n,) (one compiled `nll`, called per vector: on a few CPU
-    cores a batched program compiles far longer than it saves)."""
-    return np.asarray([float(nll_jit(jnp.asarray(z), prob, weights)) for z in np.asarray(zs)])
+    """`nll` for a batch of parameter vectors (n, P) → (n,), one `nll_host` per vector (on a few CPU cores a
+    batched program compiles far longer than it saves)."""
+    return np.asarray([nll_host(z, prob, weights) for z in np.asarray(zs)])
 
 
 def nll_batch_w(zs, prob: Problem, weights_batch: tuple):
     """`nll` for paired parameter vectors and bin weights."""
     zs = np.asarray(zs)
-    return np.asarray([float(nll_jit(jnp.asarray(zs[k]), prob, tuple(w[k] for w in weights_batch))) for k in range(len(zs))])
+    return np.asarray([nll_host(zs[k], prob, tuple(w[k] for w in weights_batch)) for k in range(len(zs))])
 
 
 def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
@@ -188,7 +180,7 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
     state = opt.init(u0)
     vg = jax.value_and_grad(f)
 
-    def step(carry, _):
+    def step(_, carry):
         u, state, best_u, best_v = carry
         value, grad = vg(u)
         grad = jnp.where((mask > 0) & jnp.isfinite(grad), grad, 0.0)
@@ -197,9 +189,10 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
         best_v = jnp.where(better, value, best_v)
         updates, state = opt.update(grad, state, u)
         u = optax.apply_updates(u, updates)
-        return (u, state, best_u, best_v), value
+        return u, state, best_u, best_v
 
-    (u, _, best_u, best_v), _ = jax.lax.scan(step, (u0, state, u0, jnp.asarray(0.0)), None, length=steps)
+    # `steps` is traced (a while loop): the cross-validation fits and the reported fits share one compiled program
+    u, _, best_u, best_v = jax.lax.fori_loop(0, steps, step, (u0, state, u0, jnp.asarray(0.0)))
     z = jnp.where(mask > 0, z0 + best_u, z0)
     return z, ref + best_v * scale
 
@@ -215,7 +208,8 @@ def fit_batch(z0s, masks, prob: Problem, weights_batch: tuple, steps: int = FIT_
     z0s, masks = np.asarray(z0s), np.asarray(masks)
     zs, vs = [], []
     for k in range(len(z0s)):
-        z, v = fit_one(jnp.asarray(z0s[k]), jnp.asarray(masks[k]), prob, tuple(w[k] for w in weights_batch), steps)
+        z, v = fit_one(jnp.asarray(z0s[k]), jnp.asarray(masks[k]), prob, tuple(w[k] for w in weights_batch),
+                       jnp.asarray(steps, dtype=jnp.int32))
         zs.append(np.asarray(z))
         vs.append(float(v))
     return np.stack(zs), np.asarray(vs)

@@ -249,19 +249,15 @@ def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     d = log P̂ − log S − β_K and c_res = 1 + 2 Σ_{m≤8} (1 − m/9) ρ_m / c_window, the Bartlett-weighted
     autocorrelation of d over neighbouring bins relative to what the window alone causes: a model whose errors are
     smooth across bins has fewer independent residuals than bins (quasi-likelihood with a HAC correction)."""
-    terms = lk.nll_terms_jit(jnp.asarray(z), prob)
-    num, den = 0.0, 0.0
-    for i in range(len(prob.runs)):
-        w = np.asarray(weights[i]) > 0
-        t = np.asarray(terms[i])  # d²/(2ψ₁)
-        num += float(np.sum(2.0 * t[w]))
-        den += float(np.sum(w) * t.shape[1])
-    # residual autocorrelation (all bins: the fold pattern is 2 bins, the lags of interest are longer)
     S_all = lk.psd_all(jnp.asarray(z), prob)
-    c_res = []
+    num, den, c_res = 0.0, 0.0, []
     for i, r in enumerate(prob.runs):
-        d = stats.log_residual(np.asarray(r.P), np.asarray(S_all[i]), np.asarray(prob.floors[i]),
-                               stats.log_bias(float(r.k_eff)))
+        k = float(r.k_eff)
+        d = stats.log_residual(np.asarray(r.P), np.asarray(S_all[i]), np.asarray(prob.floors[i]), stats.log_bias(k))
+        w = np.asarray(weights[i]) > 0
+        num += float(np.sum(d[w] ** 2 / stats.log_variance(k)))
+        den += float(np.sum(w) * d.shape[1])
+        # residual autocorrelation (all bins: the fold pattern is 2 bins, the lags of interest are longer)
         for c in range(d.shape[1]):
             x = d[:, c] - d[:, c].mean()
             c_res.append(stats.bartlett_factor(stats.autocorrelation(x, 8), 8))
