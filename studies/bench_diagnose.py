@@ -1,6 +1,7 @@
 """Benchmark: the full diagnosis of the bundled RDU-1 campaign (4 steady runs + the ramp, which is skipped with a
 stated reason), wall time on this machine, and where the time goes (baseline, screening and cross-validation per
-step of the loop). The target is 10 minutes on 2 cores; the last line is `ratio: N` with N = 600 s / wall time.
+step of the loop). The target is 5 minutes on 2 cores; the last line is `ratio: N` with N = 300 s / wall time
+(above 1: the target is met).
 
     .venv/bin/python studies/bench_diagnose.py
 """
@@ -30,8 +31,8 @@ def main():
         per.setdefault(f.step, []).append(f"{f.cause}/{f.location}")
     for step, names in sorted(per.items()):
         print(f"  step {step} cross-validated: {', '.join(names)}")
-    print(f"wall time: {wall:.1f} s (target 600 s)")
-    print(f"ratio: {600.0 / wall:.2f}")
+    print(f"wall time: {wall:.1f} s (target 300 s)")
+    print(f"ratio: {300.0 / wall:.2f}")
 
 
 if __name__ == "__main__":
