@@ -813,6 +813,17 @@ class FitResult:
 # --- uncertainty -------------------------------------------------------------------------------------------------------
 
 
+def _residuals_and_jacobian(residuals):
+    """θ ↦ (r(θ), ∂r/∂θ (n, P)) in one program: `jax.linearize` evaluates r once and pushes the P basis tangents
+    through its linearisation (as `jax.jacfwd`, whose separate value would be a second compiled program)."""
+
+    def rj(theta):
+        r, jvp = jax.linearize(residuals, theta)
+        return r, jax.vmap(jvp, out_axes=1)(jnp.eye(theta.shape[0], dtype=theta.dtype))
+
+    return rj
+
+
 def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions()):
     """Gauss–Newton (Laplace) uncertainty of θ = ln p from the residual Jacobian at `theta` (data only, no prior).
 
@@ -821,8 +832,8 @@ def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions(
     ~1e6 (log units) through an eigenvalue floor, rather than an inverse of a singular matrix.
     """
     theta = jnp.asarray(theta)
-    J = np.asarray(_AOT(jax.jacfwd(obj.residuals))(theta))
-    r = np.asarray(_AOT(obj.residuals)(theta))
+    r, J = _AOT(_residuals_and_jacobian(obj.residuals))(theta)
+    r, J = np.asarray(r), np.asarray(J)
     n, P = J.shape
     sigma2 = float(np.sum(r**2) / max(n - P, 1))
     F = (J.T @ J) / (sigma2 * fr.HANN_BIN_CORRELATION)
@@ -882,13 +893,13 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
     def logf(theta):
         return jnp.log(fr.tangent_modes(model_with(model, names, theta), T0)[0][idx])
 
-    jac = _AOT(jax.jacfwd(logf))
-    logf_j = _AOT(logf)
+    rj = _AOT(_residuals_and_jacobian(logf))
     theta = np.asarray(theta0, float)
     mu = 1e-2
     for _ in range(iters):
-        r = np.asarray(logf_j(theta)) - logt
-        J = np.asarray(jac(theta))
+        f, J = rj(jnp.asarray(theta))
+        r = np.asarray(f) - logt
+        J = np.asarray(J)
         A = J.T @ J + mu * np.eye(len(theta))
         step = -np.linalg.solve(A, J.T @ r)
         step = np.clip(step, -0.5, 0.5)  # at most a factor e^0.5 per step
