@@ -74,6 +74,7 @@ class Finding:
     excess: list | None = None  # a simulated candidate's power added to the model PSD, per run
     local: dict | None = None  # `local_evidence`: what it explains where it acts
     dm_z: float = 0.0  # campaign-wide Diebold–Mariano z (the accept decision's form)
+    superseded_by: str | None = None  # significant at its step, but another cause was accepted there (`supersede`)
 
     def as_json(self) -> dict:
         out = {
@@ -85,7 +86,34 @@ class Finding:
         }
         if self.local is not None:
             out["local"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in self.local.items()}
+        if self.superseded_by is not None:
+            out["superseded_by"] = self.superseded_by
         return out
+
+
+def supersede(latest: dict, accepted_at: dict, screened: dict, shortlisted: dict, last_step: int) -> None:
+    """Mark each finding that passed the tests at its last measurement but was not accepted: another candidate of
+    the same step explained more and was accepted (`accepted_at[step]`); `latest` holds each candidate's last
+    measurement, so it was not measured again after that step. Its `superseded_by` names the accepted cause and its
+    evidence says why it was not measured again: at the next step it no longer lowered the likelihood at any start
+    (`screened[step]`: screened keys → whether they did), it was not among the `N_SHORTLIST` cross-validated
+    (`shortlisted[step]`), or the search ended. A superseded finding is not a cause of the unit."""
+    for key, f in latest.items():
+        acc = accepted_at.get(f.step)
+        if not f.significant or acc is None or key == (acc.cause, acc.location):
+            continue
+        f.superseded_by = f"{acc.cause} {acc.location}"
+        nxt = f.step + 1
+        if nxt > last_step or nxt not in screened:
+            why = f"the search ended at step {f.step}"
+        elif key in screened[nxt] and not screened[nxt][key]:
+            why = f"at step {nxt}, with it in the model, this candidate no longer lowered the likelihood at any start"
+        elif key in screened[nxt] and key not in shortlisted.get(nxt, ()):
+            why = f"at step {nxt} it was not among the {N_SHORTLIST} candidates cross-validated"
+        else:  # not screened (a simulated candidate whose run could not be simulated, or no candidate any more)
+            why = f"it was not measured at step {nxt}"
+        f.evidence += (f"; passed the tests at step {f.step}, but {f.superseded_by} explained more and was accepted, "
+                       f"and {why}: not a cause found")
 
 
 @dataclass
@@ -545,6 +573,10 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     findings: list[Finding] = []
     accepted_keys: set = set()
     sim_cache: dict = {}  # the transient simulator of the simulated candidates, reused while the base model holds
+    accepted_at: dict = {}  # step → the finding accepted there
+    screened: dict = {}  # step → {candidate key: whether it lowered the likelihood at a start}
+    shortlisted: dict = {}  # step → keys cross-validated
+    last_step = 0
 
     for step in range(1, MAX_STEPS + 1):
         cands = build_candidates(n_emag, ctx.emag, accepted=accepted_keys, z_current=z_cur)
@@ -554,6 +586,9 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         timing[f"step{step}_screen"] = time.time() - t0
         say(f"step {step}: screened {n_starts} starts of {len(cands)} candidates in {timing[f'step{step}_screen']:.1f} s")
         short = _shortlist(cands, best_val, nll_cur)
+        last_step = step
+        screened[step] = {c.key: bool(best_val[ci] < nll_cur) for ci, c in enumerate(cands)}
+        shortlisted[step] = {cands[ci].key for ci in short}
         if progress:
             progress(f"step {step}: {len(cands)} candidates screened, {len(short)} cross-validated")
         if not short:
@@ -615,6 +650,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             best.parameters = parameters_of(cands[ci], best.z, L, design_model, ctx.emag)
             timing[f"step{step}_full_fit"] = time.time() - t0
         accepted.append(best)
+        accepted_at[step] = best
         accepted_keys.add((best.cause, best.location))
         z_cur = np.array(best.z)
         if best.excess is not None:
@@ -624,6 +660,7 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     latest: dict = {}
     for f in findings:
         latest[(f.cause, f.location)] = f
+    supersede(latest, accepted_at, screened, shortlisted, last_step)
     ranked = sorted(latest.values(), key=lambda f: -f.gain_db)
     return SearchResult(z_design=z_base, z_final=z_cur, findings=ranked, accepted=accepted, timing=timing, log=messages,
                         problem=prob)

@@ -48,6 +48,13 @@ def _final_problem(d):
     return d.problem if p is None else p
 
 
+def _significance(f: dict) -> str:
+    """The findings table's column: yes / no, or that another cause of the same step was accepted instead."""
+    if f.get("superseded_by"):
+        return f"passed at step {f['step']}; {f['superseded_by']} accepted instead"
+    return "yes" if f["significant"] else "no"
+
+
 def write_report(d, obj: dict, out: Path) -> None:
     """Write `report.md` and its PNGs into `out`: one section after another, in the order the report shows them."""
     import matplotlib
@@ -107,7 +114,7 @@ def write_report(d, obj: dict, out: Path) -> None:
         par = ", ".join(f"{k}={_fmt(v, '.3g') if isinstance(v, float) else v}" for k, v in f["parameters"].items()
                         if not isinstance(v, list)).replace("|", "\\|")
         L.append(f"| {f['cause']} | {f['location']} | {f['gain_db']:.2f} | {f['statistic']:.1f} | {f['threshold']:.1f} | "
-                 f"{f['n_params']} | {'yes' if f['significant'] else 'no'} | {par} |")
+                 f"{f['n_params']} | {_significance(f)} | {par} |")
     L += ["", "## Accepted causes, in order", ""]
     unexplained = obj.get("unexplained", [])
     if not obj["accepted"]:
