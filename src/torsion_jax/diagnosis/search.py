@@ -15,7 +15,9 @@ does not explain the data to within Welch statistics has its likelihood ratio de
 χ²_p variable (p the candidate's added parameters; held out, fitting noise lowers Λ). The candidate is significant
 when Λ exceeds the χ²_p quantile at 1 − α/m (Bonferroni over the m candidates measured). The best significant
 candidate — ranked by Λ minus its threshold, so that every added parameter costs — is accepted, and the loop repeats
-with the extended model until no candidate is significant. Nothing here depends on a particular campaign.
+with the extended model until no candidate is significant. A significant candidate that another cause of its step
+beat, and that is not measured again afterwards, is marked `superseded_by` that cause (`supersede`). Nothing here
+depends on a particular campaign.
 """
 
 from __future__ import annotations
