@@ -51,6 +51,27 @@ SYNTHETIC = (
 )
 
 
+def confusion_table(rows) -> str:
+    """True causes (rows: a campaign's expected causes joined by '+', 'none' for a golden sample; campaigns with the
+    same truth summed) × accepted causes (columns; 'none': nothing accepted)."""
+    causes = sorted({c for r in rows for c, _ in r["expected"]} | {c for r in rows for c, _ in r["accepted"]} | {"none"})
+    table: dict[str, dict[str, int]] = {}
+    for r in rows:
+        true = " + ".join(sorted(c for c, _ in r["expected"])) or "none"
+        cnt = table.setdefault(true, {c: 0 for c in causes})
+        for c, _ in r["accepted"]:
+            cnt[c] += 1
+        if not r["accepted"]:
+            cnt["none"] += 1
+    w0 = max(len(t) for t in table) + 2
+    widths = [max(len(c), 4) + 2 for c in causes]
+    out = ["confusion (rows: true causes, campaigns with the same truth summed; columns: accepted causes)",
+           " " * w0 + "".join(f"{c:>{w}}" for c, w in zip(causes, widths))]
+    for true, cnt in table.items():
+        out.append(f"{true:<{w0}}" + "".join(f"{cnt[c]:>{w}}" for c, w in zip(causes, widths)))
+    return "\n".join(out)
+
+
 def _synthetic_campaigns(seeds, root: Path):
     """(name, measurements, design model, expected) of the synthetic set, made in `root`."""
     from torsion_jax.measurement import resolve_design_for
@@ -103,18 +124,7 @@ def main() -> None:
         rows.append(row)
         print(f"{unit:<36} expected {sorted(expected)}  accepted {accepted}  {'EXACT' if row['exact'] else ''}"
               f"  ({wall:.0f} s, misfit {row['misfit_db'][0]} → {row['misfit_db'][1]} dB)", flush=True)
-    # confusion table: true cause (row) × accepted cause (column)
-    causes = sorted({c for r in rows for c, _ in r["expected"]} | {c for r in rows for c, _ in r["accepted"]} | {"none"})
-    print("\nconfusion (rows: true causes of the unit, 'none' for a golden sample; columns: accepted causes)")
-    print(f"{'':<32}" + "".join(f"{c[:14]:>16}" for c in causes))
-    for r in rows:
-        true = ",".join(c for c, _ in r["expected"]) or "none"
-        cnt = {c: 0 for c in causes}
-        for c, _ in r["accepted"]:
-            cnt[c] += 1
-        if not r["accepted"]:
-            cnt["none"] += 1
-        print(f"{true[:32]:<32}" + "".join(f"{cnt[c]:>16}" for c in causes))
+    print("\n" + confusion_table(rows))
     n_exact = sum(r["exact"] for r in rows)
     n_missed = sum(len(r["missed"]) for r in rows)
     n_false = sum(len(r["false"]) for r in rows)
