@@ -18,7 +18,10 @@ ours includes every compile.
 
 `--quick`: only the first 2 steady runs and `max_nfev` 300 (a smoke run; not the issue's setup).
 Last line: `ratio: N` = scipy wall time / torsion-jax fit wall time (cold: compile included); the line before it
-gives the same ratio for a second fit in the same process (warm).
+gives the same ratio for a second fit in the same process (warm, nothing compiled: the fit keeps its programs). Neither
+optimiser converges on this campaign (sloppy damping directions: the fit ends at its 150 L-BFGS steps, SciPy on
+`xtol`, at a worse optimum), so the bench also prints the time each needs to reach the baseline's final loss
+(`FitResult.loss_trace`) and that ratio.
 
 Uses `torsion_jax.fit` internals (`_theta0`, `_misfit_from_residuals`, `Objective`) because the baseline must see
 exactly the loss the fit sees; the public API does not expose the residual vector in θ.
@@ -111,6 +114,19 @@ def main():
           f"{float(np.mean(np.asarray(res_c(jnp.asarray(obj.join(np.log(res.fitted), res.chain))))**2)):.5f}, "
           f"scipy {float(np.mean(sp.fun**2)):.5f}")
 
+    # time to the baseline's final loss: neither optimiser converges in the campaign's sloppy damping directions
+    # (the fit runs out of L-BFGS steps, SciPy stops on `xtol`), so the wall times compare different end points;
+    # this compares the time each needs to reach the same loss (the baseline's end)
+    sp_loss = float(np.mean(sp.fun**2))
+
+    def time_to(result):
+        hit = [t for t, f in result.loss_trace if f <= sp_loss]
+        return hit[0] if hit else float("nan")
+
+    tt_cold, tt_warm = time_to(res), time_to(res_w)
+    print(f"time to the baseline's final loss {sp_loss:.5f}: torsion-jax {tt_cold:.1f} s cold, {tt_warm:.1f} s warm; "
+          f"scipy {wall_sp:.1f} s")
+
     print()
     print(f"{'method':<44} {'wall s':>8} {'evals':>8}   misfit before -> after [dB]")
     print(f"{'torsion-jax fit (compile incl.)':<44} {wall_ours:8.1f} {res.n_loss_evals:8d}   "
@@ -121,6 +137,7 @@ def main():
           f"{sp_before:.3f} -> {sp_after:.3f}")
     print(f"target: torsion-jax fit under 60 s on this 2-core machine: "
           f"{'met' if wall_ours < 60 else 'NOT met'} ({wall_ours:.1f} s)")
+    print(f"ratio to the baseline's loss: {wall_sp / tt_cold:.2f} cold, {wall_sp / tt_warm:.2f} warm")
     print(f"ratio warm: {wall_sp / wall_warm:.2f} (target 3)")
     print(f"ratio: {wall_sp / wall_ours:.2f}")
 

@@ -19,8 +19,8 @@ mean r_k² over all bands, channels and runs (a campaign shares one parameter se
 `inertia.rotor`, extension sections such as `freewheel_law.*`), expanded with `fnmatch` over `param_names`. They are
 optimised as θ = ln p (positive by construction). Choice: a flat name → value vector applied with `set_params`
 (`eqx.tree_at`) rather than an `eqx.partition` filter spec, because (i) a fit selects single scalars inside a section
-by name, (ii) the Laplace covariance, the correlation matrix and the scipy baseline need one flat vector, and (iii) a
-multi-start is then a plain `vmap` over a (S, P) array. An optional Gaussian prior pulls θ toward the initial (design)
+by name, (ii) the Laplace covariance, the correlation matrix and the scipy baseline need one flat vector, and (iii)
+every phase then runs on one (P,) vector. An optional Gaussian prior pulls θ toward the initial (design)
 values with a stated relative tolerance τ: + (σ₀²/n_eff) Σ ((θ − θ₀)/ln(1+τ))², scaled so that it is the MAP term of
 the same likelihood (σ₀² = trigamma(K_eff), the Welch log-variance).
 
@@ -29,9 +29,17 @@ in the measured spectra and in the initial model's spectra; each model peak is a
 to (nearest eigenfrequency), modes are matched to measured peaks per channel by an order-preserving assignment; (2) a
 few Levenberg–Marquardt steps move the model eigenfrequencies onto the matched peaks; (3) an adam phase (with
 `clip_by_global_norm`) on the spectral loss plus an annealed peak-frequency term and, optionally, a 1-D Wasserstein
-distance between normalised spectra, run as a `vmap` over several initial guesses (the peak-matched start, the
-initial model, and log-normal perturbations); (4) L-BFGS (`optax.lbfgs`, zoom line search) from the best start, on
-the spectral loss alone, until the relative loss change and the gradient are small.
+distance between normalised spectra, from several initial guesses in turn (the peak-matched start, the initial
+model, and log-normal perturbations); (4) L-BFGS (`optax.lbfgs`, zoom line search) from the best start, on the
+spectral loss alone, until the loss change and the gradient are small.
+
+**Compiled programs.** A fit compiles three programs of its objective: the loss with its gradient, (x, w) ↦ (L, ∇L)
+with the robust-start terms at weight w (the adam phase, w annealed to 0), the L-BFGS loop, and the residuals with
+their Jacobian (the misfits before and after, and the uncertainty). They are kept by the identity of the objective's
+model and runs (`_program`), so a second fit of the same objective in a process compiles nothing. A Levenberg–Marquardt
+solver on the same Jacobian was measured on the RDU-1 campaign and not adopted: from the peak-matched start or the
+design it stops at 2.60 dB (loss 0.358, 57–149 Jacobians, 28–72 s), where the adam multi-start and L-BFGS reach
+2.56 dB (0.347); the campaign's loss has several basins and the robust start is what finds the lower one.
 
 **Uncertainty.** Gauss–Newton (Laplace) covariance at the optimum, Cov(θ) = σ² c (JᵀJ)⁻¹ with J the Jacobian of the
 residual vector, σ² estimated from the residuals and c = 1 + 2Σρ_k the Hann correlation of neighbouring bins. A
@@ -44,8 +52,10 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import functools
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -87,7 +97,7 @@ class FitOptions:
     - `nperseg`: Welch segment length; default the largest power of two ≤ n/4 (≥ 7 averages at 50 % overlap).
     - `include_tones`: model the known order lines.
     - `prior_tolerance`: relative 1-σ tolerance of a prior toward the initial values (None: no prior).
-    - `n_starts`: initial guesses of the vmapped adam phase; `start_spread`: their log-normal spread [-].
+    - `n_starts`: initial guesses of the adam phase; `start_spread`: their log-normal spread [-].
     - `adam_steps`, `adam_lr`, `clip_norm`: the first-order phase; `peak_weight`, `wasserstein_weight`: its extra
       terms (annealed to zero over the phase).
     - `lbfgs_steps`, `ftol`, `gtol`: L-BFGS phase and its convergence criteria: the loss changes by less than `ftol`
@@ -436,7 +446,8 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
             out.append((bbf, full - bbf))
         return out
 
-    comps = eqx.filter_jit(parts)(model)
+    key = ("chain-parts", _runs_key(model, runs, forward), options.include_tones)
+    comps = _program(key, (model, tuple(runs), forward), lambda: eqx.filter_jit(parts))(model)
     S_bb = [np.asarray(a) for a, _ in comps]
     S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
     beta = [stats.log_bias(r.k_eff) for r in runs]
@@ -574,6 +585,11 @@ def _monotone_match(fm: Sequence[float], fp: Sequence[float], max_log: float) ->
     return pairs[::-1]
 
 
+@eqx.filter_jit
+def _tangent_frequencies(model, motor_torque_Nm):
+    return fr.tangent_modes(model, motor_torque_Nm)[0]
+
+
 def match_modes_to_peaks(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions()):
     """Match the initial model's visible modes to picked measured peaks.
 
@@ -586,10 +602,10 @@ def match_modes_to_peaks(model, runs: Sequence[RunSpectra], options: FitOptions 
     """
     targets: dict[int, list[tuple[float, float]]] = {}
     visible: dict[str, dict[str, list[int]]] = {}
-    broadband = eqx.filter_jit(lambda mdl: [model_psd(mdl, run, False, None) for run in runs])(model)
-    modes_j = eqx.filter_jit(lambda mdl, T: fr.tangent_modes(mdl, T)[0])
+    broadband = _program(("broadband",) + _runs_key(model, runs), (model, tuple(runs)),
+                         lambda: eqx.filter_jit(lambda mdl: [model_psd(mdl, r, False, None) for r in runs]))(model)
     for run, S in zip(runs, broadband):
-        fm = np.asarray(modes_j(model, run.motor_torque_Nm))
+        fm = np.asarray(_tangent_frequencies(model, run.motor_torque_Nm))
         S = np.asarray(S)
         tones = fr.tone_frequencies_hz(model, run.rotor_speed_rpm)
         visible[run.name] = {}
@@ -643,7 +659,9 @@ class FitResult:
     **Fields:** `model` (fitted), `initial_model`, `names`, `initial`, `fitted`, `ratio`, `std_error` (parameter
     units, Laplace), `rel_std_error` (std of ln p), `identifiable`, `correlated_with` (name or None), `correlation`
     (P, P), `misfit_before_db`, `misfit_after_db`, per-run/channel misfits, `n_loss_evals`, `wall_s`, `converged`,
-    `history` (loss per iteration), `skipped` (runs left out and why), `peak_targets`, `visibility`, `runs`.
+    `history` (loss per iteration), `skipped` (runs left out and why), `peak_targets`, `visibility`, `runs`,
+    `loss_trace` ((seconds since the fit began, loss) after the adam phase and at every L-BFGS iteration: the loss
+    without the robust-start terms, for time-to-loss comparisons).
     """
 
     model: Any
@@ -675,6 +693,7 @@ class FitResult:
     chain_rel_std_error: np.ndarray | None = None
     expected_misfit_db: float = float("nan")
     noise_bandwidth_hz: float = float("nan")
+    loss_trace: list = field(default_factory=list)
 
     def run_psds(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per run, the expected Welch PSDs (n_b, n_ch) of the design model and of the fitted model on the fit's bins,
@@ -810,18 +829,68 @@ class FitResult:
         return "\n".join(lines)
 
 
+# --- compiled programs -------------------------------------------------------------------------------------------------
+
+_PROGRAMS: OrderedDict = OrderedDict()
+_PROGRAMS_KEPT = 16  # compiled programs kept (least recently used dropped): a few objectives' worth
+
+
+def _program(key, keep, build):
+    """The compiled program `key` from the fit's cache, built by `build()` on a miss.
+
+    The fit's programs close over its data (the prepared runs, the model), so they are keyed by the identity of
+    those objects and by the static choices that shape the program; `keep` holds the objects whose `id` is in the
+    key, so that an id cannot be reused by another object while the entry lives. A second fit of the same objective
+    in one process (`fit` twice, the ladder's variants on the same runs) therefore compiles nothing; JAX's persistent
+    compilation cache (the command line's, `jaxcache`) carries the same programs across processes."""
+    hit = _PROGRAMS.get(key)
+    if hit is not None:
+        _PROGRAMS.move_to_end(key)
+        return hit[1]
+    prog = build()
+    _PROGRAMS[key] = (keep, prog)
+    while len(_PROGRAMS) > _PROGRAMS_KEPT:
+        _PROGRAMS.popitem(last=False)
+    return prog
+
+
+def _runs_key(model, runs, forward=None) -> tuple:
+    return (id(model), tuple(id(r) for r in runs), id(forward))
+
+
+def _objective_key(obj: "Objective") -> tuple:
+    o = obj.options
+    static = (o.loss, o.include_tones, o.measurement_chain, o.prior_tolerance)
+    return (_runs_key(obj.model, obj.runs, obj.forward), tuple(obj.names), obj.theta0.tobytes(), static)
+
+
+def _keep(obj: "Objective") -> tuple:
+    return (obj.model, tuple(obj.runs), obj.forward)
+
+
 # --- uncertainty -------------------------------------------------------------------------------------------------------
 
 
 def _residuals_and_jacobian(residuals):
-    """θ ↦ (r(θ), ∂r/∂θ (n, P)) in one program: `jax.linearize` evaluates r once and pushes the P basis tangents
-    through its linearisation (as `jax.jacfwd`, whose separate value would be a second compiled program)."""
+    """θ ↦ (r(θ), ∂r/∂θ (n, P)) in one program: the P columns are forward-mode derivatives along the basis
+    directions, one after the other (`lax.map` of `jax.jvp`).
+
+    Measured on the RDU-1 campaign (25 parameters, 58,968 residuals): 0.40 s per Jacobian, where `jax.jacfwd` (a
+    `vmap` over the tangents) takes 2.4 s and `jax.linearize` with `lax.map` 0.58 s; batching the tangents
+    multiplies the solves' working set, and XLA on the CPU runs the batched complex arithmetic far slower per
+    tangent than the sequential one."""
 
     def rj(theta):
-        r, jvp = jax.linearize(residuals, theta)
-        return r, jax.vmap(jvp, out_axes=1)(jnp.eye(theta.shape[0], dtype=theta.dtype))
+        basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+        cols = jax.lax.map(lambda t: jax.jvp(residuals, (theta,), (t,))[1], basis)
+        return residuals(theta), cols.T
 
     return rj
+
+
+def _jacobian_program(obj: "Objective"):
+    return _program(("jacobian",) + _objective_key(obj), _keep(obj),
+                    lambda: _AOT(_residuals_and_jacobian(obj.residuals)))
 
 
 def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions()):
@@ -831,8 +900,10 @@ def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions(
     matrix and the residual variance σ² = Σr²/(n − P). Directions without information get a standard error of
     ~1e6 (log units) through an eigenvalue floor, rather than an inverse of a singular matrix.
     """
-    theta = jnp.asarray(theta)
-    r, J = _AOT(_residuals_and_jacobian(obj.residuals))(theta)
+    return _laplace(*_jacobian_program(obj)(jnp.asarray(theta)))
+
+
+def _laplace(r, J):
     r, J = np.asarray(r), np.asarray(J)
     n, P = J.shape
     sigma2 = float(np.sum(r**2) / max(n - P, 1))
@@ -893,7 +964,8 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
     def logf(theta):
         return jnp.log(fr.tangent_modes(model_with(model, names, theta), T0)[0][idx])
 
-    rj = _AOT(_residuals_and_jacobian(logf))
+    key = ("peak-levenberg", id(model), tuple(names), tuple(idx.tolist()), float(T0))
+    rj = _program(key, (model,), lambda: _AOT(_residuals_and_jacobian(logf)))
     theta = np.asarray(theta0, float)
     mu = 1e-2
     for _ in range(iters):
@@ -907,17 +979,15 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
     return theta, iters
 
 
-def _adam_multistart(obj: Objective, starts, peak_term, options: FitOptions, forward):
-    """Adam from every start at once (vmapped), the robust-start terms (peak matching, Wasserstein) annealed to zero
-    over the phase, in jit-compiled chunks of steps. **Returns:** (best start's parameters, loss history, loss
-    evaluations)."""
-    model, names, runs = obj.model, obj.names, obj.runs
+def _value_and_grad_program(obj: Objective, peak_term, targets, T0):
+    """The one compiled loss program of a fit: (x, w) ↦ (L(x), ∇L(x)) with L = the loss + prior + w × the
+    robust-start terms (peak frequencies, optional Wasserstein). The adam phase anneals w from 1 to 0; L-BFGS runs it
+    at w = 0 (the loss alone), so both phases share one program."""
+    options = obj.options
+    model, names, runs, forward = obj.model, obj.names, obj.runs, obj.forward
     P_unit = len(names)
-    S = int(starts.shape[0])
-    n_adam = int(options.adam_steps)
 
-    def start_loss(x, frac):
-        w = 1.0 - frac  # anneal the robust-start terms to zero over the phase
+    def start_loss(x, w):
         out = obj.total(x) + w * options.peak_weight * peak_term(x[:P_unit])
         if options.wasserstein_weight:
             out = out + w * options.wasserstein_weight * _wasserstein(
@@ -925,47 +995,66 @@ def _adam_multistart(obj: Objective, starts, peak_term, options: FitOptions, for
             )
         return out
 
-    adam = optax.chain(optax.clip_by_global_norm(options.clip_norm), optax.adam(options.adam_lr))
-    chunk = max(1, min(20, n_adam))
+    key = ("loss", _objective_key(obj), options.peak_weight, options.wasserstein_weight,
+           tuple(sorted(targets.items())), float(T0))
+    return _program(key, _keep(obj), lambda: _AOT(jax.value_and_grad(start_loss)))
 
-    @_AOT
-    def adam_chunk(thetas, states, k0):
-        def one(theta, state, k0):
-            def body(carry, k):
-                th, st = carry
-                val, g = jax.value_and_grad(start_loss)(th, (k0 + k) / max(n_adam, 1))
-                upd, st = adam.update(g, st, th)
-                return (optax.apply_updates(th, upd), st), val
 
-            (theta, state), vals = jax.lax.scan(body, (theta, state), jnp.arange(chunk))
-            return theta, state, vals[-1]
+@functools.lru_cache(maxsize=8)
+def _adam_update(clip_norm: float, lr: float):
+    """optax's clipped adam (`clip_by_global_norm`, `adam`) and its compiled update, one per (clip, rate)."""
+    adam = optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
-        return jax.vmap(one, in_axes=(0, 0, None))(thetas, states, k0)
+    @jax.jit
+    def step(g, state, theta):
+        upd, state = adam.update(g, state, theta)
+        return optax.apply_updates(theta, upd), state
 
+    return adam, step
+
+
+def _adam_multistart(obj: Objective, starts, value_and_grad, options: FitOptions):
+    """Adam from every start, the robust-start terms (peak matching, Wasserstein) annealed to zero over the phase;
+    the starts take their steps in turn on the one compiled loss program (a `vmap` over the starts would be a second,
+    larger program). **Returns:** (best start's parameters, loss history, loss evaluations, its loss)."""
+    n_adam = int(options.adam_steps)
+    adam, step = _adam_update(float(options.clip_norm), float(options.adam_lr))
+    thetas = [jnp.asarray(s) for s in starts]
+    states = [adam.init(t) for t in thetas]
     history: list[float] = []
     n_evals = 0
-    thetas = starts
-    if n_adam > 0:
-        states = jax.vmap(adam.init)(thetas)
-        bar = _progress(n_adam, options.progress, "fit: adam")
-        done = 0
-        while done < n_adam:
-            thetas, states, vals = adam_chunk(thetas, states, jnp.asarray(done))
-            done += chunk
-            n_evals += chunk * S
-            history.append(float(jnp.min(vals)))
-            bar.update(chunk, loss=history[-1])
-        bar.close()
-    final = np.asarray(_AOT(jax.vmap(obj.total))(thetas))
-    n_evals += S
+    bar = _progress(n_adam, options.progress, "fit: adam")
+    for k in range(n_adam):
+        w = jnp.asarray(1.0 - k / n_adam)  # anneal the robust-start terms to zero over the phase
+        vals = []
+        for i in range(len(thetas)):
+            val, g = value_and_grad(thetas[i], w)
+            thetas[i], states[i] = step(g, states[i], thetas[i])
+            vals.append(float(val))
+        n_evals += len(thetas)
+        history.append(min(vals))
+        bar.update(1, loss=history[-1])
+    bar.close()
+    zero = jnp.asarray(0.0)
+    final = np.asarray([float(value_and_grad(t, zero)[0]) for t in thetas])
+    n_evals += len(thetas)
     final = np.where(np.isfinite(final), final, np.inf)
-    return thetas[int(np.argmin(final))], history, n_evals
+    best = int(np.argmin(final))
+    return thetas[best], history, n_evals, float(final[best])
 
 
-def _lbfgs(obj: Objective, theta, options: FitOptions):
+def _lbfgs(obj: Objective, theta, options: FitOptions, trace=None, t_start=0.0):
     """L-BFGS on the spectral loss (+ prior), in jit-compiled chunks of steps (a while_loop with the convergence test
-    on device); the host loop only drives the progress bar. **Returns:** (parameters, loss history, loss
-    evaluations, converged)."""
+    on device); the host loop only drives the progress bar. The compiled chunk is kept with the objective's programs
+    (`_program`). **Returns:** (parameters, loss history, loss evaluations, converged); appends (time since
+    `t_start`, loss) per chunk to `trace`.
+
+    The loop is compiled with the loss in it (the zoom line search evaluates it inside the loop): a separate program
+    from the adam phase's. Driving L-BFGS from the host on the adam phase's program instead (optax's
+    `scale_by_lbfgs` direction with SciPy's strong-Wolfe search, or SciPy's L-BFGS-B) saves that compilation (~15 s
+    of a cold RDU-1 fit) but was measured to stop earlier in the long valleys of the loss: on a synthetic
+    3-run unit 0.128971–0.128987 against this loop's 0.128939 (2.3 nats of log-likelihood), `stiffness.mesh1`
+    +1.8–2.0 % from the truth against +1.0 %. It was not adopted."""
     lbfgs = optax.lbfgs()
     f_total = obj.total
     vg = optax.value_and_grad_from_state(f_total)
@@ -973,8 +1062,7 @@ def _lbfgs(obj: Objective, theta, options: FitOptions):
     # `ftol` nats of the log-likelihood in units of the loss (mean squared log residual): 2ψ₁(K)/n_eff per nat
     ftol, gtol = float(options.ftol) * 2.0 * obj.sigma0_sq / obj.n_eff, float(options.gtol)
 
-    @_AOT
-    def lbfgs_chunk(carry):
+    def chunk(carry):
         def cond(c):
             k, _, _, _, small, gnorm, _, _ = c
             return (k < lchunk) & (small < 3) & (gnorm > gtol)
@@ -993,6 +1081,8 @@ def _lbfgs(obj: Objective, theta, options: FitOptions):
 
         return jax.lax.while_loop(cond, body, carry)
 
+    key = ("lbfgs", _objective_key(obj), lchunk, ftol, gtol)
+    lbfgs_chunk = _program(key, _keep(obj), lambda: _AOT(chunk))
     carry = (
         jnp.asarray(0), theta, lbfgs.init(theta), jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf),
         jnp.asarray(0), jnp.asarray(False),
@@ -1007,6 +1097,8 @@ def _lbfgs(obj: Objective, theta, options: FitOptions):
         n_evals += int(carry[6])
         carry = carry[:6] + (jnp.asarray(0), carry[7])
         history.append(float(carry[3]))
+        if trace is not None:
+            trace.append((time.perf_counter() - t_start, history[-1]))
         bar.update(k, loss=history[-1])
         if int(carry[4]) >= 3 or float(carry[5]) <= gtol:
             converged = not bool(carry[7])
@@ -1079,8 +1171,10 @@ def fit(
     chain0 = fit_measurement_chain(model, runs, options, forward) if options.measurement_chain else None
     x0 = obj.join(theta0, chain0)
     P_unit = len(names)
-    res_j = _AOT(obj.residuals)
-    before_total, before_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(x0)))
+    # the residuals come from the Jacobian's program (needed for the uncertainty anyway): a separate residual
+    # program would cost more to compile (~6 s) than its two calls save (~0.4 s each)
+    rj = _jacobian_program(obj)
+    before_total, before_runs = _misfit_from_residuals(runs, rj(jnp.asarray(x0))[0])
 
     # (1)–(2) peak matching and Levenberg–Marquardt on the eigenfrequencies
     T0 = runs[0].motor_torque_Nm
@@ -1089,20 +1183,21 @@ def fit(
     theta_pk, n_pk = _peak_levenberg(model, names, theta0, targets, T0)
     mark("peaks")
 
-    # (3) vmapped adam over starts (the unit parameters perturbed; the measurement chain starts at its design fit)
+    # (3) adam from each start (the unit parameters perturbed; the measurement chain starts at its design fit)
     S = max(1, int(options.n_starts))
     rng = np.random.default_rng(options.seed)
     starts = [theta_pk, theta0][:S]
     while len(starts) < S:
         starts.append(theta_pk + options.start_spread * rng.standard_normal(theta0.shape))
     starts = jnp.asarray(np.stack([obj.join(t, chain0) for t in starts]))
-    peak_term = _peak_term_fn(model, names, targets, T0)
-    theta, history, n_adam_evals = _adam_multistart(obj, starts, peak_term, options, forward)
+    value_and_grad = _value_and_grad_program(obj, _peak_term_fn(model, names, targets, T0), targets, T0)
+    theta, history, n_adam_evals, adam_best = _adam_multistart(obj, starts, value_and_grad, options)
     n_evals += n_adam_evals
     mark("adam")
+    loss_trace = [(time.perf_counter() - t_start, adam_best)]
 
     # (4) L-BFGS on the spectral loss (+ prior)
-    theta, lbfgs_history, n_lbfgs_evals, converged = _lbfgs(obj, theta, options)
+    theta, lbfgs_history, n_lbfgs_evals, converged = _lbfgs(obj, theta, options, loss_trace, t_start)
     history += lbfgs_history
     n_evals += n_lbfgs_evals
     mark("lbfgs")
@@ -1110,8 +1205,9 @@ def fit(
     x = np.asarray(theta)
     theta = x[:P_unit]
     fitted_model = model_with(model, names, theta)
-    after_total, after_runs = _misfit_from_residuals(runs, res_j(jnp.asarray(x)))
-    se_all, corr_all, sigma2 = laplace_uncertainty(obj, x, options)
+    r_after, J_after = rj(jnp.asarray(x))
+    after_total, after_runs = _misfit_from_residuals(runs, r_after)
+    se_all, corr_all, sigma2 = _laplace(r_after, J_after)
     mark("uncertainty")
     all_names = list(names) + chain_names(runs) if options.measurement_chain else list(names)
     P = len(names)
@@ -1149,6 +1245,7 @@ def fit(
         chain_rel_std_error=se_all[P:] if options.measurement_chain else None,
         expected_misfit_db=expected_misfit_of(runs),
         noise_bandwidth_hz=float(model.excitation.noise_bandwidth_hz),
+        loss_trace=loss_trace,
     )
 
 
