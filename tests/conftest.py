@@ -1,6 +1,7 @@
 """Shared test setup: float64, strict rank promotion (as diffrax does), and session-scoped fixtures."""
 
 import os
+import sys
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -79,6 +80,9 @@ def _release_compiled_programs():
     yield
     import gc
 
+    fit = sys.modules.get("torsion_jax.fit")  # (not imported here: a module that never fitted must not load it)
+    if fit is not None:
+        fit.release_programs()  # the fit keeps its compiled programs per objective; jax.clear_caches does not see them
     jax.clear_caches()
     gc.collect()
 

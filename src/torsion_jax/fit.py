@@ -854,6 +854,12 @@ def _program(key, keep, build):
     return prog
 
 
+def release_programs() -> None:
+    """Drop the fit's kept programs (`_program`); with `jax.clear_caches()` this frees every compiled fit program
+    (each executable holds memory mappings of its own; the test suite releases them after every module)."""
+    _PROGRAMS.clear()
+
+
 def _runs_key(model, runs, forward=None) -> tuple:
     return (id(model), tuple(id(r) for r in runs), id(forward))
 
