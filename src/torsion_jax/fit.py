@@ -39,7 +39,7 @@ their Jacobian (the misfits before and after, and the uncertainty). They are kep
 model and runs (`_program`), so a second fit of the same objective in a process compiles nothing. A Levenberg–Marquardt
 solver on the same Jacobian was measured on the RDU-1 campaign and not adopted: from the peak-matched start or the
 design it stops at 2.60 dB (loss 0.358, 57–149 Jacobians, 28–72 s), where the adam multi-start and L-BFGS reach
-2.56 dB (0.347); the campaign's loss has several basins and the robust start is what finds the lower one.
+2.56 dB (0.346); the campaign's loss has several basins and the robust start is what finds the lower one.
 
 **Uncertainty.** Gauss–Newton (Laplace) covariance at the optimum, Cov(θ) = σ² c (JᵀJ)⁻¹ with J the Jacobian of the
 residual vector, σ² estimated from the residuals and c = 1 + 2Σρ_k the Hann correlation of neighbouring bins. A
@@ -841,8 +841,10 @@ def _program(key, keep, build):
     The fit's programs close over its data (the prepared runs, the model), so they are keyed by the identity of
     those objects and by the static choices that shape the program; `keep` holds the objects whose `id` is in the
     key, so that an id cannot be reused by another object while the entry lives. A second fit of the same objective
-    in one process (`fit` twice, the ladder's variants on the same runs) therefore compiles nothing; JAX's persistent
-    compilation cache (the command line's, `jaxcache`) carries the same programs across processes."""
+    in one process (the same model object and prepared runs, e.g. `fit(..., runs=runs)` twice) therefore compiles
+    nothing. Across processes, JAX's persistent compilation cache (the command line's, `jaxcache`) serves them only
+    for the same data: the data are constants of the programs, so another campaign of the same shapes compiles
+    again (docs/performance.md, the fit section)."""
     hit = _PROGRAMS.get(key)
     if hit is not None:
         _PROGRAMS.move_to_end(key)
