@@ -989,8 +989,8 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
 
 def _value_and_grad_program(obj: Objective, peak_term, targets, T0):
     """The one compiled loss program of a fit: (x, w) ↦ (L(x), ∇L(x)) with L = the loss + prior + w × the
-    robust-start terms (peak frequencies, optional Wasserstein). The adam phase anneals w from 1 to 0; L-BFGS runs it
-    at w = 0 (the loss alone), so both phases share one program."""
+    robust-start terms (peak frequencies, optional Wasserstein). Every adam start runs on it, w annealed from 1 to 0,
+    and the starts' final losses are read from it at w = 0 (the L-BFGS loop has its own program, `_lbfgs`)."""
     options = obj.options
     model, names, runs, forward = obj.model, obj.names, obj.runs, obj.forward
     P_unit = len(names)
