@@ -446,8 +446,9 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
             out.append((bbf, full - bbf))
         return out
 
-    key = ("chain-parts", _runs_key(model, runs, forward), options.include_tones)
-    comps = _program(key, (model, tuple(runs), forward), lambda: eqx.filter_jit(parts))(model)
+    # the model is the program's argument (`filter_jit` retraces for another structure): keyed by the runs alone
+    key = ("chain-parts", tuple(id(r) for r in runs), id(forward), options.include_tones)
+    comps = _program(key, (tuple(runs), forward), lambda: eqx.filter_jit(parts))(model)
     S_bb = [np.asarray(a) for a, _ in comps]
     S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
     beta = [stats.log_bias(r.k_eff) for r in runs]
@@ -602,7 +603,7 @@ def match_modes_to_peaks(model, runs: Sequence[RunSpectra], options: FitOptions 
     """
     targets: dict[int, list[tuple[float, float]]] = {}
     visible: dict[str, dict[str, list[int]]] = {}
-    broadband = _program(("broadband",) + _runs_key(model, runs), (model, tuple(runs)),
+    broadband = _program(("broadband",) + tuple(id(r) for r in runs), (tuple(runs),),
                          lambda: eqx.filter_jit(lambda mdl: [model_psd(mdl, r, False, None) for r in runs]))(model)
     for run, S in zip(runs, broadband):
         fm = np.asarray(_tangent_frequencies(model, run.motor_torque_Nm))
