@@ -38,11 +38,9 @@ def diagnose(model, measurements, *, progress=None, log=None) -> Diagnosis:
     d.discrepancies = find_discrepancies(model, d.infos, d.problem, d.search.z_design)
     # what the final model (accepted causes and measurement chain) still misses: the same detector, and only what
     # lies beyond the Welch noise where it is (`_beyond_noise`)
-    import jax.numpy as jnp
-
     from .diagnosis import likelihood as lk
 
-    S_final = lk.psd_all(jnp.asarray(d.search.z_final), d.search.problem)
+    S_final = lk.psd_all(d.search.z_final, d.search.problem)
     found = find_discrepancies(model, d.infos, d.search.problem, d.search.z_final)
     d.unexplained = [_unexplained_entry(x) for x in found if _beyond_noise(x, d.infos, S_final)]
     return d
@@ -136,17 +134,10 @@ def diagnosis_json(d: Diagnosis) -> dict:
     }
 
 
-def _final_theta(d: Diagnosis):
-    from .diagnosis import likelihood as lk
-
-    ctx = d.search.problem.ctx
-    return lk.from_flat(np.asarray(d.search.z_final), len(ctx.emag), ctx.floor_shape)
-
-
 def measurement_chain_json(d: Diagnosis) -> dict:
     """The fitted sensor floors of the final model: `{run: {channel: {noise_floor, noise_floor_db}}}` (nuisance
     parameters of the measurement, fitted in every step; never causes)."""
-    th = _final_theta(d)
+    th = d.search.z_final
     lf = np.asarray(th.log_floor)
     out = {}
     for r, info in enumerate(d.infos):
@@ -159,7 +150,7 @@ def measurement_chain_json(d: Diagnosis) -> dict:
 
 def excitation_nuisance_json(d: Diagnosis) -> dict:
     """The fitted motor-noise level factor and edge (corner [Hz], order) of the final model (nuisances)."""
-    th = _final_theta(d)
+    th = d.search.z_final
     B = float(d.design_model.excitation.noise_bandwidth_hz)
     return {
         "noise_level_factor": float(np.exp(2.0 * float(th.log_noise))),

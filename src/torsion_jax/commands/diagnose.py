@@ -16,13 +16,11 @@ def _write_psd_table(d: Diagnosis, out_dir) -> None:
     """`psd.csv` (and `psd.parquet` with pyarrow): the measured PSD and the design and final models' expected PSDs
     (measurement chain included) on the analysis band of each run, tidy (run, channel, frequency_hz, quantity,
     value; see docs/formats.md)."""
-    import jax.numpy as jnp
-
     from ..diagnosis import likelihood as lk
     from ..tables import psd_rows, write_psd_table
 
-    S0 = lk.psd_all(jnp.asarray(d.search.z_design), d.problem)
-    S1 = lk.psd_all(jnp.asarray(d.search.z_final), d.search.problem)
+    S0 = lk.psd_all(d.search.z_design, d.problem)
+    S1 = lk.psd_all(d.search.z_final, d.search.problem)
     rows = []
     for i, info in enumerate(d.infos):
         f = np.asarray(info.run.freqs)

@@ -103,8 +103,8 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
         raise InputError("no steady run with a usable channel among the measurements; expected at least one steady run.")
     c_bins = float(np.mean([i.c_bins for i in infos]))
     res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos)
-    base = lk.misfit_db(jnp.asarray(res.z_design), prob)
-    final = lk.misfit_db(jnp.asarray(res.z_final), res.problem)
+    base = lk.misfit_db(res.z_design, prob)
+    final = lk.misfit_db(res.z_final, res.problem)
     d = Diagnosis(design_model=model, infos=infos, skipped=skipped, problem=prob, search=res,
                   baseline_misfit_db=base, final_misfit_db=final)
     d.timing = dict(res.timing) | {"total": time.time() - t0}

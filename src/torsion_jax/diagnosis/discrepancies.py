@@ -29,9 +29,7 @@ def _designate(freq, model, rpm, df):
 
 def find_discrepancies(model, infos, prob: lk.Problem, z_design) -> list[dict]:
     """The discrepancy list of docs/formats.md (`diagnosis.json` → `discrepancies`)."""
-    import jax.numpy as jnp
-
-    S_all = lk.psd_all(jnp.asarray(z_design), prob)
+    S_all = lk.psd_all(z_design, prob)
     out: list[dict] = []
     moving: dict[tuple[str, str], list] = {}
     for i, info in enumerate(infos):

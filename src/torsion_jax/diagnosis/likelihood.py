@@ -1,9 +1,9 @@
 """The Whittle likelihood of a campaign under the frequency-domain model, and its masked optax Adam fit.
 
-One flat parameter vector z (the `Theta` of `diagnosis.parameters`, raveled; `layout` names its slices) describes the
-current model; a candidate frees a subset of its entries (a 0/1 mask, applied to the gradient). The likelihood and the
-fit are compiled once per campaign *shape* (runs, bins, channels) and model structure, and the one compiled fit is
-called in a Python loop for every candidate, fold and start (`fit_batch`).
+The current model is a `Theta` (`diagnosis.parameters`); a candidate frees some of its entries (a 0/1 `Theta`
+mask, applied to the gradient). The compiled programs, the model PSD of every run (`psd_all`) and the fit (`fit`),
+take the raveled `Theta` and are compiled once per campaign *shape* (runs, bins, channels) and model structure; the
+one compiled fit is called in a Python loop for every candidate, fold and start.
 """
 
 from __future__ import annotations
@@ -24,50 +24,17 @@ CV_STEPS = 50  # Adam steps of the cross-validation fits (from the best grid sta
 ADAM_LR = 0.03
 
 
-def theta_sizes(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> list[tuple[str, tuple[int, ...]]]:
-    """Field names and shapes of `Theta`, in the flat vector's order. The measurement chain comes last, so the
-    indices of every other field do not depend on the number of runs and channels (`floor_shape`)."""
-    return [
-        ("log_inertia", (8,)), ("log_stiffness", (7,)), ("log_damping", (7,)), ("log_noise", ()),
-        ("ripple", (n_emag, 2)), ("msv", (2, dp.N_MSV_PARAMS)), ("log_fw_ts", ()),
-        ("log_bearing", (2,)), ("log_bearing_zeta", (2,)), ("fw_on", ()),
-        ("bearing_on", (2,)), ("ripple_law", ()), ("log_noise_cut", ()), ("log_noise_order", ()), ("log_floor", tuple(floor_shape)),
-    ]
+def template(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> dp.Theta:
+    """A `Theta` of the shapes of a campaign with `n_emag` EMAG orders and `floor_shape` = (runs, channels)."""
+    return dp.neutral_theta(n_emag, np.zeros(floor_shape))
 
 
-NUISANCES = ("log_noise", "log_noise_cut", "log_noise_order", "log_floor")
+def _unravel(z, prob: "Problem") -> dp.Theta:
+    return dp.unravel(z, template(len(prob.ctx.emag), prob.ctx.floor_shape))
 
 
-def nuisance_indices(n_emag: int, floor_shape: tuple[int, int]) -> np.ndarray:
-    """Flat indices of the measurement chain (fitted in every fit, never a cause)."""
-    L = layout(n_emag, floor_shape)
-    return np.concatenate([np.ravel(L[k]) for k in NUISANCES]).astype(int)
-
-
-def layout(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
-    """Indices of every field of `Theta` in the flat vector."""
-    out, k = {}, 0
-    for name, shape in theta_sizes(n_emag, floor_shape):
-        n = int(np.prod(shape)) if shape else 1
-        out[name] = np.arange(k, k + n).reshape(shape)
-        k += n
-    return out
-
-
-def to_flat(theta: dp.Theta) -> jnp.ndarray:
-    fs = tuple(theta.log_floor.shape)
-    return jnp.concatenate(
-        [jnp.ravel(jnp.asarray(getattr(theta, n))) for n, _ in theta_sizes(theta.ripple.shape[0], fs)]
-    )
-
-
-def from_flat(z, n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> dp.Theta:
-    vals, k = {}, 0
-    for name, shape in theta_sizes(n_emag, floor_shape):
-        n = int(np.prod(shape)) if shape else 1
-        vals[name] = z[k : k + n].reshape(shape)
-        k += n
-    return dp.Theta(**vals)
+def _unravel_host(z, prob: "Problem") -> dp.Theta:
+    return dp.host(_unravel(jnp.asarray(z), prob))
 
 
 class Problem(eqx.Module):
@@ -105,12 +72,11 @@ def make_problem(runs, model, ctx, floors, log_floor0=None, noise0=None) -> "Pro
                    noise0=None if noise0 is None else jnp.asarray(noise0))
 
 
-def _group_psd(z, prob: "Problem", g: int):
-    th = from_flat(z, len(prob.ctx.emag), prob.ctx.floor_shape)
+def _group_psd(th: dp.Theta, prob: "Problem", g: int):
     return jax.vmap(lambda r: dp.run_psd(th, prob.model, prob.ctx, r))(prob.groups[g])
 
 
-def nll(z, prob: Problem, weights: tuple):
+def nll(theta: dp.Theta, prob: Problem, weights: tuple):
     """Negative log-likelihood of the log-periodogram: Σ w (log P̂ − log S − β_K)² / (2 ψ₁(K)).
 
     For a Welch estimate P̂ = S χ²_{2K}/2K, log P̂ − log S has mean β_K = ψ(K) − log K and variance ψ₁(K) (digamma,
@@ -123,7 +89,7 @@ def nll(z, prob: Problem, weights: tuple):
         grp = prob.groups[g]
         fl = jnp.stack([prob.floors[i] for i in idx])[:, None, :]
         w = jnp.stack([weights[i] for i in idx])[:, :, None]
-        S = _group_psd(z, prob, g) + fl
+        S = _group_psd(theta, prob, g) + fl
         P = grp.P + fl
         K = grp.k_eff[:, None, None]
         beta = stats.log_bias_jax(K)
@@ -133,12 +99,12 @@ def nll(z, prob: Problem, weights: tuple):
     return total
 
 
-def nll_terms(z, prob: Problem) -> tuple:
+def nll_terms(theta: dp.Theta, prob: Problem) -> tuple:
     """Per-bin terms of `nll` (unweighted), (log P̂ − log S − β_K)² / (2 ψ₁(K)): a tuple over runs of (n_f, n_ch)
     NumPy arrays. Evaluated on the host from `psd_all`, so that every forward evaluation of the search (screening,
     held-out scores, dispersion, residuals) runs the one compiled model PSD: a separate compiled likelihood cost
     11–13 s of XLA compilation each on the 2-core machine (RDU-1, 2026-12-21)."""
-    S = psd_all(jnp.asarray(z), prob)
+    S = psd_all(theta, prob)
     out = []
     for i, r in enumerate(prob.runs):
         k = float(r.k_eff)
@@ -147,31 +113,31 @@ def nll_terms(z, prob: Problem) -> tuple:
     return tuple(out)
 
 
-def nll_host(z, prob: Problem, weights: tuple) -> float:
-    """`nll` of one parameter vector, from `nll_terms` (the compiled model PSD, the sum on the host)."""
-    terms = nll_terms(z, prob)
+def nll_host(theta: dp.Theta, prob: Problem, weights: tuple) -> float:
+    """`nll` of one `Theta`, from `nll_terms` (the compiled model PSD, the sum on the host)."""
+    terms = nll_terms(theta, prob)
     return float(sum(np.sum(np.asarray(w)[:, None] * t) for w, t in zip(weights, terms)))
 
 
-def nll_batch(zs, prob: Problem, weights: tuple):
-    """`nll` for a batch of parameter vectors (n, P) → (n,), one `nll_host` per vector (on a few CPU cores a
-    batched program compiles far longer than it saves)."""
-    return np.asarray([nll_host(z, prob, weights) for z in np.asarray(zs)])
+def nll_each(thetas, prob: Problem, weights: tuple) -> np.ndarray:
+    """`nll` of each `Theta` of a list under the same bin weights, one `nll_host` each (on a few CPU cores a batched
+    program compiles far longer than it saves)."""
+    return np.asarray([nll_host(th, prob, weights) for th in thetas])
 
 
-def nll_batch_w(zs, prob: Problem, weights_batch: tuple):
-    """`nll` for paired parameter vectors and bin weights."""
-    zs = np.asarray(zs)
-    return np.asarray([nll_host(zs[k], prob, tuple(w[k] for w in weights_batch)) for k in range(len(zs))])
+def nll_paired(thetas, prob: Problem, weights: list) -> np.ndarray:
+    """`nll` of each `thetas[k]` under its own bin weights `weights[k]`."""
+    return np.asarray([nll_host(th, prob, w) for th, w in zip(thetas, weights)])
 
 
 def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
+    """Adam on the raveled `Theta` z0 over the entries where `mask` (raveled) is 1."""
     scale = jnp.maximum(sum(jnp.sum(w) for w in weights), 1.0)
-    ref = nll(z0, prob, weights)
+    ref = nll(_unravel(z0, prob), prob, weights)
 
     def f(u):
         z = jnp.where(mask > 0, z0 + u, z0)
-        return (nll(z, prob, weights) - ref) / scale
+        return (nll(_unravel(z, prob), prob, weights) - ref) / scale
 
     # Adam with clipped gradients: one value-and-gradient per step keeps the compiled
     # program small; the start comes from the candidate's grid, so a short run refines a good basin.
@@ -197,34 +163,38 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
     return z, ref + best_v * scale
 
 
-fit_one = eqx.filter_jit(_fit_one)
+_fit_one_jit = eqx.filter_jit(_fit_one)
 
 
-def fit_batch(z0s, masks, prob: Problem, weights_batch: tuple, steps: int = FIT_STEPS):
-    """Adam (optax) of each z0 over its masked entries, on its own bin weights (one compiled fit, called per start).
+def fit(theta0: dp.Theta, mask: dp.Theta, prob: Problem, weights: tuple, steps: int = FIT_STEPS):
+    """Adam (optax, gradients clipped to global norm 1) of `theta0` over the entries where the 0/1 `mask` is 1, on the
+    bin weights `weights`; the best point of the path is returned. One compiled program per campaign shape serves
+    every candidate, fold and start, and both step counts (`steps` is traced).
 
-    **Returns:** `(z, nll)` of shapes (n, P) and (n,).
+    The optimiser runs on the raveled `Theta` (`parameters.ravel`) with the mask as a gradient filter: a candidate
+    frees single entries of a field, which a leaf-wise filter (`optax.masked`, `eqx.partition`) cannot express.
+
+    **Returns:** `(theta, nll)`: the fitted `Theta` (NumPy leaves) and its negative log-likelihood.
     """
-    z0s, masks = np.asarray(z0s), np.asarray(masks)
-    zs, vs = [], []
-    for k in range(len(z0s)):
-        z, v = fit_one(jnp.asarray(z0s[k]), jnp.asarray(masks[k]), prob, tuple(w[k] for w in weights_batch),
-                       jnp.asarray(steps, dtype=jnp.int32))
-        zs.append(np.asarray(z))
-        vs.append(float(v))
-    return np.stack(zs), np.asarray(vs)
+    z, v = _fit_one_jit(dp.ravel(theta0), dp.ravel(mask), prob, weights, jnp.asarray(steps, dtype=jnp.int32))
+    return _unravel_host(z, prob), float(v)
 
 
 @eqx.filter_jit
-def psd_all(z, prob: Problem):
-    """Model PSD of every run (tuple of (n_f, n_ch)): the sensor floors of the measurement chain included, the
-    numerical floors of the log likelihood excluded."""
+def _psd_all(z, prob: Problem):
+    th = _unravel(z, prob)
     out = [None] * len(prob.runs)
     for g, idx in enumerate(prob.group_index):
-        S = _group_psd(z, prob, g)
+        S = _group_psd(th, prob, g)
         for k, i in enumerate(idx):
             out[i] = S[k]
     return tuple(out)
+
+
+def psd_all(theta: dp.Theta, prob: Problem):
+    """Model PSD of every run (tuple of (n_f, n_ch)): the sensor floors of the measurement chain included, the
+    numerical floors of the log likelihood excluded. Compiled once per campaign shape, on the raveled `Theta`."""
+    return _psd_all(dp.ravel(theta), prob)
 
 
 def fold_weights(prob: Problem, block: int = 2) -> tuple[tuple, tuple]:
@@ -244,13 +214,9 @@ def all_weights(prob: Problem) -> tuple:
     return tuple(jnp.ones(r.freqs.shape[0]) for r in prob.runs)
 
 
-def stack_weights(ws: list[tuple]) -> tuple:
-    return tuple(jnp.stack([w[i] for w in ws]) for i in range(len(ws[0])))
-
-
-def misfit_db(z, prob: Problem, weights: tuple | None = None) -> float:
+def misfit_db(theta: dp.Theta, prob: Problem, weights: tuple | None = None) -> float:
     """RMS over the (weighted) bins of all runs and channels of 10 log10((P̂ + floor)/(S + floor)) [dB]."""
-    S = psd_all(z, prob)
+    S = psd_all(theta, prob)
     num, den = 0.0, 0.0
     for i, r in enumerate(prob.runs):
         w = np.ones(r.freqs.shape[0]) if weights is None else np.asarray(weights[i])

@@ -27,11 +27,14 @@ channel (`Theta.log_floor`) and the motor-noise shape are the measurement chain:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
 import equinox as eqx
 import jax.numpy as jnp
+import jax.tree_util as jtu
+from jax.flatten_util import ravel_pytree
 import numpy as np
 
 from .. import freqresp as fr
@@ -77,13 +80,13 @@ class Theta(eqx.Module):
     log_damping: Any
     log_noise: Any
     ripple: Any
-    ripple_law: Any
     msv: Any
     log_fw_ts: Any
     log_bearing: Any
     log_bearing_zeta: Any
     fw_on: Any
     bearing_on: Any
+    ripple_law: Any
     log_noise_cut: Any
     log_noise_order: Any
     log_floor: Any
@@ -117,6 +120,87 @@ def neutral_theta(n_emag: int, log_floor=None, noise=None) -> Theta:
 def noise_params(theta: Theta):
     """The measurement chain's excitation shape (ln g, ln(f_c/B), ln n) of `theta` (g on the PSD: 2·log_noise)."""
     return jnp.stack([2.0 * theta.log_noise, theta.log_noise_cut, theta.log_noise_order])
+
+
+# --- entries, masks and the raveled vector ----------------------------------------------------------------------------
+#
+# The search addresses a parameter by its name: an `Entry` is (field of `Theta`, index into that field), e.g.
+# ("log_stiffness", (3,)) or ("log_fw_ts", ()). A candidate frees a set of entries; its mask is a `Theta` of 0/1
+# leaves. A candidate frees single entries of a field (one stiffness of seven), which a leaf-wise filter
+# (`optax.masked`, `eqx.partition`) cannot express, so the optimiser zeroes the gradient where the mask is 0.
+# The compiled programs (`likelihood`) take the raveled `Theta` (`ravel`: the leaves in field order, each in C order),
+# one vector whose global-norm clip sums in one fixed order.
+
+Entry = tuple  # (field name, index tuple)
+
+NUISANCES = ("log_noise", "log_noise_cut", "log_noise_order", "log_floor")  # the measurement chain (never a cause)
+
+
+def host(theta: Theta) -> Theta:
+    """`theta` with NumPy float64 leaves (the search's host-side form)."""
+    return jtu.tree_map(lambda x: np.array(x, dtype=np.float64), theta)
+
+
+def get(theta: Theta, entry: Entry) -> float:
+    name, idx = entry
+    return float(np.asarray(getattr(theta, name))[idx])
+
+
+def field_entries(theta: Theta, name: str) -> list:
+    """Every entry of the field `name`, in C order."""
+    shape = np.shape(getattr(theta, name))
+    return [(name, idx) for idx in np.ndindex(*shape)]
+
+
+def set_entries(theta: Theta, values: dict) -> Theta:
+    """`theta` with the entries of `values` ({entry: value}) replaced (host-side; `theta` is not changed)."""
+    fields: dict = {}
+    for (name, idx), v in values.items():
+        if name not in fields:
+            fields[name] = np.array(getattr(theta, name), dtype=np.float64)
+        fields[name][idx] = v
+    return replace(theta, **fields)
+
+
+def replace(theta: Theta, **fields) -> Theta:
+    """`theta` with whole fields replaced."""
+    unknown = set(fields) - {f.name for f in dataclasses.fields(theta)}
+    if unknown:
+        raise KeyError(f"Theta has no field {sorted(unknown)[0]!r}")
+    return Theta(**{f.name: np.asarray(fields[f.name], dtype=np.float64) if f.name in fields else getattr(theta, f.name)
+                    for f in dataclasses.fields(theta)})
+
+
+def mask(like: Theta, entries=(), fields=()) -> Theta:
+    """A 0/1 `Theta` shaped as `like`: 1 at `entries` and on every entry of `fields`."""
+    out = jtu.tree_map(lambda x: np.zeros(np.shape(x)), host(like))
+    vals = {e: 1.0 for e in entries}
+    for name in fields:
+        vals |= {e: 1.0 for e in field_entries(like, name)}
+    return set_entries(out, vals)
+
+
+def nuisance_mask(like: Theta) -> Theta:
+    """The mask of the measurement chain: fitted in every fit, never a cause."""
+    return mask(like, fields=NUISANCES)
+
+
+def union(a: Theta, b: Theta) -> Theta:
+    return jtu.tree_map(np.maximum, a, b)
+
+
+def mean(a: Theta, b: Theta) -> Theta:
+    return jtu.tree_map(lambda x, y: 0.5 * (np.asarray(x) + np.asarray(y)), a, b)
+
+
+def ravel(theta: Theta):
+    """The flat vector of `theta`: its leaves in field order, each raveled in C order (`jax.flatten_util.ravel_pytree`)."""
+    return ravel_pytree(theta)[0]
+
+
+def unravel(z, like: Theta) -> Theta:
+    """The inverse of `ravel`, shaped as `like`."""
+    return ravel_pytree(like)[1](z)
 
 
 # --- the campaign as arrays -----------------------------------------------------------------------------------------

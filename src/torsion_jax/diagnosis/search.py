@@ -70,7 +70,7 @@ class Finding:
     significant: bool
     parameters: dict
     evidence: str
-    z: np.ndarray | None = None
+    z: dp.Theta | None = None  # the fitted parameters (the mean of the two fold fits, or the accepted model's)
     step: int = 0
     seconds: float = 0.0
     excess: list | None = None  # a simulated candidate's power added to the model PSD, per run
@@ -120,8 +120,8 @@ def supersede(latest: dict, accepted_at: dict, screened: dict, shortlisted: dict
 
 @dataclass
 class SearchResult:
-    z_design: np.ndarray
-    z_final: np.ndarray
+    z_design: dp.Theta
+    z_final: dp.Theta
     findings: list[Finding]
     accepted: list[Finding]
     timing: dict = field(default_factory=dict)
@@ -129,48 +129,26 @@ class SearchResult:
     problem: object = None  # the final problem (with the power that accepted simulated extensions add)
 
 
-def _fit(prob, Z0, M, Ws, steps: int = lk.CV_STEPS):
-    """`likelihood.fit_batch` of each start in turn (one compiled program serves every call), `steps` Adam steps
-    (`likelihood.CV_STEPS` for the screening and cross-validation fits, `FIT_STEPS` for a reported one)."""
-    outz, outv = [], []
-    for z0, m, w in zip(Z0, M, Ws):
-        z, v = lk.fit_batch(jnp.asarray(np.asarray(z0)[None]), jnp.asarray(np.asarray(m)[None]), prob,
-                            lk.stack_weights([w]), steps)
-        outz.append(np.asarray(z))
-        outv.append(np.asarray(v))
-    return np.concatenate(outz), np.concatenate(outv)
+def _fit(prob, Z0, M, Ws, steps: int = lk.CV_STEPS) -> list:
+    """`likelihood.fit` of each start `Theta` of `Z0` over its mask `M[k]` on the bin weights `Ws[k]` (one compiled
+    program serves every call), `steps` Adam steps (`likelihood.CV_STEPS` for the cross-validation fits,
+    `FIT_STEPS` for a reported one). **Returns:** the fitted `Theta`s."""
+    return [lk.fit(z0, m, prob, w, steps)[0] for z0, m, w in zip(Z0, M, Ws)]
 
 
-def _eval(prob, Z, W):
-    """Negative log-likelihood of each parameter vector of `Z` under the weights `W` (`likelihood.nll_batch`)."""
-    return np.concatenate([np.asarray(lk.nll_batch(jnp.asarray(np.asarray(z)[None]), prob, W)) for z in Z])
+def _eval(prob, Z, W) -> np.ndarray:
+    """Negative log-likelihood of each `Theta` of `Z` under the weights `W` (`likelihood.nll_each`)."""
+    return lk.nll_each(Z, prob, W)
 
 
-def _eval_w(prob, Z, Ws):
-    """Negative log-likelihood of each `Z[k]` under its own weights `Ws[k]` (`likelihood.nll_batch_w`)."""
-    return np.concatenate([np.asarray(lk.nll_batch_w(jnp.asarray(np.asarray(z)[None]), prob, lk.stack_weights([w])))
-                           for z, w in zip(Z, Ws)])
-
-
-def _start_vector(z_cur: np.ndarray, cand: Candidate, start: dict) -> np.ndarray:
-    z = np.array(z_cur, dtype=np.float64)
-    for i, v in cand.switches.items():
-        z[i] = v
-    for i, v in start.items():
-        z[i] = v
-    return z
-
-
-def _mask(n: int, cand: Candidate, i_noise) -> np.ndarray:
-    m = np.zeros(n)
-    m[cand.free] = 1.0
-    m[i_noise] = 1.0
-    return m
+def _eval_w(prob, Z, Ws) -> np.ndarray:
+    """Negative log-likelihood of each `Z[k]` under its own weights `Ws[k]` (`likelihood.nll_paired`)."""
+    return lk.nll_paired(Z, prob, Ws)
 
 
 def _held_out_residuals(z, prob: lk.Problem):
     """log(P̂ + floor) − log(S + floor) − β_K per run, (n_f, n_ch): the standardised-mean residual of a model."""
-    S = lk.psd_all(jnp.asarray(z), prob)
+    S = lk.psd_all(z, prob)
     return [stats.log_residual(np.asarray(r.P), np.asarray(S[i]), np.asarray(prob.floors[i]), stats.log_bias(float(r.k_eff)))
             for i, r in enumerate(prob.runs)]
 
@@ -279,7 +257,7 @@ def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     d = log P̂ − log S − β_K and c_res = 1 + 2 Σ_{m≤8} (1 − m/9) ρ_m / c_window, the Bartlett-weighted
     autocorrelation of d over neighbouring bins relative to what the window alone causes: a model whose errors are
     smooth across bins has fewer independent residuals than bins (quasi-likelihood with a HAC correction)."""
-    S_all = lk.psd_all(jnp.asarray(z), prob)
+    S_all = lk.psd_all(z, prob)
     num, den, c_res = 0.0, 0.0, []
     for i, r in enumerate(prob.runs):
         k = float(r.k_eff)
@@ -297,20 +275,19 @@ def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     return max(1.0, phi)
 
 
-def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_orders) -> dict:
-    """The candidate's fitted parameters in physical units (`parameters` in docs/formats.md)."""
+def parameters_of(cand: Candidate, th: dp.Theta, design_model, emag_orders) -> dict:
+    """The candidate's fitted parameters in physical units (`parameters` in docs/formats.md), from the `Theta` `th`."""
     from ..model.drive_unit import get_param
 
     if cand.cause == "parameter_error":
-        sec, key = cand.location.split(".")
-        i = cand.free[0]
-        ratio = math.exp(float(z[i]))
+        ratio = math.exp(dp.get(th, cand.free[0]))
         design = float(get_param(design_model, cand.location))
         return {"ratio": ratio, "design": design, "fitted": design * ratio}
     if cand.cause == "motor_torque_ripple":
-        mags = [math.hypot(float(z[L["ripple"][k, 0]]), float(z[L["ripple"][k, 1]])) for k in range(len(emag_orders))]
+        rip = np.asarray(th.ripple)
+        mags = [math.hypot(float(rip[k, 0]), float(rip[k, 1])) for k in range(len(emag_orders))]
         out = {"orders": [float(o) for o in emag_orders]}
-        if float(z[L["ripple_law"]]) > 0.5:
+        if float(th.ripple_law) > 0.5:
             return out | {"law": "proportional_to_torque", "amplitude_rel": [dp.RIPPLE_REL_UNIT * a for a in mags]}
         rms = float(design_model.excitation.motor_torque_noise_Nm)
         return out | {"law": "load_independent", "amplitude_Nm": [a * rms for a in mags]}
@@ -318,7 +295,7 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
         from .. import freqresp as fr
 
         s = 0 if cand.location == "mesh1" else 1
-        p = np.asarray([float(z[i]) for i in L["msv"][s]])
+        p = np.asarray(th.msv[s], dtype=np.float64)
         alphas = np.asarray(fr.msv_harmonics(jnp.asarray(p), 3))
         duty = 1.0 / (1.0 + math.exp(-float(p[1])))
         # the line amplitudes |α_h| ∝ |sin(πhε₁)|/h are the same for ε₁ and 1 − ε₁: only their phases against the
@@ -329,13 +306,13 @@ def parameters_of(cand: Candidate, z: np.ndarray, L: dict, design_model, emag_or
     if cand.cause == "freewheel_nonlinear_stiffness":
         from ..model.drive_unit import ELEMENTS
 
-        k0 = float(design_model.stiffness.freewheel) * math.exp(float(z[L["log_stiffness"][ELEMENTS.index("freewheel")]]))
-        return {"k0_Nm_per_rad": k0, "torque_ref_Nm": math.exp(float(z[L["log_fw_ts"]])),
+        k0 = float(design_model.stiffness.freewheel) * math.exp(float(th.log_stiffness[ELEMENTS.index("freewheel")]))
+        return {"k0_Nm_per_rad": k0, "torque_ref_Nm": math.exp(float(th.log_fw_ts)),
                 "law": "tangent stiffness k(T) = k0 (1 + |T|/T_ref)"}
     if cand.cause == "bearing_compliance":
         s = 0 if cand.location == "mesh1" else 1
-        return {"bearing_stiffness_N_per_m": math.exp(float(z[L["log_bearing"][s]])),
-                "bearing_damping_ratio": math.exp(float(z[L["log_bearing_zeta"][s]]))}
+        return {"bearing_stiffness_N_per_m": math.exp(float(th.log_bearing[s])),
+                "bearing_damping_ratio": math.exp(float(th.log_bearing_zeta[s]))}
     return {}
 
 
@@ -361,25 +338,15 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
     """Measure the gear-backlash candidate of each mesh with the transient simulator (`diagnosis.simulated`), with
     the same held-out test as the other candidates: the clearance is chosen on one fold of bins (at the current
     model's fold fit) and scored on the other. Meshes whose teeth cannot lose contact in any run are skipped."""
-    step, z_cur, z_cur_A, z_cur_B = st.step, st.z_cur, st.z_cur_A, st.z_cur_B
-    WA, WB, W_all, cur_held, mis_cur, m_tests = st.WA, st.WB, st.W_all, st.cur_held, st.mis_cur, st.m_tests
-
+    step, z_cur = st.step, st.z_cur
     out: list[Finding] = []
     meshes = [m for m in dp.MESHES if ("gear_backlash", m) not in accepted_keys]
     if not meshes:
         return out
     sep = _sim.separation_fraction(prob, z_cur)  # (runs, 2)
-    n_emag = len(prob.ctx.emag)
-    L = lk.layout(n_emag)
-    base_idx = np.concatenate([L["log_inertia"].ravel(), L["log_stiffness"].ravel(), L["log_damping"].ravel()])
     sim = None
-    base_excess = _sim.current_excess(prob)  # what accepted simulated extensions add already
-    i_noise = lk.nuisance_indices(n_emag, prob.ctx.floor_shape)
-    noise_mask = np.zeros(len(z_cur))
-    noise_mask[i_noise] = 1.0
-    i_noise_floor = np.ravel(lk.layout(n_emag, prob.ctx.floor_shape)["log_floor"]).astype(int)
-    thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / (m_tests + len(meshes)), 1))
-    thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / (m_tests + len(meshes))))
+    thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / (st.m_tests + len(meshes)), 1))
+    thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / (st.m_tests + len(meshes))))
     for mesh in meshes:
         s_idx = dp.MESHES.index(mesh)
         runs = [i for i in range(len(prob.runs)) if sep[i, s_idx] >= _sim.SEPARATION_MIN]
@@ -388,82 +355,101 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
                 f"fraction ≤ {float(np.max(sep[:, s_idx])):.1e} < {_sim.SEPARATION_MIN:g}); not simulated")
             continue
         if sim is None:
-            key = tuple(np.round(np.asarray(z_cur)[base_idx], 10))
+            key = tuple(np.round(np.concatenate([z_cur.log_inertia, z_cur.log_stiffness, z_cur.log_damping]), 10))
             sim = sim_cache.get("sim")
             if sim is None or sim.key != key:
-                sim = _sim.BacklashSimulator(_sim.model_at(design_model, z_cur, n_emag), infos, key=key)
+                sim = _sim.BacklashSimulator(_sim.model_at(design_model, z_cur), infos, key=key)
                 sim_cache["sim"] = sim
-        probs, ok_b = [], []
-        for b in _sim.BACKLASH_GRID_M:
-            excess = [m.copy() for m in base_excess]
-            good = True
-            for i in runs:
-                dP = sim.excess_power(i, mesh, float(b))
-                if dP is None:
-                    good = False
-                    break
-                excess[i] = excess[i] + dP
-            if good:
-                probs.append(_sim.with_excess(prob, excess))
-                ok_b.append(float(b))
+        probs, ok_b = _backlash_problems(prob, sim, mesh, runs)
         if not probs:
             say(f"step {step}: gear_backlash {mesh}: simulation failed ({'; '.join(sim.failures[-2:])}); not measured")
             continue
-        # the clearance of each fold: the best of the grid on that fold's bins at the current model's fold fit
-        nA = [float(_eval(p, [z_cur_A], WA)[0]) for p in probs]
-        nB = [float(_eval(p, [z_cur_B], WB)[0]) for p in probs]
-        nAll = [float(_eval(p, [z_cur], W_all)[0]) for p in probs]
-        kA, kB, kAll = int(np.argmin(nA)), int(np.argmin(nB)), int(np.argmin(nAll))
-        pA, pB = probs[kA], probs[kB]
-        # every model refits its measurement chain, this one too: with the clearance's power in place, the
-        # nuisances are fitted on each fold (from the campaign's floor start: the current model's floors may have
-        # risen to cover the very rattle the clearance explains)
-        z_c_A = _fit_nuisances(pA, _chain_start(z_cur_A, prob, i_noise_floor), noise_mask, WA)
-        z_c_B = _fit_nuisances(pB, _chain_start(z_cur_B, prob, i_noise_floor), noise_mask, WB)
-        cand_held = float(_eval(pA, [z_c_A], WB)[0]) + float(_eval(pB, [z_c_B], WA)[0])
-        phi = 0.5 * (_dispersion(z_c_A, pA, WB) + _dispersion(z_c_B, pB, WA))
-        lam = 2.0 * (cur_held - cand_held) / (c_bins * phi)
-        (z_dem, _), res = hac_statistic((z_cur_A, z_cur_B), (z_c_A, z_c_B), prob, (WA, WB), 1, "demeaned",
-                                        prob_c=(pA, pB), return_residuals=True)
-        zdm = float(dm_statistic(*res, 1, DM_FORM)[0])
-        loc = local_evidence(*res, 1)
-        mis_c = 0.5 * (lk.misfit_db(z_c_A, pA, WB) + lk.misfit_db(z_c_B, pB, WA))
-        gain = mis_cur - mis_c
-        b_best = ok_b[kAll]
-        significant = bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB)
-        z_f = np.array(z_cur)
-        if significant:  # the accepted model: its measurement chain fitted to the whole campaign with the clearance
-            z_f = _fit_nuisances(probs[kAll], _chain_start(z_cur, prob, i_noise_floor), noise_mask, W_all)
-        f = Finding(
-            cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
-            significant=significant, z=z_f, step=step,
-            parameters={"half_clearance_m": b_best,
-                        "contact_loss_fraction_linear": {infos[i].name: float(sep[i, s_idx]) for i in runs}},
-            evidence=(
-                f"clearance in {mesh}: contact loss and impacts at light load, simulated (diffrax transient, runs "
-                f"{', '.join(infos[i].name for i in runs)}); held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out "
-                f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
-                f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} ({DM_FORM} form; demeaned form z = {z_dem:.1f}); "
-                f"{_local_text(loc)}"),
-            excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm),
-        )
+        f, line = _backlash_finding(prob, probs, ok_b, st, mesh=mesh, runs=runs, infos=infos,
+                                    contact_loss=sep[:, s_idx], thresholds=(thr, thr_dm), c_bins=c_bins)
         out.append(f)
-        say(f"step {step}: gear_backlash {mesh} (simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} "
-            f"(threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f}); {sim.seconds:.0f} s simulated")
+        say(f"step {step}: gear_backlash {mesh} {line}; {sim.seconds:.0f} s simulated")
     return out
 
 
-def _chain_start(z, prob, i_floor) -> np.ndarray:
-    """`z` with its sensor floors reset to the campaign's start (`Problem.log_floor0`, the lowest running medians)."""
-    z = np.array(z, dtype=np.float64)
-    z[i_floor] = np.ravel(np.asarray(prob.log_floor0))
-    return z
+def _backlash_problems(prob, sim, mesh: str, runs: list) -> tuple[list, list]:
+    """The problem of each clearance of `simulated.BACKLASH_GRID_M` whose runs all simulated: the power the clearance
+    of `mesh` adds, on top of what accepted simulated extensions add already. **Returns:** (problems, clearances)."""
+    base_excess = _sim.current_excess(prob)
+    probs, ok_b = [], []
+    for b in _sim.BACKLASH_GRID_M:
+        excess = [m.copy() for m in base_excess]
+        good = True
+        for i in runs:
+            dP = sim.excess_power(i, mesh, float(b))
+            if dP is None:
+                good = False
+                break
+            excess[i] = excess[i] + dP
+        if good:
+            probs.append(_sim.with_excess(prob, excess))
+            ok_b.append(float(b))
+    return probs, ok_b
 
 
-def _fit_nuisances(prob_c, z0, noise_mask, W) -> np.ndarray:
-    """The measurement chain of `z0` fitted under the problem `prob_c` on the bin weights `W` (the unit fixed)."""
-    z, _ = _fit(prob_c, [z0], [noise_mask], [W])
-    return np.asarray(z[0])
+def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contact_loss, thresholds,
+                      c_bins) -> tuple[Finding, str]:
+    """The held-out test of the clearance of `mesh` from the problems of its grid (`_backlash_problems`), against the
+    current model of the step `st`. **Returns:** (the finding, its line for the log)."""
+    z_cur, z_cur_A, z_cur_B = st.z_cur, st.z_cur_A, st.z_cur_B
+    WA, WB, W_all = st.WA, st.WB, st.W_all
+    thr, thr_dm = thresholds
+    noise_mask = dp.nuisance_mask(z_cur)
+    # the clearance of each fold: the best of the grid on that fold's bins at the current model's fold fit
+    nA = [float(_eval(p, [z_cur_A], WA)[0]) for p in probs]
+    nB = [float(_eval(p, [z_cur_B], WB)[0]) for p in probs]
+    nAll = [float(_eval(p, [z_cur], W_all)[0]) for p in probs]
+    kA, kB, kAll = int(np.argmin(nA)), int(np.argmin(nB)), int(np.argmin(nAll))
+    pA, pB = probs[kA], probs[kB]
+    # every model refits its measurement chain, this one too: with the clearance's power in place, the
+    # nuisances are fitted on each fold (from the campaign's floor start: the current model's floors may have
+    # risen to cover the very rattle the clearance explains)
+    z_c_A = _fit_nuisances(pA, _chain_start(z_cur_A, prob), noise_mask, WA)
+    z_c_B = _fit_nuisances(pB, _chain_start(z_cur_B, prob), noise_mask, WB)
+    cand_held = float(_eval(pA, [z_c_A], WB)[0]) + float(_eval(pB, [z_c_B], WA)[0])
+    phi = 0.5 * (_dispersion(z_c_A, pA, WB) + _dispersion(z_c_B, pB, WA))
+    lam = 2.0 * (st.cur_held - cand_held) / (c_bins * phi)
+    (z_dem, _), res = hac_statistic((z_cur_A, z_cur_B), (z_c_A, z_c_B), prob, (WA, WB), 1, "demeaned",
+                                    prob_c=(pA, pB), return_residuals=True)
+    zdm = float(dm_statistic(*res, 1, DM_FORM)[0])
+    loc = local_evidence(*res, 1)
+    mis_c = 0.5 * (lk.misfit_db(z_c_A, pA, WB) + lk.misfit_db(z_c_B, pB, WA))
+    gain = st.mis_cur - mis_c
+    b_best = ok_b[kAll]
+    significant = bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB)
+    z_f = z_cur
+    if significant:  # the accepted model: its measurement chain fitted to the whole campaign with the clearance
+        z_f = _fit_nuisances(probs[kAll], _chain_start(z_cur, prob), noise_mask, W_all)
+    f = Finding(
+        cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
+        significant=significant, z=z_f, step=st.step,
+        parameters={"half_clearance_m": b_best,
+                    "contact_loss_fraction_linear": {infos[i].name: float(contact_loss[i]) for i in runs}},
+        evidence=(
+            f"clearance in {mesh}: contact loss and impacts at light load, simulated (diffrax transient, runs "
+            f"{', '.join(infos[i].name for i in runs)}); held-out misfit {st.mis_cur:.2f} → {mis_c:.2f} dB; held-out "
+            f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
+            f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} ({DM_FORM} form; demeaned form z = {z_dem:.1f}); "
+            f"{_local_text(loc)}"),
+        excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm),
+    )
+    line = (f"(simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), "
+            f"φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f})")
+    return f, line
+
+
+def _chain_start(th: dp.Theta, prob) -> dp.Theta:
+    """`th` with its sensor floors reset to the campaign's start (`Problem.log_floor0`, the lowest running medians)."""
+    return dp.replace(th, log_floor=np.asarray(prob.log_floor0))
+
+
+def _fit_nuisances(prob_c, th0: dp.Theta, noise_mask: dp.Theta, W) -> dp.Theta:
+    """The measurement chain of `th0` fitted under the problem `prob_c` on the bin weights `W` (the unit fixed)."""
+    return _fit(prob_c, [th0], [noise_mask], [W])[0]
 
 
 def _screen(prob, cands, z_cur, W_all):
@@ -472,7 +458,7 @@ def _screen(prob, cands, z_cur, W_all):
     starts, owner = [], []
     for ci, c in enumerate(cands):
         for st in c.starts:
-            starts.append(_start_vector(z_cur, c, st))
+            starts.append(c.start(z_cur, st))
             owner.append(ci)
     vals = _eval(prob, starts + [z_cur], W_all)
     nll_cur = float(vals[-1])
@@ -523,12 +509,11 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
     mis_c = 0.5 * (lk.misfit_db(z_c[0], prob, WB) + lk.misfit_db(z_c[1], prob, WA))
     gain = mis_cur - mis_c
     # the parameters of a candidate that is not accepted: the mean of its two fold fits
-    z_full = 0.5 * (z_c[0] + z_c[1])
-    L = lk.layout(len(ctx.emag), ctx.floor_shape)
+    z_full = dp.mean(z_c[0], z_c[1])
     f = Finding(
         cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(lam), threshold=thr,
         n_params=c.n_params, significant=bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB), z=z_full,
-        step=st.step, parameters=parameters_of(c, z_full, L, design_model, ctx.emag),
+        step=st.step, parameters=parameters_of(c, z_full, design_model, ctx.emag),
         evidence=(
             f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
             f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
@@ -543,16 +528,78 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
     return f, line
 
 
+def _cross_validate(prob, cands, short, best_start, z_cur, *, step, noise_mask, weights, c_bins, design_model, say):
+    """The cross-validated fits of the shortlisted candidates and of the current model (fold A → scored on B, fold B
+    → scored on A) and each candidate's held-out test. **Returns:** (the step's `_Step`, its findings)."""
+    W_all, WA, WB = weights
+    Z0, M, Wfit = [], [], []
+    for ci in short:
+        m = cands[ci].mask(z_cur)
+        for w in (WA, WB):  # the full-campaign fit is made for the accepted candidate only
+            Z0.append(best_start[ci])
+            M.append(m)
+            Wfit.append(w)
+    # the current model refitted (noise only) on each fold
+    for w in (WA, WB):
+        Z0.append(z_cur)
+        M.append(noise_mask)
+        Wfit.append(w)
+    zf = _fit(prob, Z0, M, Wfit)
+    z_cur_A, z_cur_B = zf[-2], zf[-1]
+    # held-out scores
+    Zs, Ws = [], []
+    for k, ci in enumerate(short):
+        Zs += [zf[2 * k], zf[2 * k + 1]]
+        Ws += [WB, WA]
+    Zs += [z_cur_A, z_cur_B]
+    Ws += [WB, WA]
+    held = _eval_w(prob, Zs, Ws)
+    cur_held = held[-2] + held[-1]
+    mis_cur = 0.5 * (lk.misfit_db(z_cur_A, prob, WB) + lk.misfit_db(z_cur_B, prob, WA))
+    st = _Step(step=step, z_cur=z_cur, z_cur_A=z_cur_A, z_cur_B=z_cur_B, WA=WA, WB=WB, W_all=W_all,
+               cur_held=cur_held, mis_cur=mis_cur, m_tests=len(short))
+    out = []
+    for k, ci in enumerate(short):
+        f, line = _candidate_finding(prob, cands[ci], (zf[2 * k], zf[2 * k + 1]), held[2 * k] + held[2 * k + 1],
+                                     st, c_bins=c_bins, design_model=design_model)
+        out.append(f)
+        say(f"step {step}: {f.cause} {f.location}: {line}")
+    return st, out
+
+
+@dataclass
+class _Record:
+    """What the search remembers across its steps: every finding, the accepted ones (and at which step), and per
+    step the screened and shortlisted candidates (for `supersede`)."""
+
+    findings: list = field(default_factory=list)
+    accepted: list = field(default_factory=list)
+    accepted_at: dict = field(default_factory=dict)  # step → the finding accepted there
+    screened: dict = field(default_factory=dict)  # step → {candidate key: whether it lowered the likelihood at a start}
+    shortlisted: dict = field(default_factory=dict)  # step → keys cross-validated
+    last_step: int = 0
+
+    @property
+    def accepted_keys(self) -> set:
+        return {(f.cause, f.location) for f in self.accepted}
+
+    def ranked(self) -> list:
+        """Each candidate once, its latest measurement, ranked by gain (superseded ones marked)."""
+        latest: dict = {}
+        for f in self.findings:
+            latest[(f.cause, f.location)] = f
+        supersede(latest, self.accepted_at, self.screened, self.shortlisted, self.last_step)
+        return sorted(latest.values(), key=lambda f: -f.gain_db)
+
+
 def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, log=None, infos=None) -> SearchResult:
     """The extend–fit–measure loop on a prepared campaign (see the module docstring)."""
     ctx = prob.ctx
     n_emag = len(ctx.emag)
-    L = lk.layout(n_emag, ctx.floor_shape)
-    i_noise = lk.nuisance_indices(n_emag, ctx.floor_shape)  # the measurement chain: refitted in every fit
-    n = sum(int(np.prod(s)) if s else 1 for _, s in lk.theta_sizes(n_emag, ctx.floor_shape))
-    z0 = np.asarray(lk.to_flat(dp.neutral_theta(n_emag, prob.log_floor0, prob.noise0)))
+    z0 = dp.host(dp.neutral_theta(n_emag, prob.log_floor0, prob.noise0))
+    noise_mask = dp.nuisance_mask(z0)  # the measurement chain: refitted in every fit
     W_all = lk.all_weights(prob)
-    WA, WB = lk.fold_weights(prob)
+    weights = (W_all, *lk.fold_weights(prob))
     timing: dict[str, float] = {}
     messages: list[str] = []
 
@@ -564,81 +611,41 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
     # the design model with its measurement chain fitted (noise level and edge, sensor floors: the nuisances every
     # model refits)
     t0 = time.time()
-    noise_mask = np.zeros(n)
-    noise_mask[i_noise] = 1.0
-    zs, _ = _fit(prob, [z0], [noise_mask], [W_all])
-    z_cur = np.asarray(zs[0])
-    z_base = np.array(z_cur)  # the design model with its measurement chain: the baseline of every gain
+    z_cur = _fit(prob, [z0], [noise_mask], [W_all])[0]
+    z_base = z_cur  # the design model with its measurement chain: the baseline of every gain
     timing["baseline"] = time.time() - t0
     say(f"baseline (design model, measurement chain refitted) in {timing['baseline']:.1f} s")
-    accepted: list[Finding] = []
-    findings: list[Finding] = []
-    accepted_keys: set = set()
+    rec = _Record()
     sim_cache: dict = {}  # the transient simulator of the simulated candidates, reused while the base model holds
-    accepted_at: dict = {}  # step → the finding accepted there
-    screened: dict = {}  # step → {candidate key: whether it lowered the likelihood at a start}
-    shortlisted: dict = {}  # step → keys cross-validated
-    last_step = 0
 
     for step in range(1, MAX_STEPS + 1):
-        cands = build_candidates(n_emag, ctx.emag, accepted=accepted_keys, z_current=z_cur)
+        cands = build_candidates(n_emag, ctx.emag, accepted=rec.accepted_keys, z_current=z_cur)
         # --- screening: the in-sample profile on each candidate's start grid (forward evaluations only)
         t0 = time.time()
         best_start, best_val, nll_cur, n_starts = _screen(prob, cands, z_cur, W_all)
         timing[f"step{step}_screen"] = time.time() - t0
         say(f"step {step}: screened {n_starts} starts of {len(cands)} candidates in {timing[f'step{step}_screen']:.1f} s")
         short = _shortlist(cands, best_val, nll_cur)
-        last_step = step
-        screened[step] = {c.key: bool(best_val[ci] < nll_cur) for ci, c in enumerate(cands)}
-        shortlisted[step] = {cands[ci].key for ci in short}
+        rec.last_step = step
+        rec.screened[step] = {c.key: bool(best_val[ci] < nll_cur) for ci, c in enumerate(cands)}
+        rec.shortlisted[step] = {cands[ci].key for ci in short}
         if progress:
             progress(f"step {step}: {len(cands)} candidates screened, {len(short)} cross-validated")
         if not short:
             say(f"step {step}: no candidate lowers the likelihood at any start; stop")
             break
-        # --- cross-validated fits: fold A → score on B, fold B → score on A, and the full fit
+        # --- cross-validated fits: fold A → score on B, fold B → score on A
         t0 = time.time()
-        Z0, M, Wfit = [], [], []
-        for ci in short:
-            c = cands[ci]
-            m = _mask(n, c, i_noise)
-            for w in (WA, WB):  # the full-campaign fit is made for the accepted candidate only
-                Z0.append(best_start[ci])
-                M.append(m)
-                Wfit.append(w)
-        # the current model refitted (noise only) on each fold
-        for w in (WA, WB):
-            Z0.append(z_cur)
-            M.append(noise_mask)
-            Wfit.append(w)
-        zf, _ = _fit(prob, Z0, M, Wfit)
-        z_cur_A, z_cur_B = zf[-2], zf[-1]
-        # held-out scores
-        Zs, Ws = [], []
-        for k, ci in enumerate(short):
-            Zs += [zf[2 * k], zf[2 * k + 1]]
-            Ws += [WB, WA]
-        Zs += [z_cur_A, z_cur_B]
-        Ws += [WB, WA]
-        held = _eval_w(prob, Zs, Ws)
-        cur_held = held[-2] + held[-1]
-        mis_cur = 0.5 * (lk.misfit_db(z_cur_A, prob, WB) + lk.misfit_db(z_cur_B, prob, WA))
-        st = _Step(step=step, z_cur=z_cur, z_cur_A=z_cur_A, z_cur_B=z_cur_B, WA=WA, WB=WB, W_all=W_all,
-                   cur_held=cur_held, mis_cur=mis_cur, m_tests=len(short))
-        step_findings = []
-        for k, ci in enumerate(short):
-            f, line = _candidate_finding(prob, cands[ci], (zf[2 * k], zf[2 * k + 1]), held[2 * k] + held[2 * k + 1],
-                                         st, c_bins=c_bins, design_model=design_model)
-            step_findings.append(f)
-            say(f"step {step}: {f.cause} {f.location}: {line}")
+        st, step_findings = _cross_validate(prob, cands, short, best_start, z_cur, step=step, noise_mask=noise_mask,
+                                            weights=weights, c_bins=c_bins, design_model=design_model, say=say)
         timing[f"step{step}_crossval"] = time.time() - t0
         # --- simulated candidates (gear backlash): the clearance changes the transient, not z
         if infos is not None:
             t0 = time.time()
             step_findings += _simulated_findings(prob, design_model, infos, st, c_bins=c_bins,
-                                                 accepted_keys=accepted_keys, say=say, sim_cache=sim_cache)
+                                                 accepted_keys=rec.accepted_keys, say=say, sim_cache=sim_cache)
             timing[f"step{step}_simulated"] = time.time() - t0
-        findings += step_findings
+        rec.findings += step_findings
         sig = [f for f in step_findings if f.significant]
         if not sig:
             say(f"step {step}: nothing significant; stop")
@@ -647,22 +654,14 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         if best.excess is None:  # the accepted extension fitted to the whole campaign
             ci = next(ci for ci in short if cands[ci].key == (best.cause, best.location))
             t0 = time.time()
-            zb, _ = _fit(prob, [best_start[ci]], [_mask(n, cands[ci], i_noise)], [W_all], lk.FIT_STEPS)
-            best.z = np.asarray(zb[0])
-            best.parameters = parameters_of(cands[ci], best.z, L, design_model, ctx.emag)
+            best.z = _fit(prob, [best_start[ci]], [cands[ci].mask(z_cur)], [W_all], lk.FIT_STEPS)[0]
+            best.parameters = parameters_of(cands[ci], best.z, design_model, ctx.emag)
             timing[f"step{step}_full_fit"] = time.time() - t0
-        accepted.append(best)
-        accepted_at[step] = best
-        accepted_keys.add((best.cause, best.location))
-        z_cur = np.array(best.z)
+        rec.accepted.append(best)
+        rec.accepted_at[step] = best
+        z_cur = best.z
         if best.excess is not None:
             prob = _sim.with_excess(prob, best.excess)
         say(f"step {step}: accepted {best.cause} {best.location}")
-    # findings: each candidate once, its latest measurement, ranked by gain
-    latest: dict = {}
-    for f in findings:
-        latest[(f.cause, f.location)] = f
-    supersede(latest, accepted_at, screened, shortlisted, last_step)
-    ranked = sorted(latest.values(), key=lambda f: -f.gain_db)
-    return SearchResult(z_design=z_base, z_final=z_cur, findings=ranked, accepted=accepted, timing=timing, log=messages,
-                        problem=prob)
+    return SearchResult(z_design=z_base, z_final=z_cur, findings=rec.ranked(), accepted=rec.accepted, timing=timing,
+                        log=messages, problem=prob)

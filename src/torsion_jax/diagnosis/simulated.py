@@ -47,10 +47,9 @@ SMOOTH_BINS = 2  # the excess power is averaged over ±SMOOTH_BINS bins
 SEED = 0
 
 
-def separation_fraction(prob: lk.Problem, z) -> np.ndarray:
+def separation_fraction(prob: lk.Problem, th: dp.Theta) -> np.ndarray:
     """(n_runs, 2) Φ(−F₀/σ_F) per run and mesh: the fraction of time the linear model's (Gaussian) dynamic mesh force
     exceeds the static one (`freqresp.mesh_force_statistics`)."""
-    th = lk.from_flat(jnp.asarray(z), len(prob.ctx.emag), prob.ctx.floor_shape)
     stats = eqx.filter_jit(dp.mesh_force_statistics)
     out = []
     for r in prob.runs:
@@ -59,16 +58,14 @@ def separation_fraction(prob: lk.Problem, z) -> np.ndarray:
     return np.asarray(out)
 
 
-def model_at(model, z, n_emag: int):
-    """The design `model` with the base-parameter factors of z (inertias, stiffnesses, dampings) applied."""
-    L = lk.layout(n_emag)
-    z = np.asarray(z)
+def model_at(model, th: dp.Theta):
+    """The design `model` with the base-parameter factors of `th` (inertias, stiffnesses, dampings) applied."""
     vals = {}
     for j, dof in enumerate(DOFS):
-        vals[f"inertia.{dof}"] = float(getattr(model.inertia, dof)) * math.exp(float(z[L["log_inertia"][j]]))
+        vals[f"inertia.{dof}"] = float(getattr(model.inertia, dof)) * math.exp(float(th.log_inertia[j]))
     for j, e in enumerate(ELEMENTS):
-        vals[f"stiffness.{e}"] = float(getattr(model.stiffness, e)) * math.exp(float(z[L["log_stiffness"][j]]))
-        vals[f"damping.{e}"] = float(getattr(model.damping, e)) * math.exp(float(z[L["log_damping"][j]]))
+        vals[f"stiffness.{e}"] = float(getattr(model.stiffness, e)) * math.exp(float(th.log_stiffness[j]))
+        vals[f"damping.{e}"] = float(getattr(model.damping, e)) * math.exp(float(th.log_damping[j]))
     return set_params(model, vals)
 
 

@@ -21,12 +21,10 @@ def _fmt(x, spec=".1f"):
 def _table7_rows(d, z, prob=None):
     """Table 7 (measured vs simulated peaks) of each run and channel under the model `z` (of the problem `prob`,
     by default the design's)."""
-    import jax.numpy as jnp
-
     from .. import spectra
     from ..diagnosis import likelihood as lk
 
-    S_all = lk.psd_all(jnp.asarray(z), d.problem if prob is None else prob)
+    S_all = lk.psd_all(z, d.problem if prob is None else prob)
     rows = []
     for i, info in enumerate(d.infos):
         f = np.asarray(info.run.freqs)
@@ -56,17 +54,17 @@ def _significance(f: dict) -> str:
 
 
 def write_report(d, obj: dict, out: Path) -> None:
-    """Write `report.md` and its PNGs into `out`: one section after another, in the order the report shows them."""
+    """Write `report.md` and its PNGs into `out`. Long by nature: one section after another, in the order the report
+    shows them."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import jax.numpy as jnp
     import matplotlib.pyplot as plt
 
     from ..diagnosis import likelihood as lk
 
-    S0 = lk.psd_all(jnp.asarray(d.search.z_design), d.problem)
-    S1 = lk.psd_all(jnp.asarray(d.search.z_final), _final_problem(d))
+    S0 = lk.psd_all(d.search.z_design, d.problem)
+    S1 = lk.psd_all(d.search.z_final, _final_problem(d))
     pngs = []
     for i, info in enumerate(d.infos):
         f = np.asarray(info.run.freqs)
