@@ -436,7 +436,7 @@ def batched_modes_soa_fs(inertia, radius, stiffness):
     """`batched_modes_soa` without mode shapes: freq_hz (7, B), sens (15, 7, B), converged (B,), from
     `_sens_from_adjugate` (no eigenvectors formed); same layout and the same numbers to rounding."""
     (a, b, scale, ga, gb, sk), x, conv = _eigenvalues_fast_soa(inertia, radius, stiffness)
-    f, s = _sens_from_adjugate(inertia, a, b, x, scale, ga, gb, sk)
+    f, s = _sens_from_adjugate(inertia, a, b, x, scale=scale, ga=ga, gb=gb, sk=sk)
     f, s = jax.lax.cond(
         jnp.all(conv), lambda _: (f, s), lambda _: _fallback_eigh(inertia, radius, stiffness, conv, f, s)[:2], None
     )
@@ -482,7 +482,7 @@ def _batched_modes_aos(inertia, radius, stiffness):
 def _batched_modes_aos_fs(inertia, radius, stiffness):  # no mode shapes out: no eigenvectors formed at all
     J, r, k = inertia.T, radius.T, stiffness.T
     (a, b, scale, ga, gb, sk), x, conv = _eigenvalues_fast_soa(J, r, k)
-    f, rows = _sens_from_adjugate(J, a, b, x, scale, ga, gb, sk, rows=True)
+    f, rows = _sens_from_adjugate(J, a, b, x, scale=scale, ga=ga, gb=gb, sk=sk, rows=True)
     # stacked straight into the (B, m, 15) layout: one pass, no (15, m, B) copy to transpose afterwards
     s = jnp.stack([jnp.transpose(rw) for rw in rows], axis=-1)
 

@@ -210,7 +210,13 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
     **Raises:** `InputError` when no steady run is left, a channel names a DOF the model lacks, or a record is too
     short for the band.
     """
-    runs, skipped, ops = [], [], []
+    steady, skipped = _steady_runs(model, measurements)
+    return [_prepare_run(model, meas, options) for meas in steady], skipped
+
+
+def _steady_runs(model, measurements) -> tuple[list, list[str]]:
+    """The steady runs, their channels checked against the model; a sentence for each run left out."""
+    skipped, steady = [], []
     names = tuple(dof_names(model))
     for meas in measurements:
         where = meas.path or meas.name
@@ -224,70 +230,70 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tup
                 raise InputError(
                     f"{where}: channel '{ch.name}' has quantity {ch.quantity!r}; expected one of {', '.join(fr.QUANTITIES)}."
                 )
-        ops.append((float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm)))
-    if not ops:
+        steady.append(meas)
+    if not steady:
         first = measurements[0].path if measurements else "<no measurement>"
         raise InputError(f"{first}: no steady run among the measurements; expected at least one run = 'steady'.")
-    steady = [m for m in measurements if m.run == "steady"]
-    for meas in steady:
-        fs = float(meas.sample_rate_hz)
-        n = meas.n_samples
-        where = meas.path or meas.name
-        chs = ", ".join(c.name for c in meas.channels)
-        if n < 64:
-            raise InputError(
-                f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least 64 for a Welch estimate."
-            )
-        nperseg = options.nperseg or default_nperseg(n)
-        if nperseg > n:
-            raise InputError(
-                f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least the Welch segment "
-                f"length nperseg = {nperseg}."
-            )
-        df = fs / nperseg
-        f, P = welch_numpy(meas.data.T, fs, nperseg)
-        P = P.T
-        top = 0.45 * fs if options.measurement_chain else min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)
-        bands = options.bands or ((2.0 * df, top),)
-        mask = _band_mask(f, bands) & (f > 0)
-        if mask.sum() < 8:
-            raise InputError(
-                f"{meas.path or meas.name}: the bands {list(bands)} hold {int(mask.sum())} bins at df = {df:.3g} Hz; "
-                "expected at least 8 (a longer record or wider bands)."
-            )
-        k_eff, _, K = window_statistics(nperseg, n)
-        Pb = P[mask]
-        floor0 = None
-        if options.measurement_chain:
-            floor0 = mc.estimate_floor(Pb, k_eff)
-            mc.check_informative(str(where), meas.name, [c.name for c in meas.channels],
-                                 [c.quantity for c in meas.channels], P=Pb, floor=floor0, f=f[mask])
-            floor = floor0 * 1e-2
-        else:
-            floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
-        f_fine, over = _narrow_mode_region(model, [(float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm))], df)
-        plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
-        runs.append(
-            RunSpectra(
-                name=meas.name,
-                motor_torque_Nm=float(meas.motor_torque_Nm),
-                rotor_speed_rpm=float(meas.mean_rotor_speed_rpm),
-                channels=tuple(c.name for c in meas.channels),
-                dofs=tuple(c.dof for c in meas.channels),
-                quantities=tuple(c.quantity for c in meas.channels),
-                freqs_hz=f[mask],
-                psd=Pb,
-                floor=floor,
-                plan=plan,
-                df_hz=df,
-                n_segments=K,
-                k_eff=k_eff,
-                full_f=f,
-                full_psd=P,
-                sensor_floor0=floor0,
-            )
+    return steady, skipped
+
+
+def _prepare_run(model, meas, options: FitOptions) -> RunSpectra:
+    """One steady run's Welch spectra in the band, its floors and its model evaluation plan."""
+    fs = float(meas.sample_rate_hz)
+    n = meas.n_samples
+    where = meas.path or meas.name
+    chs = ", ".join(c.name for c in meas.channels)
+    if n < 64:
+        raise InputError(
+            f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least 64 for a Welch estimate."
         )
-    return runs, skipped
+    nperseg = options.nperseg or default_nperseg(n)
+    if nperseg > n:
+        raise InputError(
+            f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least the Welch segment "
+            f"length nperseg = {nperseg}."
+        )
+    df = fs / nperseg
+    f, P = welch_numpy(meas.data.T, fs, nperseg)
+    P = P.T
+    top = 0.45 * fs if options.measurement_chain else min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)
+    bands = options.bands or ((2.0 * df, top),)
+    mask = _band_mask(f, bands) & (f > 0)
+    if mask.sum() < 8:
+        raise InputError(
+            f"{meas.path or meas.name}: the bands {list(bands)} hold {int(mask.sum())} bins at df = {df:.3g} Hz; "
+            "expected at least 8 (a longer record or wider bands)."
+        )
+    k_eff, _, K = window_statistics(nperseg, n)
+    Pb = P[mask]
+    floor0 = None
+    if options.measurement_chain:
+        floor0 = mc.estimate_floor(Pb, k_eff)
+        mc.check_informative(str(where), meas.name, [c.name for c in meas.channels],
+                             [c.quantity for c in meas.channels], P=Pb, floor=floor0, f=f[mask])
+        floor = floor0 * 1e-2
+    else:
+        floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
+    f_fine, over = _narrow_mode_region(model, [(float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm))], df)
+    plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
+    return RunSpectra(
+        name=meas.name,
+        motor_torque_Nm=float(meas.motor_torque_Nm),
+        rotor_speed_rpm=float(meas.mean_rotor_speed_rpm),
+        channels=tuple(c.name for c in meas.channels),
+        dofs=tuple(c.dof for c in meas.channels),
+        quantities=tuple(c.quantity for c in meas.channels),
+        freqs_hz=f[mask],
+        psd=Pb,
+        floor=floor,
+        plan=plan,
+        df_hz=df,
+        n_segments=K,
+        k_eff=k_eff,
+        full_f=f,
+        full_psd=P,
+        sensor_floor0=floor0,
+    )
 
 
 # --- parameters ----------------------------------------------------------------------------------------------------
@@ -362,7 +368,8 @@ def model_psd(model, run: RunSpectra, include_tones: bool = True, forward=None, 
         S = forward(model, run)
     else:
         S = fr.psd_from_plan(
-            model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs, run.quantities, include_tones,
+            model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs, quantity=run.quantities,
+            include_tones=include_tones,
             noise=noise,
         )
     if chain is not None:
@@ -439,10 +446,10 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
             if forward is not None:
                 out.append((jnp.zeros_like(jnp.asarray(run.psd)), forward(mdl, run)))
                 continue
-            bbf = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs,
-                                   run.quantities, False, noise=flat)
-            full = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, run.dofs,
-                                    run.quantities, options.include_tones, noise=flat)
+            bbf = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs,
+                                   quantity=run.quantities, include_tones=False, noise=flat)
+            full = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs,
+                                    quantity=run.quantities, include_tones=options.include_tones, noise=flat)
             out.append((bbf, full - bbf))
         return out
 
@@ -1160,6 +1167,9 @@ def fit(
     **Returns:** `FitResult`.
 
     **Raises:** `InputError` for unknown parameter names or patterns, no steady run, unusable channels.
+
+    Long by nature: the stages (0)–(4) in order, one call each, and the `FitResult`'s thirty fields; splitting it
+    further would thread its intermediate values through parameters.
     """
     options = options or FitOptions()
     if options.loss not in ("log", "whittle"):
@@ -1197,12 +1207,7 @@ def fit(
     mark("peaks")
 
     # (3) adam from each start (the unit parameters perturbed; the measurement chain starts at its design fit)
-    S = max(1, int(options.n_starts))
-    rng = np.random.default_rng(options.seed)
-    starts = [theta_pk, theta0][:S]
-    while len(starts) < S:
-        starts.append(theta_pk + options.start_spread * rng.standard_normal(theta0.shape))
-    starts = jnp.asarray(np.stack([obj.join(t, chain0) for t in starts]))
+    starts = _start_points(obj, theta_pk, theta0, chain0, options)
     value_and_grad = _value_and_grad_program(obj, _peak_term_fn(model, names, targets, T0), targets, T0)
     theta, history, n_adam_evals, adam_best = _adam_multistart(obj, starts, value_and_grad, options)
     n_evals += n_adam_evals
@@ -1222,9 +1227,8 @@ def fit(
     after_total, after_runs = _misfit_from_residuals(runs, r_after)
     se_all, corr_all, sigma2 = _laplace(r_after, J_after)
     mark("uncertainty")
-    all_names = list(names) + chain_names(runs) if options.measurement_chain else list(names)
     P = len(names)
-    ident, partner = _identifiability(se_all, corr_all, all_names, P, options)
+    ident, partner = _identifiability(se_all, corr_all, _all_names(names, runs, options), P, options)
     se, corr = se_all[:P], corr_all[:P, :P]
     fitted = np.exp(theta)
     chain_fit = obj.split(jnp.asarray(x))[1]
@@ -1260,6 +1264,22 @@ def fit(
         noise_bandwidth_hz=float(model.excitation.noise_bandwidth_hz),
         loss_trace=loss_trace,
     )
+
+
+def _start_points(obj, theta_pk, theta0, chain0, options: FitOptions):
+    """The adam starts (`options.n_starts`): the peak-matched point, the design, then the peak-matched point perturbed
+    by `options.start_spread` (seeded); the measurement chain of each at its design fit."""
+    S = max(1, int(options.n_starts))
+    rng = np.random.default_rng(options.seed)
+    starts = [theta_pk, theta0][:S]
+    while len(starts) < S:
+        starts.append(theta_pk + options.start_spread * rng.standard_normal(theta0.shape))
+    return jnp.asarray(np.stack([obj.join(t, chain0) for t in starts]))
+
+
+def _all_names(names, runs, options: FitOptions) -> list[str]:
+    """The names of the fit vector: the unit's parameters, then the measurement chain's (when fitted)."""
+    return list(names) + chain_names(runs) if options.measurement_chain else list(names)
 
 
 def chain_names(runs) -> list[str]:

@@ -428,7 +428,8 @@ def run_operator(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension
     if extension is not None:
         t_fw = static_element_loads(model, T)[ELEMENTS.index("freewheel")]
         fw = (1.0 + jnp.abs(t_fw) / extension.freewheel_ts) ** FREEWHEEL_EXPONENT
-    return _Operator(M, C, D, g, c, d, fw, extension, tridiagonal=model.operator_bandwidth() == 1)
+    return _Operator(M=M, C=C, D=D, g=g, c=c, d=d, fw_factor=fw, ext=extension,
+                     tridiagonal=model.operator_bandwidth() == 1)
 
 
 class ToneTable(eqx.Module):
@@ -480,6 +481,8 @@ def tone_table(model, motor_torque_Nm, rotor_speed_rad_s, extension: Extension |
 
     `n_mesh_harmonics`: harmonics per mesh (default: the extension's, else as many as the design lists TE amplitudes,
     at least 2 with `[mesh_variation]`). Pure JAX in the arrays; the line set is static.
+
+    Long by nature: one block per source of lines above, in that order, each appending to the same table.
     """
     w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
@@ -697,7 +700,8 @@ def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, q
     S = res.broadband
     if include_tones:
         Dth = _line_structure(model, res.op, segment_s, record_s, noise)
-        S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], res.f0, res.orders, Dth, segment_s, res.power)
+        S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], res.f0, res.orders, Dth=Dth, T=segment_s,
+                                           power=res.power)
     if floor is not None:
         S = S + jnp.asarray(floor)[None, :]
     return S
@@ -988,7 +992,7 @@ def _plan_lines(model, plan: PsdPlan, res: _Response, noise=None):
             pos = _uniform_positions(plan.freqs_hz, df)
             if pos is None:
                 return windowed_line_psd(f, f0, res.orders, Dth, 1.0 / df, power)
-            full = windowed_line_psd_uniform(f[0], int(pos[-1]) + 1, f0, res.orders, Dth, 1.0 / df, power)
+            full = windowed_line_psd_uniform(f[0], int(pos[-1]) + 1, f0, res.orders, Dth=Dth, T=1.0 / df, power=power)
             return full[jnp.asarray(pos)]
         u = (f[:, None] - f0[None, :]) / df
         ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
@@ -1039,7 +1043,8 @@ def response_psd(
         freqs_hz, df_hz, fine_below_hz=fine_below_hz or 0.0, oversample=oversample, line_shape=line_shape,
         record_s=record_s,
     )
-    return psd_from_plan(model, motor_torque_Nm, rotor_speed_rpm, plan, tuple(dofs), quantity, include_tones)
+    return psd_from_plan(model, motor_torque_Nm, rotor_speed_rpm, plan, dofs=tuple(dofs), quantity=quantity,
+                         include_tones=include_tones)
 
 
 def tone_frequencies_hz(model, rotor_speed_rpm) -> np.ndarray:

@@ -549,6 +549,8 @@ def simulate(
     **Returns:** a `Measurement` with `data` (n, channels) [rad/s or rad], `provenance` holding seed, solver, steps.
 
     **Raises:** `InputError` for a bad operating point; `SimulationError` (with advice) if the solver fails.
+
+    Long by nature: sixteen options, then check → context → solve → package as a `Measurement`, in that order.
     """
     from .measurement import Channel, Measurement
 

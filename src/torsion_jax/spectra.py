@@ -829,7 +829,8 @@ def campbell(meas, channel: str, model=None, *, nperseg: int | None = None, mode
 
             modes_hz = np.asarray(frequencies_hz(model))
         mode_lines = [(f"mode {i}", float(fm)) for i, fm in enumerate(modes_hz, 1)]
-    return Campbell(np.asarray(f), np.asarray(t), rpm, np.asarray(S).T, order_lines, mode_lines, channel)
+    return Campbell(frequency_hz=np.asarray(f), time_s=np.asarray(t), rotor_speed_rpm=rpm, psd=np.asarray(S).T,
+                    order_lines=order_lines, mode_lines=mode_lines, channel=channel)
 
 
 # --- the spectrum command ---------------------------------------------------------------------------------------------

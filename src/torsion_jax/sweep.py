@@ -874,7 +874,8 @@ def sweep(model, ranges: Sequence[ParamRange], samples: int, *, method: str = "l
     if method == "grid":
         grid_points_per_axis(samples, len(ranges))
     rpm = parse_rpm(None, model) if rpm is None else (float(rpm[0]), float(rpm[1]))
-    cfg = SweepConfig(tuple(r.name for r in ranges), rpm, sensitivities, track, tuple(operating_points), fast, path)
+    cfg = SweepConfig(names=tuple(r.name for r in ranges), rpm=rpm, sensitivities=sensitivities, track=track,
+                      operating_points=tuple(operating_points), fast=fast, path=path)
     mesh = design_mesh(devices)
     nd = mesh.devices.size
     chunk_eff = -(-min(chunk, samples) // nd) * nd
