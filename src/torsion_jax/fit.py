@@ -31,7 +31,9 @@ few Levenberg–Marquardt steps move the model eigenfrequencies onto the matched
 `clip_by_global_norm`) on the spectral loss plus an annealed peak-frequency term and, optionally, a 1-D Wasserstein
 distance between normalised spectra, from several initial guesses in turn (the peak-matched start, the initial
 model, and log-normal perturbations); (4) L-BFGS (`optax.lbfgs`, zoom line search) from the best start, on the
-spectral loss alone, until the loss change and the gradient are small.
+spectral loss alone, until the loss change and the gradient are small; (5) Gauss–Newton steps on the residuals in the
+directions the data determine, until the Gauss–Newton model predicts less than `ftol` nats left
+(`_gauss_newton_finish`: L-BFGS's own end depends on rounding in long valleys of the loss).
 
 **Compiled programs.** A fit compiles three programs of its objective: the loss with its gradient, (x, w) ↦ (L, ∇L)
 with the robust-start terms at weight w (the adam phase, w annealed to 0), the L-BFGS loop, and the residuals with
@@ -668,8 +670,10 @@ class FitResult:
     units, Laplace), `rel_std_error` (std of ln p), `identifiable`, `correlated_with` (name or None), `correlation`
     (P, P), `misfit_before_db`, `misfit_after_db`, per-run/channel misfits, `n_loss_evals`, `wall_s`, `converged`,
     `history` (loss per iteration), `skipped` (runs left out and why), `peak_targets`, `visibility`, `runs`,
-    `loss_trace` ((seconds since the fit began, loss) after the adam phase and at every L-BFGS iteration: the loss
-    without the robust-start terms, for time-to-loss comparisons).
+    `loss_trace` ((seconds since the fit began, loss) after the adam phase, at every L-BFGS chunk and after the
+    Gauss–Newton finish: the loss without the robust-start terms, for time-to-loss comparisons), `phases` (seconds of
+    prepare, peaks, adam, lbfgs, gauss_newton, uncertainty). `converged`: the Gauss–Newton finish predicts less than
+    `ftol` nats left (with `loss="whittle"`: L-BFGS's own test).
     """
 
     model: Any
@@ -1074,7 +1078,9 @@ def _lbfgs(obj: Objective, theta, options: FitOptions, trace=None, t_start=0.0):
     (two runs; ≈ 2–3 nats of log-likelihood), with `stiffness.mesh1` +1.8–2.0 % from the truth against +1.0–1.1 %
     (its standard error 0.9 %). The stopping test (3 small changes in a row) ends in a long valley of the loss where
     the point it ends at depends on rounding; until a test that sees the valley (the Gauss–Newton model of the
-    residuals, tried: it then follows `damping.mesh2` to 0) is settled, the loop that reaches the lower loss stays."""
+    residuals over every direction, tried: it then follows `damping.mesh2` to 0) was settled, the loop that reaches the
+    lower loss stayed; the fit now ends with Gauss–Newton steps restricted to the directions the data determine
+    (`_gauss_newton_finish`), which take those ends to one point."""
     lbfgs = optax.lbfgs()
     f_total = obj.total
     vg = optax.value_and_grad_from_state(f_total)
@@ -1127,6 +1133,103 @@ def _lbfgs(obj: Objective, theta, options: FitOptions, trace=None, t_start=0.0):
             break
     bar.close()
     return carry[1], history, n_evals, converged
+
+
+GN_FINISH_JACOBIANS = 4  # at most this many Jacobians in the Gauss–Newton finish
+GN_FINISH_HALVINGS = 6  # a step is halved at most this many times
+
+
+@dataclass
+class _Finish:
+    x: np.ndarray
+    r: np.ndarray  # the residuals at x (data only)
+    J: np.ndarray  # their Jacobian at x
+    loss: float  # the loss + prior at x
+    steps: int = 0  # accepted steps
+    n_evals: int = 1  # loss evaluations + Jacobians
+    gain_left: float = float("nan")  # the Gauss–Newton model's predicted gain left at x [nats]
+    converged: bool = False
+    trace: list = field(default_factory=list)  # (loss, gain left [nats], step length) per Jacobian
+
+
+def _gauss_newton_finish(obj: Objective, rj, loss_and_grad, x, options: FitOptions) -> _Finish:
+    """The fit's last phase: damped Gauss–Newton steps on the log residuals, in the subspace the data determine.
+
+    L-BFGS (its test: three loss changes below `ftol` nats in a row) stops in long, nearly flat valleys of the loss,
+    and where it stops depends on rounding: on the synthetic unit of `tests/test_fit.py` a relative change of 1e-11
+    in one start value moved its end from a loss of 0.128935 to 0.128979 (≈ 2 nats) and `stiffness.mesh1` from +1.1 %
+    to +1.8 % of the truth; a tighter `ftol` only made it creep longer (150 steps at 1e-4 nats, unconverged).
+    The loss is a mean of squared residuals, so its Gauss–Newton model predicts the gain left: there it was 1.9 and
+    3.9 nats, and one or two steps took both ends to the same point (loss 0.1288926, `stiffness.mesh1` +1.31 % and
+    +1.30 %).
+
+    At each Jacobian (the uncertainty's program, no other compilation): the eigenvectors u and eigenvalues a of JᵀJ
+    (+ the prior's), g = Jᵀr, and the directions whose Laplace standard error is at most `rel_se_max` (those the
+    data determine: the fit's own identifiability bound). The step δ = −Σ u (uᵀg)/a over those directions is tried
+    on the loss program (one evaluation each) and halved until the loss decreases. Directions the data do not
+    determine stay where L-BFGS left them: a Gauss–Newton step along them follows, e.g., the damping of a mode above
+    the band to zero (measured). It stops when the predicted gain, Σ (uᵀg)²/(a n) in the loss (n residuals), is
+    below `ftol` nats (converged), when no halving lowers the loss, or after `GN_FINISH_JACOBIANS` Jacobians.
+    Levenberg–Marquardt damping (μ from 10⁻³ of the largest eigenvalue, Nielsen's update) was measured instead and
+    crawled: the valley's directions have eigenvalues far below μ (1.94 → 1.79 nats left after 3 steps on the
+    synthetic unit, where the undamped step leaves 0.004). With `loss="whittle"` (not a sum of squares) it takes no
+    step.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    r, J = (np.asarray(v) for v in rj(jnp.asarray(x)))
+    out = _Finish(x=x, r=r, J=J, loss=float("nan"))
+    if options.loss != "log":
+        return out
+    n, P = J.shape
+    nat = 2.0 * obj.sigma0_sq / obj.n_eff  # one nat of log-likelihood in loss units
+    tol = options.prior_tolerance
+    # the prior as residual rows: loss = (Σ r² + Σ ρ²)/n with ρ = w (θ − θ0), w = √(n σ0²/n_eff)/ln(1 + tol)
+    w_prior = 0.0 if tol is None else math.sqrt(n * obj.sigma0_sq / obj.n_eff) / math.log1p(tol)
+    theta0 = np.asarray(obj.theta0, dtype=np.float64)
+    unit = np.arange(obj.n_unit)
+
+    def loss_at(x_):
+        return float(loss_and_grad(jnp.asarray(x_), jnp.asarray(0.0))[0])
+
+    out.loss = loss_at(x)
+    jacobians = 1
+    while True:
+        sigma2 = float(np.sum(out.r**2) / max(n - P, 1))
+        A, g = out.J.T @ out.J, out.J.T @ out.r
+        if w_prior:
+            A[unit, unit] += w_prior**2
+            g[unit] += w_prior**2 * (out.x[unit] - theta0)
+        a, U = np.linalg.eigh(0.5 * (A + A.T))
+        # the Laplace standard error along each eigenvector is 1/√(a/(σ² c)) (`_laplace`)
+        keep = a / (sigma2 * fr.HANN_BIN_CORRELATION) >= 1.0 / float(options.rel_se_max) ** 2
+        a, b = a[keep], (U.T @ g)[keep]
+        delta = U[:, keep] @ (-b / a)
+        out.gain_left = float(np.sum(b**2 / a) / n) / nat
+        if out.gain_left < float(options.ftol):
+            out.converged = True
+            out.trace.append((out.loss, out.gain_left, 0.0))
+            break
+        if jacobians >= GN_FINISH_JACOBIANS:
+            out.trace.append((out.loss, out.gain_left, 0.0))
+            break
+        alpha, step = 1.0, None
+        for _ in range(GN_FINISH_HALVINGS + 1):
+            x_new = out.x + alpha * delta
+            L_new = loss_at(x_new)
+            out.n_evals += 1
+            if np.isfinite(L_new) and L_new < out.loss:
+                step = (x_new, L_new)
+                break
+            alpha *= 0.5
+        out.trace.append((out.loss, out.gain_left, alpha if step else 0.0))
+        if step is None:
+            break
+        out.x, out.loss = step
+        out.r, out.J = (np.asarray(v) for v in rj(jnp.asarray(out.x)))
+        jacobians += 1
+        out.n_evals += 1
+        out.steps += 1
+    return out
 
 
 def _identifiability(se_all, corr_all, all_names, P: int, options: FitOptions):
@@ -1220,10 +1323,17 @@ def fit(
     n_evals += n_lbfgs_evals
     mark("lbfgs")
 
-    x = np.asarray(theta)
+    # (5) Gauss–Newton steps in the subspace the data determine, to the optimum L-BFGS creeps towards
+    fin = _gauss_newton_finish(obj, rj, value_and_grad, np.asarray(theta), options)
+    x, r_after, J_after = fin.x, fin.r, fin.J
+    if fin.steps:
+        history.append(fin.loss)
+        loss_trace.append((time.perf_counter() - t_start, fin.loss))
+    n_evals += fin.n_evals
+    converged = fin.converged if options.loss == "log" else converged
+    mark("gauss_newton")
     theta = x[:P_unit]
     fitted_model = model_with(model, names, theta)
-    r_after, J_after = rj(jnp.asarray(x))
     after_total, after_runs = _misfit_from_residuals(runs, r_after)
     se_all, corr_all, sigma2 = _laplace(r_after, J_after)
     mark("uncertainty")
