@@ -1149,7 +1149,6 @@ class _Finish:
     n_evals: int = 1  # loss evaluations + Jacobians
     gain_left: float = float("nan")  # the Gauss–Newton model's predicted gain left at x [nats]
     converged: bool = False
-    trace: list = field(default_factory=list)  # (loss, gain left [nats], step length) per Jacobian
 
 
 def _gauss_newton_finish(obj: Objective, rj, loss_and_grad, x, options: FitOptions) -> _Finish:
@@ -1207,10 +1206,8 @@ def _gauss_newton_finish(obj: Objective, rj, loss_and_grad, x, options: FitOptio
         out.gain_left = float(np.sum(b**2 / a) / n) / nat
         if out.gain_left < float(options.ftol):
             out.converged = True
-            out.trace.append((out.loss, out.gain_left, 0.0))
             break
         if jacobians >= GN_FINISH_JACOBIANS:
-            out.trace.append((out.loss, out.gain_left, 0.0))
             break
         alpha, step = 1.0, None
         for _ in range(GN_FINISH_HALVINGS + 1):
@@ -1221,7 +1218,6 @@ def _gauss_newton_finish(obj: Objective, rj, loss_and_grad, x, options: FitOptio
                 step = (x_new, L_new)
                 break
             alpha *= 0.5
-        out.trace.append((out.loss, out.gain_left, alpha if step else 0.0))
         if step is None:
             break
         out.x, out.loss = step
@@ -1271,7 +1267,7 @@ def fit(
 
     **Raises:** `InputError` for unknown parameter names or patterns, no steady run, unusable channels.
 
-    Long by nature: the stages (0)–(4) in order, one call each, and the `FitResult`'s thirty fields; splitting it
+    Long by nature: the stages (0)–(5) in order, one call each, and the `FitResult`'s thirty fields; splitting it
     further would thread its intermediate values through parameters.
     """
     options = options or FitOptions()
