@@ -18,7 +18,8 @@ ours includes every compile.
 
 `--quick`: only the first 2 steady runs and `max_nfev` 300 (a smoke run; not the issue's setup).
 Last line: `ratio: N` = scipy wall time / torsion-jax fit wall time (cold: compile included); the line before it
-gives the same ratio for a second fit in the same process (warm, nothing compiled: the fit keeps its programs). Neither
+gives the same ratio for a second fit in the same process (warm, nothing compiled: the fit keeps its programs); a third fit from another start model on newly prepared runs
+shows that a fit of the same structure compiles nothing either. Neither
 optimiser converges on this campaign (sloppy damping directions: the fit ends at its 150 L-BFGS steps, SciPy on
 `xtol`, at a worse optimum), so the bench also prints the time each needs to reach the baseline's final loss
 (`FitResult.loss_trace`) and that ratio.
@@ -81,6 +82,17 @@ def main():
     print(f"torsion-jax fit, second call (warm): {wall_warm:.1f} s wall, {res_w.n_loss_evals} evaluations, misfit "
           f"{res_w.misfit_after_db:.3f} dB")
     print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res_w.phases.items()))
+    # (a'') another fit of the same structure: the runs prepared anew (other objects) and another start model (the
+    # design's stiffnesses ×0.95): the programs take the numbers as arguments, so this compiles nothing either
+    other = tf.set_params(model, {n: 0.95 * float(tf.get_param(model, n)) for n in names if n.startswith("stiffness.")})
+    runs_o, _ = tf.prepare_runs(model, meas, opts)
+    runs_o = runs_o[: len(runs)]
+    t = time.perf_counter()
+    res_o = tf.fit(other, None, names, opts, runs=runs_o)
+    wall_other = time.perf_counter() - t
+    print(f"torsion-jax fit, another start model and new run objects (same structure): {wall_other:.1f} s wall, "
+          f"{res_o.n_loss_evals} evaluations, misfit {res_o.misfit_after_db:.3f} dB")
+    print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res_o.phases.items()))
 
     # (b) scipy least_squares, 2-point finite-difference Jacobian, on the jit-compiled residual
     obj = tf.Objective(model, names, runs, tf._theta0(model, names), opts)
@@ -133,6 +145,8 @@ def main():
           f"{res.misfit_before_db:.3f} -> {res.misfit_after_db:.3f}")
     print(f"{'torsion-jax fit, second call (warm)':<44} {wall_warm:8.1f} {res_w.n_loss_evals:8d}   "
           f"{res_w.misfit_before_db:.3f} -> {res_w.misfit_after_db:.3f}")
+    print(f"{'torsion-jax fit, same structure, other start':<44} {wall_other:8.1f} {res_o.n_loss_evals:8d}   "
+          f"{res_o.misfit_before_db:.3f} -> {res_o.misfit_after_db:.3f}")
     print(f"{'scipy least_squares trf 2-point (jit resid.)':<44} {wall_sp:8.1f} {calls[0]:8d}   "
           f"{sp_before:.3f} -> {sp_after:.3f}")
     print(f"target: torsion-jax fit under 60 s on this 2-core machine: "

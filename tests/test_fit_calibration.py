@@ -106,6 +106,29 @@ def test_fit_json_reports_measurement_chain(fits):
     assert 0.5 < ex["noise_level_factor"] < 2.0 and 3000 < ex["noise_corner_hz"] < 8000
 
 
+def test_campaigns_of_one_structure_share_programs(rdu1, fits):
+    """The two units' campaigns have one structure (design, channels, record settings, bands), so the second fit ran
+    on the first one's compiled programs. The shared Jacobian program must see the second campaign's numbers: its
+    residuals equal those of a program that holds that campaign's numbers as constants (compiled here)."""
+    import jax
+    import jax.numpy as jnp
+
+    from torsion_jax import fit as F
+
+    a, b = fits["none"], fits["parameter_error-rotorshaft"]
+    opts = FitOptions(progress=False)
+    obj_a, obj_b = (F.Objective(rdu1, res.names, res.runs, F._theta0(rdu1, res.names), opts) for res in (a, b))
+    assert obj_a.structure == obj_b.structure
+    n_programs = len(F._PROGRAMS)
+    rj = F._jacobian_program(obj_b)
+    assert len(F._PROGRAMS) == n_programs and rj.func.compiled is not None  # the fits' program, nothing new
+    x = jnp.asarray(obj_b.join(np.log(b.fitted), b.chain))
+    r_shared = np.asarray(rj(x)[0])
+    r_own = np.asarray(jax.jit(obj_b._residuals)(x))
+    assert np.max(np.abs(r_shared - r_own)) < 1e-9
+    assert np.max(np.abs(r_shared - np.asarray(rj.func(obj_a.data, x)[0]))) > 1e-3  # the numbers do differ
+
+
 def _copy_run(src_dir, dst, name="rated"):
     import shutil
 

@@ -37,8 +37,13 @@ directions the data determine, until the Gauss–Newton model predicts less than
 
 **Compiled programs.** A fit compiles three programs of its objective: the loss with its gradient, (x, w) ↦ (L, ∇L)
 with the robust-start terms at weight w (the adam phase, w annealed to 0), the L-BFGS loop, and the residuals with
-their Jacobian (the misfits before and after, and the uncertainty). They are kept by the identity of the objective's
-model and runs (`_program`), so a second fit of the same objective in a process compiles nothing. A Levenberg–Marquardt
+their Jacobian (the misfits before and after, and the uncertainty). They take the fit's numbers as arguments — the
+model's arrays, each run's measured PSD, floors, Welch bias, operating point and evaluation plan (`_RunData`), the
+prior's mean — and are kept by the structure of the model and runs (`_structure`: the design's form, the channels,
+the band's bins, the array shapes; `_program`). A second fit of the same structure — another unit on the same bench,
+another start model, or the same campaign again — compiles nothing in the process, and across processes JAX's
+persistent compilation cache (on for the command line) serves the same programs. All three call one traced residual
+function per structure (`_shared_residuals`), so the frequency-domain model is traced once. A Levenberg–Marquardt
 solver on the same Jacobian was measured on the RDU-1 campaign and not adopted: from the peak-matched start or the
 design it stops at 2.60 dB (loss 0.358, 57–149 Jacobians, 28–72 s), where the adam multi-start and L-BFGS reach
 2.56 dB (0.346); the campaign's loss has several basins and the robust start is what finds the lower one.
@@ -52,6 +57,7 @@ identifiability is a statement about the data.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import fnmatch
 import functools
@@ -358,6 +364,85 @@ def model_with(model, names, theta):
     return set_params(model, {n: jnp.exp(theta[i]) for i, n in enumerate(names)})
 
 
+# --- the programs' data -----------------------------------------------------------------------------------------------
+
+
+class _RunData(eqx.Module):
+    """The numbers of one prepared run that the fit's compiled programs take as arguments: the measured PSD, the
+    floors, the Welch log bias β_K, the operating point and the plan's nodes and weights. What stays out of it (the
+    channels, DOFs and quantities, the band's bins, the plan's line shape and record length) shapes the program and
+    is part of its key (`_structure`)."""
+
+    psd: jax.Array
+    floor: jax.Array
+    log_bias: jax.Array
+    motor_torque_Nm: jax.Array
+    rotor_speed_rpm: jax.Array
+    nodes_hz: jax.Array
+    index: jax.Array
+    weight: jax.Array
+
+
+def _run_data(run: RunSpectra) -> _RunData:
+    p = run.plan
+    return _RunData(
+        psd=jnp.asarray(run.psd), floor=jnp.asarray(run.floor), log_bias=jnp.asarray(stats.log_bias(run.k_eff)),
+        motor_torque_Nm=jnp.asarray(run.motor_torque_Nm, dtype=jnp.float64),
+        rotor_speed_rpm=jnp.asarray(run.rotor_speed_rpm, dtype=jnp.float64),
+        nodes_hz=jnp.asarray(p.nodes_hz), index=jnp.asarray(p.index), weight=jnp.asarray(p.weight),
+    )
+
+
+def _bind_run(run: RunSpectra, d: _RunData) -> RunSpectra:
+    """`run` with the numbers of `d` (tracers, inside a program). The fields no program reads are dropped (None), so
+    that a program built on one campaign cannot keep that campaign's numbers as constants."""
+    plan = dataclasses.replace(run.plan, nodes_hz=d.nodes_hz, index=d.index, weight=d.weight)
+    return dataclasses.replace(
+        run, psd=d.psd, floor=d.floor, motor_torque_Nm=d.motor_torque_Nm, rotor_speed_rpm=d.rotor_speed_rpm,
+        plan=plan, n_segments=None, k_eff=None, full_f=None, full_psd=None, sensor_floor0=None,
+    )
+
+
+def _shapes(tree) -> tuple:
+    return tuple((np.shape(v), np.result_type(v).str) for v in jax.tree_util.tree_leaves(tree))
+
+
+def _structure(model, runs) -> tuple[Any, Any, tuple, tuple]:
+    """(the model's arrays, its static part, the runs' numbers (`_RunData` each), the key of the structure of
+    `model` and `runs`).
+
+    The key holds what a program built on them depends on other than their numbers: the model's structure (its
+    static part, `eqx.partition`) and array shapes, and per run the channels, DOFs, quantities, the band's bins
+    (`plan.freqs_hz`, whose spacing decides the line evaluation on the host) and the plan's static choices. Two
+    campaigns of one design with the same channels, record settings and bands therefore share their programs."""
+    dyn, static = eqx.partition(model, eqx.is_array)
+    rdata = tuple(_run_data(r) for r in runs)
+    runs_key = tuple(
+        (r.channels, r.dofs, r.quantities, r.plan.freqs_hz.tobytes(), r.plan.df_hz, r.plan.line_shape,
+         r.plan.phase_noise, r.plan.record_s, _shapes(d))
+        for r, d in zip(runs, rdata, strict=True)
+    )
+    return dyn, static, rdata, (static, _shapes(dyn), runs_key)
+
+
+def _chain_arrays(chain):
+    """A measurement chain (noise (3,), [ln floor (n_ch,) per run]) as JAX arrays (a program's argument)."""
+    return (jnp.asarray(chain[0]), [jnp.asarray(v) for v in chain[1]])
+
+
+def _runs_program(tag, model, runs, make, extra=(), keep=(), args=()):
+    """`make(model, runs, *args)` evaluated by a program compiled once per structure (`_structure`) and `extra`: the
+    model's arrays, the runs' numbers (`_RunData`) and `args` (arrays) are its arguments. `keep`: objects whose `id`
+    is in `extra`."""
+    dyn, static, rdata, key = _structure(model, runs)
+    runs = list(runs)
+
+    def build():
+        return jax.jit(lambda d, rd, *a: make(eqx.combine(d, static), [_bind_run(r, x) for r, x in zip(runs, rd)], *a))
+
+    return _program((tag, key) + tuple(extra), keep, build)(dyn, rdata, *args)
+
+
 # --- the loss ----------------------------------------------------------------------------------------------------------
 
 
@@ -379,13 +464,15 @@ def model_psd(model, run: RunSpectra, include_tones: bool = True, forward=None, 
     return S
 
 
-def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = True, forward=None, chain=None):
+def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = True, forward=None, chain=None,
+                  biases=None):
     """Vector of log-PSD residuals r = ln(P̂ + P_f) − ln(S + P_f) − β_K over all runs, channels and band bins
-    (S with the measurement chain `chain`, see `model_psd`)."""
+    (S with the measurement chain `chain`, see `model_psd`; β_K per run from `biases`, default each run's K_eff)."""
     out = []
     for i, run in enumerate(runs):
         S = model_psd(model, run, include_tones, forward, chain, i)
-        out.append(stats.log_residual(run.psd, S, run.floor, stats.log_bias(run.k_eff), xp=jnp).reshape(-1))
+        beta = stats.log_bias(run.k_eff) if biases is None else biases[i]
+        out.append(stats.log_residual(run.psd, S, run.floor, beta, xp=jnp).reshape(-1))
     return jnp.concatenate(out)
 
 
@@ -442,7 +529,7 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
     """
     flat = jnp.asarray(_FLAT_NOISE)
 
-    def parts(mdl):
+    def parts(mdl, runs):
         out = []
         for run in runs:
             if forward is not None:
@@ -455,9 +542,7 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
             out.append((bbf, full - bbf))
         return out
 
-    # the model is the program's argument (`filter_jit` retraces for another structure): keyed by the runs alone
-    key = ("chain-parts", tuple(id(r) for r in runs), id(forward), options.include_tones)
-    comps = _program(key, (tuple(runs), forward), lambda: eqx.filter_jit(parts))(model)
+    comps = _runs_program("chain-parts", model, runs, parts, (id(forward), options.include_tones), (forward,))
     S_bb = [np.asarray(a) for a, _ in comps]
     S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
     beta = [stats.log_bias(r.k_eff) for r in runs]
@@ -476,6 +561,15 @@ def _as_runs(model, items, options):
     if items and isinstance(items[0], RunSpectra):
         return items
     return prepare_runs(model, items, options)[0]
+
+
+class _ObjectiveData(eqx.Module):
+    """The numbers of an `Objective` that its compiled programs take as arguments (`Objective.bound`)."""
+
+    model: Any  # the model's arrays (`eqx.partition`)
+    runs: tuple  # `_RunData` per run
+    theta0: jax.Array
+    sigma0_sq: jax.Array
 
 
 @dataclass
@@ -505,6 +599,24 @@ class Objective:
             for r in self.runs:
                 self.floor_slices.append((k0, k0 + len(r.channels)))
                 k0 += len(r.channels)
+        self.biases = [stats.log_bias(r.k_eff) for r in self.runs]
+        model_arrays, self._model_static, rdata, key = _structure(self.model, self.runs)
+        self.data = _ObjectiveData(model=model_arrays, runs=rdata, theta0=jnp.asarray(self.theta0),
+                                   sigma0_sq=jnp.asarray(self.sigma0_sq))
+        o = self.options
+        self.structure = (key, tuple(self.names), (o.loss, o.include_tones, o.measurement_chain, o.prior_tolerance),
+                          id(self.forward))
+
+    def bound(self, data: "_ObjectiveData") -> "Objective":
+        """This objective on the numbers `data` (tracers, inside a program): the model, the runs, the prior's mean
+        and σ₀² all come from `data`; everything else (the names, the options, the layout of x) from `self`."""
+        view = copy.copy(self)
+        view.model = eqx.combine(data.model, self._model_static)
+        view.runs = [_bind_run(r, d) for r, d in zip(self.runs, data.runs, strict=True)]
+        view.theta0, view.sigma0_sq = data.theta0, data.sigma0_sq
+        view.biases = [d.log_bias for d in data.runs]
+        view._bound_to = data
+        return view
 
     def split(self, x):
         """(θ, chain) of the full vector; chain = (noise (3,), [ln floor per run]) or None."""
@@ -520,10 +632,16 @@ class Objective:
         return np.concatenate([theta, np.asarray(chain[0], float)] + [np.asarray(v, float) for v in chain[1]])
 
     def residuals(self, x):
+        data = getattr(self, "_bound_to", None)
+        if data is not None:  # inside a program: the one traced residual function of this structure
+            return _shared_residuals(self)(x, data)
+        return self._residuals(x)
+
+    def _residuals(self, x):
         theta, chain = self.split(x)
         return log_residuals(
             model_with(self.model, self.names, theta), self.runs, include_tones=self.options.include_tones,
-            forward=self.forward, chain=chain,
+            forward=self.forward, chain=chain, biases=self.biases,
         )
 
     def spectral(self, x):
@@ -612,10 +730,9 @@ def match_modes_to_peaks(model, runs: Sequence[RunSpectra], options: FitOptions 
     """
     targets: dict[int, list[tuple[float, float]]] = {}
     visible: dict[str, dict[str, list[int]]] = {}
-    broadband = _program(("broadband",) + tuple(id(r) for r in runs), (tuple(runs),),
-                         lambda: eqx.filter_jit(lambda mdl: [model_psd(mdl, r, False, None) for r in runs]))(model)
+    broadband = _runs_program("broadband", model, runs, lambda mdl, rs: [model_psd(mdl, r, False, None) for r in rs])
     for run, S in zip(runs, broadband):
-        fm = np.asarray(_tangent_frequencies(model, run.motor_torque_Nm))
+        fm = np.asarray(_tangent_frequencies(model, jnp.asarray(run.motor_torque_Nm, dtype=jnp.float64)))
         S = np.asarray(S)
         tones = fr.tone_frequencies_hz(model, run.rotor_speed_rpm)
         visible[run.name] = {}
@@ -710,8 +827,14 @@ class FitResult:
     def run_psds(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per run, the expected Welch PSDs (n_b, n_ch) of the design model and of the fitted model on the fit's bins,
         each with its measurement chain (the design's fitted with the unit fixed), as the misfits are computed."""
-        return [(np.asarray(model_psd(self.initial_model, run, True, None, self.chain_before, i)),
-                 np.asarray(model_psd(self.model, run, True, None, self.chain, i))) for i, run in enumerate(self.runs)]
+        def psds(model, runs, chain):
+            return [model_psd(model, r, True, None, chain, i) for i, r in enumerate(runs)]
+
+        before, after = (
+            _runs_program("run-psds", m, self.runs, psds, args=(None if c is None else _chain_arrays(c),))
+            for m, c in ((self.initial_model, self.chain_before), (self.model, self.chain))
+        )
+        return [(np.asarray(a), np.asarray(b)) for a, b in zip(before, after, strict=True)]
 
     def measurement_chain(self) -> dict:
         """The fitted nuisance parameters: `{run: {channel: {noise_floor, noise_floor_db, std_error_db, resolved}}}`
@@ -850,13 +973,13 @@ _PROGRAMS_KEPT = 16  # compiled programs kept (least recently used dropped): a f
 def _program(key, keep, build):
     """The compiled program `key` from the fit's cache, built by `build()` on a miss.
 
-    The fit's programs close over its data (the prepared runs, the model), so they are keyed by the identity of
-    those objects and by the static choices that shape the program; `keep` holds the objects whose `id` is in the
-    key, so that an id cannot be reused by another object while the entry lives. A second fit of the same objective
-    in one process (the same model object and prepared runs, e.g. `fit(..., runs=runs)` twice) therefore compiles
-    nothing. Across processes, JAX's persistent compilation cache (the command line's, `jaxcache`) serves them only
-    for the same data: the data are constants of the programs, so another campaign of the same shapes compiles
-    again (docs/performance.md, the fit section)."""
+    The fit's programs take its numbers as arguments (the model's arrays, the runs' spectra and plans: `_RunData`,
+    `_ObjectiveData`) and are keyed by the structure of the model and runs (`_structure`) and the static choices
+    that shape them. A second fit of the same structure in one process — another campaign of the same design,
+    channels, record settings and bands, or another model of the same form — therefore compiles nothing; across
+    processes JAX's persistent compilation cache (the command line's, `jaxcache`) serves the same programs, whose
+    text no longer holds a campaign's numbers. `keep` holds the objects whose `id` is in the key (a user's `forward`
+    function), so that an id cannot be reused by another object while the entry lives."""
     hit = _PROGRAMS.get(key)
     if hit is not None:
         _PROGRAMS.move_to_end(key)
@@ -872,20 +995,32 @@ def release_programs() -> None:
     """Drop the fit's kept programs (`_program`); with `jax.clear_caches()` this frees every compiled fit program
     (each executable holds memory mappings of its own; the test suite releases them after every module)."""
     _PROGRAMS.clear()
+    _RESIDUALS.clear()
 
 
-def _runs_key(model, runs, forward=None) -> tuple:
-    return (id(model), tuple(id(r) for r in runs), id(forward))
+_RESIDUALS: OrderedDict = OrderedDict()
 
 
-def _objective_key(obj: "Objective") -> tuple:
-    o = obj.options
-    static = (o.loss, o.include_tones, o.measurement_chain, o.prior_tolerance)
-    return (_runs_key(obj.model, obj.runs, obj.forward), tuple(obj.names), obj.theta0.tobytes(), static)
+def _shared_residuals(obj: "Objective"):
+    """`jax.jit((x, data) ↦ r)` of `obj`'s structure, one per structure: the fit's programs all call it, so JAX
+    traces the residuals (the frequency-domain model of every run, ~1.5 s of Python on the RDU-1 campaigns) once
+    and transforms the one trace (JVP for the Jacobian, VJP for the gradients, the L-BFGS line search's calls)."""
+    key = obj.structure
+    hit = _RESIDUALS.get(key)
+    if hit is None:
+        hit = _RESIDUALS[key] = jax.jit(lambda x, data: obj.bound(data)._residuals(x))
+        while len(_RESIDUALS) > _PROGRAMS_KEPT:
+            _RESIDUALS.popitem(last=False)
+    return hit
 
 
-def _keep(obj: "Objective") -> tuple:
-    return (obj.model, tuple(obj.runs), obj.forward)
+def _objective_program(tag, obj: "Objective", extra, make):
+    """The compiled program (data, *args) ↦ make(obj.bound(data))(*args), one per (tag, `obj.structure`, `extra`),
+    returned bound to `obj.data`: call it with `*args`. It is built on the first objective of its structure; a later
+    one of the same structure runs it on its own numbers."""
+    prog = _program((tag, obj.structure) + tuple(extra), (obj.forward,),
+                    lambda: _AOT(lambda data, *args: make(obj.bound(data))(*args)))
+    return functools.partial(prog, obj.data)
 
 
 # --- uncertainty -------------------------------------------------------------------------------------------------------
@@ -909,8 +1044,7 @@ def _residuals_and_jacobian(residuals):
 
 
 def _jacobian_program(obj: "Objective"):
-    return _program(("jacobian",) + _objective_key(obj), _keep(obj),
-                    lambda: _AOT(_residuals_and_jacobian(obj.residuals)))
+    return _objective_program("jacobian", obj, (), lambda o: _residuals_and_jacobian(o.residuals))
 
 
 def laplace_uncertainty(obj: Objective, theta, options: FitOptions = FitOptions()):
@@ -961,17 +1095,10 @@ def _progress(total, enabled, desc):
     return Progress(desc, total=total, unit="step", quiet=None if enabled else True)
 
 
-def _peak_term_fn(model, names, targets: dict[int, float], T0: float):
-    if not targets:
-        return lambda theta: jnp.zeros(())
-    idx = np.asarray(sorted(targets))
-    logt = jnp.log(jnp.asarray([targets[i] for i in idx]))
-
-    def term(theta):
-        f = fr.tangent_modes(model_with(model, names, theta), T0)[0]
-        return jnp.mean((jnp.log(f[idx]) - logt) ** 2)
-
-    return term
+def _peak_term(model, names, idx: tuple, logt, T0, theta):
+    """Mean squared log distance of the eigenfrequencies `idx` at θ from their matched peaks exp(`logt`)."""
+    f = fr.tangent_modes(model_with(model, names, theta), T0)[0]
+    return jnp.mean((jnp.log(f[jnp.asarray(idx)]) - logt) ** 2)
 
 
 def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
@@ -980,16 +1107,20 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
         return np.asarray(theta0), 0
     idx = np.asarray(sorted(targets))
     logt = np.log([targets[i] for i in idx])
+    dyn, static = eqx.partition(model, eqx.is_array)
 
-    def logf(theta):
-        return jnp.log(fr.tangent_modes(model_with(model, names, theta), T0)[0][idx])
+    def rj_of(theta, arrays, T):
+        mdl = eqx.combine(arrays, static)
+        return _residuals_and_jacobian(lambda th: jnp.log(fr.tangent_modes(model_with(mdl, names, th), T)[0][idx]))(
+            theta)
 
-    key = ("peak-levenberg", id(model), tuple(names), tuple(idx.tolist()), float(T0))
-    rj = _program(key, (model,), lambda: _AOT(_residuals_and_jacobian(logf)))
+    key = ("peak-levenberg", static, _shapes(dyn), tuple(names), tuple(idx.tolist()))
+    rj = _program(key, (), lambda: _AOT(rj_of))
+    T = jnp.asarray(T0, dtype=jnp.float64)
     theta = np.asarray(theta0, float)
     mu = 1e-2
     for _ in range(iters):
-        f, J = rj(jnp.asarray(theta))
+        f, J = rj(jnp.asarray(theta), dyn, T)
         r = np.asarray(f) - logt
         J = np.asarray(J)
         A = J.T @ J + mu * np.eye(len(theta))
@@ -999,25 +1130,30 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
     return theta, iters
 
 
-def _value_and_grad_program(obj: Objective, peak_term, targets, T0):
+def _value_and_grad_program(obj: Objective, targets, T0):
     """The one compiled loss program of a fit: (x, w) ↦ (L(x), ∇L(x)) with L = the loss + prior + w × the
-    robust-start terms (peak frequencies, optional Wasserstein). Every adam start runs on it, w annealed from 1 to 0,
-    and the starts' final losses are read from it at w = 0 (the L-BFGS loop has its own program, `_lbfgs`)."""
+    robust-start terms (peak frequencies at the operating point T0, optional Wasserstein). Every adam start runs on
+    it, w annealed from 1 to 0, and the starts' final losses are read from it at w = 0 (the L-BFGS loop has its own
+    program, `_lbfgs`). The matched peaks and T0 are arguments; which modes are matched shapes the program."""
     options = obj.options
-    model, names, runs, forward = obj.model, obj.names, obj.runs, obj.forward
-    P_unit = len(names)
+    idx = tuple(sorted(targets))
+    logt = jnp.log(jnp.asarray([targets[i] for i in idx], dtype=jnp.float64))
 
-    def start_loss(x, w):
-        out = obj.total(x) + w * options.peak_weight * peak_term(x[:P_unit])
-        if options.wasserstein_weight:
-            out = out + w * options.wasserstein_weight * _wasserstein(
-                model_with(model, names, x[:P_unit]), runs, options.include_tones, forward
-            )
-        return out
+    def make(o: Objective):
+        def start_loss(x, w, logt, T0):
+            peak = _peak_term(o.model, o.names, idx, logt, T0, x[: o.n_unit]) if idx else jnp.zeros(())
+            out = o.total(x) + w * options.peak_weight * peak
+            if options.wasserstein_weight:
+                out = out + w * options.wasserstein_weight * _wasserstein(
+                    model_with(o.model, o.names, x[: o.n_unit]), o.runs, options.include_tones, o.forward
+                )
+            return out
 
-    key = ("loss", _objective_key(obj), options.peak_weight, options.wasserstein_weight,
-           tuple(sorted(targets.items())), float(T0))
-    return _program(key, _keep(obj), lambda: _AOT(jax.value_and_grad(start_loss)))
+        return jax.value_and_grad(start_loss)
+
+    prog = _objective_program("loss", obj, (options.peak_weight, options.wasserstein_weight, idx), make)
+    T0 = jnp.asarray(T0, dtype=jnp.float64)
+    return lambda x, w: prog(x, w, logt, T0)
 
 
 @functools.lru_cache(maxsize=8)
@@ -1082,33 +1218,14 @@ def _lbfgs(obj: Objective, theta, options: FitOptions, trace=None, t_start=0.0):
     lower loss stayed; the fit now ends with Gauss–Newton steps restricted to the directions the data determine
     (`_gauss_newton_finish`), which take those ends to one point."""
     lbfgs = optax.lbfgs()
-    f_total = obj.total
-    vg = optax.value_and_grad_from_state(f_total)
     lchunk = 10
     # `ftol` nats of the log-likelihood in units of the loss (mean squared log residual): 2ψ₁(K)/n_eff per nat
     ftol, gtol = float(options.ftol) * 2.0 * obj.sigma0_sq / obj.n_eff, float(options.gtol)
 
-    def chunk(carry):
-        def cond(c):
-            k, _, _, _, small, gnorm, _, _ = c
-            return (k < lchunk) & (small < 3) & (gnorm > gtol)
+    def make(o: Objective):
+        return functools.partial(_lbfgs_chunk, lbfgs, o.total, lchunk, gtol)
 
-        def body(c):
-            k, theta, state, prev, small, _, evals, bad = c
-            val, g = vg(theta, state=state)
-            upd, state_new = lbfgs.update(g, state, theta, value=val, grad=g, value_fn=f_total)
-            theta_new = optax.apply_updates(theta, upd)
-            ok = jnp.all(jnp.isfinite(theta_new))
-            theta = jnp.where(ok, theta_new, theta)
-            rel = jnp.abs(prev - val) <= ftol
-            small = jnp.where(ok, jnp.where(rel, small + 1, 0), 3)
-            evals = evals + 1 + optax.tree_utils.tree_get(state_new, "num_linesearch_steps")
-            return (k + 1, theta, state_new, val, small, jnp.max(jnp.abs(g)), evals, bad | ~ok)
-
-        return jax.lax.while_loop(cond, body, carry)
-
-    key = ("lbfgs", _objective_key(obj), lchunk, ftol, gtol)
-    lbfgs_chunk = _program(key, _keep(obj), lambda: _AOT(chunk))
+    lbfgs_chunk = _objective_program("lbfgs", obj, (lchunk, gtol), make)
     carry = (
         jnp.asarray(0), theta, lbfgs.init(theta), jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(jnp.inf),
         jnp.asarray(0), jnp.asarray(False),
@@ -1116,8 +1233,9 @@ def _lbfgs(obj: Objective, theta, options: FitOptions, trace=None, t_start=0.0):
     bar = _progress(options.lbfgs_steps, options.progress, "fit: L-BFGS")
     history: list[float] = []
     converged, steps, n_evals = False, 0, 0
+    ftol_arg = jnp.asarray(ftol)
     while steps < int(options.lbfgs_steps):
-        carry = lbfgs_chunk((jnp.asarray(0),) + carry[1:])
+        carry = lbfgs_chunk((jnp.asarray(0),) + carry[1:], ftol_arg)
         k = int(carry[0])
         steps += k
         n_evals += int(carry[6])
@@ -1133,6 +1251,30 @@ def _lbfgs(obj: Objective, theta, options: FitOptions, trace=None, t_start=0.0):
             break
     bar.close()
     return carry[1], history, n_evals, converged
+
+
+def _lbfgs_chunk(lbfgs, f_total, lchunk, gtol, carry, ftol):
+    """Up to `lchunk` L-BFGS steps of `f_total` (a `while_loop`), stopping after 3 loss changes ≤ `ftol` in a row
+    or at a gradient ≤ `gtol`; carry = (steps, θ, state, last loss, small changes, |∇|∞, evaluations, non-finite)."""
+    vg = optax.value_and_grad_from_state(f_total)
+
+    def cond(c):
+        k, _, _, _, small, gnorm, _, _ = c
+        return (k < lchunk) & (small < 3) & (gnorm > gtol)
+
+    def body(c):
+        k, theta, state, prev, small, _, evals, bad = c
+        val, g = vg(theta, state=state)
+        upd, state_new = lbfgs.update(g, state, theta, value=val, grad=g, value_fn=f_total)
+        theta_new = optax.apply_updates(theta, upd)
+        ok = jnp.all(jnp.isfinite(theta_new))
+        theta = jnp.where(ok, theta_new, theta)
+        rel = jnp.abs(prev - val) <= ftol
+        small = jnp.where(ok, jnp.where(rel, small + 1, 0), 3)
+        evals = evals + 1 + optax.tree_utils.tree_get(state_new, "num_linesearch_steps")
+        return (k + 1, theta, state_new, val, small, jnp.max(jnp.abs(g)), evals, bad | ~ok)
+
+    return jax.lax.while_loop(cond, body, carry)
 
 
 GN_FINISH_JACOBIANS = 4  # at most this many Jacobians in the Gauss–Newton finish
@@ -1307,7 +1449,7 @@ def fit(
 
     # (3) adam from each start (the unit parameters perturbed; the measurement chain starts at its design fit)
     starts = _start_points(obj, theta_pk, theta0, chain0, options)
-    value_and_grad = _value_and_grad_program(obj, _peak_term_fn(model, names, targets, T0), targets, T0)
+    value_and_grad = _value_and_grad_program(obj, targets, T0)
     theta, history, n_adam_evals, adam_best = _adam_multistart(obj, starts, value_and_grad, options)
     n_evals += n_adam_evals
     mark("adam")
