@@ -163,6 +163,37 @@ def _reference_frequencies_60_digits(J, r, k):
 
     getcontext().prec = 60
     Jd, rd, kd = ([Decimal(float(x)) for x in v] for v in (J, r, k))
+    return np.sqrt(np.array([float(x) for x in _eigenvalues_decimal(Jd, rd, kd, 120)])) / (2 * np.pi)
+
+
+def _reference_sensitivities_60_digits(J, r, k):
+    """∂ln f_i/∂ln p (7, 15) by central differences of ln λ_i/2 in 60-digit arithmetic: step h = 1e-20 in ln p
+    (truncation ~h² = 1e-40), eigenvalues bisected to 2⁻¹⁷⁰ of the largest (an error of ≤ 1e-30 in the quotient for
+    eigenvalue ratios down to 1e-11). Independent of both float64 paths."""
+    from decimal import Decimal, getcontext
+
+    getcontext().prec = 60
+    Jd, rd, kd = ([Decimal(float(x)) for x in v] for v in (J, r, k))
+    h = Decimal("1e-20")
+    out = np.zeros((7, 15))
+    for p in range(15):
+        lam = []
+        for sign in (1, -1):
+            J2, k2 = list(Jd), list(kd)
+            if p < 8:
+                J2[p] *= (sign * h).exp()
+            else:
+                k2[p - 8] *= (sign * h).exp()
+            lam.append(_eigenvalues_decimal(J2, rd, k2, 170))
+        for i in range(7):
+            out[i, p] = float((lam[0][i].ln() - lam[1][i].ln()) / (4 * h))
+    return out
+
+
+def _eigenvalues_decimal(Jd, rd, kd, iterations):
+    """The 7 elastic eigenvalues λ = ω² (Decimal) of the chain by Sturm bisection of its element-space tridiagonal."""
+    from decimal import Decimal
+
     one = Decimal(1)
     ga = [one, rd[0], one, rd[2], one, one, rd[4]]
     gb = [one, rd[1], one, rd[3], one, one, rd[5]]
@@ -180,11 +211,11 @@ def _reference_frequencies_60_digits(J, r, k):
     out = []
     for i in range(7):
         lo, hi = Decimal(0), 3 * max(A)
-        for _ in range(120):
+        for _ in range(iterations):
             mid = (lo + hi) / 2
             lo, hi = (lo, mid) if count(mid) > i else (mid, hi)
-        out.append(float(lo))
-    return np.sqrt(np.array(out)) / (2 * np.pi)
+        out.append(lo if iterations == 120 else (lo + hi) / 2)
+    return out
 
 
 def test_ill_conditioned_designs_against_high_precision(rdu1_arrays):
@@ -207,7 +238,12 @@ def test_ill_conditioned_designs_against_high_precision(rdu1_arrays):
 
 def test_sensitivities_without_eigenvectors_equal_the_vector_path(rdu1_arrays, random_designs, batched_result):
     """`batched_modes` forms no eigenvectors (squared components from the adjugate); it must give the numbers of the
-    eigenvector path (`batched_modes_with_shapes`), also on designs spread ×/÷ 100, and keep both sum rules."""
+    eigenvector path (`batched_modes_with_shapes`), also on designs spread ×/÷ 100, and keep both sum rules.
+
+    On the spread designs the eigenvector path itself loses accuracy where the modes are ill-conditioned (measured on
+    an AMD EPYC machine: 2.7e-9 off the 60-digit reference on design 53, f₁/f₇ = 4.7e-6, where the adjugate path is
+    within 1.6e-13). So the two designs where the paths differ most are judged against the 60-digit reference
+    instead, and every other design against the vector path."""
     f, s = (np.asarray(x) for x in tb.batched_modes(*random_designs))
     fv, sv, _ = batched_result
     np.testing.assert_allclose(f, fv, rtol=1e-14)
@@ -222,7 +258,12 @@ def test_sensitivities_without_eigenvectors_equal_the_vector_path(rdu1_arrays, r
     f, s = (np.asarray(x) for x in tb.batched_modes(Jb, rb, kb))
     fv, sv, _ = (np.asarray(x) for x in tb.batched_modes_with_shapes(Jb, rb, kb))
     np.testing.assert_allclose(f, fv, rtol=1e-14)
-    np.testing.assert_allclose(s, sv, rtol=0, atol=1e-9)
+    apart = np.argsort(np.abs(s - sv).max(axis=(1, 2)))[-2:]
+    for i in apart:
+        ref = _reference_sensitivities_60_digits(Jb[i], rb[i], kb[i])
+        np.testing.assert_allclose(s[i], ref, rtol=0, atol=1e-11)
+    rest = np.setdiff1d(np.arange(len(s)), apart)
+    np.testing.assert_allclose(s[rest], sv[rest], rtol=0, atol=1e-9)
     assert np.all(s[:, :, 8:] >= 0) and np.all(s[:, :, :8] <= 0)
     np.testing.assert_allclose(s[:, :, :8].sum(-1), -0.5, atol=1e-13)
 
