@@ -43,6 +43,17 @@ from torsion_jax.cli import expand_measurement_args
 from torsion_jax.measurement import read_measurement, resolve_design_for
 
 
+def timed_fit(label, model, runs, names, opts):
+    """`tf.fit` on prepared runs, timed; prints its wall time, evaluations, misfit, convergence and phases."""
+    t = time.perf_counter()
+    res = tf.fit(model, None, names, opts, runs=runs)
+    wall = time.perf_counter() - t
+    print(f"{label}: {wall:.1f} s wall (FitResult.wall_s {res.wall_s:.1f} s), {res.n_loss_evals} loss(+gradient) "
+          f"evaluations, misfit {res.misfit_after_db:.3f} dB, converged: {res.converged}")
+    print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res.phases.items()))
+    return res, wall
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--max-nfev", type=int, default=3000, help="cap on least_squares residual evaluations")
@@ -69,30 +80,15 @@ def main():
     print(f"residuals: {n_res}; prepare_runs (Welch of the records, not in either time): {prep_s:.2f} s")
 
     # (a) torsion-jax fit, compile-inclusive
-    t = time.perf_counter()
-    res = tf.fit(model, None, names, opts, runs=runs)
-    wall_ours = time.perf_counter() - t
-    print(f"torsion-jax fit: {wall_ours:.1f} s wall (FitResult.wall_s {res.wall_s:.1f} s), "
-          f"{res.n_loss_evals} loss(+gradient) evaluations, converged: {res.converged}")
-    print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res.phases.items()))
+    res, wall_ours = timed_fit("torsion-jax fit", model, runs, names, opts)
     # (a') the same fit again in this process (warm: what a second fit of the same shapes costs)
-    t = time.perf_counter()
-    res_w = tf.fit(model, None, names, opts, runs=runs)
-    wall_warm = time.perf_counter() - t
-    print(f"torsion-jax fit, second call (warm): {wall_warm:.1f} s wall, {res_w.n_loss_evals} evaluations, misfit "
-          f"{res_w.misfit_after_db:.3f} dB")
-    print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res_w.phases.items()))
+    res_w, wall_warm = timed_fit("torsion-jax fit, second call (warm)", model, runs, names, opts)
     # (a'') another fit of the same structure: the runs prepared anew (other objects) and another start model (the
     # design's stiffnesses ×0.95): the programs take the numbers as arguments, so this compiles nothing either
     other = tf.set_params(model, {n: 0.95 * float(tf.get_param(model, n)) for n in names if n.startswith("stiffness.")})
-    runs_o, _ = tf.prepare_runs(model, meas, opts)
-    runs_o = runs_o[: len(runs)]
-    t = time.perf_counter()
-    res_o = tf.fit(other, None, names, opts, runs=runs_o)
-    wall_other = time.perf_counter() - t
-    print(f"torsion-jax fit, another start model and new run objects (same structure): {wall_other:.1f} s wall, "
-          f"{res_o.n_loss_evals} evaluations, misfit {res_o.misfit_after_db:.3f} dB")
-    print("  phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in res_o.phases.items()))
+    runs_o = tf.prepare_runs(model, meas, opts)[0][: len(runs)]
+    res_o, wall_other = timed_fit("torsion-jax fit, another start model and new run objects (same structure)", other,
+                                  runs_o, names, opts)
 
     # (b) scipy least_squares, 2-point finite-difference Jacobian, on the jit-compiled residual
     obj = tf.Objective(model, names, runs, tf._theta0(model, names), opts)
