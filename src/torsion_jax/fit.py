@@ -599,8 +599,8 @@ class Objective:
             for r in self.runs:
                 self.floor_slices.append((k0, k0 + len(r.channels)))
                 k0 += len(r.channels)
-        self.biases = [stats.log_bias(r.k_eff) for r in self.runs]
         model_arrays, self._model_static, rdata, key = _structure(self.model, self.runs)
+        self.biases = [float(d.log_bias) for d in rdata]  # β_K per run, for the host residuals
         self.data = _ObjectiveData(model=model_arrays, runs=rdata, theta0=jnp.asarray(self.theta0),
                                    sigma0_sq=jnp.asarray(self.sigma0_sq))
         o = self.options
