@@ -253,6 +253,22 @@ def test_compiled_once_across_parameter_values(nonlinear):
     assert eqx.debug.get_num_traces(S._solve_traced) == n1 and n1 <= n0 + 1
 
 
+def test_operating_points_with_other_settling_times_share_one_program(rdu1):
+    """The automatic settling time differs with the load (here 0.12 s against 0.22 s); the default step budget, a
+    static argument of diffrax, is rounded (`default_max_steps`), so both runs use one compiled program."""
+    pts = ((4.0, 1680.0), (1.0, 1680.0))
+    settle = [S.auto_settle_time(rdu1, T, n) for T, n in pts]
+    assert settle[1] > 1.5 * settle[0]
+    n0 = eqx.debug.get_num_traces(S._solve_traced)
+    for T, n in pts:
+        meas = S.simulate(rdu1, T, n, 0.05, sample_rate_hz=5120.0, seed=3)
+        assert np.all(np.isfinite(meas.data))
+    assert eqx.debug.get_num_traces(S._solve_traced) <= n0 + 1
+    # the budget: 400 steps per simulated ms, at least 10,000, rounded up to 10,000·4^k
+    assert [S.default_max_steps(s) for s in (0.0, 0.17, 0.265, 2.02, 4.0, 6.41)] == [
+        10_000, 160_000, 160_000, 2_560_000, 2_560_000, 10_240_000]
+
+
 def test_solver_failure_is_reported_with_advice(rdu1):
     with pytest.raises(S.SimulationError, match="max_steps.*implicit"):
         S.simulate(rdu1, T_IN, RPM, 0.05, sample_rate_hz=5120.0, settle_s=0.0, max_steps=20)

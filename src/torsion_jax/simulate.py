@@ -119,6 +119,28 @@ def _reflected_inertia(model):
     return (u @ M @ u) / u[i8] ** 2
 
 
+STEPS_PER_SECOND = 400_000  # the default step budget per simulated second (settling included)
+SPAN_BUCKET_BASE_S, SPAN_BUCKET_RATIO = 0.025, 4
+
+
+def simulated_span_bucket(simulated_s: float) -> float:
+    """The simulated time span (settling included) rounded up to the next 0.025·4^k s: 0.025, 0.1, 0.4, 1.6, 6.4,
+    25.6 s, …. Two static sizes of a transient follow the span, the default step budget (`default_max_steps`) and
+    the length of the noise grid (`make_context`); the automatic settling time differs with the operating point
+    (0.12–2 s on RDU-1), so sizes taken from the span itself compiled one program per operating point. From the
+    bucket, the records of one length share one: a 2 s record with 0.02–2 s of settling is in the 6.4 s bucket."""
+    x = max(SPAN_BUCKET_BASE_S, float(simulated_s))
+    k = max(0, math.ceil(math.log(x / SPAN_BUCKET_BASE_S, SPAN_BUCKET_RATIO) - 1e-12))
+    return SPAN_BUCKET_BASE_S * SPAN_BUCKET_RATIO**k
+
+
+def default_max_steps(simulated_s: float) -> int:
+    """The default step budget of a transient of `simulated_s` seconds (settling included): `STEPS_PER_SECOND` per
+    second of its `simulated_span_bucket` (10,000·4^k steps; `max_steps` is static in diffrax). The budget only
+    caps a failing run: a run within it takes the same steps whatever the cap."""
+    return int(round(STEPS_PER_SECOND * simulated_span_bucket(simulated_s)))
+
+
 def make_context(
     model,
     motor_torque_Nm,
@@ -133,8 +155,9 @@ def make_context(
 
     **Arguments:**
     - `motor_torque_Nm`: mean motor torque T_in [N m]; `rotor_speed_rpm`: steady speed, or `(start, end)` of a ramp.
-    - `duration_s`: record length [s] (static: sets the length of the noise grid); `settle_s`: settling time before
-      the record [s]; `seed`: seed (or a `jax.random` key) of the motor torque noise; `noise`: include it.
+    - `duration_s`: record length [s] (static: with `settle_s` it sets the length of the noise grid, rounded up to
+      `simulated_span_bucket`); `settle_s`: settling time before the record [s]; `seed`: seed (or a `jax.random` key)
+      of the motor torque noise; `noise`: include it.
     """
     ramp = isinstance(rotor_speed_rpm, (tuple, list))
     if ramp:
@@ -154,6 +177,10 @@ def make_context(
             dt,
             key,
         )
+        # zeros past the span (never read) up to the span's bucket: the grid's length is static, and runs of one
+        # record length whose settling times differ then share one compiled program (`simulated_span_bucket`)
+        n_grid = int(math.ceil(simulated_span_bucket(float(settle_s) + float(duration_s)) / dt)) + 8
+        coeffs = jnp.pad(coeffs, (0, max(0, n_grid - coeffs.shape[0])))
     i8 = output_dof_index(model, "sprocket")
     jeq = _reflected_inertia(model)
     wc = 2.0 * math.pi * RAMP_CONTROLLER_HZ
@@ -542,7 +569,7 @@ def simulate(
     - `rotor_speed_rpm`: steady rotor speed [rpm], or `(start, end)` of a linear ramp-up over the record;
     - `duration_s`: record length [s]; `sample_rate_hz`: output rate [Hz]; `seed`: motor-noise seed;
     - `channels`: `(name, dof)` or `(name, dof, quantity)` with quantity `angular_velocity` (default) or `angle`;
-    - `solver`, `rtol`, `atol` (default rtol·1e-2 rad/s-scaled), `max_steps` (default 400 per ms of simulated time);
+    - `solver`, `rtol`, `atol` (default rtol·1e-2 rad/s-scaled), `max_steps` (default `default_max_steps`: 400 per ms of simulated time, rounded up to 10,000·4^k);
     - `settle_s`: settling time simulated before the record and discarded [s], `"auto"` (`auto_settle_time`) or 0;
     - `noise`: include the broadband motor torque noise.
 
@@ -572,7 +599,7 @@ def simulate(
     if atol is None:
         atol = rtol * 1e-2
     if max_steps is None:
-        max_steps = int(max(10_000, 400_000 * (settle + n / fs)))
+        max_steps = default_max_steps(settle + n / fs)
     sol = solve(
         model,
         ctx,
