@@ -269,6 +269,29 @@ def test_operating_points_with_other_settling_times_share_one_program(rdu1):
         10_000, 160_000, 160_000, 2_560_000, 2_560_000, 10_240_000]
 
 
+def test_solve_program_has_no_host_callback(rdu1):
+    """Output times checked on the host leave diffrax's checks of them (equinox host callbacks, which keep JAX from
+    writing the program to its persistent cache) out of the program; traced times keep them; bad times are refused
+    on the host with one sentence."""
+    ctx = S.make_context(rdu1, T_IN, RPM, 0.01, settle_s=0.0, seed=1)
+    y0 = S.initial_state(rdu1, T_IN, RPM)
+    ts = jnp.arange(51) / 5120.0
+    kw = dict(rtol=jnp.asarray(1e-7), atol=jnp.asarray(1e-9), max_steps=10_000)
+
+    def hlo(checked):
+        return S._solve_jit.lower(rdu1, ctx, y0, ts, (8,), ts_checked=checked, **kw).lowered.as_text()
+
+    assert "callback" not in hlo(True)
+    assert "callback" in hlo(False)  # the check this test makes can fail
+    assert S.check_output_times(ts) is True
+    with pytest.raises(ValueError, match="non-decreasing"):
+        S.solve(rdu1, ctx, y0, ts[::-1], (8,), **kw)
+    with pytest.raises(ValueError, match="expected ts.0. ≥ 0"):
+        S.solve(rdu1, ctx, y0, ts - 0.001, (8,), **kw)
+    with pytest.raises(ValueError, match="non-empty one-dimensional"):
+        S.solve(rdu1, ctx, y0, ts[:0], (8,), **kw)
+
+
 def test_solver_failure_is_reported_with_advice(rdu1):
     with pytest.raises(S.SimulationError, match="max_steps.*implicit"):
         S.simulate(rdu1, T_IN, RPM, 0.05, sample_rate_hz=5120.0, settle_s=0.0, max_steps=20)

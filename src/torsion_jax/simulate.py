@@ -32,7 +32,9 @@ Reference: the paper's §3.1 and §4.2 (dynamic-transient simulation); diffrax (
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -392,7 +394,8 @@ def prepare_context(model, ctx):
 
 
 def _solve_impl(
-    model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000
+    model, ctx, y0, ts, save_index, *, solver: str = "auto", rtol=1e-7, atol=1e-9, max_steps: int = 1_000_000,
+    ts_checked: bool = False,
 ):
     """Integrate from t = 0 to ts[-1] and return the state components `save_index` at the times `ts`.
 
@@ -404,13 +407,13 @@ def _solve_impl(
     - `y0`: (2N,) initial state; `ts`: (n,) output times [s], increasing, ts[0] ≥ 0.
     - `save_index`: (k,) integer indices into y to store (lean output).
     - `solver`: "auto" (= "dopri8"), "tsit5", "dopri5" or "kvaerno5" (implicit); `rtol`, `atol`: PID tolerances;
-      `max_steps`: step budget.
+      `max_steps`: step budget; `ts_checked` (static): `ts` was checked on the host (`check_output_times`).
 
     **Returns:** `TransientSolution`.
     """
     ctx = prepare_context(model, ctx)
     sol = _diffeqsolve(vector_field, y0, (model, ctx), ts, save_index, solver=solver, rtol=rtol, atol=atol,
-                       max_steps=max_steps)
+                       max_steps=max_steps, ts_checked=ts_checked)
     return TransientSolution(
         ts=sol.ts,
         ys=sol.ys,
@@ -420,34 +423,103 @@ def _solve_impl(
     )
 
 
-def _diffeqsolve(field, y0, args, ts, save_index, *, solver, rtol, atol, max_steps, norm=None):
+def check_output_times(ts) -> bool:
+    """Check the output times of `solve` / `solve_batch` on the host: one-dimensional, not empty, finite, ts[0] ≥ 0
+    and non-decreasing (the run starts at t = 0 and ends at ts[-1]); raises `ValueError` naming what is wrong.
+    **Returns:** True, or False where `ts` is traced (a caller's own `jit`), whose check then stays in the program."""
+    if isinstance(ts, jax.core.Tracer):
+        return False
+    a = np.asarray(ts)
+    if a.ndim != 1 or a.size == 0:
+        raise ValueError(f"output times ts of shape {a.shape}; expected a non-empty one-dimensional array [s]")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("output times ts hold a non-finite value; expected finite times [s]")
+    if a[0] < 0:
+        raise ValueError(f"output times ts start at {a[0]:g} s; expected ts[0] ≥ 0 (the run starts at t = 0)")
+    down = np.flatnonzero(np.diff(a) < 0)
+    if down.size:
+        i = int(down[0])
+        raise ValueError(f"output times ts decrease at index {i + 1} ({a[i]:g} s → {a[i + 1]:g} s); expected "
+                         "non-decreasing times")
+    return True
+
+
+class _WithoutSaveAtChecks:
+    """`equinox.internal` as diffrax's `diffeqsolve` sees it while it traces a solve whose output times were checked
+    on the host (`check_output_times`): its two checks of `SaveAt(ts=...)` (increasing, within [t0, t1]) are left out,
+    every other call goes through. Those checks are `equinox.error_if`s, host callbacks in the program on CPU, and JAX
+    does not write an executable that holds host callbacks to its persistent compilation cache: with them, every new
+    process compiled the transient solve anew (3–6 s each on RDU-1). Nothing else changes: the results are bitwise
+    equal."""
+
+    _MESSAGES = ("saveat.ts must be increasing or decreasing.", "saveat.ts must lie between t0 and t1.")
+
+    def __init__(self, real):
+        self._real = real
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+    def error_if(self, x, pred, msg, **kw):
+        if msg in self._MESSAGES:
+            return x
+        return self._real.error_if(x, pred, msg, **kw)
+
+
+@contextlib.contextmanager
+def _saveat_checks_on_host():
+    """While diffrax traces one solve, `_WithoutSaveAtChecks` in place of its `equinox.internal` (where the installed
+    diffrax has the module layout this was written for, 0.7; otherwise nothing changes and the solve keeps its checks,
+    compiled per process)."""
+    mod = sys.modules.get("diffrax._integrate")
+    real = getattr(mod, "eqxi", None)
+    if real is None or not callable(getattr(real, "error_if", None)):
+        yield
+        return
+    mod.eqxi = _WithoutSaveAtChecks(real)
+    try:
+        yield
+    finally:
+        mod.eqxi = real
+
+
+def _diffeqsolve(field, y0, args, ts, save_index, *, solver, rtol, atol, max_steps, norm=None, ts_checked=False):
     """The one diffrax call of `solve` and `solve_batch`: from t = 0 to ts[-1], the entries `save_index` of the state
-    saved at `ts`, a PID step controller (error norm `norm`, diffrax's RMS norm by default)."""
+    saved at `ts`, a PID step controller (error norm `norm`, diffrax's RMS norm by default). Where `ts` was checked
+    on the host (`ts_checked`), diffrax's own checks of it are left out of the program (`_WithoutSaveAtChecks`), so
+    that the program has no host callback and JAX's persistent cache keeps it."""
     idx = jnp.asarray(save_index)
     saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, args: y[idx])
     # PI(D) coefficients as recommended for high-order explicit RK in diffrax's docs: fewer rejected steps than I-only
     kw = {} if norm is None else {"norm": norm}
     controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4, **kw)
-    return diffrax.diffeqsolve(
-        diffrax.ODETerm(field),
-        _make_solver(solver),
-        t0=0.0,
-        t1=ts[-1],
-        dt0=None,
-        y0=y0,
-        args=args,
-        saveat=saveat,
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        throw=False,
-        # a forward simulation: a plain while loop (no checkpointing for reverse mode); jvp/jacfwd still work
-        adjoint=diffrax.ForwardMode(),
-    )
+    with _saveat_checks_on_host() if ts_checked else contextlib.nullcontext():
+        return diffrax.diffeqsolve(
+            diffrax.ODETerm(field),
+            _make_solver(solver),
+            t0=0.0,
+            t1=ts[-1],
+            dt0=None,
+            y0=y0,
+            args=args,
+            saveat=saveat,
+            stepsize_controller=controller,
+            max_steps=max_steps,
+            throw=False,
+            # a forward simulation: a plain while loop (no checkpointing for reverse mode); jvp/jacfwd still work
+            adjoint=diffrax.ForwardMode(),
+        )
 
 
 # counts its traces (`eqx.debug.get_num_traces(_solve_traced)`), so tests can assert "compiled once"
 _solve_traced = eqx.debug.assert_max_traces(_solve_impl, max_traces=None)
-solve = eqx.filter_jit(_solve_traced)
+_solve_jit = eqx.filter_jit(_solve_traced)
+
+
+def solve(model, ctx, y0, ts, save_index, **kwargs):
+    """The jitted transient solve (`_solve_impl`: arguments and result), `ts` checked on the host first
+    (`check_output_times`); the compiled program has no host callback and is kept by JAX's persistent cache."""
+    return _solve_jit(model, ctx, y0, ts, save_index, ts_checked=check_output_times(ts), **kwargs)
 
 
 def _max_member_rms_norm(x):
@@ -460,7 +532,8 @@ def _batched_vector_field(t, Y, args):
     return jax.vmap(lambda y, c: vector_field(t, y, (model, c)), in_axes=(1, 0), out_axes=1)(Y, bctx)
 
 
-def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e-7, atol=1e-9, max_steps=1_000_000):
+def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e-7, atol=1e-9, max_steps=1_000_000,
+                      ts_checked: bool = False):
     """Integrate B runs of one model at once (operating points, seeds; `bctx`, `Y0` stacked along axis 0).
 
     The vector field is `vmap`ped over the batch and the B states form one system with a shared adaptive step; the error
@@ -474,7 +547,7 @@ def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e
     """
     bctx = jax.vmap(lambda c: prepare_context(model, c))(bctx)
     sol = _diffeqsolve(_batched_vector_field, Y0.T, (model, bctx), ts, save_index, solver=solver, rtol=rtol,
-                       atol=atol, max_steps=max_steps, norm=_max_member_rms_norm)
+                       atol=atol, max_steps=max_steps, norm=_max_member_rms_norm, ts_checked=ts_checked)
     return TransientSolution(
         ts=sol.ts,
         ys=jnp.transpose(sol.ys, (2, 0, 1)),  # (n, k, B) -> (B, n, k)
@@ -484,7 +557,13 @@ def _solve_batch_impl(model, bctx, Y0, ts, save_index, *, solver="auto", rtol=1e
     )
 
 
-solve_batch = eqx.filter_jit(_solve_batch_impl)
+_solve_batch_jit = eqx.filter_jit(_solve_batch_impl)
+
+
+def solve_batch(model, bctx, Y0, ts, save_index, **kwargs):
+    """The jitted batched solve (`_solve_batch_impl`: arguments and result), `ts` checked on the host first
+    (`check_output_times`), as `solve`."""
+    return _solve_batch_jit(model, bctx, Y0, ts, save_index, ts_checked=check_output_times(ts), **kwargs)
 
 
 def stack_contexts(contexts):
@@ -569,7 +648,8 @@ def simulate(
     - `rotor_speed_rpm`: steady rotor speed [rpm], or `(start, end)` of a linear ramp-up over the record;
     - `duration_s`: record length [s]; `sample_rate_hz`: output rate [Hz]; `seed`: motor-noise seed;
     - `channels`: `(name, dof)` or `(name, dof, quantity)` with quantity `angular_velocity` (default) or `angle`;
-    - `solver`, `rtol`, `atol` (default rtol·1e-2 rad/s-scaled), `max_steps` (default `default_max_steps`: 400 per ms of simulated time, rounded up to 10,000·4^k);
+    - `solver`, `rtol`, `atol` (default rtol·1e-2 rad/s-scaled), `max_steps` (default `default_max_steps`: 400 per ms
+      of simulated time, rounded up to 10,000·4^k);
     - `settle_s`: settling time simulated before the record and discarded [s], `"auto"` (`auto_settle_time`) or 0;
     - `noise`: include the broadband motor torque noise.
 
