@@ -470,7 +470,8 @@ class _WithoutSaveAtChecks:
 def _saveat_checks_on_host():
     """While diffrax traces one solve, `_WithoutSaveAtChecks` in place of its `equinox.internal` (where the installed
     diffrax has the module layout this was written for, 0.7; otherwise nothing changes and the solve keeps its checks,
-    compiled per process)."""
+    compiled per process). The swap is process-wide while the trace runs: a diffrax solve that another thread traces
+    at that moment also goes without those two checks of its output times."""
     mod = sys.modules.get("diffrax._integrate")
     real = getattr(mod, "eqxi", None)
     if real is None or not callable(getattr(real, "error_if", None)):
