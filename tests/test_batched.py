@@ -191,7 +191,8 @@ def _reference_sensitivities_60_digits(J, r, k):
 
 
 def _eigenvalues_decimal(Jd, rd, kd, iterations):
-    """The 7 elastic eigenvalues λ = ω² (Decimal) of the chain by Sturm bisection of its element-space tridiagonal."""
+    """The 7 elastic eigenvalues λ = ω² (Decimal) of the chain by Sturm bisection of its element-space tridiagonal,
+    `iterations` halvings of [0, 3 max A], each the midpoint of its last bracket."""
     from decimal import Decimal
 
     one = Decimal(1)
@@ -214,7 +215,7 @@ def _eigenvalues_decimal(Jd, rd, kd, iterations):
         for _ in range(iterations):
             mid = (lo + hi) / 2
             lo, hi = (lo, mid) if count(mid) > i else (mid, hi)
-        out.append(lo if iterations == 120 else (lo + hi) / 2)
+        out.append((lo + hi) / 2)
     return out
 
 
