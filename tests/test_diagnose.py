@@ -128,6 +128,37 @@ def test_frequency_domain_model_matches_the_transient(rdu1, linear_run):
         assert np.all(np.abs(med) < 1.5), (lo, hi, med)
 
 
+def test_mesh_variation_at_depth_zero_skips_the_coupled_solve_exactly(rdu1, linear_run):
+    """At depth 0 the model PSD skips Hill's coupled 2H × 2H solve (`freqresp._msv_coupled_forces`): its value and
+    its gradient in every parameter of the variation equal those of the full solve, which runs at depth ±δ (the
+    harmonics of both meshes in the band, H = 26 and 48). The mean over ±δ cancels the term linear in δ, so both
+    agree to O(δ²) although the loss curves steeply in the depth (its slope is ~3e5 at depth 1e-3)."""
+    import equinox as eqx
+
+    info, _ = cp.prepare_run(linear_run, rdu1, nperseg=2048)
+    ctx = dp.make_context(rdu1, f_max_hz=float(np.max(np.asarray(info.run.freqs))),
+                          rotor_speed_min=float(info.run.rotor_speed))
+    assert min(ctx.n_mesh_harmonics) >= 2
+    th0 = dp.neutral_theta(len(ctx.emag))
+
+    def loss(p, s):
+        th = eqx.tree_at(lambda t: t.msv, th0, th0.msv.at[s].set(p))
+        return jnp.sum(jnp.log(dp.run_psd(th, rdu1, ctx, info.run)))
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    delta = 1e-10
+    for s in (0, 1):
+        p0 = jnp.asarray([0.0, math.log(0.45 / 0.55), math.log(0.02), 0.7])
+        v0, g0 = value_and_grad(p0, s)
+        (vp, gp), (vm, gm) = value_and_grad(p0.at[0].set(delta), s), value_and_grad(p0.at[0].set(-delta), s)
+        near_v, near_g = 0.5 * (float(vp) + float(vm)), 0.5 * (np.asarray(gp) + np.asarray(gm))
+        assert abs(float(v0) - near_v) < 1e-12 * abs(float(v0)), (s, float(v0), near_v)
+        assert abs(float(g0[0])) > 1.0  # the depth moves the lines: the check can fail
+        assert abs(float(g0[0]) - near_g[0]) < 1e-6 * abs(float(g0[0])), (s, float(g0[0]), near_g[0])
+        np.testing.assert_array_equal(np.asarray(g0[1:]), 0.0)  # shape and phase act only through the depth
+        np.testing.assert_allclose(near_g[1:], 0.0, atol=1e-6)
+
+
 def test_simulated_power_is_added_to_the_unit_model(rdu1):
     """`RunData.excess` (the backlash candidate's simulated rattle power) is added to the unit's model before the
     sensor floors, also where the unit's model lies far under the floor (a factor 1 + ΔP/S with S taken as model

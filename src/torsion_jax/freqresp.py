@@ -616,8 +616,16 @@ def _msv_coupled_forces(ext: Extension, tab: ToneTable, op: _Operator, w1):
         Bm = ahat[summ + 2 * H] * (cbar * r)[:, None]
         I = jnp.eye(H)
         Mh = jnp.block([[I + Am.real + Bm.real, -Am.imag + Bm.imag], [Am.imag + Bm.imag, I + Am.real - Bm.real]])
-        ab = _la.solve(Mh, jnp.concatenate([d_h.real, d_h.imag]))
-        D = ab[:H] + 1j * ab[H:]
+
+        def coupled(Mh, d_h, H=H):
+            ab = _la.solve(Mh, jnp.concatenate([d_h.real, d_h.imag]))
+            return ab[:H] + 1j * ab[H:]
+
+        # at depth 0 the system is the identity (D = d), and the lines couple only through α̂ ∝ depth, so D = d
+        # gives the same value and the same derivative in every parameter (dP = dα̂ D + α̂ dD, α̂ = 0): the
+        # 2H × 2H elimination (a loop over 2H pivots, most of a run's model PSD) runs only where the mesh varies.
+        # The depth is a parameter of the model, not of a run, so under the vmap over runs this stays a branch.
+        D = jax.lax.cond(ext.msv[s, 0] == 0.0, lambda Mh, d_h: d_h, coupled, Mh, d_h)
         Pc = jnp.where(diff == 0, 0.0, ahat[diff + 2 * H]) @ D + ahat[summ + 2 * H] @ jnp.conj(D)
         A = A.at[ix].add(-(cbar * Pc)[:, None] * g[None, :])
     return A
