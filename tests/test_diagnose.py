@@ -159,6 +159,30 @@ def test_mesh_variation_at_depth_zero_skips_the_coupled_solve_exactly(rdu1, line
         np.testing.assert_allclose(near_g[1:], 0.0, atol=1e-6)
 
 
+def test_prepared_wander_cosines_give_the_same_model_psd(rdu1, linear_run):
+    """`prepare_run` computes the cosines of the line-wander integral once (`RunData.wander_cos`,
+    `freqresp.wander_cosines`); the model PSD and its gradient equal those that compute them in every evaluation,
+    with a mesh variation on (the full Hill solve) and the cosines against NumPy's."""
+    import equinox as eqx
+
+    info, _ = cp.prepare_run(linear_run, rdu1, nperseg=2048)
+    run = info.run
+    assert run.wander_cos.shape == (fr.LINE_LAGS + 1, 600)
+    fg = np.asarray(fr.wander_grid(rdu1.excitation.noise_bandwidth_hz))
+    tau = np.arange(fr.LINE_LAGS + 1) * (2048 / float(run.fs) / fr.LINE_LAGS)
+    np.testing.assert_allclose(np.asarray(run.wander_cos), np.cos(2 * np.pi * fg[None, :] * tau[:, None]),
+                               rtol=0, atol=1e-12)
+    bare = eqx.tree_at(lambda r: r.wander_cos, run, None, is_leaf=lambda x: x is None)
+    ctx = dp.make_context(rdu1)
+    th = dp.neutral_theta(len(ctx.emag))
+    th = eqx.tree_at(lambda t: t.msv, th, th.msv.at[1, 0].set(0.1))
+    value_and_grad = jax.jit(jax.value_and_grad(lambda th, r: jnp.sum(jnp.log(dp.run_psd(th, rdu1, ctx, r)))))
+    (v1, g1), (v0, g0) = value_and_grad(th, run), value_and_grad(th, bare)
+    assert abs(float(v1) - float(v0)) <= 1e-13 * abs(float(v0))
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g0)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * (1 + float(np.max(np.abs(b), initial=0))))
+
+
 def test_simulated_power_is_added_to_the_unit_model(rdu1):
     """`RunData.excess` (the backlash candidate's simulated rattle power) is added to the unit's model before the
     sensor floors, also where the unit's model lies far under the floor (a factor 1 + ΔP/S with S taken as model

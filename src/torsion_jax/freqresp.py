@@ -685,29 +685,45 @@ def _response(model, T, w1, nodes, dofs, quantities, *, noise, extension, includ
     return _Response(op, S, wk / TWO_PI, order, 0.5 * jnp.abs(Y) ** 2)
 
 
-def _line_structure(model, op: _Operator, segment_s, record_s, noise, m: int = LINE_LAGS):
-    """D_θ (m+1,) of the run's rotor angle at the lags j·T/m (`angle_structure` of the operator's rotor receptance)."""
+def _line_lags(segment_s, m: int = LINE_LAGS):
+    """The lags j·T/m, j = 0 … m [s], of a Welch segment T = `segment_s` [s] long."""
+    return jnp.arange(m + 1) * (segment_s / m)
+
+
+def wander_cosines(noise_bandwidth_hz, segment_s, m: int = LINE_LAGS):
+    """(m+1, n_g) cos 2πf_g τ_j of `structure_from_angle_psd` on `wander_grid(noise_bandwidth_hz)` at the lags
+    j·T/m of a segment T = `segment_s` [s]: they depend on the run and the design's motor-noise bandwidth only, so a
+    run prepared for many evaluations of its model PSD computes them once (`welch_psd_model`'s `wander_cos`); in a
+    model PSD they are most of the line-wander integral (77,400 float64 cosines per run at m = 128)."""
+    fg = wander_grid(noise_bandwidth_hz)
+    return jnp.cos((TWO_PI * fg)[None, :] * _line_lags(segment_s, m)[:, None])
+
+
+def _line_structure(model, op: _Operator, segment_s, record_s, noise, m: int = LINE_LAGS, cosines=None):
+    """D_θ (m+1,) of the run's rotor angle at the lags j·T/m (`angle_structure` of the operator's rotor receptance);
+    `cosines`: `wander_cosines(model.excitation.noise_bandwidth_hz, segment_s, m)`, or None to compute them."""
     r = _dof_index(model, "rotor")
     b = jnp.zeros(op.M.shape[0], dtype=jnp.complex128).at[r].set(1.0)
-    tau = jnp.arange(m + 1) * (segment_s / m)
     return angle_structure(lambda w: op.solve(w, b)[r], lambda f: _noise_psd(model, f, noise),
-                           model.excitation.noise_bandwidth_hz, tau, record_s)
+                           model.excitation.noise_bandwidth_hz, _line_lags(segment_s, m), record_s, cosines)
 
 
 def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, quantities, segment_s, record_s,
                     noise=None, floor=None, extension: Extension | None = None, include_tones: bool = True,
-                    matrices=None):
+                    matrices=None, wander_cos=None):
     """Expected Welch PSD (n_b, n_ch) of a run on the uniform bin grid `freqs` (f_k = f₀ + k/T, may be traced):
     broadband response at the bin frequencies plus the wandering order lines of a Hann segment T = `segment_s` [s]
     over a record `record_s` [s] long, plus the sensor floors `floor` (n_ch,) [unit²/Hz]. The same model as
-    `psd_from_plan` (whose plan fixes the bins statically); `dofs` names or indices, `quantities` one per DOF."""
+    `psd_from_plan` (whose plan fixes the bins statically); `dofs` names or indices, `quantities` one per DOF.
+    `wander_cos`: the run's `wander_cosines(model.excitation.noise_bandwidth_hz, segment_s)`, computed once where the
+    model PSD of one run is evaluated many times (the same values; None computes them here)."""
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
     res = _response(model, T, w1, freqs, dofs, tuple(quantities), noise=noise, extension=extension,
                     include_tones=include_tones, matrices=matrices)
     S = res.broadband
     if include_tones:
-        Dth = _line_structure(model, res.op, segment_s, record_s, noise)
+        Dth = _line_structure(model, res.op, segment_s, record_s, noise, cosines=wander_cos)
         S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], res.f0, res.orders, Dth=Dth, T=segment_s,
                                            power=res.power)
     if floor is not None:
@@ -786,16 +802,18 @@ def wander_grid(noise_bandwidth_hz):
     return jnp.exp(jnp.linspace(jnp.log(1e-5 * B), jnp.log(B), _N_WANDER_GRID))
 
 
-def structure_from_angle_psd(fg, S, tau, record_s=None):
+def structure_from_angle_psd(fg, S, tau, record_s=None, cosines=None):
     """D_θ(τ) = ∫ S_θ(f) · 2(1 − cos 2πfτ) df [rad²] at the lags `tau` (n,) [s] from a one-sided angle PSD `S` on the
     grid `fg` (`wander_grid`), trapezoid. Speed components slower than the record (`record_s`) are part of the
     measured mean speed, which places the lines, so S_θ is high-passed at 1/record_s (first order,
-    (f/f_r)²/(1 + (f/f_r)²)); this also stands for a record that starts from a steady speed."""
+    (f/f_r)²/(1 + (f/f_r)²)); this also stands for a record that starts from a steady speed. `cosines`: the
+    (n, n_g) cos 2πfτ, if computed already (`wander_cosines`)."""
     if record_s is not None:
         x2 = (fg * record_s) ** 2
         S = S * x2 / (1.0 + x2)
-    wg = TWO_PI * fg
-    integrand = S[None, :] * 2.0 * (1.0 - jnp.cos(wg[None, :] * tau[:, None]))  # (n, n_g)
+    if cosines is None:
+        cosines = jnp.cos((TWO_PI * fg)[None, :] * tau[:, None])
+    integrand = S[None, :] * 2.0 * (1.0 - cosines)  # (n, n_g)
     dfg = jnp.diff(fg)
     return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
 
@@ -822,14 +840,15 @@ def lag_line_weights(order, Dth, T):
     return tau, g * wts[None, :]
 
 
-def angle_structure(rotor_receptance, S_T_of, noise_bandwidth_hz, tau, record_s=None):
+def angle_structure(rotor_receptance, S_T_of, noise_bandwidth_hz, tau, record_s=None, cosines=None):
     """D_θ(τ) [rad²] at the lags `tau` (n,) [s] of the rotor angle driven by the motor-torque noise, from any model's
     rotor receptance: `rotor_receptance(ω)` the rotor angle per unit rotor torque (vmappable), `S_T_of(f)` the
     motor-noise PSD [N² m²/Hz]; integrated on `wander_grid` by `structure_from_angle_psd` (high-passed at
-    1/`record_s`). The one implementation behind the fit's and the diagnosis's line wander."""
+    1/`record_s`; `cosines`: `wander_cosines` at these lags, if computed already). The one implementation behind the
+    fit's and the diagnosis's line wander."""
     fg = wander_grid(noise_bandwidth_hz)
     h = jax.vmap(rotor_receptance)(TWO_PI * fg)
-    return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T_of(fg), tau, record_s)
+    return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T_of(fg), tau, record_s, cosines)
 
 
 def windowed_line_psd(f, f0, order, Dth, T, power):
@@ -1089,6 +1108,7 @@ __all__ = [
     "tone_table",
     "welch_psd_model",
     "windowed_line_psd_uniform",
+    "wander_cosines",
     "PsdPlan",
     "element_tangents",
     "hann_kernel",

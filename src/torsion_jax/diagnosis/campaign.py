@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
+from .. import freqresp as fr
 from .. import measurement_chain as _mc
 from ..errors import InputError
 from ..spectra import welch_numpy, window_statistics
@@ -139,6 +140,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
         nperseg=L,
         out_dofs=tuple(DOFS.index(d) for d in dofs),
         velocity=tuple(q == "angular_velocity" for q in qs),
+        wander_cos=fr.wander_cosines(model.excitation.noise_bandwidth_hz, L / fs),
     )
     info = RunInfo(
         name=meas.name, run=run, channels=tuple(names), channel_dofs=tuple(dofs), quantities=tuple(qs),

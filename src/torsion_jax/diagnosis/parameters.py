@@ -221,6 +221,10 @@ class RunData(eqx.Module):
     - `index`: the run's row in `Theta.log_floor` (its sensor floors).
     - `out_dofs`, `velocity`: static channel DOF indices (of the 8-DOF order) and whether each channel is an
       angular velocity.
+    - `wander_cos` (m+1, n_g): the cosines of the line-wander integral at the run's lags
+      (`freqresp.wander_cosines` of the design's motor-noise bandwidth and the segment nperseg/fs), computed once
+      when the run is prepared; every model PSD of the run uses them (the likelihood's `theta` scales inertias,
+      stiffnesses and dampings, never that bandwidth). None: computed in each evaluation.
     """
 
     freqs: Any
@@ -235,6 +239,7 @@ class RunData(eqx.Module):
     nperseg: int = eqx.field(static=True)
     out_dofs: tuple[int, ...] = eqx.field(static=True)
     velocity: tuple[bool, ...] = eqx.field(static=True)
+    wander_cos: Any = None
 
 
 class Context(eqx.Module):
@@ -336,7 +341,7 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
         dofs=tuple(DOFS[i] for i in run.out_dofs),
         quantities=tuple("angular_velocity" if v else "angle" for v in run.velocity),
         segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise_params(theta),
-        extension=extension(theta, ctx, run.motor_torque),
+        extension=extension(theta, ctx, run.motor_torque), wander_cos=run.wander_cos,
     )
     return jnp.maximum(S + run.excess, EXCESS_MIN_FACTOR * S) + sensor_floor(theta, run)
 
