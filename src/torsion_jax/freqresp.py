@@ -834,7 +834,7 @@ def lag_line_weights(order, Dth, T):
     an offset ν is Σ_j weight_j cos(2πντ_j). `Dth` (m+1,) is D_θ at those lags (m = len(Dth) − 1, by default
     `LINE_LAGS`), `order` (L,) the line orders."""
     m = Dth.shape[0] - 1
-    tau = jnp.arange(m + 1) * (T / m)
+    tau = _line_lags(T, m)  # the lags of D_θ (`_line_structure`)
     wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)
     g = jnp.asarray(hann_autocorrelation(m))[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
     return tau, g * wts[None, :]
