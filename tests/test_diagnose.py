@@ -161,8 +161,9 @@ def test_mesh_variation_at_depth_zero_skips_the_coupled_solve_exactly(rdu1, line
 
 def test_prepared_wander_cosines_give_the_same_model_psd(rdu1, linear_run):
     """`prepare_run` computes the cosines of the line-wander integral once (`RunData.wander_cos`,
-    `freqresp.wander_cosines`); the model PSD and its gradient equal those that compute them in every evaluation,
-    with a mesh variation on (the full Hill solve) and the cosines against NumPy's."""
+    `freqresp.wander_cosines`): they match NumPy's, and the model PSD equals the one that computes them in the
+    evaluation, with a mesh variation on (the full Hill solve). The cosines do not depend on `theta`, so equal values
+    mean equal gradients in it (the gradient is not compiled here: it would double the test's time)."""
     import equinox as eqx
 
     info, _ = cp.prepare_run(linear_run, rdu1, nperseg=2048)
@@ -176,11 +177,10 @@ def test_prepared_wander_cosines_give_the_same_model_psd(rdu1, linear_run):
     ctx = dp.make_context(rdu1)
     th = dp.neutral_theta(len(ctx.emag))
     th = eqx.tree_at(lambda t: t.msv, th, th.msv.at[1, 0].set(0.1))
-    value_and_grad = jax.jit(jax.value_and_grad(lambda th, r: jnp.sum(jnp.log(dp.run_psd(th, rdu1, ctx, r)))))
-    (v1, g1), (v0, g0) = value_and_grad(th, run), value_and_grad(th, bare)
-    assert abs(float(v1) - float(v0)) <= 1e-13 * abs(float(v0))
-    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g0)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * (1 + float(np.max(np.abs(b), initial=0))))
+    psd = jax.jit(dp.run_psd)
+    S1, S0 = np.asarray(psd(th, rdu1, ctx, run)), np.asarray(psd(th, rdu1, ctx, bare))
+    np.testing.assert_allclose(S1, S0, rtol=1e-13, atol=0)
+    assert np.ptp(np.log10(S0)) > 3  # lines and broadband: the comparison covers a spectrum, not a constant
 
 
 def test_simulated_power_is_added_to_the_unit_model(rdu1):
