@@ -695,8 +695,12 @@ def wander_cosines(noise_bandwidth_hz, segment_s, m: int = LINE_LAGS):
     j·T/m of a segment T = `segment_s` [s]: they depend on the run and the design's motor-noise bandwidth only, so a
     run prepared for many evaluations of its model PSD computes them once (`welch_psd_model`'s `wander_cos`); in a
     model PSD they are most of the line-wander integral (77,400 float64 cosines per run at m = 128)."""
-    fg = wander_grid(noise_bandwidth_hz)
-    return jnp.cos((TWO_PI * fg)[None, :] * _line_lags(segment_s, m)[:, None])
+    return _wander_cos_table(wander_grid(noise_bandwidth_hz), _line_lags(segment_s, m))
+
+
+def _wander_cos_table(fg, tau):
+    """(n, n_g) cos 2πf_g τ_j: the one expression of the prepared (`wander_cosines`) and the computed cosines."""
+    return jnp.cos((TWO_PI * fg)[None, :] * tau[:, None])
 
 
 def _line_structure(model, op: _Operator, segment_s, record_s, noise, m: int = LINE_LAGS, cosines=None):
@@ -812,7 +816,7 @@ def structure_from_angle_psd(fg, S, tau, record_s=None, cosines=None):
         x2 = (fg * record_s) ** 2
         S = S * x2 / (1.0 + x2)
     if cosines is None:
-        cosines = jnp.cos((TWO_PI * fg)[None, :] * tau[:, None])
+        cosines = _wander_cos_table(fg, tau)
     integrand = S[None, :] * 2.0 * (1.0 - cosines)  # (n, n_g)
     dfg = jnp.diff(fg)
     return jnp.sum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * dfg[None, :], axis=1)
