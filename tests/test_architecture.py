@@ -123,25 +123,85 @@ def test_no_module_imports_a_higher_layer():
 
 
 def test_no_analysis_asks_which_model_class_it_has():
-    """Outside the model layer, no `isinstance(…, DriveUnit | ExtendedDriveUnit)`, no `hasattr(model, …)` and no
-    `getattr(model, "name", default)`: the analyses use the `AbstractDriveModel` interface."""
+    """Outside the model layer, no `isinstance(…, DriveUnit | ExtendedDriveUnit)`, no `type(x) is C`, no
+    `model.drive is model`, no `hasattr(model, …)` and no `getattr(model, "name", default)` (also on attributes that
+    hold a model, `d.design_model`): the analyses use the `AbstractDriveModel` interface."""
     bad = []
     for name, path in _modules().items():
         if name.startswith("model"):
             continue
         for node in ast.walk(ast.parse(path.read_text())):
+            bad += _class_comparisons(name, node)
             if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and len(node.args) in (2, 3)):
                 continue
             a0, a1 = node.args[:2]
-            modelish = isinstance(a0, ast.Name) and a0.id in ("model", "design", "m", "mdl", "design_model")
+            modelish = _modelish(a0)
             if node.func.id == "isinstance" and any(
                 isinstance(n, ast.Name) and n.id in ("DriveUnit", "ExtendedDriveUnit") for n in ast.walk(a1)
             ):
                 bad.append(f"{name}:{node.lineno} isinstance(…, {ast.unparse(a1)})")
             if node.func.id == "hasattr" and modelish:
-                bad.append(f"{name}:{node.lineno} hasattr({a0.id}, {ast.unparse(a1)})")
+                bad.append(f"{name}:{node.lineno} hasattr({ast.unparse(a0)}, {ast.unparse(a1)})")
             if (node.func.id == "getattr" and modelish and len(node.args) == 3 and isinstance(a1, ast.Constant)):
-                bad.append(f"{name}:{node.lineno} getattr({a0.id}, {a1.value!r}, default)")
+                bad.append(f"{name}:{node.lineno} getattr({ast.unparse(a0)}, {a1.value!r}, default)")
+    assert bad == []
+
+
+MODEL_NAMES = ("model", "design", "m", "mdl", "design_model", "drive")
+
+
+def _modelish(node) -> bool:
+    """A name or attribute that holds a model: `model`, `d.design_model`, `self.model`, `model.drive`."""
+    if isinstance(node, ast.Name):
+        return node.id in MODEL_NAMES
+    return isinstance(node, ast.Attribute) and node.attr in MODEL_NAMES
+
+
+def _class_comparisons(module: str, node) -> list[str]:
+    """`type(x) is C`, `type(x) == C` (any x: a class test is a class test) and `model.drive is model` (the 8-DOF
+    model's way of saying which class it is)."""
+    if not isinstance(node, ast.Compare) or not any(isinstance(o, ast.Is | ast.IsNot | ast.Eq | ast.NotEq)
+                                                   for o in node.ops):
+        return []
+    sides = [node.left, *node.comparators]
+    if any(isinstance(s, ast.Call) and isinstance(s.func, ast.Name) and s.func.id == "type" for s in sides):
+        return [f"{module}:{node.lineno} {ast.unparse(node)}"]
+    if any(isinstance(s, ast.Attribute) and s.attr == "drive" for s in sides) and any(_modelish(s) for s in sides):
+        texts = {ast.unparse(s) for s in sides}
+        if any(f"{t}.drive" in texts for t in texts):
+            return [f"{module}:{node.lineno} {ast.unparse(node)}"]
+    return []
+
+
+def test_class_checks_are_caught():
+    """The checks above can fail: each pattern they forbid, in a snippet, is reported."""
+    snippets = ["type(model) is DriveUnit", "type(x) == Foo", "model.drive is model", "model.drive is not model"]
+    for src in snippets:
+        node = ast.parse(src).body[0].value
+        assert _class_comparisons("snippet", node), src
+    assert not _class_comparisons("snippet", ast.parse("model.drive is None").body[0].value)
+    assert _modelish(ast.parse("d.design_model").body[0].value)
+
+
+def test_no_private_module_of_a_dependency():
+    """No import of a private module of another package (`diffrax._solver...`, `equinox.internal`), and no module
+    object of another package looked up to be patched (`sys.modules.get("diffrax._integrate")`)."""
+    bad = []
+    for name, path in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            mods = []
+            if isinstance(node, ast.ImportFrom) and not node.level:
+                mods = [node.module or ""]
+            elif isinstance(node, ast.Import):
+                mods = [a.name for a in node.names]
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+                mods = [node.value] if node.value.split(".")[0] in ("diffrax", "equinox", "optax", "jax") else []
+            for mod in mods:
+                parts = mod.split(".")
+                if parts[0] == "torsion_jax" or len(parts) < 2:
+                    continue
+                if any(q.startswith("_") for q in parts[1:]) or parts[:2] == ["equinox", "internal"]:
+                    bad.append(f"{name}:{node.lineno} {mod}")
     assert bad == []
 
 
