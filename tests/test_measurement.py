@@ -128,7 +128,7 @@ def test_bundled_campaign_reads_physically(campaign_dir, rdu1):
 
 
 def test_writer_is_atomic_and_sidecar_last(tmp_path, monkeypatch):
-    import torsion_jax.measurement as mm
+    import torsion_jax.measurement.formats as mm
 
     m = _synthetic()
     p = write_measurement(m, tmp_path / "run.json")

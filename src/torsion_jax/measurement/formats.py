@@ -1,16 +1,17 @@
-"""Measurements in the `drive-unit-measurement/1` format (docs/formats.md §2): read, validate, write.
+"""The files of a `drive-unit-measurement/1` measurement (docs/formats.md §2): read, validate, write.
 
 A measurement is a JSON sidecar that describes one steady-state (or ramp-up) run and names its data file, relative to
 the sidecar: either Universal File Format dataset 58 (one dataset per channel in channel order, `id1` = channel name,
 binary or ASCII, read and written with `pyuff`) or CSV (header row `time_s,<channel names…>`).
 
-This is an I/O edge: every check of docs/formats.md §5 that applies to a measurement lives here, and every failure is an
-`InputError` whose one sentence names the file, the key or column, the value found and what was expected. Readers never
-modify their input; the writer is atomic (data file and sidecar are written under temporary names and renamed, the
-sidecar last, so a reader never sees a sidecar whose data file is incomplete).
+This is an I/O edge: every check of docs/formats.md §5 on the sidecar's keys and on the data file's layout lives here
+(the checks of the samples and of their plausibility are `validate`'s), and every failure is an `InputError` whose one
+sentence names the file, the key or column, the value found and what was expected. Readers never modify their input;
+the writer is atomic (data file and sidecar are written under temporary names and renamed, the sidecar last, so a
+reader never sees a sidecar whose data file is incomplete).
 
-Inside the package everything is SI: angular velocities [rad/s], angles [rad], time [s]. The time axis of a record is
-`t_i = i / sample_rate_hz`; the data file's own time stamps are checked against it and then not used.
+The time axis of a record is `t_i = i / sample_rate_hz`; the data file's own time stamps are checked against it and
+then not used.
 """
 
 from __future__ import annotations
@@ -22,181 +23,53 @@ import math
 import os
 import tempfile
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import InputError, require_file
-from .names import DOFS
-from .schemas import load_schema
-
-# Keys, enums and units come from the sidecar's JSON Schema shipped in the package (schemas/, docs/formats.md).
-_SCHEMA = load_schema("drive-unit-measurement-1")
-_PROPS = _SCHEMA["properties"]
-_CHANNEL_SCHEMA = _PROPS["channels"]["items"]
-
-FORMAT = _PROPS["format"]["const"]
-DATA_FORMATS = tuple(_PROPS["data"]["properties"]["format"]["enum"])
-RUNS = tuple(_PROPS["run"]["enum"])
-# quantity -> its SI unit as written in the sidecar. More quantities may be added.
-QUANTITY_UNITS: dict[str, str] = dict(
-    zip(_CHANNEL_SCHEMA["properties"]["quantity"]["enum"], _CHANNEL_SCHEMA["properties"]["unit"]["enum"], strict=True)
+from ..errors import InputError, require_file
+from .channels import (
+    CHANNEL_NAME_MAX,
+    CHANNEL_OPTIONAL,
+    CHANNEL_REQUIRED,
+    DATA_FORMATS,
+    DEFAULT_DOFS,
+    FORMAT,
+    MIN_SAMPLES,
+    QUANTITY_UNITS,
+    RUNS,
+    SIDECAR_OPTIONAL,
+    SIDECAR_REQUIRED,
+    TIME_COLUMN,
+    Channel,
 )
-# the 8 DOFs of the torsional model, the default DOF names of a sidecar (no JAX needed to read a file)
-DEFAULT_DOFS: tuple[str, ...] = DOFS
+from .data import Measurement
+from .validate import check_plausibility, check_samples, check_time_axis, rate_mismatch, speed_factors
 
-_TOP_REQUIRED = tuple(_SCHEMA["required"])
-_TOP_OPTIONAL = tuple(k for k in _PROPS if k not in _TOP_REQUIRED)
-_CHANNEL_REQUIRED = tuple(_CHANNEL_SCHEMA["required"])
-_CHANNEL_OPTIONAL = tuple(k for k in _CHANNEL_SCHEMA["properties"] if k not in _CHANNEL_REQUIRED)
-
-# Relative agreement required between the sidecar's sample rate and the data file's time step. UFF58 stores the
-# abscissa increment as E13.5 (6 significant digits, a relative rounding error below 5e-6), so 1e-5 is the
-# tightest bound that every correctly written file meets.
-SAMPLE_RATE_RTOL = 1e-5
-# A time stamp may deviate from the uniform grid t0 + i/fs by at most this fraction of a sample period (rounded time
-# stamps in text files); a missing or repeated sample deviates by a whole period.
-TIME_JITTER_FRACTION = 0.1
-# Samples at exactly the extreme value that mark a channel as clipped: at least this many, and at least this
-# fraction of the record. A continuous signal meets its maximum once; a saturated sensor or ADC sits on it.
-CLIP_MIN_COUNT = 8
-CLIP_MIN_FRACTION = 1e-3
-# No torsional signal in SI comes near this magnitude (1e9 rad/s is 1e10 rpm); values beyond it are a corrupted or
-# misread file (e.g. the wrong byte order), never a measurement.
-PLAUSIBLE_ABS_MAX = 1e9
-MIN_SAMPLES = 16
-
-
-# --- the data model ---------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Channel:
-    """One measured channel.
-
-    **Arguments:**
-    - `name`: the channel name (UFF `id1`, CSV column).
-    - `dof`: the model DOF the sensor sees (`rotor`, `driveshaft`, …).
-    - `quantity`: `angular_velocity` or `angle`.
-    - `unit`: the SI unit of the quantity (`rad/s`, `rad`).
-    - `sensor`: free-text description.
-    """
-
-    name: str
-    dof: str
-    quantity: str
-    unit: str
-    sensor: str = ""
-
-
-@dataclass
-class Measurement:
-    """One bench (or simulated) run: metadata of the sidecar and the samples, SI.
-
-    **Arguments:**
-    - `name`: the sidecar's stem, e.g. `"rated"`.
-    - `unit_under_test`, `arrangement`: as in the sidecar.
-    - `run`: `"steady"` or `"ramp"`.
-    - `motor_torque_Nm`: mean motor torque [N m].
-    - `rotor_speed_rpm`: mean rotor speed [rpm], or `(start, end)` of a ramp.
-    - `sample_rate_hz`: [Hz].
-    - `channels`: the channels, in data-column order.
-    - `data`: samples, shape `(n_samples, n_channels)`, float64, SI.
-    - `design`: the design file the sidecar names, resolved against its folder (or `None`).
-    - `notes`: free text.
-    - `path`: the sidecar the measurement was read from (or `None`).
-    - `provenance`: free-form metadata of how the run was made (a simulated run records its seed and solver here).
-    """
-
-    name: str
-    unit_under_test: str
-    arrangement: str
-    run: str
-    motor_torque_Nm: float
-    rotor_speed_rpm: float | tuple[float, float]
-    sample_rate_hz: float
-    channels: tuple[Channel, ...]
-    data: np.ndarray
-    design: Path | None = None
-    notes: str = ""
-    path: Path | None = None
-    provenance: dict = field(default_factory=dict)
-
-    @property
-    def n_samples(self) -> int:
-        return int(self.data.shape[0])
-
-    @property
-    def duration_s(self) -> float:
-        """Record length n / fs [s]."""
-        return self.n_samples / float(self.sample_rate_hz)
-
-    @property
-    def time(self) -> np.ndarray:
-        """Time of each sample, `i / fs` [s], shape (n,)."""
-        return np.arange(self.n_samples) / float(self.sample_rate_hz)
-
-    @property
-    def mean_rotor_speed_rpm(self) -> float:
-        """Mean rotor speed [rpm]: the steady speed, or the mid-point of a linear ramp."""
-        if self.run == "ramp":
-            a, b = self.rotor_speed_rpm
-            return 0.5 * (float(a) + float(b))
-        return float(self.rotor_speed_rpm)
-
-    @property
-    def channel_names(self) -> tuple[str, ...]:
-        return tuple(c.name for c in self.channels)
-
-    def channel_index(self, name: str) -> int:
-        for i, c in enumerate(self.channels):
-            if c.name == name:
-                return i
-        where = f"{self.path}: " if self.path else ""
-        raise InputError(f"{where}channel {name!r} not found; expected one of: {', '.join(self.channel_names)}.")
-
-    def channel(self, name: str) -> np.ndarray:
-        """Samples of channel `name`, shape (n,) [SI]."""
-        return self.data[:, self.channel_index(name)]
-
-    @classmethod
-    def from_arrays(cls, signals, channels, **kwargs) -> Measurement:
-        """A validated measurement from arrays in bench units: `from_arrays` of this module (see there for the arguments).
-
-        `Measurement.from_arrays({"motor": w_rpm, "out": w6_rpm}, {"motor": "rotor:rpm", "out": "driveshaft:rpm"},
-        sample_rate_hz=20480, motor_torque_Nm=4.0, rotor_speed_rpm=1680.0, design="rdu1")`
-        """
-        return from_arrays(signals, channels, **kwargs)
-
-    def rotor_speed_at(self, t: np.ndarray) -> np.ndarray:
-        """The nominal rotor speed of the operating point at times `t` [rpm]: constant, or the linear ramp."""
-        t = np.asarray(t, dtype=float)
-        if self.run == "ramp":
-            a, b = (float(v) for v in self.rotor_speed_rpm)
-            return a + (b - a) * t / self.duration_s
-        return np.full_like(t, float(self.rotor_speed_rpm))
-
-
-# --- small validation helpers -----------------------------------------------------------------------------------------
+# --- the sidecar's keys: one sentence per bad key ---------------------------------------------------------------------
 
 
 def _is_number(v: Any) -> bool:
+    """A JSON number: an int or a float, not a bool."""
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _fail(path: Path, key: str, value: Any, expected: str) -> InputError:
+    """The one sentence for a bad value: the file, the key, the value found (shortened) and what was expected."""
     return InputError(f"{path}: key '{key}' has value {_short(value)}; expected {expected}.")
 
 
 def _short(value: Any, limit: int = 80) -> str:
+    """`repr(value)`, cut to `limit` characters for a message."""
     s = repr(value)
     return s if len(s) <= limit else s[: limit - 3] + "..."
 
 
 def _check_keys(path: Path, obj: Any, where: str, required: Sequence[str], optional: Sequence[str]) -> None:
+    """`obj` (the object at key `where`) is a JSON object with every `required` key and no key outside `optional`."""
     if not isinstance(obj, dict):
         raise _fail(path, where, obj, "a JSON object")
     for k in obj:
@@ -211,10 +84,12 @@ def _check_keys(path: Path, obj: Any, where: str, required: Sequence[str], optio
 
 
 def _join(where: str, key: str) -> str:
+    """The dotted name of `key` inside the object at `where` (`""` for the top level)."""
     return f"{where}.{key}" if where else key
 
 
 def _number(path: Path, obj: dict, where: str, key: str, *, positive=False, nonneg=False) -> float:
+    """`obj[key]` as a finite float, positive or non-negative if asked."""
     v = obj[key]
     name = _join(where, key)
     if not _is_number(v):
@@ -230,6 +105,7 @@ def _number(path: Path, obj: dict, where: str, key: str, *, positive=False, nonn
 
 
 def _string(path: Path, obj: dict, where: str, key: str, *, nonempty=False) -> str:
+    """`obj[key]` as a string, not blank if asked."""
     v = obj[key]
     if not isinstance(v, str) or (nonempty and not v.strip()):
         raise _fail(path, _join(where, key), v, "a non-empty string" if nonempty else "a string")
@@ -237,10 +113,12 @@ def _string(path: Path, obj: dict, where: str, key: str, *, nonempty=False) -> s
 
 
 def _reject_constant(name: str):
+    """`json.loads`'s hook for `NaN`, `Infinity` and `-Infinity`: refuse them."""
     raise ValueError(name)
 
 
 def _pairs_no_duplicates(pairs):
+    """`json.loads`'s hook for each object: refuse a key that appears twice (JSON keeps the last one silently)."""
     out = {}
     for k, v in pairs:
         if k in out:
@@ -250,12 +128,16 @@ def _pairs_no_duplicates(pairs):
 
 
 class _DuplicateKey(Exception):
-    pass
+    """A key that appears twice in one JSON object (the key is `args[0]`)."""
 
 
 def _load_sidecar(path: Path) -> dict:
-    require_file(path, not_found=f"measurement sidecar not found; expected a {FORMAT} JSON file.",
-                 expected=f"a {FORMAT} JSON sidecar")
+    """The sidecar's JSON object: UTF-8, valid JSON, finite numbers, no key twice, an object at the top."""
+    require_file(
+        path,
+        not_found=f"measurement sidecar not found; expected a {FORMAT} JSON file.",
+        expected=f"a {FORMAT} JSON sidecar",
+    )
     try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -286,9 +168,15 @@ def _load_sidecar(path: Path) -> dict:
 
 # --- reading ----------------------------------------------------------------------------------------------------------
 
+# relative slack on `min_duration_s`: a record of exactly that length passes whatever the rounding of n / fs
+_DURATION_SLACK = 1e-12
+
 
 @dataclass(frozen=True)
 class _Sidecar:
+    """A validated sidecar: the `Measurement`'s metadata (`meta`, plus the sidecar's `duration`), its channels, the
+    data file and its format, the sample rate `fs` [Hz] and the sample count the data file must hold."""
+
     meta: dict
     channels: tuple[Channel, ...]
     data_path: Path
@@ -304,7 +192,7 @@ def _parse_sidecar(path: Path, obj: dict, dofs: Sequence[str]) -> _Sidecar:
         raise InputError(f"{path}: key 'format' is missing; expected \"{FORMAT}\".")
     if obj["format"] != FORMAT:
         raise _fail(path, "format", obj["format"], f'"{FORMAT}"')
-    _check_keys(path, obj, "", _TOP_REQUIRED, _TOP_OPTIONAL)
+    _check_keys(path, obj, "", SIDECAR_REQUIRED, SIDECAR_OPTIONAL)
 
     uut = _string(path, obj, "", "unit_under_test")
     arrangement = _string(path, obj, "", "arrangement", nonempty=True)
@@ -361,14 +249,15 @@ def _parse_sidecar(path: Path, obj: dict, dofs: Sequence[str]) -> _Sidecar:
     seen = set()
     for i, ch in enumerate(chans):
         where = f"channels[{i}]"
-        _check_keys(path, ch, where, _CHANNEL_REQUIRED, _CHANNEL_OPTIONAL)
+        _check_keys(path, ch, where, CHANNEL_REQUIRED, CHANNEL_OPTIONAL)
         name = _string(path, ch, where, "name", nonempty=True)
-        if name != name.strip() or "," in name or "\n" in name or name == "time_s" or len(name) > 80:
+        if name != name.strip() or "," in name or "\n" in name or name == TIME_COLUMN or len(name) > CHANNEL_NAME_MAX:
             raise _fail(
                 path,
                 f"{where}.name",
                 name,
-                "a name of at most 80 characters without commas, line breaks, surrounding blanks, and not 'time_s'",
+                f"a name of at most {CHANNEL_NAME_MAX} characters without commas, line breaks, surrounding blanks, and "
+                f"not '{TIME_COLUMN}'",
             )
         if name in seen:
             raise _fail(path, f"{where}.name", name, "a channel name used once")
@@ -415,7 +304,7 @@ def _resolve_design_ref(sidecar: Path, ref: str) -> Path:
     if not p.is_absolute():
         cand = sidecar.parent / p
         if not cand.exists():
-            from .design import BUNDLED, bundled_path
+            from ..design import BUNDLED, bundled_path
 
             if ref in BUNDLED:
                 return bundled_path(ref)
@@ -479,7 +368,7 @@ def read_measurement(
             f"at sample_rate_hz = {sc.fs:g} Hz in {path.name}); the file may be truncated."
         )
     check_samples(dp, data, sc.channels, sc.fs)
-    if min_duration_s is not None and n / sc.fs < min_duration_s * (1 - 1e-12):
+    if min_duration_s is not None and n / sc.fs < min_duration_s * (1 - _DURATION_SLACK):
         raise _fail(path, "duration_s", n / sc.fs, f"a record of at least {min_duration_s:g} s")
     m = sc.meta
     check_plausibility(
@@ -508,187 +397,20 @@ def read_measurement(
     )
 
 
-def check_increasing_times(dp: Path, where: str, t: np.ndarray) -> None:
-    """Time stamps finite and strictly increasing (one sentence naming the file, the column and the sample)."""
-    if not np.all(np.isfinite(t)):
-        i = int(np.flatnonzero(~np.isfinite(t))[0])
-        raise InputError(
-            f"{dp}: {where} has the non-finite value {float(t[i])!r} at sample {i}; expected finite times [s]."
-        )
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise InputError(
-            f"{dp}: {where} is not increasing at sample {i} ({float(t[i - 1])!r} then {float(t[i])!r}); expected "
-            "strictly increasing times [s]."
-        )
-
-
-def _check_time_axis(dp: Path, where: str, t: np.ndarray, fs: float) -> None:
-    """Time stamps strictly increasing, on a uniform grid at the sidecar's sample rate."""
-    check_increasing_times(dp, where, t)
-    n = t.size
-    idx = np.arange(n, dtype=float)
-    # time step as the median of (t[i+k] - t[i]) / k over half-record spans k = n // 2: rounded time stamps enter
-    # divided by k, and a single bad stamp moves only two of the n - k estimates (that one is caught below)
-    k = n // 2
-    step = float(np.median((t[k:] - t[: n - k]) / k))
-    if abs(step * fs - 1.0) > SAMPLE_RATE_RTOL:
-        raise InputError(
-            f"{dp}: {where} has a time step of {step:.9g} s ({1.0 / step:.9g} Hz); expected 1/sample_rate_hz = "
-            f"{1.0 / fs:.9g} s ({fs:g} Hz, from the sidecar)."
-        )
-    resid = t - (t[0] + idx / fs)
-    resid -= np.median(resid)
-    worst = int(np.argmax(np.abs(resid)))
-    if abs(resid[worst]) > TIME_JITTER_FRACTION / fs:
-        raise InputError(
-            f"{dp}: {where} is irregular at sample {worst} (t = {float(t[worst])!r} s is {resid[worst] * fs:+.3g} "
-            "sample "
-            f"periods off the uniform grid); expected evenly spaced times at {fs:g} Hz."
-        )
-
-
-def check_samples(dp: Path, data: np.ndarray, channels: Sequence[Channel], fs: float) -> None:
-    n = data.shape[0]
-    for j, ch in enumerate(channels):
-        x = data[:, j]
-        finite = np.isfinite(x)
-        if not finite.all():
-            i = int(np.flatnonzero(~finite)[0])
-            raise InputError(
-                f"{dp}: channel '{ch.name}' has the non-finite sample {float(x[i])!r} at sample {i} (t = {i / fs:.6g} "
-                "s); "
-                "expected finite values."
-            )
-        big = np.abs(x) > PLAUSIBLE_ABS_MAX
-        if big.any():
-            i = int(np.flatnonzero(big)[0])
-            raise InputError(
-                f"{dp}: channel '{ch.name}' has the value {x[i]:.6g} {ch.unit} at sample {i}; expected a physically "
-                f"plausible {ch.quantity} within ±{PLAUSIBLE_ABS_MAX:g} {ch.unit} (corrupted file or wrong byte "
-                "order?)."
-            )
-        lo, hi = float(x.min()), float(x.max())
-        if hi == lo:
-            raise InputError(f"{dp}: channel '{ch.name}' is constant ({hi!r} {ch.unit}); expected a measured signal.")
-        limit = max(CLIP_MIN_COUNT, int(math.ceil(CLIP_MIN_FRACTION * n)))
-        for label, v in (("maximum", hi), ("minimum", lo)):
-            count = int(np.count_nonzero(x == v))
-            if count >= limit:
-                raise InputError(
-                    f"{dp}: channel '{ch.name}' is clipped: {count} samples sit at its {label} {v!r} {ch.unit}; "
-                    f"expected fewer than {limit} (an unsaturated sensor)."
-                )
-
-
-# --- plausibility: the mean speeds against the operating point --------------------------------------------------------
-
-# Beyond this relative deviation of a channel's mean speed from the operating point, the file or its sidecar is wrong
-# (a steady bench run holds its speed to well within 1 %; the bundled campaign is within 2 %).
-PLAUSIBILITY_RTOL = 0.05
-_RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
-# measured/expected ratios that a unit or sign mix-up produces, and the words that name it
-_MIXUPS: tuple[tuple[float, str], ...] = (
-    (_RPM_PER_RAD_S, "rpm declared as rad/s (or an operating point in rad/s declared as rpm)"),
-    (1.0 / _RPM_PER_RAD_S, "rad/s declared as rpm"),
-    (180.0 / math.pi, "deg/s declared as rad/s"),
-    (math.pi / 180.0, "rad/s declared as deg/s"),
-    (1.0 / 6.0, "rpm declared as deg/s"),
-    (6.0, "deg/s declared as rpm"),
-    (1.0 / (2.0 * math.pi), "rev/s (Hz) declared as rad/s"),
-    (-1.0, "a sensor mounted with reversed sign"),
-)
-
-
-def speed_factors(design: str | Path | Any | None) -> dict[str, float]:
-    """Each DOF's speed per unit rotor speed in rigid-body motion, from the design's radii (no JAX needed).
-
-    **Arguments:**
-    - `design`: a design TOML path, a bundled name, a model with a `radius` field, or `None`.
-
-    **Returns:** `{dof: factor}`: 1 for the rotor and pinion 1, r_p1/r_w1 for wheel 1 and pinion 2, and so on down to
-    the sprocket. Without a readable design only the DOFs on the rotor shaft (factor 1 by construction) are listed:
-    the design file itself is validated, with its own messages, by the command that loads it.
-    """
-    out = {"rotor": 1.0, "pinion1": 1.0}
-    if design is None:
-        return out
-    keys = ("pinion1", "wheel1", "pinion2", "wheel2", "chainring", "sprocket")
-    if isinstance(design, (str, Path)):
-        import tomllib
-
-        from .design import resolve_design_path
-
-        try:
-            with open(resolve_design_path(design), "rb") as fh:
-                radius = tomllib.load(fh).get("radius", {})
-            r = {k: float(radius[k]) for k in keys}
-        except (OSError, ValueError, KeyError, TypeError, tomllib.TOMLDecodeError):
-            return out
-        if not all(math.isfinite(v) and v > 0 for v in r.values()):
-            return out
-    else:  # a model
-        r = {k: float(getattr(design.radius, k)) for k in keys}
-    s1 = r["pinion1"] / r["wheel1"]
-    s2 = s1 * r["pinion2"] / r["wheel2"]
-    s3 = s2 * r["chainring"] / r["sprocket"]
-    out.update(wheel1=s1, pinion2=s1, wheel2=s2, driveshaft=s2, chainring=s2, sprocket=s3)
-    return out
-
-
-def check_plausibility(
-    data: np.ndarray,
-    channels: Sequence[Channel],
-    run: str,
-    rotor_speed_rpm: float | tuple[float, float],
-    factors: dict[str, float],
-    *,
-    where: str,
-    sidecar: str = "operating_point.rotor_speed_rpm",
-) -> None:
-    """The mean of each angular-velocity channel agrees with the operating point within `PLAUSIBILITY_RTOL`.
-
-    The expected mean is ω̄ = 2π/60 · n̄ · u_dof [rad/s], n̄ the steady speed or the mid-point of a linear ramp [rpm]
-    and u_dof the DOF's rigid-body speed factor (`speed_factors`). Channels whose DOF has no factor (extension DOFs,
-    or no design known for a DOF behind a gear stage) and angle channels are not checked.
-
-    **Raises:** `InputError` naming the channel, both speeds and the likely unit mix-up.
-    """
-    n_bar = 0.5 * (float(rotor_speed_rpm[0]) + float(rotor_speed_rpm[1])) if run == "ramp" else float(rotor_speed_rpm)
-    for j, ch in enumerate(channels):
-        if ch.quantity != "angular_velocity" or ch.dof not in factors:
-            continue
-        u = factors[ch.dof]
-        expected = n_bar / _RPM_PER_RAD_S * u
-        mean = float(np.mean(data[:, j]))
-        dev = mean / expected - 1.0
-        if abs(dev) <= PLAUSIBILITY_RTOL:
-            continue
-        ratio = mean / expected
-        near_mix = [(abs(math.log(ratio / f)), words) for f, words in _MIXUPS if ratio / f > 0]
-        best = min(near_mix) if near_mix else (math.inf, None)
-        cause = best[1] if best[0] <= 2 * PLAUSIBILITY_RTOL else None
-        if cause is None and ch.dof in ("rotor", "pinion1"):
-            far = {d: v for d, v in factors.items() if v != 1.0}
-            near = [d for d, v in far.items() if abs(ratio / v - 1.0) <= 2 * PLAUSIBILITY_RTOL]
-            if near:
-                cause = f"a sensor on the {'/'.join(near)} declared as dof '{ch.dof}'"
-        if cause is None and u != 1.0 and abs(ratio * u - 1.0) <= 2 * PLAUSIBILITY_RTOL:
-            cause = f"a rotor-speed sensor declared as dof '{ch.dof}'"
-        hint = f"likely {cause}" if cause else "check the channel's unit and dof and the operating point"
-        via = "" if u == 1.0 else f" through the design's speed ratio {1.0 / u:.4g}"
-        raise InputError(
-            f"{where}: channel '{ch.name}' has a mean speed of {mean:.6g} rad/s ({mean * _RPM_PER_RAD_S:.6g} rpm); "
-            f"expected {expected:.6g} rad/s ({expected * _RPM_PER_RAD_S:.6g} rpm) from the operating point "
-            f"{n_bar:g} rpm ({sidecar}){via} within {PLAUSIBILITY_RTOL:.0%}, found {dev:+.1%}: {hint}."
-        )
-
-
 # --- CSV --------------------------------------------------------------------------------------------------------------
+
+# 17 significant digits: every float64 survives the text round trip (IEEE 754-2008 §5.12.2, max_digits10)
+CSV_FLOAT_FORMAT = "%.17g"
+
+
+def _csv_columns(channels: Sequence[Channel]) -> list[str]:
+    """The CSV data file's header: the time column, then the channels in sidecar order."""
+    return [TIME_COLUMN] + [c.name for c in channels]
 
 
 def _read_csv(dp: Path, sc: _Sidecar) -> np.ndarray:
+    """The samples of a CSV data file, shape `(n, n_channels)`, its header and time column checked."""
+    expected = _csv_columns(sc.channels)
     try:
         raw = dp.read_bytes()
     except OSError as exc:
@@ -700,14 +422,13 @@ def _read_csv(dp: Path, sc: _Sidecar) -> np.ndarray:
     if text.startswith("\ufeff"):
         text = text[1:]
     if not text:
-        raise InputError(f"{dp}: is empty; expected a header row time_s,{','.join(c.name for c in sc.channels)}.")
+        raise InputError(f"{dp}: is empty; expected a header row {','.join(expected)}.")
     if not text.endswith("\n"):
         raise InputError(
             f"{dp}: the last row ends without a line break; expected complete rows (the file may be truncated)."
         )
     lines = text.splitlines()
     header = [h.strip() for h in lines[0].split(",")]
-    expected = ["time_s"] + [c.name for c in sc.channels]
     if header != expected:
         raise InputError(
             f"{dp}: header row is {lines[0][:120]!r}; expected {','.join(expected)!r} (channels in sidecar order)."
@@ -725,7 +446,7 @@ def _read_csv(dp: Path, sc: _Sidecar) -> np.ndarray:
     if arr is None or arr.shape[1] != ncol or arr.shape[0] != len(body):
         _csv_locate_error(dp, body, expected)
         raise InputError(f"{dp}: rows could not be read as numbers; expected {ncol} comma-separated numbers per row.")
-    _check_time_axis(dp, "column 'time_s'", arr[:, 0], sc.fs)
+    check_time_axis(dp, f"column '{TIME_COLUMN}'", arr[:, 0], sc.fs)
     return np.ascontiguousarray(arr[:, 1:], dtype=np.float64)
 
 
@@ -737,7 +458,7 @@ def _csv_locate_error(dp: Path, body: list[str], expected: list[str]) -> None:
         cells = line.split(",")
         if len(cells) != ncol:
             raise InputError(
-                f"{dp}: line {row} has {len(cells)} fields ({line[:60]!r}); expected {ncol} (time_s and one per "
+                f"{dp}: line {row} has {len(cells)} fields ({line[:60]!r}); expected {ncol} ({TIME_COLUMN} and one per "
                 "channel)."
             )
         for name, cell in zip(expected, cells, strict=True):
@@ -751,15 +472,35 @@ def _csv_locate_error(dp: Path, body: list[str], expected: list[str]) -> None:
 
 # --- UFF58 ------------------------------------------------------------------------------------------------------------
 
+# Codes of UFF dataset 58 (the Universal File Format's dataset 58 as pyuff's `prepare_58` documents it): the function
+# type (record 6 field 1; 0 general), the ordinate data type (record 7 field 1), the abscissa specific data type
+# (record 8 field 1; 0 unknown), the binary header's byte orderings and IEEE floating-point format (record 1 fields 3,
+# 4), and the width of the id1 … id5 records.
+UFF_FUNC_TIME_RESPONSE = 1
+UFF_ORD_REAL_SINGLE, UFF_ORD_REAL_DOUBLE = 2, 4
+UFF_ABSCISSA_TIME = 17
+UFF_BYTE_ORDERS = (1, 2)  # little-endian, big-endian
+UFF_FP_IEEE = 2
+UFF_ID_CHARS = 80
+
+
+@contextlib.contextmanager
+def _pyuff_quiet():
+    """pyuff prints progress to stdout and warns on valid files: silence both while it reads or writes."""
+    with warnings.catch_warnings(), open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
+        warnings.simplefilter("ignore")
+        yield
+
 
 def read_uff_sets(path: Path, expected: str) -> tuple[list[int], list[dict]]:
-    """(dataset types, datasets) of a UFF file read by pyuff (its console output and warnings silenced); a file that
-    pyuff cannot read is an `InputError` naming `expected` (what the caller wanted the file to hold)."""
+    """The dataset types and the datasets (pyuff's dicts) of a UFF file, pyuff's console output and warnings silenced.
+
+    A file that pyuff cannot read is an `InputError` naming `expected` (what the caller wanted the file to hold).
+    """
     import pyuff
 
     try:
-        with warnings.catch_warnings(), contextlib.redirect_stdout(open(os.devnull, "w")):
-            warnings.simplefilter("ignore")
+        with _pyuff_quiet():
             uff = pyuff.UFF(str(path))
             types = [int(t) for t in uff.get_set_types()]
             sets = uff.read_sets() if types else []
@@ -769,6 +510,7 @@ def read_uff_sets(path: Path, expected: str) -> tuple[list[int], list[dict]]:
 
 
 def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
+    """The samples of a UFF58 data file, shape `(n, n_channels)`, each dataset's header and abscissa checked."""
     nch = len(sc.channels)
     types, sets = read_uff_sets(dp, f"{nch} datasets 58 (one per channel)")
     if len(sets) != nch:
@@ -787,19 +529,21 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
                 f"{dp}: {where} has id1 {name!r}; expected the channel name {ch.name!r} (channels in sidecar order)."
             )
         func_type = ds.get("func_type")
-        if func_type not in (0, 1):
+        if func_type not in (0, UFF_FUNC_TIME_RESPONSE):
             raise InputError(
-                f"{dp}: {where} ('{ch.name}') has function type {func_type!r}; expected 1 (time response)."
+                f"{dp}: {where} ('{ch.name}') has function type {func_type!r}; expected {UFF_FUNC_TIME_RESPONSE} (time "
+                "response)."
             )
-        if ds.get("abscissa_spec_data_type") not in (0, 17):
+        if ds.get("abscissa_spec_data_type") not in (0, UFF_ABSCISSA_TIME):
             raise InputError(
                 f"{dp}: {where} ('{ch.name}') has abscissa data type {ds.get('abscissa_spec_data_type')!r}; expected "
-                "17 (time)."
+                f"{UFF_ABSCISSA_TIME} (time)."
             )
         odt = ds.get("ord_data_type")
-        if odt not in (2, 4):
+        if odt not in (UFF_ORD_REAL_SINGLE, UFF_ORD_REAL_DOUBLE):
             raise InputError(
-                f"{dp}: {where} ('{ch.name}') has ordinate data type {odt!r}; expected 2 or 4 (real data)."
+                f"{dp}: {where} ('{ch.name}') has ordinate data type {odt!r}; expected {UFF_ORD_REAL_SINGLE} or "
+                f"{UFF_ORD_REAL_DOUBLE} (real data)."
             )
         y = np.asarray(ds.get("data"))
         num_pts = ds.get("num_pts")
@@ -809,13 +553,13 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
                 "(the file may be truncated)."
             )
         if ds.get("binary"):
-            width = 8 if odt == 4 else 4
+            width = 8 if odt == UFF_ORD_REAL_DOUBLE else 4  # bytes of a double or a single
             per = 1 if ds.get("abscissa_spacing") == 1 else 2
             if (
                 # uneven abscissa: pyuff's own writer counts only the ordinates, the format all values
                 ds.get("n_bytes") not in {num_pts * width * per, num_pts * width}
-                or ds.get("byte_ordering") not in (1, 2)
-                or ds.get("fp_format") != 2
+                or ds.get("byte_ordering") not in UFF_BYTE_ORDERS
+                or ds.get("fp_format") != UFF_FP_IEEE
             ):
                 raise InputError(
                     f"{dp}: {where} ('{ch.name}') has an inconsistent binary header (n_bytes {ds.get('n_bytes')!r}, "
@@ -825,14 +569,14 @@ def _read_uff58(dp: Path, sc: _Sidecar) -> np.ndarray:
         spacing = ds.get("abscissa_spacing")
         if spacing == 1:
             inc = float(ds.get("abscissa_inc", float("nan")))
-            if not math.isfinite(inc) or inc <= 0 or abs(inc * sc.fs - 1.0) > SAMPLE_RATE_RTOL:
+            if not math.isfinite(inc) or inc <= 0 or rate_mismatch(inc, sc.fs):
                 raise InputError(
                     f"{dp}: {where} ('{ch.name}') has abscissa increment {inc!r} s "
                     f"({(1 / inc) if inc else float('inf'):.6g} Hz); "
                     f"expected 1/sample_rate_hz = {1.0 / sc.fs:.6g} s ({sc.fs:g} Hz, from the sidecar)."
                 )
         elif spacing == 0:
-            _check_time_axis(dp, f"{where} ('{ch.name}') abscissa", np.asarray(ds["x"], dtype=float), sc.fs)
+            check_time_axis(dp, f"{where} ('{ch.name}') abscissa", np.asarray(ds["x"], dtype=float), sc.fs)
         else:
             raise InputError(
                 f"{dp}: {where} ('{ch.name}') has abscissa spacing {spacing!r}; expected 1 (even) or 0 (uneven)."
@@ -864,7 +608,7 @@ def _validate_for_write(meas: Measurement) -> None:
     if not (meas.sample_rate_hz > 0 and math.isfinite(meas.sample_rate_hz)):
         raise ValueError(f"{where}: sample_rate_hz {meas.sample_rate_hz!r}; expected a positive number.")
     names = [c.name for c in meas.channels]
-    if len(set(names)) != len(names) or any(("," in n or n == "time_s" or not n) for n in names):
+    if len(set(names)) != len(names) or any(("," in n or n == TIME_COLUMN or not n) for n in names):
         raise ValueError(f"{where}: channel names {names!r}; expected unique names without commas.")
     for c in meas.channels:
         if QUANTITY_UNITS.get(c.quantity) != c.unit:
@@ -880,7 +624,7 @@ def sidecar_dict(meas: Measurement, data_file: str, data_format: str, sidecar_di
         "unit_under_test": meas.unit_under_test,
     }
     if meas.design is not None:
-        from .design import BUNDLED
+        from ..design import BUNDLED
 
         d = Path(meas.design)
         # a bundled example by name stays a name: the sidecar then reads on any installation
@@ -913,6 +657,7 @@ def _design_ref(design: Path, sidecar_dir: Path) -> str:
 
 
 def _uff_datasets(meas: Measurement, binary: bool) -> list[dict]:
+    """One pyuff dataset 58 (time response, even abscissa) per channel of `meas`, in channel order."""
     import pyuff
 
     fs = float(meas.sample_rate_hz)
@@ -924,15 +669,15 @@ def _uff_datasets(meas: Measurement, binary: bool) -> list[dict]:
             id1=c.name,
             id2=f"{c.quantity.replace('_', ' ')} {c.unit}",
             id3=f"sample rate {fs:g} Hz",
-            id4=(c.sensor or "NONE")[:80],
+            id4=(c.sensor or "NONE")[:UFF_ID_CHARS],
             id5="NONE",
-            func_type=1,
+            func_type=UFF_FUNC_TIME_RESPONSE,
             rsp_node=j + 1,
             rsp_dir=0,
             ref_node=0,
             ref_dir=0,
             abscissa_spacing=1,
-            abscissa_spec_data_type=17,
+            abscissa_spec_data_type=UFF_ABSCISSA_TIME,
             ordinate_spec_data_type=0,
             orddenom_spec_data_type=0,
             z_axis_spec_data_type=0,
@@ -974,8 +719,7 @@ def write_measurement(meas: Measurement, path: str | Path, data_format: str = "c
         else:
             import pyuff
 
-            with warnings.catch_warnings(), contextlib.redirect_stdout(open(os.devnull, "w")):
-                warnings.simplefilter("ignore")
+            with _pyuff_quiet():
                 # mode "add" on the empty temporary file: pyuff's "overwrite" reopens a binary dataset with "wb" and
                 # truncates its own header
                 pyuff.UFF(str(tmp_data)).write_sets(_uff_datasets(meas, binary), mode="add")
@@ -991,6 +735,7 @@ def write_measurement(meas: Measurement, path: str | Path, data_format: str = "c
 
 
 def _tmp_name(target: Path) -> Path:
+    """A new empty file beside `target` (hidden, `.tmp`) with the permissions a plain `open` would give it."""
     fd, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)
     umask = os.umask(0)
@@ -1000,10 +745,11 @@ def _tmp_name(target: Path) -> Path:
 
 
 def _write_csv(dest: Path, meas: Measurement) -> None:
+    """The CSV data file of `meas`: the time column and the channels, every value exact (`CSV_FLOAT_FORMAT`)."""
     table = np.column_stack([meas.time, np.asarray(meas.data, dtype=np.float64)])
-    header = ",".join(["time_s"] + [c.name for c in meas.channels])
+    header = ",".join(_csv_columns(meas.channels))
     with open(dest, "w", encoding="utf-8", newline="\n") as fh:
-        np.savetxt(fh, table, delimiter=",", fmt="%.17g", header=header, comments="")
+        np.savetxt(fh, table, delimiter=",", fmt=CSV_FLOAT_FORMAT, header=header, comments="")
 
 
 # --- designs for measurements -----------------------------------------------------------------------------------------
@@ -1015,7 +761,7 @@ def resolve_design_for(measurements: Sequence[Measurement], design_arg: str | Pa
     **Raises:** `InputError` when no design is known, when the sidecars name different designs, or when the named
     design file does not exist (the sentence names the sidecar and its `design` key).
     """
-    from .design import load_design
+    from ..design import load_design
 
     if design_arg is not None:
         return load_design(design_arg)
@@ -1041,198 +787,3 @@ def resolve_design_for(measurements: Sequence[Measurement], design_arg: str | Pa
             "an existing design file (relative to the sidecar)",
         )
     return load_design(d)
-
-
-# --- from bench signals: the channel map, units and the operating point (shared by `from_arrays` and the importer) ---
-
-# unit as the user types it -> (quantity, factor to SI)
-UNITS: dict[str, tuple[str, float]] = {
-    "rpm": ("angular_velocity", 2.0 * math.pi / 60.0),
-    "rad/s": ("angular_velocity", 1.0),
-    "deg/s": ("angular_velocity", math.pi / 180.0),
-    "rad": ("angle", 1.0),
-    "deg": ("angle", math.pi / 180.0),
-}
-
-
-@dataclass(frozen=True)
-class ChannelSpec:
-    """One entry of the channel map: `column` (name or 1-based number) → `dof`, in `unit`, written as `name`."""
-
-    column: str
-    dof: str
-    unit: str
-    name: str
-
-    @property
-    def quantity(self) -> str:
-        return UNITS[self.unit][0]
-
-
-def parse_channel_spec(text: str, dofs: Sequence[str] = DEFAULT_DOFS, *, where: str = "--channel") -> ChannelSpec:
-    """Parse `COLUMN=DOF:UNIT` (the column may itself hold `=` or `:`; the last `=` and the last `:` split).
-
-    The written channel is named `<dof>_speed` or `<dof>_angle`.
-    """
-    if "=" not in text or ":" not in text.rsplit("=", 1)[1]:
-        raise InputError(f"{where}: value {text!r}; expected COLUMN=DOF:UNIT, e.g. 'Motor speed [rpm]=rotor:rpm'.")
-    column, rhs = text.rsplit("=", 1)
-    dof, unit = (s.strip() for s in rhs.rsplit(":", 1))
-    column = column.strip()
-    if not column:
-        raise InputError(f"{where}: value {text!r} names no column; expected COLUMN=DOF:UNIT.")
-    if dof not in dofs:
-        raise InputError(f"{where}: value {text!r} has DOF {dof!r}; expected one of: {', '.join(dofs)}.")
-    if unit not in UNITS:
-        raise InputError(f"{where}: value {text!r} has unit {unit!r}; expected one of: {', '.join(UNITS)}.")
-    suffix = "speed" if UNITS[unit][0] == "angular_velocity" else "angle"
-    return ChannelSpec(column, dof, unit, f"{dof}_{suffix}")
-
-
-def check_channel_specs(specs: Sequence[ChannelSpec], where: str) -> None:
-    if not specs:
-        raise InputError(f"{where}: no channel mapped; expected at least one --channel COLUMN=DOF:UNIT.")
-    names = [s.name for s in specs]
-    for n in names:
-        if names.count(n) > 1:
-            raise InputError(f"{where}: two channels map to {n!r}; expected each DOF and quantity once.")
-    if not any(s.dof == "rotor" for s in specs):
-        raise InputError(
-            f"{where}: no channel is mapped to the rotor (mapped: {', '.join(s.column for s in specs)}); expected "
-            "one COLUMN=rotor:UNIT, the speed reference of every analysis."
-        )
-
-
-def parse_rotor_speed(value: Any, where: str) -> tuple[str, float | tuple[float, float]]:
-    """A steady speed or a `START:END` ramp [rpm], validated."""
-    text = str(value)
-    try:
-        parts = [float(p) for p in text.split(":")] if isinstance(value, str) else list(np.atleast_1d(value))
-    except ValueError:
-        raise InputError(f"{where}: value {text!r}; expected a speed in rpm or START:END for a ramp.") from None
-    if len(parts) not in (1, 2) or not all(math.isfinite(float(p)) and float(p) > 0 for p in parts):
-        raise InputError(f"{where}: value {text!r}; expected one positive speed in rpm or START:END for a ramp.")
-    if len(parts) == 2:
-        if float(parts[0]) == float(parts[1]):
-            raise InputError(f"{where}: value {text!r}; expected two different speeds START:END for a ramp.")
-        return "ramp", (float(parts[0]), float(parts[1]))
-    return "steady", float(parts[0])
-
-
-def build_measurement(
-    data: np.ndarray,
-    specs: Sequence[ChannelSpec],
-    *,
-    sample_rate_hz: float,
-    motor_torque_Nm: float,
-    rotor_speed_rpm: Any,
-    design: str | Path | None = None,
-    name: str = "run",
-    unit_under_test: str = "",
-    notes: str = "",
-    source: str = "arrays",
-    provenance: dict | None = None,
-) -> Measurement:
-    """Convert raw signals (columns in `specs` order, in the specs' units) to a validated SI `Measurement`."""
-    check_channel_specs(specs, source)
-    if not (isinstance(motor_torque_Nm, (int, float)) and math.isfinite(motor_torque_Nm) and motor_torque_Nm >= 0):
-        raise InputError(f"{source}: motor torque {motor_torque_Nm!r}; expected a non-negative number [N m].")
-    if not (isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
-        raise InputError(f"{source}: sample rate {sample_rate_hz!r}; expected a positive number [Hz].")
-    run, rpm = parse_rotor_speed(rotor_speed_rpm, f"{source}: rotor speed")
-    data = np.asarray(data, dtype=np.float64)
-    if data.shape[0] < MIN_SAMPLES:
-        raise InputError(f"{source}: holds {data.shape[0]} samples; expected at least {MIN_SAMPLES}.")
-    si = data * np.array([UNITS[s.unit][1] for s in specs])
-    channels = tuple(
-        Channel(s.name, s.dof, s.quantity, "rad/s" if s.quantity == "angular_velocity" else "rad",
-                f"imported from column {s.column!r} in {s.unit}")
-        for s in specs
-    )
-    check_samples(Path(source), si, channels, float(sample_rate_hz))
-    if design is not None:
-        from .design import load_design
-
-        design_model = load_design(design)  # a bad design file is its own one-sentence error, before anything else
-        dofs = tuple(design_model.dof_names())
-        for c in channels:
-            if c.dof not in dofs:
-                raise InputError(f"{source}: channel {c.name!r} names DOF {c.dof!r}; expected one of the design's "
-                                 f"DOFs: {', '.join(dofs)}.")
-    op = "--rpm" if source != "signals" else "rotor_speed_rpm"
-    check_plausibility(si, channels, run, rpm, speed_factors(design), where=source, sidecar=op)
-    return Measurement(
-        name=name,
-        unit_under_test=unit_under_test,
-        arrangement="test_bench",
-        run=run,
-        motor_torque_Nm=float(motor_torque_Nm),
-        rotor_speed_rpm=rpm,
-        sample_rate_hz=float(sample_rate_hz),
-        channels=channels,
-        data=np.ascontiguousarray(si),
-        design=Path(design) if design is not None else None,
-        notes=notes,
-        provenance=dict(provenance or {}),
-    )
-
-
-def from_arrays(
-    signals: Mapping[str, Any],
-    channels: Mapping[str, str],
-    *,
-    sample_rate_hz: float,
-    motor_torque_Nm: float,
-    rotor_speed_rpm: float | str | tuple[float, float],
-    design: str | Path | None = None,
-    name: str = "run",
-    unit_under_test: str = "",
-    notes: str = "",
-) -> Measurement:
-    """A validated `Measurement` from arrays in bench units (the Python twin of `torsion-jax import`).
-
-    **Arguments:**
-    - `signals`: `{column: samples}`, 1-D arrays of equal length.
-    - `channels`: `{column: "DOF:UNIT"}` for the signals to keep, e.g. `{"motor": "rotor:rpm"}`; units `rpm`,
-      `rad/s`, `deg/s`, `rad`, `deg`. Signals not listed are ignored.
-    - `sample_rate_hz`: [Hz].
-    - `motor_torque_Nm`: mean motor torque [N m]; `rotor_speed_rpm`: the steady rotor speed [rpm], or `(start, end)`
-      of a ramp.
-    - `design`: design path or bundled name, for the sidecar and for the plausibility check through the gear ratios.
-
-    **Returns:** a `Measurement` in SI (channels named `<dof>_speed` / `<dof>_angle`); `write_measurement` writes it.
-
-    **Raises:** `InputError` for an unknown unit or DOF, a missing or non-numeric signal, unequal lengths, non-finite
-    or constant samples, or a mean speed more than 5 % off the operating point.
-    """
-    dofs = DEFAULT_DOFS
-    specs = [parse_channel_spec(f"{col}={spec}", dofs, where=f"channels[{col!r}]") for col, spec in channels.items()]
-    cols = []
-    for s in specs:
-        if s.column not in signals:
-            raise InputError(
-                f"signals: no signal {s.column!r}; expected one of: {', '.join(repr(k) for k in signals)}."
-            )
-        try:
-            x = np.asarray(signals[s.column], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InputError(f"signals[{s.column!r}]: not numeric; expected a 1-D array of numbers.") from None
-        if x.ndim != 1:
-            raise InputError(f"signals[{s.column!r}]: shape {x.shape}; expected a 1-D array.")
-        if cols and x.size != cols[0].size:
-            raise InputError(f"signals[{s.column!r}]: {x.size} samples; expected {cols[0].size} like the first signal.")
-        cols.append(x)
-    if isinstance(rotor_speed_rpm, tuple | list):
-        rotor_speed_rpm = f"{rotor_speed_rpm[0]}:{rotor_speed_rpm[1]}"
-    return build_measurement(
-        np.column_stack(cols) if cols else np.zeros((0, 0)),
-        specs,
-        sample_rate_hz=sample_rate_hz,
-        motor_torque_Nm=motor_torque_Nm,
-        rotor_speed_rpm=rotor_speed_rpm,
-        design=design,
-        name=name,
-        unit_under_test=unit_under_test,
-        notes=notes,
-        source="signals",
-    )
