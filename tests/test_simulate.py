@@ -271,8 +271,8 @@ def test_operating_points_with_other_settling_times_share_one_program(rdu1):
 
 def test_solve_program_has_no_host_callback(rdu1):
     """Output times checked on the host leave diffrax's checks of them (equinox host callbacks, which keep JAX from
-    writing the program to its persistent cache) out of the program; traced times keep them; bad times are refused
-    on the host with one sentence."""
+    writing the program to its persistent cache) out of the program, with the same numbers (the same loop saving at
+    the same times); traced times keep them; bad times are refused on the host with one sentence."""
     ctx = S.make_context(rdu1, T_IN, RPM, 0.01, settle_s=0.0, seed=1)
     y0 = S.initial_state(rdu1, T_IN, RPM)
     ts = jnp.arange(51) / 5120.0
@@ -284,6 +284,12 @@ def test_solve_program_has_no_host_callback(rdu1):
     assert "callback" not in hlo(True)
     assert "callback" in hlo(False)  # the check this test makes can fail
     assert S.check_output_times(ts) is True
+    # the program without diffrax's checks gives bitwise the numbers of the program with them
+    a = S.solve(rdu1, ctx, y0, ts, (8,), **kw)
+    b = S._solve_jit(rdu1, ctx, y0, ts, (8,), ts_checked=False, **kw)
+    assert a.ok and int(a.num_steps) == int(b.num_steps) > 0
+    np.testing.assert_array_equal(np.asarray(a.ys), np.asarray(b.ys))
+    np.testing.assert_array_equal(np.asarray(a.ts), np.asarray(b.ts))
     with pytest.raises(ValueError, match="non-decreasing"):
         S.solve(rdu1, ctx, y0, ts[::-1], (8,), **kw)
     with pytest.raises(ValueError, match="expected ts.0. ≥ 0"):
@@ -334,3 +340,24 @@ def test_batched_solve_matches_individual_solves(nonlinear):
         fl = np.sqrt(np.mean((ref - ref.mean(axis=0)) ** 2, axis=0))
         # both within their tolerance of the exact solution: far below the vibration level
         assert np.max(np.abs(np.asarray(bsol.ys[i]) - ref) / fl) < 1e-3
+
+
+def test_simulate_uses_diffrax_and_equinox_by_their_public_api():
+    """No private module or name of diffrax, equinox or JAX is imported or read by simulate.py (a private one may
+    change with any release), and no module is replaced at run time (`sys.modules`)."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(S))
+    aliases = {"diffrax", "eqx", "equinox", "jax", "jnp"}
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in ("diffrax", "equinox"):
+            found.append(f"from {node.module} import ...")
+        if isinstance(node, ast.Import):
+            found += [a.name for a in node.names if a.name.split(".")[0] in ("diffrax", "equinox", "sys")
+                      and (a.name.count(".") or a.name == "sys")]
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases:
+            if node.attr.startswith("_"):
+                found.append(f"{node.value.id}.{node.attr}")
+    assert not found, found

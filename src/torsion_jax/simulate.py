@@ -32,9 +32,7 @@ Reference: the paper's §3.1 and §4.2 (dynamic-transient simulation); diffrax (
 
 from __future__ import annotations
 
-import contextlib
 import math
-import sys
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -43,12 +41,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-try:  # diffrax's own Dopri8 coefficients and dense output, for the unrolled variant (private module: guarded)
-    from diffrax._solver.dopri8 import _dopri8_tableau as _DOPRI8_TABLEAU
-    from diffrax._solver.dopri8 import _Dopri8Interpolation
-except ImportError:  # pragma: no cover - another diffrax layout: "auto" falls back to diffrax.Dopri8
-    _DOPRI8_TABLEAU = _Dopri8Interpolation = None
 
 from .errors import InputError
 from .model import elements, excitation
@@ -334,10 +326,15 @@ class FusedDopri8(diffrax.AbstractAdaptiveSolver):
     but the stages are written out in Python instead of a stage loop, and zero tableau entries are skipped, so XLA
     fuses the stage combinations into the vector field's kernels. On CPU, for a small state, the stage loop's own
     overhead is comparable with the vector field; unrolled, a step costs about a third less. Used by `solver="auto"`.
+
+    Built from `diffrax.Dopri8`'s public class attributes: its `tableau` (a `diffrax.ButcherTableau`, the
+    coefficients of Prince and Dormand, 1981) and its `interpolation_cls` (the dense output of Bogacki and Shampine,
+    1990, built by diffrax from the `dense_info` that `step` returns: `y0`, `y1` and the 14 stage increments `k`, as
+    diffrax's Runge–Kutta solvers return it).
     """
 
     term_structure: ClassVar = diffrax.AbstractTerm
-    interpolation_cls: ClassVar = _Dopri8Interpolation
+    interpolation_cls: ClassVar = diffrax.Dopri8.interpolation_cls
 
     def order(self, terms):
         return 8
@@ -349,7 +346,7 @@ class FusedDopri8(diffrax.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        tab = _DOPRI8_TABLEAU
+        tab = diffrax.Dopri8.tableau
         h = t1 - t0
         f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state)
         fs = [f0]
@@ -369,8 +366,6 @@ class FusedDopri8(diffrax.AbstractAdaptiveSolver):
 
 
 def _make_solver(name: str):
-    if name == "auto" and _DOPRI8_TABLEAU is None:  # pragma: no cover
-        name = "dopri8"
     return {
         "auto": FusedDopri8,
         "dopri8": diffrax.Dopri8,
@@ -444,72 +439,60 @@ def check_output_times(ts) -> bool:
     return True
 
 
-class _WithoutSaveAtChecks:
-    """`equinox.internal` as diffrax's `diffeqsolve` sees it while it traces a solve whose output times were checked
-    on the host (`check_output_times`): its two checks of `SaveAt(ts=...)` (increasing, within [t0, t1]) are left out,
-    every other call goes through. Those checks are `equinox.error_if`s, host callbacks in the program on CPU, and JAX
-    does not write an executable that holds host callbacks to its persistent compilation cache: with them, every new
-    process compiled the transient solve anew (3–6 s each on RDU-1). Nothing else changes: the results are bitwise
-    equal."""
+class ForwardModeAtCheckedTimes(diffrax.AbstractAdjoint):
+    """diffrax's `ForwardMode` (a plain while loop, no checkpointing), saving at output times checked on the host.
 
-    _MESSAGES = ("saveat.ts must be increasing or decreasing.", "saveat.ts must lie between t0 and t1.")
+    `diffrax.diffeqsolve` passes the times of `SaveAt(ts=...)` through two runtime checks (increasing, within
+    [t0, t1]), `equinox.error_if`s: host callbacks in the program, and JAX does not write a program that holds host
+    callbacks to its persistent compilation cache, so every new process compiled the transient solve anew (3–6 s
+    each on RDU-1). Those checks cannot be resolved at trace time: `diffeqsolve` is jitted, so its `ts` are traced.
+    This adjoint's `loop` (`diffrax.AbstractAdjoint`'s extension point) hands `ForwardMode.loop` the same `SaveAt`
+    with its own copy of the times, `ts`, in place of the checked copy; that copy is then unused, and JAX removes
+    it, checks included, as dead code before it lowers the program. Everything else is `ForwardMode`'s: the steps,
+    the saved values and the result are bitwise those of `adjoint=diffrax.ForwardMode()`.
 
-    def __init__(self, real):
-        self._real = real
+    **Arguments:**
+    - `ts`: the output times as diffrax's loop sees them, t·d with d = 1 where t0 < t1 and −1 otherwise (as
+      `diffeqsolve` scales them) [s]; already checked (`check_output_times`).
+    """
 
-    def __getattr__(self, name):
-        return getattr(self._real, name)
+    ts: jax.Array
 
-    def error_if(self, x, pred, msg, **kw):
-        if msg in self._MESSAGES:
-            return x
-        return self._real.error_if(x, pred, msg, **kw)
-
-
-@contextlib.contextmanager
-def _saveat_checks_on_host():
-    """While diffrax traces one solve, `_WithoutSaveAtChecks` in place of its `equinox.internal` (where the installed
-    diffrax has the module layout this was written for, 0.7; otherwise nothing changes and the solve keeps its checks,
-    compiled per process). The swap is process-wide while the trace runs: a diffrax solve that another thread traces
-    at that moment also goes without those two checks of its output times."""
-    mod = sys.modules.get("diffrax._integrate")
-    real = getattr(mod, "eqxi", None)
-    if real is None or not callable(getattr(real, "error_if", None)):
-        yield
-        return
-    mod.eqxi = _WithoutSaveAtChecks(real)
-    try:
-        yield
-    finally:
-        mod.eqxi = real
+    def loop(self, *, saveat, **kwargs):
+        saveat = eqx.tree_at(lambda s: s.subs.ts, saveat, self.ts)
+        return diffrax.ForwardMode().loop(saveat=saveat, **kwargs)
 
 
 def _diffeqsolve(field, y0, args, ts, save_index, *, solver, rtol, atol, max_steps, norm=None, ts_checked=False):
     """The one diffrax call of `solve` and `solve_batch`: from t = 0 to ts[-1], the entries `save_index` of the state
-    saved at `ts`, a PID step controller (error norm `norm`, diffrax's RMS norm by default). Where `ts` was checked
-    on the host (`ts_checked`), diffrax's own checks of it are left out of the program (`_WithoutSaveAtChecks`), so
-    that the program has no host callback and JAX's persistent cache keeps it."""
+    saved at `ts`, a PID step controller (error norm `norm`, diffrax's RMS norm by default), `ForwardMode` adjoint.
+    Where `ts` was checked on the host (`ts_checked`), the loop saves at times that skip diffrax's own checks of them
+    (`ForwardModeAtCheckedTimes`), so that the program has no host callback and JAX's persistent cache keeps it."""
     idx = jnp.asarray(save_index)
     saveat = diffrax.SaveAt(ts=ts, fn=lambda t, y, args: y[idx])
     # PI(D) coefficients as recommended for high-order explicit RK in diffrax's docs: fewer rejected steps than I-only
     kw = {} if norm is None else {"norm": norm}
     controller = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4, **kw)
-    with _saveat_checks_on_host() if ts_checked else contextlib.nullcontext():
-        return diffrax.diffeqsolve(
-            diffrax.ODETerm(field),
-            _make_solver(solver),
-            t0=0.0,
-            t1=ts[-1],
-            dt0=None,
-            y0=y0,
-            args=args,
-            saveat=saveat,
-            stepsize_controller=controller,
-            max_steps=max_steps,
-            throw=False,
-            # a forward simulation: a plain while loop (no checkpointing for reverse mode); jvp/jacfwd still work
-            adjoint=diffrax.ForwardMode(),
-        )
+    t0, t1 = 0.0, ts[-1]
+    # a forward simulation: a plain while loop (no checkpointing for reverse mode); jvp/jacfwd still work
+    if ts_checked:
+        adjoint = ForwardModeAtCheckedTimes(ts=ts * jnp.where(t0 < t1, 1, -1))
+    else:
+        adjoint = diffrax.ForwardMode()
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        _make_solver(solver),
+        t0=t0,
+        t1=t1,
+        dt0=None,
+        y0=y0,
+        args=args,
+        saveat=saveat,
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+        adjoint=adjoint,
+    )
 
 
 # counts its traces (`eqx.debug.get_num_traces(_solve_traced)`), so tests can assert "compiled once"
