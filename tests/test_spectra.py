@@ -70,6 +70,38 @@ def test_default_nperseg():
         sp.default_nperseg(1000.0, 0.05)
 
 
+@pytest.mark.parametrize("n", [64, 100, 4095, 4096, 81920, 1_000_003])
+def test_resolution_segment_length(n):
+    """The fit's rule: the finest power of two that still gives 7 segments at 50 % overlap."""
+    N = sp.resolution_segment_length(n)
+    assert N & (N - 1) == 0 and sp.n_segments(n, N) >= 7 and sp.n_segments(n, 2 * N) < 7
+
+
+def test_resolution_segment_length_rejects_a_short_record():
+    with pytest.raises(ValueError, match="record too short: 63 samples; expected at least 64"):
+        sp.resolution_segment_length(63)
+
+
+@pytest.mark.parametrize("fs, n, expected", [(20480.0, 81920, 8192), (20480.0, 20480, 4096), (1000.0, 10**6, 512)])
+def test_averaging_segment_length(fs, n, expected):
+    """The diagnosis's rule: a bin within [MIN_BIN_HZ, MAX_BIN_HZ], MIN_AVERAGES segments where the record allows
+    (4 s at 20480 Hz: 2.5 Hz bins, 19 segments), else a bin of MAX_BIN_HZ with 7 or more (1 s: 9 segments), and no
+    finer bin than MIN_BIN_HZ however long the record (1000 s at 1 kHz: 1.95 Hz, not 0.015 Hz)."""
+    N = sp.averaging_segment_length(fs, n)
+    assert N == expected
+    assert sp.MIN_BIN_HZ <= fs / N <= sp.MAX_BIN_HZ
+    assert sp.n_segments(n, N) >= (sp.MIN_AVERAGES if n >= 81920 else 7)
+
+
+def test_campbell_and_order_segments():
+    # 4 s at 4096 Hz: 512 samples give 63 slices, 1024 only 31 (< CAMPBELL_MIN_SLICES = 32)
+    assert sp.campbell_segment_length(16384) == 512
+    assert sp.n_segments(16384, 512) >= sp.CAMPBELL_MIN_SLICES > sp.n_segments(16384, 1024)
+    assert sp.campbell_segment_length(100) == sp.MIN_NPERSEG
+    # 100 revolutions: segments of 16 revolutions average 11.5, of 32 only 5.25 (< 8)
+    assert sp.order_segment_revolutions(100.0) == 16 and sp.order_segment_revolutions(3.0) == 1
+
+
 # --- peaks ------------------------------------------------------------------------------------------------------------
 
 
@@ -265,4 +297,5 @@ def test_designation_by_peak_kind(rdu1):
     assert "mode 2" not in names  # ζ = 0.6: amplification 1/(2ζ√(1−ζ²)) = 1.04 < √2, no visible peak
     assert "mode 3" in names and not any("mode 3" in n and "sideband" in n for n in names)  # ζ = 0.2 > 0.1
     assert "sideband mesh1 x1 + mode 1" in names and not any("x2 + mode 1" in n for n in names)
-    assert sp._resonates(0.3) and not sp._resonates(0.5) and not sp._resonates(0.75)
+    resonates = sp.designations._resonates
+    assert resonates(0.3) and not resonates(0.5) and not resonates(0.75)
