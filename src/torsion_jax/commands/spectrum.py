@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..spectra import (
+    TWIN_SEED,
     TWO_PI,
     campbell,
     default_nperseg,
@@ -30,9 +31,9 @@ def run_spectrum(args) -> str:
 
     Reads and validates every measurement first, then per run and channel: the Welch PSD (`default_nperseg`), the
     peaks with designations, and — when a design is known (`--design`, else the sidecars' `design`) — the simulated
-    twin of the run (`simulate.simulate_like`; a frequency-domain PSD of the linear model if no simulator is
-    installed), its peaks, and the Table 7 comparison. Writes `DIR/spectrum.json` and PNGs atomically; returns the
-    printed Table 7.
+    twin of the run (`spectra.simulate_side`: `simulate.simulate_like`, seed `TWIN_SEED`), its peaks, and the Table 7
+    comparison (steady runs). Writes `DIR/spectrum.json`, `DIR/psd.csv` (+ `psd.parquet`) and PNGs atomically;
+    returns the printed Table 7.
     """
     from ..outputs import atomic_dir, to_json
 
@@ -44,7 +45,7 @@ def run_spectrum(args) -> str:
     from ..progress import Progress
 
     bar = Progress("spectrum", total=len(meas_list), unit="run")
-    modes_hz = zeta = None
+    modes_hz = None
     if model is not None:
         from ..modal import damped_modes, frequencies_hz
 
@@ -54,16 +55,14 @@ def run_spectrum(args) -> str:
         df = fs / nper
         rpm, spread, src = speed_stats(m, model, nper)
         lines = sim_lines = None
-        if model is not None:
+        # a ramp's PSD smears every order line: its peaks get no designations (those are in its Campbell data)
+        if model is not None and m.run != "ramp":
             from ..model.drive_unit import load_damping
 
             b = float(load_damping(model, m.motor_torque_Nm, rpm * TWO_PI / 60.0))
             _, zeta = damped_modes(model, b)
-            if m.run == "ramp":
-                lines = None  # a ramp's PSD smears every order line; designations are meaningful in its Campbell data
-            else:
-                lines = model_lines(model, rpm, df, modes_hz=modes_hz, damping_ratios=zeta, speed_spread_rel=2 * spread)
-                sim_lines = model_lines(model, m.mean_rotor_speed_rpm, df, modes_hz=modes_hz, damping_ratios=zeta)
+            lines = model_lines(model, rpm, df, modes_hz=modes_hz, damping_ratios=zeta, speed_spread_rel=2 * spread)
+            sim_lines = model_lines(model, m.mean_rotor_speed_rpm, df, modes_hz=modes_hz, damping_ratios=zeta)
         chans = spectrum_of(m, nper, lines)
         run = dict(
             measurement=m.name,
@@ -79,11 +78,12 @@ def run_spectrum(args) -> str:
             sim = simulate_side(model, m, sim_duration)
             snper = min(nper, default_nperseg(sim.sample_rate_hz, sim.duration_s, where="simulated run"))
             sim_chans = spectrum_of(sim, snper, sim_lines)
-            run["simulated"] = dict(source="simulate.simulate_like", seed=0, duration_s=sim.duration_s, nperseg=snper)
-            if sim_chans is not None:
-                run["simulated"]["channels"] = [dict(name=c.name, peaks=peaks_json(c)) for c in sim_chans]
-                if m.run != "ramp":
-                    _add_table7(t7, m, chans, sim_chans, rpm)
+            run["simulated"] = dict(
+                source="simulate.simulate_like", seed=TWIN_SEED, duration_s=sim.duration_s, nperseg=snper
+            )
+            run["simulated"]["channels"] = [dict(name=c.name, peaks=peaks_json(c)) for c in sim_chans]
+            if m.run != "ramp":
+                _add_table7(t7, m, chans, sim_chans, rpm)
         figures.append((m, chans, sim_chans, sim))
         runs.append(run)
         bar.update(measurement=m.name)
