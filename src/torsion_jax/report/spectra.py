@@ -1,6 +1,7 @@
 """PNG figures of the spectrum command: PSD overlays, Campbell diagrams, order spectra (matplotlib, Agg).
 
-Imported lazily by `commands.spectrum.run_spectrum`; nothing else in the library imports matplotlib.
+Imported lazily by `commands.spectrum.run_spectrum`; matplotlib itself is imported only when a figure is drawn.
+The data they draw are `spectra.ChannelSpectrum` (`spectra/record.py`) and `spectra.Campbell` (`spectra/orders.py`).
 """
 
 from __future__ import annotations
