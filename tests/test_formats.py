@@ -92,7 +92,7 @@ def test_modes_json_follows_the_schema(capsys):
 def test_docs_cite_nothing_outside_the_repository():
     files = subprocess.run(["git", "ls-files", "README.md", "docs", "src/torsion_jax/measurement",
                             "src/torsion_jax/importer.py", "src/torsion_jax/cli.py", "src/torsion_jax/design.py",
-                            "src/torsion_jax/outputs.py", "src/torsion_jax/spectra.py"],
+                            "src/torsion_jax/outputs.py", "src/torsion_jax/spectra"],
                            cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
     bad = []
     for f in files:
