@@ -67,6 +67,12 @@ class AbstractDriveModel(eqx.Module):
     def mass_is_diagonal(self) -> bool:
         """Whether M is diagonal (static): the transient then divides by its diagonal."""
 
+    @abc.abstractmethod
+    def is_8dof_chain(self) -> bool:
+        """Whether (M, C) are the 8-DOF chain's (static): M = diag(inertia), C = Gᵀ diag(stiffness) G with G built
+        from the radii (model/drive_unit.py), so batched analyses may assemble them from the `inertia`, `radius` and
+        `stiffness` sections alone (batched.py, the sweeps' "8dof" path)."""
+
     # -- kinematics and statics -------------------------------------------------------------------------------------
     @abc.abstractmethod
     def rigid_mode(self):

@@ -223,6 +223,9 @@ class DriveUnit(AbstractDriveModel):
     def mass_is_diagonal(self) -> bool:
         return True
 
+    def is_8dof_chain(self) -> bool:
+        return True
+
     def operator_bandwidth(self) -> int:
         """1: M is diagonal and every element of the chain couples two neighbouring coordinates."""
         return max(abs(a - b) for a, b, _, _ in ELEMENT_TOPOLOGY)

@@ -623,6 +623,9 @@ class ExtendedDriveUnit(AbstractDriveModel):
     def mass_is_diagonal(self) -> bool:
         return self.structure is None
 
+    def is_8dof_chain(self) -> bool:
+        return False  # its reduced coordinates are its own (lateral DOFs, bodies, rigid elements), even with none
+
     def with_drive(self, drive) -> ExtendedDriveUnit:
         return eqx.tree_at(lambda m: m.drive, self, drive)
 
