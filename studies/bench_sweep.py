@@ -5,7 +5,7 @@ Work per design: the 7 elastic eigenfrequencies, the full normalised sensitivity
 (`min_margin_pct` and per-mode margins). Designs: the RDU-1 design with all 15 inertias and stiffnesses drawn
 uniformly within ±25 % (`torsion_jax.sweep.sample_designs`, method random).
 
-- batched: `torsion_jax.sweep.DesignEvaluator` (jit + vmap, `batched.batched_modes` for the 8-DOF chain), chunks
+- batched: `torsion_jax.sweep.DesignEvaluator` (jit + vmap, `batched.batched_modes_soa_fs` for the 8-DOF chain), chunks
   of `--chunk` designs, results copied back to host memory, over all `--designs` designs;
 - SciPy loop: per design `scipy.linalg.eigh(C, M)`, closed-form sensitivities, NumPy margins, over `--subset`
   designs, extrapolated per design;
@@ -17,7 +17,7 @@ uniformly within ±25 % (`torsion_jax.sweep.sample_designs`, method random).
 Prints throughput [designs/s] of each, the agreement of the results, peak resident memory, and last `ratio: N` = batched
 throughput / SciPy-loop throughput.
 
-    python studies/bench_sweep.py [--designs 100000] [--subset 2000] [--chunk 8192]
+    python studies/bench_sweep.py [--designs 100000] [--subset 2000] [--chunk 2048] [--repeats 3]
 """
 
 from __future__ import annotations

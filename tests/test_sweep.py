@@ -172,7 +172,7 @@ def test_resume_skips_finished_chunks(tmp_path, rdu1, ranges, swept, monkeypatch
         calls["n"] += 1
         return real(*a, **k)
 
-    monkeypatch.setattr(sw, "evaluate_sharded", failing)
+    monkeypatch.setattr(sw.run, "evaluate_sharded", failing)  # where `sweep` looks it up
     with pytest.raises(KeyboardInterrupt):
         sw.sweep(rdu1, ranges, 96, method="lhs", seed=3, rpm=RPM, chunk=20, out=out)
     assert not (out / "sweep.parquet").exists()
@@ -183,7 +183,7 @@ def test_resume_skips_finished_chunks(tmp_path, rdu1, ranges, swept, monkeypatch
         counting["n"] += 1
         return real(*a, **k)
 
-    monkeypatch.setattr(sw, "evaluate_sharded", counted)
+    monkeypatch.setattr(sw.run, "evaluate_sharded", counted)
     path, summary = sw.sweep(rdu1, ranges, 96, method="lhs", seed=3, rpm=RPM, chunk=20, out=out)
     assert counting["n"] == 5 - 2 and summary["resumed_chunks"] == 2
     df = sw.read_table(path)
@@ -391,7 +391,8 @@ def test_margins_property_against_loop_and_crossings(f, orders, lo_rpm, span):
     lo, hi = lo_rpm / 60.0, hi_rpm / 60.0
     fa = np.array([f])
     _, mode, nearest, mn, nc = (np.asarray(x) for x in sw.resonance_margins(fa, orders, lo, hi))
-    mode2, nearest2, mn2, nc2, crit2 = (np.asarray(x) for x in sw._margins_soa(fa.T, np.array(orders), lo, hi))
+    lines = sw.order_lines_hz(np.array(orders), lo, hi)
+    mode2, nearest2, mn2, nc2, crit2 = (np.asarray(x) for x in sw.margins_soa(fa.T, *lines))
     ords = [type("O", (), {"order": o})() for o in orders]
     best, per_mode = _margin_loop(f, ords, (lo_rpm, hi_rpm))
     np.testing.assert_allclose(mode[0], per_mode, rtol=1e-12, atol=1e-12)
@@ -406,11 +407,54 @@ def test_margins_property_against_loop_and_crossings(f, orders, lo_rpm, span):
     assert (mn[0] == 0.0) == (n_cross > 0)
 
 
-def test_compiled_once_per_configuration(rdu1, ranges):
-    """All chunks (the last one padded) and a second sweep over other ranges reuse one compiled function."""
-    cfg = sw.SweepConfig(tuple(r.name for r in ranges), (1000.0, 2000.0))
-    sw.sweep(rdu1, ranges, 50, method="random", seed=9, rpm=(1000.0, 2000.0), chunk=16)
+def test_compiled_once_per_structure(rdu1, ranges):
+    """All chunks (the last one padded), a second sweep over other ranges, another speed range and a design with
+    other values (same structure) reuse one compiled program: the model's numbers are its arguments."""
+    from torsion_jax.sweep import evaluate
+
+    cache_size = evaluate._compiled._cache_size
+    names = tuple(r.name for r in ranges)
+    sw.sweep(rdu1, ranges, 50, method="random", seed=9, rpm=(1000.0, 2000.0), chunk=16, sensitivities=False)
+    compiled = cache_size()
     other = [sw.ParamRange(r.name, r.lo, 0.5 * (r.lo + r.hi), r.log) for r in ranges]
-    sw.sweep(rdu1, other, 40, method="lhs", seed=1, rpm=(1000.0, 2000.0), chunk=16)
-    ev = sw.get_evaluator(rdu1, cfg)
-    assert ev._fn._cache_size() == 1
+    sw.sweep(rdu1, other, 40, method="lhs", seed=1, rpm=(800.0, 2600.0), chunk=16, sensitivities=False)
+    changed = tj.set_params(rdu1, {"stiffness.chain": 1.3 * float(tj.get_param(rdu1, "stiffness.chain")),
+                                   "inertia.sprocket": 0.7 * float(tj.get_param(rdu1, "inertia.sprocket"))})
+    assert cache_size() == compiled
+    sw.sweep(changed, ranges, 16, method="random", seed=9, rpm=(1000.0, 2000.0), chunk=16, sensitivities=False)
+    assert cache_size() == compiled
+    # the shared program computes each design's own numbers (unsharded input: one more entry, for its placement)
+    vals = sw.sample_designs(ranges, 16, "random", seed=9)
+    cfg = sw.SweepConfig(names, (1000.0, 2000.0), sensitivities=False)
+    f_nominal = sw.get_evaluator(rdu1, cfg)(vals)["f1_hz"]
+    f_changed = sw.get_evaluator(changed, cfg)(vals)["f1_hz"]
+    assert cache_size() <= compiled + 1
+    assert not np.array_equal(f_nominal, f_changed)
+    mdl = tj.set_params(changed, {n: vals[3, j] for j, n in enumerate(names)})
+    assert f_changed[3] == pytest.approx(float(tj.frequencies_hz(mdl)[0]), rel=1e-10)
+
+
+def test_path_selects_the_formulation_and_fast_is_deprecated(rdu1, ranges, swept):
+    """`path="8dof-eigh"` (the dense eigh reference) gives the batched path's numbers; the deprecated `fast=False`
+    selects it with a warning; an unknown path or an 8-DOF path on the eMBD model is refused."""
+    table, _ = swept
+    names = tuple(r.name for r in ranges)
+    vals = np.stack([table[n][:24] for n in names], axis=1)
+    ref = sw.DesignEvaluator(rdu1, sw.SweepConfig(names, RPM, path="8dof-eigh"))
+    assert ref.formulation == "8dof-eigh"
+    got = ref(vals)
+    for k in ["min_margin_pct"] + [f"f{i}_hz" for i in range(1, 8)] + [f"mode{i}_hz" for i in range(1, 8)]:
+        np.testing.assert_allclose(got[k], table[k][:24], rtol=1e-10, atol=1e-10, err_msg=k)
+    with pytest.warns(DeprecationWarning, match="fast"):
+        cfg = sw.SweepConfig(names, RPM, fast=False)
+    dep = sw.DesignEvaluator(rdu1, cfg)
+    assert dep.formulation == "8dof-eigh"
+    np.testing.assert_array_equal(dep(vals)["f3_hz"], got["f3_hz"])
+    assert sw.DesignEvaluator(rdu1, sw.SweepConfig(names, RPM)).formulation == "8dof"
+    with pytest.raises(ValueError, match="expected one of"):
+        sw.SweepConfig(names, RPM, path="fast")
+    embd = pytest.importorskip("torsion_jax.model.embd")
+    x = embd.build_extended(rdu1)
+    assert sw.DesignEvaluator(x, sw.SweepConfig(("stiffness.mesh1",), RPM, track=False)).formulation == "generic"
+    with pytest.raises(ValueError, match="8-DOF chain"):
+        sw.DesignEvaluator(x, sw.SweepConfig(("stiffness.mesh1",), RPM, path="8dof"))

@@ -1,6 +1,6 @@
 """Plots of sweeps, sensitivities and tolerance studies (matplotlib, Agg backend; imported lazily by the callers).
 
-Every function writes one PNG and returns its path; none of them computes physics — they draw what `sweep.py`,
+Every function writes one PNG and returns its path; none of them computes physics — they draw what `sweep/`,
 `tolerance.py` and `modal.py` computed.
 """
 
