@@ -160,6 +160,19 @@ def test_sharded_equals_single_device(tmp_path, ranges, swept):
         np.testing.assert_allclose(got[k], table[k], rtol=1e-12, atol=1e-12, err_msg=k)
 
 
+def test_replicated_inputs_give_the_same_numbers(rdu1, ranges, swept):
+    """The multi-host input path (the nominal model as global arrays replicated on the mesh) changes no number."""
+    table, _ = swept
+    names = tuple(r.name for r in ranges)
+    vals = np.stack([table[n][:8] for n in names], axis=1)
+    ev = sw.get_evaluator(rdu1, sw.SweepConfig(names, RPM))
+    mesh = sw.design_mesh()
+    here = ev.raw(vals)
+    there = ev.raw(vals, sw.devices.replicate_on_mesh(ev.inputs, mesh))
+    for k in here:
+        np.testing.assert_array_equal(np.asarray(there[k]), np.asarray(here[k]), err_msg=k)
+
+
 def test_resume_skips_finished_chunks(tmp_path, rdu1, ranges, swept, monkeypatch):
     table, _ = swept
     out = tmp_path / "run"

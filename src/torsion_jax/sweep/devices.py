@@ -65,7 +65,7 @@ def _place(values: np.ndarray, mesh):
     return jax.make_array_from_callback(values.shape, sharding, lambda idx: values[idx])
 
 
-def _replicate(tree, mesh):
+def replicate_on_mesh(tree, mesh):
     """Every array of `tree` as a global array replicated on the mesh (multi-host: each process holds the same
     nominal model and contributes its addressable copies)."""
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
@@ -97,7 +97,7 @@ def evaluate_sharded(evaluator: DesignEvaluator, values: np.ndarray, mesh=None, 
     target = -(-target // nd) * nd
     padded = values if target == B else np.concatenate([values, np.repeat(values[-1:], target - B, axis=0)])
     # one process: the nominal model's arrays go to the mesh with the call; several: as global replicated arrays
-    inputs = None if jax.process_count() == 1 else _replicate(evaluator.inputs, mesh)
+    inputs = None if jax.process_count() == 1 else replicate_on_mesh(evaluator.inputs, mesh)
     raw = _gather(evaluator.raw(_place(np.ascontiguousarray(padded), mesh), inputs))
     raw = {k: np.asarray(v)[..., :B] for k, v in raw.items()}
     return evaluator.table(values, raw)

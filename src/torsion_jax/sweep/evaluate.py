@@ -11,9 +11,9 @@ One program evaluates a batch: `jax.vmap` over the designs (or the batched 8-DOF
 model, its reference mode shapes and the order lines are *arguments* of that program, not constants baked into it:
 they are split once into their arrays (traced) and the rest (static: the pytree structure with the model's name and
 topology), so one compilation serves every design of the same structure and every `SweepConfig` with the same
-outputs and parameter names, whatever the values and the speed range. The split is done once per evaluator, not per
-call as `eqx.filter_jit` would: hashing and comparing the model's static part on every call cost ~0.2 ms, 5 % of a
-2048-design chunk; the flat form costs a tree-structure hash.
+outputs and parameter names, whatever the values and the speed range. The split is done once per evaluator, not on
+every call as `eqx.filter_jit` does: hashing and comparing the model's static part per call would cost a few percent
+of a chunk's evaluation, the flat form's static part costs one tree-structure hash.
 """
 
 from __future__ import annotations
@@ -277,7 +277,7 @@ class _ArrayLeaf:
 _ARRAY = _ArrayLeaf()
 
 
-def split_inputs(inputs: EvaluatorInputs) -> tuple[tuple, tuple]:
+def _split_inputs(inputs: EvaluatorInputs) -> tuple[tuple, tuple]:
     """`(structure, arrays)`: the static part of `inputs` as (tree structure, its leaves with each array replaced by
     a marker) and the array leaves, in order (as `eqx.partition(inputs, eqx.is_array)`, flattened)."""
     leaves, treedef = jax.tree_util.tree_flatten(inputs)
@@ -293,7 +293,7 @@ def _join_inputs(structure: tuple, arrays: tuple) -> EvaluatorInputs:
 
 def _evaluate(plan: _Plan, structure: tuple, arrays: tuple, values):
     """values (B, P) → dict of arrays with the design axis last (`DesignEvaluator.raw`); `structure`, `arrays` the
-    two parts of the `EvaluatorInputs` (`split_inputs`)."""
+    two parts of the `EvaluatorInputs` (`_split_inputs`)."""
     inputs = _join_inputs(structure, arrays)
     values_t = values.T
     if plan.formulation == "generic":
@@ -347,7 +347,7 @@ class DesignEvaluator:
         # numpy leaves become device arrays once here, not in every call
         inputs = EvaluatorInputs(model, y_ref, jnp.asarray(lo), jnp.asarray(hi))
         self.inputs = jax.tree_util.tree_map(lambda x: jnp.asarray(x) if isinstance(x, np.ndarray) else x, inputs)
-        self._structure, self._arrays = split_inputs(self.inputs)
+        self._structure, self._arrays = _split_inputs(self.inputs)
         self._plan = _Plan(tuple(config.names), self.formulation, self.sens_names, config.sensitivities,
                            config.track, tuple(config.operating_points))
 
@@ -377,7 +377,7 @@ class DesignEvaluator:
         `nearest` (m, B), `min_margin`, `n_cross`, `critical_mode` (B,), `tracked_hz`, `tracked_mac` (m, B),
         `response_db` (n_op, 2, B). `inputs`: `self.inputs` placed elsewhere (replicated on a multi-host mesh by
         `evaluate_sharded`), default `self.inputs`."""
-        arrays = self._arrays if inputs is None else split_inputs(inputs)[1]
+        arrays = self._arrays if inputs is None else _split_inputs(inputs)[1]
         return _compiled(self._plan, self._structure, arrays, values)
 
     def table(self, values: np.ndarray, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
