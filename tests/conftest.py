@@ -80,9 +80,9 @@ def _release_compiled_programs():
     yield
     import gc
 
-    fit = sys.modules.get("torsion_jax.fit")  # (not imported here: a module that never fitted must not load it)
-    if fit is not None:
-        fit.release_programs()  # the fit keeps its compiled programs per objective; jax.clear_caches does not see them
+    problem = sys.modules.get("torsion_jax.problem")  # (not imported here: a module that never fitted must not load it)
+    if problem is not None:
+        problem.release_programs()  # the fit's and the problem's programs; jax.clear_caches does not see them
     jax.clear_caches()
     gc.collect()
 

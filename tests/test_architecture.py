@@ -17,6 +17,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("measurement", "importer"),
     ("modal", "batched", "freqresp", "simulate", "labelled"),
     ("spectra", "tables"),
+    ("problem", "problem.options", "problem.runs", "problem.programs", "problem.spectrum"),
     ("fit", "synthetic", "sweep", "tolerance", "ladder"),
     ("diagnosis", "diagnosis.parameters", "diagnosis.likelihood", "diagnosis.candidates", "diagnosis.campaign",
      "diagnosis.simulated", "diagnosis.search", "diagnosis.discrepancies", "diagnosis.core", "diagnose"),

@@ -38,7 +38,7 @@ directions the data determine, until the Gauss–Newton model predicts less than
 **Compiled programs.** A fit compiles three programs of its objective: the loss with its gradient, (x, w) ↦ (L, ∇L)
 with the robust-start terms at weight w (the adam phase, w annealed to 0), the L-BFGS loop, and the residuals with
 their Jacobian (the misfits before and after, and the uncertainty). They take the fit's numbers as arguments — the
-model's arrays, each run's measured PSD, floors, Welch bias, operating point and evaluation plan (`_RunData`), the
+model's arrays, each run's measured PSD, floors, Welch bias, operating point and evaluation plan (`RunArrays`), the
 prior's mean — and are kept by the structure of the model and runs (`_structure`: the design's form, the channels,
 the band's bins, the array shapes; `_program`). A second fit of the same structure — another unit on the same bench,
 another start model, or the same campaign again — compiles nothing in the process, and across processes JAX's
@@ -77,231 +77,17 @@ from . import freqresp as fr
 from . import measurement_chain as mc
 from . import stats
 from .errors import InputError
-from .spectra import welch_numpy, window_statistics
-from .model.drive_unit import dof_names, get_param, param_names, set_params
+from .model.drive_unit import dof_names, get_param, param_names, set_params  # noqa: F401
+from .problem import (  # noqa: F401 (re-exported: `torsion_jax.fit.prepare_runs`, `fit.RunSpectra`, …)
+    AOT, PROGRAMS, PROGRAMS_KEPT, RELEASED_WITH, Campaign, FitOptions, RunArrays, RunSpectra, array_shapes, as_runs,
+    bind_run, chain_arrays, default_nperseg, expected_psd, fit_measurement_chain, log_residuals, misfit_db,
+    misfit_from_residuals, model_psd, prepare_runs, program, release_programs, runs_program, structure, whittle,
+)
 
-TWO_PI = 2.0 * math.pi
+_misfit_from_residuals = misfit_from_residuals  # the name studies/bench_fit.py uses
+_PROGRAMS = PROGRAMS  # the name tests/test_fit_calibration.py uses
+
 DEFAULT_PARAMS = ("stiffness.*", "damping.*")
-
-
-# --- options ---------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FitOptions:
-    """Options of `fit` (defaults are generic choices, stated; none is tuned to a data set).
-
-    **Arguments:**
-    - `loss`: `"log"` (mean squared log-PSD residual) or `"whittle"`.
-    - `bands`: frequency bands [(lo, hi), …] [Hz]; default one band from 2 bins up to 0.45 fs (with the measurement
-      chain: the sensor floor and the noise edge are seen beyond the noise bandwidth), else up to min(noise
-      bandwidth, 0.45 fs).
-    - `measurement_chain`: fit the nuisance parameters of the measurement with the unit (a white sensor floor per run
-      and channel, the motor-noise level and the shape of its upper edge; `measurement_chain` module). On by default:
-      without it a sensor floor is explained by the unit's parameters.
-    - `floor_db`: numerical floor P_f of the log loss, dB below the channel's median PSD over the band (default 40
-      without the measurement chain); with the measurement chain P_f sits 20 dB below each channel's estimated sensor
-      floor (a bias below 0.05 dB) and `floor_db` is not used.
-    - `nperseg`: Welch segment length; default the largest power of two ≤ n/4 (≥ 7 averages at 50 % overlap).
-    - `include_tones`: model the known order lines.
-    - `prior_tolerance`: relative 1-σ tolerance of a prior toward the initial values (None: no prior).
-    - `n_starts`: initial guesses of the adam phase; `start_spread`: their log-normal spread [-].
-    - `adam_steps`, `adam_lr`, `clip_norm`: the first-order phase; `peak_weight`, `wasserstein_weight`: its extra
-      terms (annealed to zero over the phase).
-    - `lbfgs_steps`, `ftol`, `gtol`: L-BFGS phase and its convergence criteria: the loss changes by less than `ftol`
-      nats of log-likelihood (n_eff/(2ψ₁(K)) per unit of the mean squared log residual) over 3 consecutive steps —
-      0.01 nats is far below anything the data can tell apart (a parameter's 1-σ step is 0.5 nats) — or the
-      gradient's infinity norm falls below `gtol`.
-    - `rel_se_max`, `corr_max`: identifiability thresholds.
-    - `peak_prominence_db`: prominence of a picked peak.
-    - `progress`: tqdm progress bar on stderr; `seed`: seed of the start perturbations.
-    """
-
-    loss: str = "log"
-    bands: tuple[tuple[float, float], ...] | None = None
-    measurement_chain: bool = True
-    floor_db: float = 40.0
-    nperseg: int | None = None
-    include_tones: bool = True
-    prior_tolerance: float | None = None
-    n_starts: int = 4
-    start_spread: float = 0.1
-    adam_steps: int = 40
-    adam_lr: float = 0.02
-    clip_norm: float = 1.0
-    peak_weight: float = 1.0
-    wasserstein_weight: float = 0.0
-    lbfgs_steps: int = 150
-    ftol: float = 0.01
-    gtol: float = 1e-6
-    rel_se_max: float = 0.2
-    corr_max: float = 0.95
-    peak_prominence_db: float = 6.0
-    progress: bool = True
-    seed: int = 0
-
-
-# --- measured spectra ------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RunSpectra:
-    """One steady run prepared for the loss: measured Welch PSD on the band bins and the model evaluation plan.
-
-    **Fields:** `name`; `motor_torque_Nm`, `rotor_speed_rpm`; `channels`, `dofs`, `quantities` (static);
-    `freqs_hz` (n_b,); `psd` (n_b, n_ch) measured; `floor` (n_ch,); `plan` (`freqresp.PsdPlan`); `df_hz`;
-    `n_segments` K and `k_eff` (effective averages, Welch 1967 for Hann at 50 % overlap); `full_f`, `full_psd` the
-    whole measured spectrum (plots); `sensor_floor0` (n_ch,) the start value of the sensor floors (lowest running
-    median of the band, `measurement_chain.estimate_floor`).
-    """
-
-    name: str
-    motor_torque_Nm: float
-    rotor_speed_rpm: float
-    channels: tuple[str, ...]
-    dofs: tuple[str, ...]
-    quantities: tuple[str, ...]
-    freqs_hz: np.ndarray
-    psd: np.ndarray
-    floor: np.ndarray
-    plan: Any
-    df_hz: float
-    n_segments: int
-    k_eff: float
-    full_f: np.ndarray = field(repr=False, default=None)
-    full_psd: np.ndarray = field(repr=False, default=None)
-    sensor_floor0: np.ndarray | None = None
-
-
-def default_nperseg(n_samples: int) -> int:
-    """Largest power of two ≤ n/4: at least 7 Hann segments at 50 % overlap (bin fs/nperseg)."""
-    if n_samples < 64:
-        raise ValueError("record too short")
-    return 1 << int(math.floor(math.log2(n_samples / 4.0)))
-
-
-def _band_mask(f: np.ndarray, bands) -> np.ndarray:
-    mask = np.zeros(f.shape, bool)
-    for lo, hi in bands:
-        mask |= (f >= lo) & (f <= hi)
-    return mask
-
-
-def _narrow_mode_region(model, runs_op, df_hz: float) -> tuple[float, int]:
-    """Frequency below which resonances are narrower than 4 bins (half-power half-width ζf < 4 df) and the oversampling
-    that resolves the narrowest of them with spacing ≤ ζf/2 (so a halved damping is still resolved). From the initial
-    model's tangent modes at each operating point (modal damping estimate vᵀDv/2ω)."""
-    f_fine, hw_min = 0.0, math.inf
-    for T, rpm in runs_op:
-        M, C, D = fr.linearized(model, T, rpm)
-        fhz, V = fr.tangent_modes(model, T)
-        w = np.asarray(fhz) * TWO_PI
-        V = np.asarray(V)
-        zeta = np.einsum("im,ij,jm->m", V, np.asarray(D), V) / (2.0 * w)
-        hw = zeta * np.asarray(fhz)
-        narrow = hw < 4.0 * df_hz
-        if narrow.any():
-            f_fine = max(f_fine, 1.6 * float(np.asarray(fhz)[narrow].max()) + 6.0 * df_hz)
-            hw_min = min(hw_min, float(hw[narrow].min()))
-    if f_fine == 0.0:
-        return 0.0, 1
-    over = int(np.clip(math.ceil(2.0 * df_hz / max(hw_min, 1e-9)), 4, 64))
-    return f_fine, over
-
-
-def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> tuple[list[RunSpectra], list[str]]:
-    """Measured spectra of the steady runs and their model evaluation plans.
-
-    **Returns:** `(runs, skipped)`: the prepared steady runs and, for each run left out, a sentence saying why
-    (ramp runs: their speed, hence the order lines and the load damping, change over the record).
-
-    **Raises:** `InputError` when no steady run is left, a channel names a DOF the model lacks, or a record is too
-    short for the band.
-    """
-    steady, skipped = _steady_runs(model, measurements)
-    return [_prepare_run(model, meas, options) for meas in steady], skipped
-
-
-def _steady_runs(model, measurements) -> tuple[list, list[str]]:
-    """The steady runs, their channels checked against the model; a sentence for each run left out."""
-    skipped, steady = [], []
-    names = tuple(dof_names(model))
-    for meas in measurements:
-        where = meas.path or meas.name
-        if meas.run != "steady":
-            skipped.append(f"{where}: run '{meas.run}' skipped: the fit uses steady runs (constant operating point).")
-            continue
-        for ch in meas.channels:
-            if ch.dof not in names:
-                raise InputError(f"{where}: channel '{ch.name}' has dof {ch.dof!r}; expected one of {', '.join(names)}.")
-            if ch.quantity not in fr.QUANTITIES:
-                raise InputError(
-                    f"{where}: channel '{ch.name}' has quantity {ch.quantity!r}; expected one of {', '.join(fr.QUANTITIES)}."
-                )
-        steady.append(meas)
-    if not steady:
-        first = measurements[0].path if measurements else "<no measurement>"
-        raise InputError(f"{first}: no steady run among the measurements; expected at least one run = 'steady'.")
-    return steady, skipped
-
-
-def _prepare_run(model, meas, options: FitOptions) -> RunSpectra:
-    """One steady run's Welch spectra in the band, its floors and its model evaluation plan."""
-    fs = float(meas.sample_rate_hz)
-    n = meas.n_samples
-    where = meas.path or meas.name
-    chs = ", ".join(c.name for c in meas.channels)
-    if n < 64:
-        raise InputError(
-            f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least 64 for a Welch estimate."
-        )
-    nperseg = options.nperseg or default_nperseg(n)
-    if nperseg > n:
-        raise InputError(
-            f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least the Welch segment "
-            f"length nperseg = {nperseg}."
-        )
-    df = fs / nperseg
-    f, P = welch_numpy(meas.data.T, fs, nperseg)
-    P = P.T
-    top = 0.45 * fs if options.measurement_chain else min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)
-    bands = options.bands or ((2.0 * df, top),)
-    mask = _band_mask(f, bands) & (f > 0)
-    if mask.sum() < 8:
-        raise InputError(
-            f"{meas.path or meas.name}: the bands {list(bands)} hold {int(mask.sum())} bins at df = {df:.3g} Hz; "
-            "expected at least 8 (a longer record or wider bands)."
-        )
-    k_eff, _, K = window_statistics(nperseg, n)
-    Pb = P[mask]
-    floor0 = None
-    if options.measurement_chain:
-        floor0 = mc.estimate_floor(Pb, k_eff)
-        mc.check_informative(str(where), meas.name, [c.name for c in meas.channels],
-                             [c.quantity for c in meas.channels], P=Pb, floor=floor0, f=f[mask])
-        floor = floor0 * 1e-2
-    else:
-        floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
-    f_fine, over = _narrow_mode_region(model, [(float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm))], df)
-    plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
-    return RunSpectra(
-        name=meas.name,
-        motor_torque_Nm=float(meas.motor_torque_Nm),
-        rotor_speed_rpm=float(meas.mean_rotor_speed_rpm),
-        channels=tuple(c.name for c in meas.channels),
-        dofs=tuple(c.dof for c in meas.channels),
-        quantities=tuple(c.quantity for c in meas.channels),
-        freqs_hz=f[mask],
-        psd=Pb,
-        floor=floor,
-        plan=plan,
-        df_hz=df,
-        n_segments=K,
-        k_eff=k_eff,
-        full_f=f,
-        full_psd=P,
-        sensor_floor0=floor0,
-    )
 
 
 # --- parameters ----------------------------------------------------------------------------------------------------
@@ -364,210 +150,14 @@ def model_with(model, names, theta):
     return set_params(model, {n: jnp.exp(theta[i]) for i, n in enumerate(names)})
 
 
-# --- the programs' data -----------------------------------------------------------------------------------------------
-
-
-class _RunData(eqx.Module):
-    """The numbers of one prepared run that the fit's compiled programs take as arguments: the measured PSD, the
-    floors, the Welch log bias β_K, the operating point and the plan's nodes and weights. What stays out of it (the
-    channels, DOFs and quantities, the band's bins, the plan's line shape and record length) shapes the program and
-    is part of its key (`_structure`)."""
-
-    psd: jax.Array
-    floor: jax.Array
-    log_bias: jax.Array
-    motor_torque_Nm: jax.Array
-    rotor_speed_rpm: jax.Array
-    nodes_hz: jax.Array
-    index: jax.Array
-    weight: jax.Array
-
-
-def _run_data(run: RunSpectra) -> _RunData:
-    p = run.plan
-    return _RunData(
-        psd=jnp.asarray(run.psd), floor=jnp.asarray(run.floor), log_bias=jnp.asarray(stats.log_bias(run.k_eff)),
-        motor_torque_Nm=jnp.asarray(run.motor_torque_Nm, dtype=jnp.float64),
-        rotor_speed_rpm=jnp.asarray(run.rotor_speed_rpm, dtype=jnp.float64),
-        nodes_hz=jnp.asarray(p.nodes_hz), index=jnp.asarray(p.index), weight=jnp.asarray(p.weight),
-    )
-
-
-def _bind_run(run: RunSpectra, d: _RunData) -> RunSpectra:
-    """`run` with the numbers of `d` (tracers, inside a program). The fields no program reads are dropped (None), so
-    that a program built on one campaign cannot keep that campaign's numbers as constants."""
-    plan = dataclasses.replace(run.plan, nodes_hz=d.nodes_hz, index=d.index, weight=d.weight)
-    return dataclasses.replace(
-        run, psd=d.psd, floor=d.floor, motor_torque_Nm=d.motor_torque_Nm, rotor_speed_rpm=d.rotor_speed_rpm,
-        plan=plan, n_segments=None, k_eff=None, full_f=None, full_psd=None, sensor_floor0=None,
-    )
-
-
-def _shapes(tree) -> tuple:
-    return tuple((np.shape(v), np.result_type(v).str) for v in jax.tree_util.tree_leaves(tree))
-
-
-def _structure(model, runs) -> tuple[Any, Any, tuple, tuple]:
-    """(the model's arrays, its static part, the runs' numbers (`_RunData` each), the key of the structure of
-    `model` and `runs`).
-
-    The key holds what a program built on them depends on other than their numbers: the model's structure (its
-    static part, `eqx.partition`) and array shapes, and per run the channels, DOFs, quantities, the band's bins
-    (`plan.freqs_hz`, whose spacing decides the line evaluation on the host) and the plan's static choices. Two
-    campaigns of one design with the same channels, record settings and bands therefore share their programs."""
-    dyn, static = eqx.partition(model, eqx.is_array)
-    rdata = tuple(_run_data(r) for r in runs)
-    runs_key = tuple(
-        (r.channels, r.dofs, r.quantities, r.plan.freqs_hz.tobytes(), r.plan.df_hz, r.plan.line_shape,
-         r.plan.phase_noise, r.plan.record_s, _shapes(d))
-        for r, d in zip(runs, rdata, strict=True)
-    )
-    return dyn, static, rdata, (static, _shapes(dyn), runs_key)
-
-
-def _chain_arrays(chain):
-    """A measurement chain (noise (3,), [ln floor (n_ch,) per run]) as JAX arrays (a program's argument)."""
-    return (jnp.asarray(chain[0]), [jnp.asarray(v) for v in chain[1]])
-
-
-def _runs_program(tag, model, runs, make, extra=(), keep=(), args=()):
-    """`make(model, runs, *args)` evaluated by a program compiled once per structure (`_structure`) and `extra`: the
-    model's arrays, the runs' numbers (`_RunData`) and `args` (arrays) are its arguments. `keep`: objects whose `id`
-    is in `extra`."""
-    dyn, static, rdata, key = _structure(model, runs)
-    runs = list(runs)
-
-    def build():
-        return jax.jit(lambda d, rd, *a: make(eqx.combine(d, static), [_bind_run(r, x) for r, x in zip(runs, rd)], *a))
-
-    return _program((tag, key) + tuple(extra), keep, build)(dyn, rdata, *args)
-
-
 # --- the loss ----------------------------------------------------------------------------------------------------------
-
-
-def model_psd(model, run: RunSpectra, include_tones: bool = True, forward=None, chain=None, i_run: int = 0):
-    """Expected Welch PSD (n_b, n_ch) of `run` under `model`: the frequency-domain model (`freqresp.psd_from_plan`)
-    or `forward(model, run)`, with the measurement chain `chain` = (noise (3,), [ln floor (n_ch,) per run]) —
-    the excitation shape and run `i_run`'s sensor floors — or without it (`chain` None)."""
-    noise = None if chain is None else chain[0]
-    if forward is not None:
-        S = forward(model, run)
-    else:
-        S = fr.psd_from_plan(
-            model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs, quantity=run.quantities,
-            include_tones=include_tones,
-            noise=noise,
-        )
-    if chain is not None:
-        S = S + jnp.exp(chain[1][i_run])[None, :]
-    return S
-
-
-def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = True, forward=None, chain=None,
-                  biases=None):
-    """Vector of log-PSD residuals r = ln(P̂ + P_f) − ln(S + P_f) − β_K over all runs, channels and band bins
-    (S with the measurement chain `chain`, see `model_psd`; β_K per run from `biases`, default each run's K_eff)."""
-    out = []
-    for i, run in enumerate(runs):
-        S = model_psd(model, run, include_tones, forward, chain, i)
-        beta = stats.log_bias(run.k_eff) if biases is None else biases[i]
-        out.append(stats.log_residual(run.psd, S, run.floor, beta, xp=jnp).reshape(-1))
-    return jnp.concatenate(out)
-
-
-def _whittle(model, runs, include_tones, forward, chain=None):
-    tot, n = 0.0, 0
-    for i, run in enumerate(runs):
-        S = model_psd(model, run, include_tones, forward, chain, i) + jnp.asarray(run.floor)[None, :]
-        Ph = jnp.asarray(run.psd) + jnp.asarray(run.floor)[None, :]
-        tot = tot + jnp.sum(stats.whittle_terms(Ph, S) - jnp.log(Ph) - 1.0)
-        n += run.psd.size
-    return tot / n
-
-
-def _misfit_from_residuals(runs, r) -> tuple[float, dict]:
-    r = np.asarray(r)
-    total = stats.rms_db(r)
-    detail, i = {}, 0
-    for run in runs:
-        nb, nc = run.psd.shape
-        rr = r[i : i + nb * nc].reshape(nb, nc)
-        i += nb * nc
-        detail[run.name] = {ch: stats.rms_db(rr[:, c]) for c, ch in enumerate(run.channels)}
-    return total, detail
-
-
-def misfit_db(model, runs_or_measurements, *, options: FitOptions = FitOptions(), forward=None, per_run=False,
-              chain=None):
-    """Misfit [dB]: RMS over all band bins, channels and runs of 10·log10((S + P_f)/(P̂ + P_f)) (bias-corrected).
-
-    `runs_or_measurements`: prepared `RunSpectra` or `Measurement`s (prepared with `options`). With
-    `options.measurement_chain` the model includes the measurement chain: `chain` as given, else fitted to the data
-    with the unit fixed (`fit_measurement_chain`). With `per_run`, also a dict `{run: {channel: dB}}`.
-    """
-    runs = _as_runs(model, runs_or_measurements, options)
-    if options.measurement_chain and chain is None:
-        chain = fit_measurement_chain(model, runs, options, forward)
-    res = eqx.filter_jit(
-        lambda mdl, ch: log_residuals(mdl, runs, include_tones=options.include_tones, forward=forward, chain=ch)
-    )
-    total, detail = _misfit_from_residuals(runs, res(model, chain))
-    return (total, detail) if per_run else total
-
-
-_FLAT_NOISE = np.array([0.0, math.log(50.0), 0.0])  # an edge far above any band: S_T flat at RMS²/B
-
-
-def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions(), forward=None):
-    """The measurement chain fitted with the unit fixed at `model` (the nuisance-only fit; `measurement_chain`).
-
-    The broadband response at a flat motor-noise level and the order lines are computed once (one compiled call);
-    the excitation shape and the floors are then fitted by SciPy least squares on those arrays.
-
-    **Returns:** `(noise (3,), [ln floor (n_ch,) per run])` as JAX arrays.
-    """
-    flat = jnp.asarray(_FLAT_NOISE)
-
-    def parts(mdl, runs):
-        out = []
-        for run in runs:
-            if forward is not None:
-                out.append((jnp.zeros_like(jnp.asarray(run.psd)), forward(mdl, run)))
-                continue
-            bbf = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs,
-                                   quantity=run.quantities, include_tones=False, noise=flat)
-            full = fr.psd_from_plan(mdl, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs,
-                                    quantity=run.quantities, include_tones=options.include_tones, noise=flat)
-            out.append((bbf, full - bbf))
-        return out
-
-    comps = _runs_program("chain-parts", model, runs, parts, (id(forward), options.include_tones), (forward,))
-    S_bb = [np.asarray(a) for a, _ in comps]
-    S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
-    beta = [stats.log_bias(r.k_eff) for r in runs]
-    f0 = [np.log(np.asarray(r.sensor_floor0)) for r in runs]
-    noise, lf = mc.fit_nuisances(
-        S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], beta,
-        float(model.excitation.noise_bandwidth_hz), noise0=mc.NOISE_START, log_floor0=f0,
-    )
-    if forward is not None:
-        noise = mc.NOISE_START
-    return jnp.asarray(noise), [jnp.asarray(v) for v in lf]
-
-
-def _as_runs(model, items, options):
-    items = list(items)
-    if items and isinstance(items[0], RunSpectra):
-        return items
-    return prepare_runs(model, items, options)[0]
 
 
 class _ObjectiveData(eqx.Module):
     """The numbers of an `Objective` that its compiled programs take as arguments (`Objective.bound`)."""
 
     model: Any  # the model's arrays (`eqx.partition`)
-    runs: tuple  # `_RunData` per run
+    runs: tuple  # `RunArrays` per run
     theta0: jax.Array
     sigma0_sq: jax.Array
 
@@ -599,7 +189,7 @@ class Objective:
             for r in self.runs:
                 self.floor_slices.append((k0, k0 + len(r.channels)))
                 k0 += len(r.channels)
-        model_arrays, self._model_static, rdata, key = _structure(self.model, self.runs)
+        model_arrays, self._model_static, rdata, key = structure(self.model, self.runs)
         self.biases = [float(d.log_bias) for d in rdata]  # β_K per run, for the host residuals
         self.data = _ObjectiveData(model=model_arrays, runs=rdata, theta0=jnp.asarray(self.theta0),
                                    sigma0_sq=jnp.asarray(self.sigma0_sq))
@@ -612,7 +202,7 @@ class Objective:
         and σ₀² all come from `data`; everything else (the names, the options, the layout of x) from `self`."""
         view = copy.copy(self)
         view.model = eqx.combine(data.model, self._model_static)
-        view.runs = [_bind_run(r, d) for r, d in zip(self.runs, data.runs, strict=True)]
+        view.runs = [bind_run(r, d) for r, d in zip(self.runs, data.runs, strict=True)]
         view.theta0, view.sigma0_sq = data.theta0, data.sigma0_sq
         view.biases = [d.log_bias for d in data.runs]
         view._bound_to = data
@@ -647,7 +237,7 @@ class Objective:
     def spectral(self, x):
         if self.options.loss == "whittle":
             theta, chain = self.split(x)
-            return _whittle(model_with(self.model, self.names, theta), self.runs, self.options.include_tones,
+            return whittle(model_with(self.model, self.names, theta), self.runs, self.options.include_tones,
                             self.forward, chain)
         r = self.residuals(x)
         return jnp.mean(r**2)
@@ -730,7 +320,7 @@ def match_modes_to_peaks(model, runs: Sequence[RunSpectra], options: FitOptions 
     """
     targets: dict[int, list[tuple[float, float]]] = {}
     visible: dict[str, dict[str, list[int]]] = {}
-    broadband = _runs_program("broadband", model, runs, lambda mdl, rs: [model_psd(mdl, r, False, None) for r in rs])
+    broadband = runs_program("broadband", model, runs, lambda mdl, rs: [model_psd(mdl, r, False, None) for r in rs])
     for run, S in zip(runs, broadband):
         fm = np.asarray(_tangent_frequencies(model, jnp.asarray(run.motor_torque_Nm, dtype=jnp.float64)))
         S = np.asarray(S)
@@ -831,7 +421,7 @@ class FitResult:
             return [model_psd(model, r, True, None, chain, i) for i, r in enumerate(runs)]
 
         before, after = (
-            _runs_program("run-psds", m, self.runs, psds, args=(None if c is None else _chain_arrays(c),))
+            runs_program("run-psds", m, self.runs, psds, args=(None if c is None else chain_arrays(c),))
             for m, c in ((self.initial_model, self.chain_before), (self.model, self.chain))
         )
         return [(np.asarray(a), np.asarray(b)) for a, b in zip(before, after, strict=True)]
@@ -966,39 +556,8 @@ class FitResult:
 
 # --- compiled programs -------------------------------------------------------------------------------------------------
 
-_PROGRAMS: OrderedDict = OrderedDict()
-_PROGRAMS_KEPT = 16  # compiled programs kept (least recently used dropped): a few objectives' worth
-
-
-def _program(key, keep, build):
-    """The compiled program `key` from the fit's cache, built by `build()` on a miss.
-
-    The fit's programs take its numbers as arguments (the model's arrays, the runs' spectra and plans: `_RunData`,
-    `_ObjectiveData`) and are keyed by the structure of the model and runs (`_structure`) and the static choices
-    that shape them. A second fit of the same structure in one process — another campaign of the same design,
-    channels, record settings and bands, or another model of the same form — therefore compiles nothing; across
-    processes JAX's persistent compilation cache (the command line's, `jaxcache`) serves the same programs, whose
-    text no longer holds a campaign's numbers. `keep` holds the objects whose `id` is in the key (a user's `forward`
-    function), so that an id cannot be reused by another object while the entry lives."""
-    hit = _PROGRAMS.get(key)
-    if hit is not None:
-        _PROGRAMS.move_to_end(key)
-        return hit[1]
-    prog = build()
-    _PROGRAMS[key] = (keep, prog)
-    while len(_PROGRAMS) > _PROGRAMS_KEPT:
-        _PROGRAMS.popitem(last=False)
-    return prog
-
-
-def release_programs() -> None:
-    """Drop the fit's kept programs (`_program`); with `jax.clear_caches()` this frees every compiled fit program
-    (each executable holds memory mappings of its own; the test suite releases them after every module)."""
-    _PROGRAMS.clear()
-    _RESIDUALS.clear()
-
-
 _RESIDUALS: OrderedDict = OrderedDict()
+RELEASED_WITH.append(_RESIDUALS)  # `release_programs` empties it with the problem's programs
 
 
 def _shared_residuals(obj: "Objective"):
@@ -1009,7 +568,7 @@ def _shared_residuals(obj: "Objective"):
     hit = _RESIDUALS.get(key)
     if hit is None:
         hit = _RESIDUALS[key] = jax.jit(lambda x, data: obj.bound(data)._residuals(x))
-        while len(_RESIDUALS) > _PROGRAMS_KEPT:
+        while len(_RESIDUALS) > PROGRAMS_KEPT:
             _RESIDUALS.popitem(last=False)
     return hit
 
@@ -1018,8 +577,8 @@ def _objective_program(tag, obj: "Objective", extra, make):
     """The compiled program (data, *args) ↦ make(obj.bound(data))(*args), one per (tag, `obj.structure`, `extra`),
     returned bound to `obj.data`: call it with `*args`. It is built on the first objective of its structure; a later
     one of the same structure runs it on its own numbers."""
-    prog = _program((tag, obj.structure) + tuple(extra), (obj.forward,),
-                    lambda: _AOT(lambda data, *args: make(obj.bound(data))(*args)))
+    prog = program((tag, obj.structure) + tuple(extra), (obj.forward,),
+                    lambda: AOT(lambda data, *args: make(obj.bound(data))(*args)))
     return functools.partial(prog, obj.data)
 
 
@@ -1073,21 +632,6 @@ def _laplace(r, J):
 # --- the fit -----------------------------------------------------------------------------------------------------------
 
 
-class _AOT:
-    """`jax.jit(fn)`, compiled ahead of time on the first call's shapes (`lower(...).compile()`) and then called
-    directly (one compile per fit function, no retrace on later calls). The stalls once seen in multi-run fits were a
-    deadlock of jaxlib's batched LAPACK kernels, removed by `torsion_jax.linalg.solve` (see that module)."""
-
-    def __init__(self, fn):
-        self.jitted = jax.jit(fn)
-        self.compiled = None
-
-    def __call__(self, *args):
-        if self.compiled is None:
-            self.compiled = self.jitted.lower(*args).compile()
-        return self.compiled(*args)
-
-
 def _progress(total, enabled, desc):
     """The package's progress display (`progress.Progress`: a bar on a terminal, periodic lines elsewhere)."""
     from .progress import Progress
@@ -1114,8 +658,8 @@ def _peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
         return _residuals_and_jacobian(lambda th: jnp.log(fr.tangent_modes(model_with(mdl, names, th), T)[0][idx]))(
             theta)
 
-    key = ("peak-levenberg", static, _shapes(dyn), tuple(names), tuple(idx.tolist()))
-    rj = _program(key, (), lambda: _AOT(rj_of))
+    key = ("peak-levenberg", static, array_shapes(dyn), tuple(names), tuple(idx.tolist()))
+    rj = program(key, (), lambda: AOT(rj_of))
     T = jnp.asarray(T0, dtype=jnp.float64)
     theta = np.asarray(theta0, float)
     mu = 1e-2
@@ -1438,7 +982,7 @@ def fit(
     # the residuals come from the Jacobian's program (needed for the uncertainty anyway): a separate residual
     # program would cost more to compile (~6 s) than its two calls save (~0.4 s each)
     rj = _jacobian_program(obj)
-    before_total, before_runs = _misfit_from_residuals(runs, rj(jnp.asarray(x0))[0])
+    before_total, before_runs = misfit_from_residuals(runs, rj(jnp.asarray(x0))[0])
 
     # (1)–(2) peak matching and Levenberg–Marquardt on the eigenfrequencies
     T0 = runs[0].motor_torque_Nm
@@ -1472,7 +1016,7 @@ def fit(
     mark("gauss_newton")
     theta = x[:P_unit]
     fitted_model = model_with(model, names, theta)
-    after_total, after_runs = _misfit_from_residuals(runs, r_after)
+    after_total, after_runs = misfit_from_residuals(runs, r_after)
     se_all, corr_all, sigma2 = _laplace(r_after, J_after)
     mark("uncertainty")
     P = len(names)

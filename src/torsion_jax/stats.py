@@ -74,9 +74,38 @@ def whittle_terms(P, S):
     return jnp.log(S) + P / S
 
 
+def misfit_db(d, weights=None, *, db_per_unit: float = DB_PER_NEPER) -> float:
+    """The misfit [dB] of log residuals: the RMS over the (weighted) bins and all channels,
+
+        misfit = db_per_unit · √(Σ_runs Σ_k w_k Σ_c d_kc² / Σ_runs n_ch Σ_k w_k),
+
+    the one misfit of the package (the fit's and the diagnosis's).
+
+    **Arguments:**
+    - `d`: log residuals — one array (n,) or (n, n_ch), or a sequence of (n_f, n_ch) arrays (one per run).
+    - `weights`: None (every bin 1) or, per array of `d`, bin weights (n_f,) (the diagnosis's folds).
+    - `db_per_unit`: dB per unit of `d`: `DB_PER_NEPER` for residuals in nepers (`log_residual`, the fit), 1 for
+      residuals already in dB (the diagnosis's 10 log10 of the ratio).
+    """
+    arrays = list(d) if isinstance(d, (list, tuple)) else [d]
+    num, den = 0.0, 0.0
+    for i, x in enumerate(arrays):
+        x = np.asarray(x)
+        if x.ndim == 1:
+            x = x[:, None]
+        if weights is None:
+            num += float(np.sum(x**2))
+            den += float(x.shape[0] * x.shape[1])
+        else:
+            w = np.asarray(weights[i])
+            num += float(np.sum(w[:, None] * x**2))
+            den += float(np.sum(w) * x.shape[1])
+    return db_per_unit * math.sqrt(num / max(den, 1.0))
+
+
 def rms_db(d) -> float:
-    """The misfit [dB] of log residuals d (any shape): (10/ln 10) · √mean(d²)."""
-    return DB_PER_NEPER * float(np.sqrt(np.mean(np.asarray(d) ** 2)))
+    """The misfit [dB] of log residuals d in nepers (any shape): (10/ln 10) · √mean(d²) (`misfit_db`)."""
+    return misfit_db(np.reshape(np.asarray(d), (-1,)))
 
 
 def expected_misfit_db(k_eff: float) -> float:
@@ -154,6 +183,7 @@ __all__ = [
     "log_residual",
     "log_variance",
     "log_variance_jax",
+    "misfit_db",
     "newey_west_lrv",
     "rms_db",
     "welch_median_bias",

@@ -3,8 +3,22 @@ statistics and its starting sensor floors (`prepare_run` → `RunInfo` with the 
 
 The Welch estimate and its statistics are the package's one measured-spectrum pipeline, `spectra.welch_numpy` and
 `spectra.window_statistics` (K_eff of overlapping Hann segments, Welch 1967, and the neighbouring-bin correlation
-c_bins by which the likelihood-ratio statistic is divided), shared with the fit. What is the diagnosis's own here is
-the choice of segment length (`choose_nperseg`) and of the band.
+c_bins by which the likelihood-ratio statistic is divided), shared with the fit; the band's bins and the start of
+the sensor floors are the spectral problem's (`problem.band_mask`, `problem.start_floors`). What is the diagnosis's
+own here, and differs from the fit's preparation (`problem.prepare_runs`, which the diagnosis runs as well to start
+its measurement chain, `diagnosis.core`):
+
+- the segment length (`choose_nperseg`: ≥ 15 averages, a bin of 1–5 Hz; the fit's `problem.default_nperseg` is the
+  largest power of two ≤ n/4);
+- the band [max(4 df, 8 Hz), 0.45 f_s] (the fit's [2 df, 0.45 f_s]);
+- the channels: those of a torsional DOF measured as an angle or angular velocity, the others left out with a
+  reason (the fit refuses a channel its model cannot take);
+- each channel's Welch estimate of the record less its mean, one channel at a time (the fit's: all channels at once,
+  the mean removed per segment only; the same estimate up to rounding);
+- the operating point: the mean rotor speed of an angular-velocity channel [rad/s] (the fit's: the sidecar's [rpm]);
+- the model evaluation: a uniform bin grid (`freqresp.welch_psd_model`; the fit's a `freqresp.PsdPlan`).
+
+Merging the two would change the diagnosis's numbers.
 """
 
 from __future__ import annotations
@@ -16,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import freqresp as fr
-from .. import measurement_chain as _mc
 from ..errors import InputError
+from ..problem import band_mask, start_floors
 from ..spectra import welch_numpy, window_statistics
 from ..model.drive_unit import DOFS
 from ..model.orders import shaft_speed_ratios
@@ -123,9 +137,8 @@ def prepare_run(meas, model, *, nperseg: int | None = None, f_lo: float | None =
     if not names:
         return None, skipped
     P_all = np.stack(Ps, axis=1)
-    sel = (f_all >= lo) & (f_all <= hi)
-    floor0 = _mc.estimate_floor(P_all[sel], k_eff)
-    _mc.check_informative(str(meas.path or meas.name), meas.name, names, qs, P=P_all[sel], floor=floor0, f=f_all[sel])
+    sel = band_mask(f_all, ((lo, hi),))
+    floor0 = start_floors(str(meas.path or meas.name), meas.name, names, qs, P_all[sel], f_all[sel], k_eff)
     w1 = mean_rotor_speed(meas, model)
     run = RunData(
         freqs=jnp.asarray(f_all[sel]),

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
+from ..problem import FitOptions, fit_measurement_chain, prepare_runs
 from . import parameters as dp
 from . import likelihood as lk
 from .campaign import prepare_run
@@ -70,18 +71,18 @@ def build_problem(model, measurements, *, nperseg=None):
 
 
 def _chain_start(model, measurements, infos, log_floor0):
-    """(noise (3,) or None, log_floor0) from `fit.fit_measurement_chain` of the design on the same steady runs."""
-    from .. import fit as _fit
+    """(noise (3,) or None, log_floor0) from `problem.fit_measurement_chain` of the design on the same steady runs,
+    prepared as the fit prepares them (`problem.prepare_runs`: the fit's segment rule and band, the sidecar's speed)."""
     from ..errors import InputError
 
     names = {i.name for i in infos}
     steady = [m for m in measurements if m.run == "steady" and m.name in names]
-    opts = _fit.FitOptions(progress=False)
+    opts = FitOptions(progress=False)
     try:
-        runs, _ = _fit.prepare_runs(model, steady, opts)
+        runs, _ = prepare_runs(model, steady, opts)
     except InputError:
         return None, log_floor0  # a channel the fit's model cannot take: keep the data's own floor starts
-    noise, lf = _fit.fit_measurement_chain(model, runs, opts)
+    noise, lf = fit_measurement_chain(model, runs, opts)
     out = np.array(log_floor0)
     by_run = {r.name: (r, np.asarray(v)) for r, v in zip(runs, lf, strict=True)}
     for k, info in enumerate(infos):

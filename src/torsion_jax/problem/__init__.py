@@ -1,0 +1,106 @@
+"""The spectral problem under the fit and the diagnosis: a campaign's steady runs prepared once, the expected
+spectrum of a prepared run under a model, its log residuals and misfit, and the measurement chain fitted with the
+unit fixed.
+
+**Prepared runs** (`runs`). `prepare_runs(model, measurements, options)` → `Campaign(runs, skipped)`: for each steady
+run a `RunSpectra` — the measured Welch PSD (`spectra.welch_numpy`, Hann, 50 % overlap, segment `default_nperseg` or
+`options.nperseg`) on the band's bins (`band_mask`), its statistics K and K_eff (`spectra.window_statistics`), the
+operating point (motor torque [N m], the sidecar's rotor speed [rpm]), the numerical floor of the log loss, the start
+of the sensor floors (`start_floors`) and the frequency model's evaluation plan (`freqresp.make_plan`, fine below
+`narrow_mode_region`); each run left out (ramps) gets a sentence saying why.
+
+**Expected spectrum** (`spectrum`). `expected_psd(model, run, extension)` is the one entry into the frequency model
+for a prepared run (`freqresp.psd_from_plan`); `model_psd` adds the measurement chain (the excitation shape and the
+sensor floors) or a user's `forward`. The log residual of bin k is
+
+    r_k = ln(P̂_k + P_f) − ln(S_k + P_f) − β_K,       β_K = ψ(K_eff) − ln K_eff
+
+(`log_residuals`; `whittle` the Whittle form), and the misfit [dB] the RMS of (10/ln 10) r over the band
+(`misfit_from_residuals`, `misfit_db`, both `stats.misfit_db`). `fit_measurement_chain` is the nuisance-only fit:
+the sensor floors and the motor-noise edge with the unit fixed, which the fit and the diagnosis both start from.
+
+**Programs** (`programs`). The compiled programs take the problem's numbers as arguments (`RunArrays`) and are kept
+by the structure of the model and runs (`structure`, `program`, `runs_program`; `release_programs` frees them).
+
+**Options** (`options`). `FitOptions` (the preparation's segment, bands and floors, and the fit's settings) and the
+optimiser defaults of the fit and the diagnosis (`ADAM_LR_FIT`, `ADAM_LR_DIAGNOSIS`, `ADAM_CLIP_NORM`).
+"""
+
+from __future__ import annotations
+
+from .options import ADAM_CLIP_NORM, ADAM_LR_DIAGNOSIS, ADAM_LR_FIT, FitOptions
+from .programs import (
+    AOT,
+    PROGRAMS,
+    PROGRAMS_KEPT,
+    RELEASED_WITH,
+    RunArrays,
+    array_shapes,
+    bind_run,
+    chain_arrays,
+    program,
+    release_programs,
+    run_arrays,
+    runs_program,
+    structure,
+)
+from .runs import (
+    Campaign,
+    RunSpectra,
+    as_runs,
+    band_mask,
+    default_nperseg,
+    narrow_mode_region,
+    prepare_run,
+    prepare_runs,
+    start_floors,
+    steady_runs,
+)
+from .spectrum import (
+    FLAT_NOISE,
+    expected_psd,
+    fit_measurement_chain,
+    log_residuals,
+    misfit_db,
+    misfit_from_residuals,
+    model_psd,
+    whittle,
+)
+
+__all__ = [
+    "ADAM_CLIP_NORM",
+    "ADAM_LR_DIAGNOSIS",
+    "ADAM_LR_FIT",
+    "AOT",
+    "Campaign",
+    "FLAT_NOISE",
+    "FitOptions",
+    "PROGRAMS",
+    "PROGRAMS_KEPT",
+    "RELEASED_WITH",
+    "RunArrays",
+    "RunSpectra",
+    "array_shapes",
+    "as_runs",
+    "band_mask",
+    "bind_run",
+    "chain_arrays",
+    "default_nperseg",
+    "expected_psd",
+    "fit_measurement_chain",
+    "log_residuals",
+    "misfit_db",
+    "misfit_from_residuals",
+    "model_psd",
+    "narrow_mode_region",
+    "prepare_run",
+    "prepare_runs",
+    "program",
+    "release_programs",
+    "run_arrays",
+    "runs_program",
+    "start_floors",
+    "steady_runs",
+    "structure",
+    "whittle",
+]

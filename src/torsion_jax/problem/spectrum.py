@@ -1,0 +1,142 @@
+"""The expected spectrum of a prepared run, its log residuals and misfit, and the measurement chain fitted with the
+unit fixed (the nuisance-only fit)."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .. import freqresp as fr
+from .. import measurement_chain as mc
+from .. import stats
+from .options import FitOptions
+from .programs import runs_program
+from .runs import RunSpectra, as_runs
+
+
+def expected_psd(model, run: RunSpectra, extension=None, *, include_tones: bool = True, noise=None):
+    """Expected Welch PSD (n_b, n_ch) of the prepared run `run` under `model`, on its band's bins and channels: the
+    frequency-domain model at the run's operating point (`freqresp.psd_from_plan` on `run.plan`) — the one entry of
+    the problem into the frequency model.
+
+    **Arguments:**
+    - `extension`: a `freqresp.Extension` (candidate causes) or None.
+    - `include_tones`: the known order lines.
+    - `noise`: the measurement chain's excitation shape (ln g, ln(f_c/B), ln n), or None (the design's flat noise).
+
+    **Returns:** S (n_b, n_ch) [unit²/Hz], without sensor floors.
+    """
+    return fr.psd_from_plan(
+        model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs, quantity=run.quantities,
+        include_tones=include_tones, noise=noise, extension=extension,
+    )
+
+
+def model_psd(model, run: RunSpectra, include_tones: bool = True, forward=None, chain=None, i_run: int = 0):
+    """Expected Welch PSD (n_b, n_ch) of `run` under `model`: `expected_psd` or `forward(model, run)`, with the
+    measurement chain `chain` = (noise (3,), [ln floor (n_ch,) per run]) — the excitation shape and run `i_run`'s
+    sensor floors — or without it (`chain` None)."""
+    noise = None if chain is None else chain[0]
+    if forward is not None:
+        S = forward(model, run)
+    else:
+        S = expected_psd(model, run, include_tones=include_tones, noise=noise)
+    if chain is not None:
+        S = S + jnp.exp(chain[1][i_run])[None, :]
+    return S
+
+
+def log_residuals(model, runs: Sequence[RunSpectra], *, include_tones: bool = True, forward=None, chain=None,
+                  biases=None):
+    """Vector of log-PSD residuals r = ln(P̂ + P_f) − ln(S + P_f) − β_K over all runs, channels and band bins
+    (S with the measurement chain `chain`, see `model_psd`; β_K per run from `biases`, default each run's K_eff)."""
+    out = []
+    for i, run in enumerate(runs):
+        S = model_psd(model, run, include_tones, forward, chain, i)
+        beta = stats.log_bias(run.k_eff) if biases is None else biases[i]
+        out.append(stats.log_residual(run.psd, S, run.floor, beta, xp=jnp).reshape(-1))
+    return jnp.concatenate(out)
+
+
+def whittle(model, runs, include_tones, forward, chain=None):
+    """The Whittle loss mean[ln S + P̂/S − ln P̂ − 1] over all band bins, channels and runs (floors added to both)."""
+    tot, n = 0.0, 0
+    for i, run in enumerate(runs):
+        S = model_psd(model, run, include_tones, forward, chain, i) + jnp.asarray(run.floor)[None, :]
+        Ph = jnp.asarray(run.psd) + jnp.asarray(run.floor)[None, :]
+        tot = tot + jnp.sum(stats.whittle_terms(Ph, S) - jnp.log(Ph) - 1.0)
+        n += run.psd.size
+    return tot / n
+
+
+def misfit_from_residuals(runs, r) -> tuple[float, dict]:
+    """(total misfit [dB], `{run: {channel: dB}}`) of the residual vector `r` of `log_residuals` (`stats.misfit_db`)."""
+    r = np.asarray(r)
+    total = stats.misfit_db(r)
+    detail, i = {}, 0
+    for run in runs:
+        nb, nc = run.psd.shape
+        rr = r[i : i + nb * nc].reshape(nb, nc)
+        i += nb * nc
+        detail[run.name] = {ch: stats.misfit_db(rr[:, c]) for c, ch in enumerate(run.channels)}
+    return total, detail
+
+
+def misfit_db(model, runs_or_measurements, *, options: FitOptions = FitOptions(), forward=None, per_run=False,
+              chain=None):
+    """Misfit [dB]: RMS over all band bins, channels and runs of 10·log10((S + P_f)/(P̂ + P_f)) (bias-corrected).
+
+    `runs_or_measurements`: prepared `RunSpectra` or `Measurement`s (prepared with `options`). With
+    `options.measurement_chain` the model includes the measurement chain: `chain` as given, else fitted to the data
+    with the unit fixed (`fit_measurement_chain`). With `per_run`, also a dict `{run: {channel: dB}}`.
+    """
+    runs = as_runs(model, runs_or_measurements, options)
+    if options.measurement_chain and chain is None:
+        chain = fit_measurement_chain(model, runs, options, forward)
+    res = eqx.filter_jit(
+        lambda mdl, ch: log_residuals(mdl, runs, include_tones=options.include_tones, forward=forward, chain=ch)
+    )
+    total, detail = misfit_from_residuals(runs, res(model, chain))
+    return (total, detail) if per_run else total
+
+
+FLAT_NOISE = np.array([0.0, math.log(50.0), 0.0])  # an edge far above any band: S_T flat at RMS²/B
+
+
+def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions(), forward=None):
+    """The measurement chain fitted with the unit fixed at `model` (the nuisance-only fit; `measurement_chain`).
+
+    The broadband response at a flat motor-noise level and the order lines are computed once (one compiled call);
+    the excitation shape and the floors are then fitted by SciPy least squares on those arrays.
+
+    **Returns:** `(noise (3,), [ln floor (n_ch,) per run])` as JAX arrays.
+    """
+    flat = jnp.asarray(FLAT_NOISE)
+
+    def parts(mdl, runs):
+        out = []
+        for run in runs:
+            if forward is not None:
+                out.append((jnp.zeros_like(jnp.asarray(run.psd)), forward(mdl, run)))
+                continue
+            bbf = expected_psd(mdl, run, include_tones=False, noise=flat)
+            full = expected_psd(mdl, run, include_tones=options.include_tones, noise=flat)
+            out.append((bbf, full - bbf))
+        return out
+
+    comps = runs_program("chain-parts", model, runs, parts, (id(forward), options.include_tones), (forward,))
+    S_bb = [np.asarray(a) for a, _ in comps]
+    S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
+    beta = [stats.log_bias(r.k_eff) for r in runs]
+    f0 = [np.log(np.asarray(r.sensor_floor0)) for r in runs]
+    noise, lf = mc.fit_nuisances(
+        S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], beta,
+        float(model.excitation.noise_bandwidth_hz), noise0=mc.NOISE_START, log_floor0=f0,
+    )
+    if forward is not None:
+        noise = mc.NOISE_START
+    return jnp.asarray(noise), [jnp.asarray(v) for v in lf]
