@@ -24,8 +24,8 @@ optimiser converges on this campaign (sloppy damping directions: the fit ends at
 `xtol`, at a worse optimum), so the bench also prints the time each needs to reach the baseline's final loss
 (`FitResult.loss_trace`) and that ratio.
 
-Uses `torsion_jax.fit` internals (`_theta0`, `_misfit_from_residuals`, `Objective`) because the baseline must see
-exactly the loss the fit sees; the public API does not expose the residual vector in θ.
+Uses `torsion_jax.fit.log_parameters`, `torsion_jax.fit.Objective` and `torsion_jax.problem.misfit_from_residuals`
+(re-exported by `torsion_jax.fit`) because the baseline must see exactly the loss the fit sees.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def main():
                                   runs_o, names, opts)
 
     # (b) scipy least_squares, 2-point finite-difference Jacobian, on the jit-compiled residual
-    obj = tf.Objective(model, names, runs, tf._theta0(model, names), opts)
+    obj = tf.Objective(model, names, runs, tf.log_parameters(model, names), opts)
     # the same vector as the fit's: unit parameters and the measurement chain, from the same nuisance-only start
     chain0 = tf.fit_measurement_chain(model, runs, opts) if opts.measurement_chain else None
     theta0 = obj.join(obj.theta0, chain0)
@@ -109,8 +109,8 @@ def main():
     sp = so.least_squares(fun, theta0, method="trf", jac="2-point", ftol=1e-8, xtol=1e-8, gtol=1e-8,
                           max_nfev=max_nfev)
     wall_sp = time.perf_counter() - t
-    sp_before = tf._misfit_from_residuals(runs, r0)[0]
-    sp_after = tf._misfit_from_residuals(runs, sp.fun)[0]
+    sp_before = tf.misfit_from_residuals(runs, r0)[0]
+    sp_after = tf.misfit_from_residuals(runs, sp.fun)[0]
     print(f"scipy least_squares (trf, 2-point FD Jacobian, jit-compiled residual): {wall_sp:.1f} s wall "
           f"(+ {compile_sp:.1f} s one-off residual compile, not counted), {calls[0]} residual evaluations "
           f"(nfev {sp.nfev}, njev {sp.njev}), status {sp.status}: {sp.message}")

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import InputError
-from ..fit import FitOptions, expand_params, fit, prepare_runs
+from ..fit import expand_params, fit
+from ..problem import FitOptions, prepare_runs
 
 
 def _load_measurements(paths, model_dofs=None):

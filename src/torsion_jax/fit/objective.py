@@ -1,0 +1,270 @@
+"""The fit's objective: the parameters it selects (`expand_params`, θ = ln p), the loss over the full vector
+x = [θ, measurement chain] (`Objective`), and its compiled programs (the shared traced residuals, the residuals with
+their Jacobian), kept with the problem's programs (`problem.programs`).
+
+**Parameters.** Any subset of the model by `section.key` name or shell pattern (`stiffness.*`, `damping.mesh1`,
+`inertia.rotor`, extension sections such as `freewheel_law.*`), expanded with `fnmatch` over `param_names`. They are
+optimised as θ = ln p (positive by construction). Choice: a flat name → value vector applied with `set_params`
+(`eqx.tree_at`) rather than an `eqx.partition` filter spec, because (i) a fit selects single scalars inside a section
+by name, (ii) the Laplace covariance, the correlation matrix and the scipy baseline need one flat vector, and (iii)
+every phase then runs on one (P,) vector. An optional Gaussian prior pulls θ toward the initial (design)
+values with a stated relative tolerance τ: + (σ₀²/n_eff) Σ ((θ − θ₀)/ln(1+τ))², scaled so that it is the MAP term of
+the same likelihood (σ₀² = trigamma(K_eff), the Welch log-variance).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import fnmatch
+import functools
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import freqresp as fr
+from .. import measurement_chain as mc
+from .. import stats
+from ..errors import InputError
+from ..model.drive_unit import get_param, param_names, set_params
+from ..problem import (
+    AOT,
+    PROGRAMS_KEPT,
+    RELEASED_WITH,
+    FitOptions,
+    RunSpectra,
+    bind_run,
+    log_residuals,
+    program,
+    structure,
+    whittle,
+)
+
+DEFAULT_PARAMS = ("stiffness.*", "damping.*")
+
+
+# --- parameters ----------------------------------------------------------------------------------------------------
+
+
+def parameter_sections(model) -> tuple[str, ...]:
+    """All sections of `model` that hold scalar parameters (design sections and present extension sections)."""
+    secs = []
+    for f in dataclasses.fields(model):
+        v = getattr(model, f.name)
+        if v is not None and dataclasses.is_dataclass(v) and not isinstance(v, type):
+            if param_names(model, (f.name,)):
+                secs.append(f.name)
+    return tuple(secs)
+
+
+def expand_params(model, patterns: Sequence[str] | None, *, source: str = "--params") -> list[str]:
+    """Parameter names selected by names or shell patterns, in model order, without duplicates.
+
+    **Raises:** `InputError` naming an unknown parameter or a pattern that matches nothing.
+    """
+    patterns = list(DEFAULT_PARAMS if not patterns else patterns)
+    allp = param_names(model, parameter_sections(model))
+    out: list[str] = []
+    for pat in patterns:
+        if any(ch in pat for ch in "*?["):
+            hit = [n for n in allp if fnmatch.fnmatchcase(n, pat)]
+            if not hit:
+                raise InputError(
+                    f"{source}: pattern {pat!r} matches no parameter of design {model.name}; "
+                    f"expected a pattern over section.key names such as 'stiffness.*'."
+                )
+        else:
+            if pat not in allp:
+                raise InputError(
+                    f"{source}: {pat!r} is not a parameter of design {model.name}; expected one of "
+                    f"{', '.join(allp)}."
+                )
+            hit = [pat]
+        for n in hit:
+            if n not in out:
+                out.append(n)
+    order = {n: i for i, n in enumerate(allp)}
+    return sorted(out, key=order.__getitem__)
+
+
+def log_parameters(model, names) -> np.ndarray:
+    vals = np.asarray([float(get_param(model, n)) for n in names])
+    bad = [n for n, v in zip(names, vals) if not v > 0]
+    if bad:
+        raise InputError(
+            f"parameter {bad[0]!r} has initial value {vals[names.index(bad[0])]!r}; expected a positive value (fitted "
+            "in log space)."
+        )
+    return np.log(vals)
+
+
+def model_with(model, names, theta):
+    """`model` with the parameters `names` set to exp(θ) (θ = ln p)."""
+    return set_params(model, {n: jnp.exp(theta[i]) for i, n in enumerate(names)})
+
+
+def chain_names(runs) -> list[str]:
+    """Names of the measurement-chain entries of the fit vector, in its order (for correlations and reports)."""
+    out = [f"measurement_chain.{n}" for n in mc.NOISE_PARAMS]
+    for r in runs:
+        out += [f"measurement_chain.floor[{r.name}/{ch}]" for ch in r.channels]
+    return out
+
+
+# --- the objective -------------------------------------------------------------------------------------------------
+
+
+class ObjectiveData(eqx.Module):
+    """The numbers of an `Objective` that its compiled programs take as arguments (`Objective.bound`)."""
+
+    model: Any  # the model's arrays (`eqx.partition`)
+    runs: tuple  # `RunArrays` per run
+    theta0: jax.Array
+    sigma0_sq: jax.Array
+
+
+@dataclass
+class Objective:
+    """The fit's objective in the full vector x = [θ (P unit parameters, ln p), χ (measurement chain)]:
+    `residuals(x)`, `spectral(x)` (the loss without prior), `total(x)`.
+
+    χ = [ln g, ln(f_c/B), ln n, ln N (n_ch) of run 0, of run 1, …] (`measurement_chain`) when
+    `options.measurement_chain`, else empty. `theta0` is the start of the unit parameters (the prior's mean)."""
+
+    model: Any
+    names: list[str]
+    runs: list[RunSpectra]
+    theta0: np.ndarray
+    options: FitOptions
+    forward: Callable | None = None
+
+    def __post_init__(self):
+        self.n_res = int(sum(r.psd.size for r in self.runs))
+        k = float(np.mean([r.k_eff for r in self.runs]))
+        self.sigma0_sq = stats.log_variance(k)  # Welch log-variance trigamma(K_eff)
+        self.n_eff = self.n_res / fr.HANN_BIN_CORRELATION
+        self.n_unit = len(self.names)
+        self.floor_slices = []
+        k0 = self.n_unit + 3
+        if self.options.measurement_chain:
+            for r in self.runs:
+                self.floor_slices.append((k0, k0 + len(r.channels)))
+                k0 += len(r.channels)
+        model_arrays, self._model_static, rdata, key = structure(self.model, self.runs)
+        self.biases = [float(d.log_bias) for d in rdata]  # β_K per run, for the host residuals
+        self.data = ObjectiveData(model=model_arrays, runs=rdata, theta0=jnp.asarray(self.theta0),
+                                   sigma0_sq=jnp.asarray(self.sigma0_sq))
+        o = self.options
+        self.structure = (key, tuple(self.names), (o.loss, o.include_tones, o.measurement_chain, o.prior_tolerance),
+                          id(self.forward))
+
+    def bound(self, data: "ObjectiveData") -> "Objective":
+        """This objective on the numbers `data` (tracers, inside a program): the model, the runs, the prior's mean
+        and σ₀² all come from `data`; everything else (the names, the options, the layout of x) from `self`."""
+        view = copy.copy(self)
+        view.model = eqx.combine(data.model, self._model_static)
+        view.runs = [bind_run(r, d) for r, d in zip(self.runs, data.runs, strict=True)]
+        view.theta0, view.sigma0_sq = data.theta0, data.sigma0_sq
+        view.biases = [d.log_bias for d in data.runs]
+        view._bound_to = data
+        return view
+
+    def split(self, x):
+        """(θ, chain) of the full vector; chain = (noise (3,), [ln floor per run]) or None."""
+        theta = x[: self.n_unit]
+        if not self.options.measurement_chain:
+            return theta, None
+        return theta, (x[self.n_unit : self.n_unit + 3], [x[a:b] for a, b in self.floor_slices])
+
+    def join(self, theta, chain) -> np.ndarray:
+        theta = np.asarray(theta, float)
+        if not self.options.measurement_chain:
+            return theta
+        return np.concatenate([theta, np.asarray(chain[0], float)] + [np.asarray(v, float) for v in chain[1]])
+
+    def residuals(self, x):
+        data = getattr(self, "_bound_to", None)
+        if data is not None:  # inside a program: the one traced residual function of this structure
+            return shared_residuals(self)(x, data)
+        return self._residuals(x)
+
+    def _residuals(self, x):
+        theta, chain = self.split(x)
+        return log_residuals(
+            model_with(self.model, self.names, theta), self.runs, include_tones=self.options.include_tones,
+            forward=self.forward, chain=chain, biases=self.biases,
+        )
+
+    def spectral(self, x):
+        if self.options.loss == "whittle":
+            theta, chain = self.split(x)
+            return whittle(model_with(self.model, self.names, theta), self.runs, self.options.include_tones,
+                            self.forward, chain)
+        r = self.residuals(x)
+        return jnp.mean(r**2)
+
+    def prior(self, x):
+        tol = self.options.prior_tolerance
+        if tol is None:
+            return jnp.zeros(())
+        s = math.log1p(tol)
+        theta = x[: self.n_unit]
+        return (self.sigma0_sq / self.n_eff) * jnp.sum(((theta - jnp.asarray(self.theta0)) / s) ** 2)
+
+    def total(self, theta):
+        return self.spectral(theta) + self.prior(theta)
+
+
+# --- its compiled programs -----------------------------------------------------------------------------------------
+
+RESIDUALS: OrderedDict = OrderedDict()
+RELEASED_WITH.append(RESIDUALS)  # `problem.release_programs` empties it with the problem's programs
+
+
+def shared_residuals(obj: "Objective"):
+    """`jax.jit((x, data) ↦ r)` of `obj`'s structure, one per structure: the fit's programs all call it, so JAX
+    traces the residuals (the frequency-domain model of every run, ~1.5 s of Python on the RDU-1 campaigns) once
+    and transforms the one trace (JVP for the Jacobian, VJP for the gradients, the L-BFGS line search's calls)."""
+    key = obj.structure
+    hit = RESIDUALS.get(key)
+    if hit is None:
+        hit = RESIDUALS[key] = jax.jit(lambda x, data: obj.bound(data)._residuals(x))
+        while len(RESIDUALS) > PROGRAMS_KEPT:
+            RESIDUALS.popitem(last=False)
+    return hit
+
+
+def objective_program(tag, obj: "Objective", extra, make):
+    """The compiled program (data, *args) ↦ make(obj.bound(data))(*args), one per (tag, `obj.structure`, `extra`),
+    returned bound to `obj.data`: call it with `*args`. It is built on the first objective of its structure; a later
+    one of the same structure runs it on its own numbers."""
+    prog = program((tag, obj.structure) + tuple(extra), (obj.forward,),
+                    lambda: AOT(lambda data, *args: make(obj.bound(data))(*args)))
+    return functools.partial(prog, obj.data)
+
+
+def residuals_and_jacobian(residuals):
+    """θ ↦ (r(θ), ∂r/∂θ (n, P)) in one program: the P columns are forward-mode derivatives along the basis
+    directions, one after the other (`lax.map` of `jax.jvp`).
+
+    Measured on the RDU-1 campaign (25 parameters, 58,968 residuals): 0.40 s per Jacobian, where `jax.jacfwd` (a
+    `vmap` over the tangents) takes 2.4 s and `jax.linearize` with `lax.map` 0.58 s; batching the tangents
+    multiplies the solves' working set, and XLA on the CPU runs the batched complex arithmetic far slower per
+    tangent than the sequential one."""
+
+    def rj(theta):
+        basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+        cols = jax.lax.map(lambda t: jax.jvp(residuals, (theta,), (t,))[1], basis)
+        return residuals(theta), cols.T
+
+    return rj
+
+
+def jacobian_program(obj: "Objective"):
+    return objective_program("jacobian", obj, (), lambda o: residuals_and_jacobian(o.residuals))
