@@ -47,6 +47,23 @@ def test_log_residual_and_misfit_in_numpy_and_jax_agree():
     assert stats.rms_db(d_np) == pytest.approx(10 * math.sqrt(np.mean((np.log10((P + fl) / (S + fl)) + 0.05 / math.log(10)) ** 2)), rel=1e-12)
 
 
+def test_misfit_weights_runs_and_units():
+    """`misfit_db`: one RMS over the bins of every run and channel, bins weighted by `weights`; residuals in dB
+    (the diagnosis's, `db_per_unit=1`) give the same misfit as the same residuals in nepers (the fit's)."""
+    rng = np.random.default_rng(3)
+    d = [rng.standard_normal((40, 2)), rng.standard_normal((25, 1))]
+    w = [(np.arange(40) % 2).astype(float), np.full(25, 0.5)]
+    explicit = math.sqrt((np.sum(w[0][:, None] * d[0] ** 2) + np.sum(w[1][:, None] * d[1] ** 2))
+                         / (2 * np.sum(w[0]) + np.sum(w[1])))
+    assert stats.misfit_db(d, w) == pytest.approx(stats.DB_PER_NEPER * explicit, rel=1e-14)
+    flat = np.concatenate([d[0].reshape(-1), d[1].reshape(-1)])
+    assert stats.misfit_db(d) == pytest.approx(stats.rms_db(flat), rel=1e-14)
+    in_db = [stats.DB_PER_NEPER * x for x in d]
+    assert stats.misfit_db(in_db, w, db_per_unit=1.0) == pytest.approx(stats.misfit_db(d, w), rel=1e-13)
+    # a fold that leaves a run out: its bins do not count
+    assert stats.misfit_db(d, [w[0], np.zeros(25)]) == pytest.approx(stats.misfit_db([d[0]], [w[0]]), rel=1e-14)
+
+
 def test_long_run_variance_and_autocorrelation_of_a_moving_average():
     """x_k = e_k + θ e_{k−1}: ρ₁ = θ/(1 + θ²), ρ_m = 0 beyond, long-run variance (1 + θ)² σ²."""
     theta, n = 0.6, 1_000_000

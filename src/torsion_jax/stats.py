@@ -10,18 +10,20 @@ and its median is S · m_K with m_K = Γ⁻¹(K, ½)/K (`welch_median_bias`). Fr
 
 - the **bias-corrected log residual** d = ln(P̂ + P_f) − ln(S + P_f) − β_K of a model S against an estimate P̂, with
   the floor P_f added to both (`log_residual`);
-- the **misfit** [dB] = (10/ln 10) · RMS(d) (`rms_db`), and the misfit a right model reaches on a record, Welch noise
-  alone, (10/ln 10) · √ψ₁(K) (`expected_misfit_db`);
+- the **misfit** [dB], the weighted RMS of log residuals over bins and channels (`misfit_db`; `rms_db` its
+  unweighted form on one array), and the misfit a right model reaches on a record, Welch noise alone,
+  (10/ln 10) · √ψ₁(K) (`expected_misfit_db`);
 - the **Whittle terms** ln S + P̂/S of the exact χ² likelihood (`whittle_terms`);
 - the **Diebold–Mariano test** of equal held-out loss between two models with a Newey–West (Bartlett) long-run
   variance (`dm_statistic`, `newey_west_lrv`), and the Bartlett-weighted autocorrelation factor of a residual
   sequence (`autocorrelation`, `bartlett_factor`) by which the diagnosis deflates its likelihood ratio.
 
-**Two misfits, on purpose.** The fit reports the bias-corrected misfit above (`fit.misfit_db`). The diagnosis
-reports, and takes its smallest accepted gain (`diagnosis.search.MIN_GAIN_DB`) in, the RMS of 10 log10((P̂ + P_f)/(S
-+ P_f)) without β_K (`diagnosis.likelihood.misfit_db`): its gains are differences of two misfits on the same bins,
-where β_K cancels to first order, and the calibration of that threshold was made in it. Making the two one would
-change numbers the users have in their reports.
+**One misfit, two residuals, on purpose.** Both strategies report `misfit_db`, on different residuals. The fit's
+are bias-corrected, d = ln(P̂ + P_f) − ln(S + P_f) − β_K in nepers (`problem.misfit_db`). The diagnosis reports,
+and takes its smallest accepted gain (`diagnosis.search.MIN_GAIN_DB`) in, the residuals 10 log10((P̂ + P_f)/(S +
+P_f)) without β_K, in dB (`diagnosis.likelihood.misfit_db`): its gains are differences of two misfits on the same
+bins, where β_K cancels to first order, and the calibration of that threshold was made in it. Making the two
+residuals one would change numbers the users have in their reports.
 
 Each function exists in the form its callers need: floats through SciPy for the statistics computed on NumPy
 arrays, and `_jax` forms for traced values inside the compiled likelihoods. Pure functions on arrays; imports no

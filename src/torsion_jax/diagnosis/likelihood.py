@@ -8,8 +8,6 @@ one compiled fit is called in a Python loop for every candidate, fold and start.
 
 from __future__ import annotations
 
-import math
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -17,11 +15,12 @@ import numpy as np
 import optax
 
 from .. import stats
+from ..problem import ADAM_CLIP_NORM, ADAM_LR_DIAGNOSIS
 from . import parameters as dp
 
 FIT_STEPS = 100  # Adam steps of a fit whose result is reported (the accepted candidate on the whole campaign)
 CV_STEPS = 50  # Adam steps of the cross-validation fits (from the best grid start; the grid spacing is ~0.15 in log)
-ADAM_LR = 0.03
+ADAM_LR = ADAM_LR_DIAGNOSIS  # the diagnosis's learning rate (`problem.options`, where the fit's stands beside it)
 
 
 def template(n_emag: int, floor_shape: tuple[int, int] = (0, 0)) -> dp.Theta:
@@ -141,7 +140,7 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
 
     # Adam with clipped gradients: one value-and-gradient per step keeps the compiled
     # program small; the start comes from the candidate's grid, so a short run refines a good basin.
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(ADAM_LR))
+    opt = optax.chain(optax.clip_by_global_norm(ADAM_CLIP_NORM), optax.adam(ADAM_LR))
     u0 = jnp.zeros_like(z0)
     state = opt.init(u0)
     vg = jax.value_and_grad(f)
@@ -215,12 +214,11 @@ def all_weights(prob: Problem) -> tuple:
 
 
 def misfit_db(theta: dp.Theta, prob: Problem, weights: tuple | None = None) -> float:
-    """RMS over the (weighted) bins of all runs and channels of 10 log10((P̂ + floor)/(S + floor)) [dB]."""
+    """RMS over the (weighted) bins of all runs and channels of 10 log10((P̂ + floor)/(S + floor)) [dB]
+    (`stats.misfit_db` of the dB residuals; no Welch bias β_K, see `stats`)."""
     S = psd_all(theta, prob)
-    num, den = 0.0, 0.0
+    d = []
     for i, r in enumerate(prob.runs):
-        w = np.ones(r.freqs.shape[0]) if weights is None else np.asarray(weights[i])
-        d = 10 * np.log10((np.asarray(r.P) + np.asarray(prob.floors[i])) / (np.asarray(S[i]) + np.asarray(prob.floors[i])))
-        num += float(np.sum(w[:, None] * d**2))
-        den += float(np.sum(w) * d.shape[1])
-    return math.sqrt(num / max(den, 1.0))
+        fl = np.asarray(prob.floors[i])
+        d.append(10 * np.log10((np.asarray(r.P) + fl) / (np.asarray(S[i]) + fl)))
+    return stats.misfit_db(d, weights, db_per_unit=1.0)

@@ -31,6 +31,7 @@ import optax
 
 from .. import freqresp as fr
 from ..problem import AOT, FitOptions, RunSpectra, array_shapes, model_psd, program, runs_program
+from ..spectra import parabolic_peak
 from .objective import Objective, model_with, objective_program, residuals_and_jacobian
 
 
@@ -38,7 +39,12 @@ from .objective import Objective, model_with, objective_program, residuals_and_j
 
 
 def pick_peaks(f, P, prominence_db: float = 6.0):
-    """Peaks of a PSD: (frequency [Hz], level [dB], prominence [dB]) with parabolic interpolation in dB."""
+    """Peaks of a PSD: (frequency [Hz], level [dB], prominence [dB]), every local maximum of the dB spectrum of at
+    least `prominence_db` (`scipy.signal.find_peaks`), placed by the parabola through three dB bins
+    (`spectra.parabolic_peak`).
+
+    Not `spectra.find_peaks`, which leaves out peaks in the first two and the last two bins (DC and Nyquist of a
+    whole spectrum; here the band's edges are ordinary bins): it would pick different peaks near the band's edges."""
     from scipy.signal import find_peaks
 
     L = 10.0 * np.log10(np.maximum(np.asarray(P, float), 1e-300))
@@ -46,11 +52,9 @@ def pick_peaks(f, P, prominence_db: float = 6.0):
     out = []
     for i, prom in zip(idx, props["prominences"]):
         if 0 < i < len(L) - 1:
-            a, b, c = L[i - 1], L[i], L[i + 1]
-            den = a - 2 * b + c
-            p = 0.5 * (a - c) / den if den != 0 else 0.0
+            p, level = parabolic_peak(L, int(i))
             fi = f[i] + p * (f[i + 1] - f[i])
-            out.append((float(fi), float(b - 0.25 * (a - c) * p), float(prom)))
+            out.append((float(fi), float(level), float(prom)))
     return out
 
 
