@@ -10,18 +10,20 @@ and its median is S · m_K with m_K = Γ⁻¹(K, ½)/K (`welch_median_bias`). Fr
 
 - the **bias-corrected log residual** d = ln(P̂ + P_f) − ln(S + P_f) − β_K of a model S against an estimate P̂, with
   the floor P_f added to both (`log_residual`);
-- the **misfit** [dB] = (10/ln 10) · RMS(d) (`rms_db`), and the misfit a right model reaches on a record, Welch noise
-  alone, (10/ln 10) · √ψ₁(K) (`expected_misfit_db`);
+- the **misfit** [dB], the weighted RMS of log residuals over bins and channels (`misfit_db`; `rms_db` its
+  unweighted form on one array), and the misfit a right model reaches on a record, Welch noise alone,
+  (10/ln 10) · √ψ₁(K) (`expected_misfit_db`);
 - the **Whittle terms** ln S + P̂/S of the exact χ² likelihood (`whittle_terms`);
 - the **Diebold–Mariano test** of equal held-out loss between two models with a Newey–West (Bartlett) long-run
   variance (`dm_statistic`, `newey_west_lrv`), and the Bartlett-weighted autocorrelation factor of a residual
   sequence (`autocorrelation`, `bartlett_factor`) by which the diagnosis deflates its likelihood ratio.
 
-**Two misfits, on purpose.** The fit reports the bias-corrected misfit above (`fit.misfit_db`). The diagnosis
-reports, and takes its smallest accepted gain (`diagnosis.search.MIN_GAIN_DB`) in, the RMS of 10 log10((P̂ + P_f)/(S
-+ P_f)) without β_K (`diagnosis.likelihood.misfit_db`): its gains are differences of two misfits on the same bins,
-where β_K cancels to first order, and the calibration of that threshold was made in it. Making the two one would
-change numbers the users have in their reports.
+**One misfit, two residuals, on purpose.** Both strategies report `misfit_db`, on different residuals. The fit's
+are bias-corrected, d = ln(P̂ + P_f) − ln(S + P_f) − β_K in nepers (`problem.misfit_db`). The diagnosis reports,
+and takes its smallest accepted gain (`diagnosis.search.MIN_GAIN_DB`) in, the residuals 10 log10((P̂ + P_f)/(S +
+P_f)) without β_K, in dB (`diagnosis.likelihood.misfit_db`): its gains are differences of two misfits on the same
+bins, where β_K cancels to first order, and the calibration of that threshold was made in it. Making the two
+residuals one would change numbers the users have in their reports.
 
 Each function exists in the form its callers need: floats through SciPy for the statistics computed on NumPy
 arrays, and `_jax` forms for traced values inside the compiled likelihoods. Pure functions on arrays; imports no
@@ -74,9 +76,38 @@ def whittle_terms(P, S):
     return jnp.log(S) + P / S
 
 
+def misfit_db(d, weights=None, *, db_per_unit: float = DB_PER_NEPER) -> float:
+    """The misfit [dB] of log residuals: the RMS over the (weighted) bins and all channels,
+
+        misfit = db_per_unit · √(Σ_runs Σ_k w_k Σ_c d_kc² / Σ_runs n_ch Σ_k w_k),
+
+    the one misfit of the package (the fit's and the diagnosis's).
+
+    **Arguments:**
+    - `d`: log residuals — one array (n,) or (n, n_ch), or a sequence of (n_f, n_ch) arrays (one per run).
+    - `weights`: None (every bin 1) or, per array of `d`, bin weights (n_f,) (the diagnosis's folds).
+    - `db_per_unit`: dB per unit of `d`: `DB_PER_NEPER` for residuals in nepers (`log_residual`, the fit), 1 for
+      residuals already in dB (the diagnosis's 10 log10 of the ratio).
+    """
+    arrays = list(d) if isinstance(d, (list, tuple)) else [d]
+    num, den = 0.0, 0.0
+    for i, x in enumerate(arrays):
+        x = np.asarray(x)
+        if x.ndim == 1:
+            x = x[:, None]
+        if weights is None:
+            num += float(np.sum(x**2))
+            den += float(x.shape[0] * x.shape[1])
+        else:
+            w = np.asarray(weights[i])
+            num += float(np.sum(w[:, None] * x**2))
+            den += float(np.sum(w) * x.shape[1])
+    return db_per_unit * math.sqrt(num / max(den, 1.0))
+
+
 def rms_db(d) -> float:
-    """The misfit [dB] of log residuals d (any shape): (10/ln 10) · √mean(d²)."""
-    return DB_PER_NEPER * float(np.sqrt(np.mean(np.asarray(d) ** 2)))
+    """The misfit [dB] of log residuals d in nepers (any shape): (10/ln 10) · √mean(d²) (`misfit_db`)."""
+    return misfit_db(np.reshape(np.asarray(d), (-1,)))
 
 
 def expected_misfit_db(k_eff: float) -> float:
@@ -154,6 +185,7 @@ __all__ = [
     "log_residual",
     "log_variance",
     "log_variance_jax",
+    "misfit_db",
     "newey_west_lrv",
     "rms_db",
     "welch_median_bias",
