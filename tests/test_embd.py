@@ -383,3 +383,20 @@ def test_one_trace_per_structure_and_vmap_over_bearing_stiffness(ground):
         np.testing.assert_allclose(np.asarray(vm[j]), ref, rtol=1e-10)
         lam = np.sort(np.asarray(outs[j]))[1:]
         np.testing.assert_allclose(np.sqrt(np.maximum(lam, 0)) / (2 * math.pi), ref, rtol=1e-7)
+
+
+def test_linearisation_with_rigid_bearings_is_the_8dof_one(rdu1, ground):
+    """With rigid bearings on ground the eMBD model's `Linearisation` is the 8-DOF model's: the same matrices,
+    coupling vectors, bench load and DOF indices; with flexible bearings the mesh coupling vectors gain the lateral
+    terms (δ = hᵀz) and the DOF map names the lateral DOFs."""
+    T, w1 = 2.0, 150.0
+    a = rdu1.linearisation(T, w1)
+    b = _bearings(ground, rigid=GEARS).linearisation(T, w1)
+    for x, y in ((a.M, b.M), (a.C, b.C), (a.damping_with_load(), b.damping_with_load()), (a.coupling, b.coupling)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-14, atol=1e-12 * float(np.max(np.abs(x))))
+    assert b.dof_map == a.dof_map and b.load_dof == a.load_dof and not b.mesh_force_lines
+    c = ground.linearisation(T, w1)
+    assert c.M.shape == (12, 12) and c.dof_index("pinion1_loa") == 8
+    g = np.asarray(c.coupling_vector("mesh1"))
+    assert g[c.dof_index("pinion1_loa")] == 1.0 and g[c.dof_index("wheel1_loa")] == -1.0
+    np.testing.assert_array_equal(np.asarray(c.static_loads), np.asarray(a.static_loads))

@@ -8,6 +8,7 @@ import scipy.linalg as sl
 
 import torsion_jax as tj
 from torsion_jax.model import drive_unit as du
+from torsion_jax.model.elements import PINION
 
 
 @pytest.fixture(scope="session")
@@ -151,3 +152,52 @@ def test_param_names_and_set_params(rdu1):
     assert float(tj.get_param(rdu1, "stiffness.chain")) == 1.0e6  # the original is unchanged
     with pytest.raises(ValueError, match="no parameter"):
         tj.get_param(rdu1, "stiffness.bogus")
+
+
+# --- the model at an operating point: `Linearisation` -------------------------------------------------------------
+
+
+def test_linearisation_is_the_model_at_the_operating_point(rdu1):
+    """The 8-DOF model's `Linearisation`: its matrices and coupling vectors, the bench load b = T_in G²/ω₁ on the
+    sprocket only, the static loads through the ratios, the DOF indices, and the pinion speeds from the teeth."""
+    T, w1 = 4.0, 1680.0 * 2 * np.pi / 60
+    lin = rdu1.linearisation(T, w1)
+    for a, b in zip((lin.M, lin.C, lin.D), tj.model_matrices(rdu1), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    b = float(tj.load_damping(rdu1, T, w1))
+    dD = np.asarray(lin.damping_with_load()) - np.asarray(lin.D)
+    expect = np.zeros((8, 8))
+    expect[7, 7] = b
+    np.testing.assert_allclose(dD, expect, rtol=1e-15, atol=0.0)
+    assert rdu1.linearisation(T).load_damping is None  # no speed, no load
+    for e in du.ELEMENTS:
+        np.testing.assert_array_equal(np.asarray(lin.coupling_vector(e)), np.asarray(rdu1.coupling_vector(e)))
+    assert float(lin.static_load("mesh1")) * float(rdu1.radius.pinion1) == pytest.approx(T, rel=1e-15)
+    assert [lin.dof_index(d) for d in du.DOFS] == list(range(8))
+    with pytest.raises(ValueError, match="unknown DOF 'crank'"):
+        lin.dof_index("crank")
+    t = rdu1.teeth
+    assert float(lin.pinion_speed("mesh2")) == pytest.approx(w1 * t.pinion1 / t.wheel1, rel=1e-15)
+    assert float(lin.pinion_speed("chain")) == pytest.approx(w1 * t.pinion1 * t.pinion2 / (t.wheel1 * t.wheel2),
+                                                            rel=1e-15)
+    # the line orders are the excitation orders of the same names (one definition of the speed ratios)
+    orders = {o.name: o.order for o in tj.excitation_orders(rdu1)}
+    for mesh in ("mesh1", "mesh2", "chain"):
+        assert lin.line_order(mesh, 2) == orders[f"{mesh} x2"]
+    assert not lin.mesh_force_lines
+
+
+def test_mesh_force_over_a_cycle_averages_to_the_static_load(rdu1):
+    """A linear mesh under rigid rotation at its static deflection: F = c(δ₀ − e) − d ė, the TE harmonics average
+    out over a mesh cycle, so the mean force is the static load; its first harmonic is c a₁ (sin convention)."""
+    lin = rdu1.linearisation(4.0, 1680.0 * 2 * np.pi / 60)
+    for mesh in ("mesh1", "mesh2"):
+        theta, F = lin.mesh_force_over_cycle(mesh)
+        F0 = float(lin.static_load(mesh))
+        assert abs(float(np.mean(F)) - F0) < 1e-12 * F0
+        c, d = (float(v) for v in lin.element_values(mesh))
+        a1 = float(getattr(rdu1.excitation, f"transmission_error_{mesh}_m")[0])
+        F1 = 2.0 * np.mean(np.asarray(F) * np.exp(-1j * np.asarray(theta)))
+        w_mesh = float(lin.pinion_speed(mesh)) * getattr(rdu1.teeth, PINION[mesh])
+        # −c e − d ė with e = a₁ sin θ: phasor −c(−i a₁) − d (a₁ ω) = i c a₁ − d ω a₁
+        assert F1 == pytest.approx(1j * c * a1 - d * w_mesh * a1, rel=1e-10)

@@ -38,6 +38,9 @@ class AbstractDriveModel(eqx.Module):
     def n_rigid(self) -> int:
         """Number of rigid-body modes (static)."""
 
+    # the design's name (design file `[meta] name`), for reports
+    name: eqx.AbstractVar[str]
+
     # the torsional `DriveUnit` inside the model: a field of the eMBD model, the model itself for the 8-DOF model
     # (no `from __future__ import annotations` in this module: equinox must see the AbstractVar itself)
     drive: eqx.AbstractVar[Any]
@@ -54,6 +57,13 @@ class AbstractDriveModel(eqx.Module):
     @abc.abstractmethod
     def linearized(self, motor_torque_Nm):
         """Tangent (M, C_t, D_t) at the static load of the motor torque [N m], the bench load damping excluded."""
+
+    @abc.abstractmethod
+    def linearisation(self, motor_torque_Nm, rotor_speed_rad_s=None) -> "Linearisation":  # noqa: F821
+        """The model at one operating point for the frequency-domain analysis (`model.linearisation.Linearisation`):
+        tangent matrices at the static load of the motor torque [N m], the bench load damping of the rotor speed
+        [rad/s] (None: no load), coupling vectors, element loads and deflections, DOF indices, pinion speeds and the
+        element laws over a mesh cycle."""
 
     @abc.abstractmethod
     def element_energies(self, V):

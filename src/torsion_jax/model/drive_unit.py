@@ -39,6 +39,7 @@ from ..names import DOFS, ELEMENTS
 from . import chain, elements
 from .base import AbstractDriveModel
 from .elements import static_element_loads  # noqa: F401 - public here too (the chain's torque balance)
+from .linearisation import Linearisation, dof_map_of
 
 # (driving DOF, driven DOF, radius key of the driving DOF or None, radius key of the driven DOF or None)
 ELEMENT_TOPOLOGY: tuple[tuple[int, int, str | None, str | None], ...] = (
@@ -207,11 +208,34 @@ class DriveUnit(AbstractDriveModel):
     def linearized(self, motor_torque_Nm):
         """M, and C_t = Gᵀ diag(∂F/∂δ) G, D_t = Gᵀ diag(∂F/∂δ̇) G at the static deflections (the zero-load C, D
         without nonlinear sections)."""
+        return self._tangent_matrices(motor_torque_Nm)
+
+    def _tangent_matrices(self, motor_torque_Nm, delta0=None):
+        """`linearized`, with the static deflections `delta0` (7,) if computed already."""
         if not self.has_nonlinear_sections():
             return self.matrices()
         G = coupling_matrix(self)
-        k_t, d_t = elements.element_tangents(self, motor_torque_Nm)
+        k_t, d_t = elements.element_tangents(self, motor_torque_Nm, delta0)
         return jnp.diag(jnp.diag(mass_matrix(self))), G.T @ (k_t[:, None] * G), G.T @ (d_t[:, None] * G)
+
+    def linearisation(self, motor_torque_Nm, rotor_speed_rad_s=None) -> Linearisation:
+        """The `Linearisation` at the static load of the motor torque T_in [N m] and, when given, the rotor speed ω₁
+        [rad/s] (the bench load damping b = T_in G²/ω₁ on the sprocket, `load_damping`). With nonlinear sections
+        (`has_nonlinear_sections`) the tangent of each element at its static deflection, and the order lines of the
+        meshes and the chain are the harmonics of the mesh force over a cycle."""
+        T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
+        delta0 = elements.static_deflections(self, T)
+        M, C, D = self._tangent_matrices(T, delta0)
+        w1 = None if rotor_speed_rad_s is None else jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
+        return Linearisation(
+            M=M, C=C, D=D, motor_torque=T, rotor_speed=w1,
+            load_damping=None if w1 is None else load_damping(self, T, w1), coupling=coupling_matrix(self),
+            stiffness=stiffness_vector(self), damping=damping_vector(self),
+            static_loads=static_element_loads(self, T), static_deflections=delta0, drive=self, elements=ELEMENTS,
+            dof_names=DOFS, dof_map=dof_map_of(self, DOFS), load_dof=self.output_dof_index("sprocket"),
+            n_rigid=self.n_rigid, tridiagonal=self.operator_bandwidth() == 1,
+            mesh_force_lines=self.has_nonlinear_sections(),
+        )
 
     def element_energies(self, V):
         """2·U_e = k_e (g_eᵀ v)² of each element for shapes V (8, m) → (7, m)."""
@@ -429,6 +453,13 @@ def rigid_mode(model: DriveUnit) -> Float[Array, " 8"]:
     s3 = s2 * r.chainring / r.sprocket
     one = jnp.ones(())
     return jnp.stack([one, one, s1, s1, s2, s2, s2, s3])
+
+
+def disc_lateral_masses(model: DriveUnit) -> dict[str, float]:
+    """Lateral mass of each gear centre (pinion1, wheel1, pinion2, wheel2) [kg]: m = 2J/r², a solid disc of the gear's
+    inertia and pitch radius (the eMBD's default `bearings.<gear>_mass`, the frequency-domain bearing extension's)."""
+    return {g: 2.0 * float(getattr(model.inertia, g)) / float(getattr(model.radius, g)) ** 2
+            for g in ("pinion1", "wheel1", "pinion2", "wheel2")}
 
 
 def load_damping(model: DriveUnit, motor_torque: float, rotor_speed: float) -> Float[Array, ""]:

@@ -536,12 +536,14 @@ def static_deflections(model, motor_torque_Nm) -> Float[Array, " 7"]:
     return jnp.stack(out)
 
 
-def element_tangents(model, motor_torque_Nm) -> tuple[Float[Array, " 7"], Float[Array, " 7"]]:
+def element_tangents(model, motor_torque_Nm, delta0=None) -> tuple[Float[Array, " 7"], Float[Array, " 7"]]:
     """Tangent stiffness ∂F/∂δ and tangent damping ∂F/∂δ̇ of each element at its static load, element order.
 
     Meshes: averaged over one mesh cycle (mean stiffness of a varying mesh; contact state of a backlash mesh).
+    `delta0`: the `static_deflections` of the motor torque, if computed already.
     """
-    delta0 = static_deflections(model, motor_torque_Nm)
+    if delta0 is None:
+        delta0 = static_deflections(model, motor_torque_Nm)
     ks, ds = [], []
     for k, name in enumerate(ELEMENTS):
         d0 = delta0[k]

@@ -52,11 +52,13 @@ from .drive_unit import (
     ELEMENTS,
     coupling_matrix,
     damping_vector,
+    disc_lateral_masses,
     gear_ratio,
     rigid_mode,
     static_element_loads,
     stiffness_vector,
 )
+from .linearisation import dof_map_of
 
 _f64 = dict(converter=lambda x: jnp.asarray(x, dtype=jnp.float64))
 
@@ -558,6 +560,19 @@ class ExtendedDriveUnit(AbstractDriveModel):
             bk = {g: bearing_tangent(self.bearings, g, loads[g]) for g in GEARS}
         return self.matrices(bk, ek, ed)
 
+    def linearisation(self, motor_torque_Nm, rotor_speed_rad_s=None):
+        """The torsional drive's `Linearisation` (its element loads and deflections, bench load damping, pinion speeds
+        and element laws) in the reduced coordinates: the tangents of `linearized` (torsional and bearing tangents),
+        the coupling vectors with their lateral terms (`coupling_matrix`); the order lines are the linear ones."""
+        lin = self.drive.linearisation(motor_torque_Nm, rotor_speed_rad_s)
+        M, C, D = self.linearized(lin.motor_torque)
+        names = self.dof_names()
+        return dataclasses.replace(
+            lin, M=M, C=C, D=D, coupling=self.coupling_matrix(), dof_names=names,
+            dof_map=dof_map_of(self, DOFS + names), load_dof=self.output_dof_index("sprocket"), n_rigid=self.n_rigid,
+            tridiagonal=self.operator_bandwidth() == 1, mesh_force_lines=False,
+        )
+
     def coupling_vector(self, element: str):
         """Row of `coupling_matrix` for a torsional element: δ_e = g_eᵀ q in reduced coordinates (N,)."""
         return self.coupling_matrix()[ELEMENTS.index(element)]
@@ -739,8 +754,9 @@ BODY_POSITIVE = {"youngs_modulus", "density", "mount_stiffness", "wall_thickness
 def default_bearing_values(drive) -> dict[str, float]:
     """Package defaults of the bearing parameters for `drive` (see the constants above)."""
     out = {}
+    masses = disc_lateral_masses(drive)
     for g in GEARS:
-        m = 2.0 * float(getattr(drive.inertia, g)) / float(getattr(drive.radius, g)) ** 2
+        m = masses[g]
         k = DEFAULT_BEARING_STIFFNESS
         out[f"{g}_mass"] = m
         out[f"{g}_stiffness"] = k

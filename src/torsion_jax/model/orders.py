@@ -2,12 +2,20 @@
 
 An order k means a line at k · f_rotor, f_rotor = rotor speed [rev/s]. Speeds follow the tooth numbers exactly:
 pinion1 turns with the rotor, wheel1/pinion2 at z_p1/z_w1, wheel2/driveshaft/chainring at (z_p1/z_w1)(z_p2/z_w2).
+`shaft_speed_ratios` is the one definition of these ratios (the frequency-domain model's pinion speeds and line orders
+use it through `pinion_speed_ratios` and `tooth_order`); the model's kinematics from the radii (`drive_unit.rigid_mode`,
+`drive_unit.gear_ratio`, the bench load damping) are a separate, radius-based definition.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+from .elements import PINION
+
+# the shaft (a key of `shaft_speed_ratios`) that carries the pinion (driving wheel) of each line-of-action element
+PINION_SHAFT: dict[str, str] = {"mesh1": "rotor", "mesh2": "intermediate", "chain": "driveshaft"}
 
 
 @dataclass(frozen=True)
@@ -27,6 +35,17 @@ def shaft_speed_ratios(model) -> dict[str, float]:
     s2 = s1 * t.pinion2 / t.wheel2
     s3 = s2 * t.chainring / t.sprocket
     return {"rotor": 1.0, "intermediate": s1, "driveshaft": s2, "sprocket": s3}
+
+
+def pinion_speed_ratios(model) -> dict[str, float]:
+    """Speed of the pinion of each line-of-action element (mesh1, mesh2, chain) per unit rotor speed."""
+    sp = shaft_speed_ratios(model)
+    return {mesh: sp[shaft] for mesh, shaft in PINION_SHAFT.items()}
+
+
+def tooth_order(model, mesh: str, harmonic: int = 1) -> float:
+    """Order of harmonic h of the tooth frequency of `mesh` (mesh1, mesh2, chain): h · z_p · pinion speed ratio."""
+    return harmonic * getattr(model.teeth, PINION[mesh]) * pinion_speed_ratios(model)[mesh]
 
 
 def emag_orders(model, n_harmonics: int = 2) -> list[Order]:
@@ -51,13 +70,11 @@ def emag_orders(model, n_harmonics: int = 2) -> list[Order]:
 def excitation_orders(model, n_rotor: int = 3, n_mesh_harmonics: int = 3, n_emag_harmonics: int = 2) -> list[Order]:
     """All known excitation orders of `model`: rotor orders, mesh orders and harmonics, chain tooth order, shaft
     orders, EMAG orders. Sorted by order."""
-    t = model.teeth
     sp = shaft_speed_ratios(model)
     out = [Order(f"rotor order {k}", float(k), "rotor", k) for k in range(1, n_rotor + 1)]
     for h in range(1, n_mesh_harmonics + 1):
-        out.append(Order(f"mesh1 x{h}", h * t.pinion1 * 1.0, "mesh1", h))
-        out.append(Order(f"mesh2 x{h}", h * t.pinion2 * sp["intermediate"], "mesh2", h))
-        out.append(Order(f"chain x{h}", h * t.chainring * sp["driveshaft"], "chain", h))
+        for mesh in ("mesh1", "mesh2", "chain"):
+            out.append(Order(f"{mesh} x{h}", tooth_order(model, mesh, h), mesh, h))
     out.append(Order("intermediate shaft order 1", sp["intermediate"], "shaft"))
     out.append(Order("driveshaft order 1", sp["driveshaft"], "shaft"))
     out += emag_orders(model, n_emag_harmonics)
