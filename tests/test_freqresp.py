@@ -158,7 +158,7 @@ def test_kernel_smoothing_against_brute_force(rdu1):
     S = np.asarray(fr.response_psd(rdu1, T, rpm, fb, df_hz=DF, fine_below_hz=80.0, oversample=32, include_tones=False))
     nu = np.arange(0.01, 100.0, 0.005)
     Sn = np.asarray(fr.response_psd(rdu1, T, rpm, nu, include_tones=False))
-    ref = np.array([np.trapezoid(Sn * fr._hann_kernel_np((fk - nu) / DF)[:, None], nu, axis=0) / DF for fk in fb])
+    ref = np.array([np.trapezoid(Sn * fr.hann_kernel_np((fk - nu) / DF)[:, None], nu, axis=0) / DF for fk in fb])
     np.testing.assert_allclose(S, ref, rtol=2e-2)
 
 
