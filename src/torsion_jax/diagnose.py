@@ -116,7 +116,7 @@ def diagnosis_json(d: Diagnosis) -> dict:
     """The `torsion-jax/diagnosis/1` object (docs/formats.md)."""
     return {
         "schema": SCHEMA,
-        "design": getattr(d.design_model, "name", ""),
+        "design": d.design_model.name,
         "baseline_misfit_db": round(d.baseline_misfit_db, 3),
         "final_misfit_db": round(d.final_misfit_db, 3),
         "discrepancies": d.discrepancies,
