@@ -116,7 +116,7 @@ def diagnosis_json(d: Diagnosis) -> dict:
     """The `torsion-jax/diagnosis/1` object (docs/formats.md)."""
     return {
         "schema": SCHEMA,
-        "design": getattr(d.design_model, "name", ""),
+        "design": d.design_model.name,
         "baseline_misfit_db": round(d.baseline_misfit_db, 3),
         "final_misfit_db": round(d.final_misfit_db, 3),
         "discrepancies": d.discrepancies,
@@ -192,7 +192,7 @@ def _plain(f) -> str:
 
 def summary_text(d: Diagnosis) -> str:
     """The plain-words summary printed at the end of `torsion-jax diagnose`."""
-    lines = [f"{getattr(d.design_model, 'name', 'design')}: {len(d.infos)} steady run(s), misfit "
+    lines = [f"{d.design_model.name}: {len(d.infos)} steady run(s), misfit "
              f"{d.baseline_misfit_db:.2f} dB (design) → {d.final_misfit_db:.2f} dB (final model)"]
     unexplained = list(getattr(d, "unexplained", []))
     if not d.search.accepted:
