@@ -32,27 +32,14 @@ import numpy as np
 from .. import freqresp as fr
 from ..errors import InputError
 from ..problem import band_mask, start_floors
-from ..spectra import welch_numpy, window_statistics
+from ..spectra import averaging_segment_length, welch_numpy, window_statistics
 from ..model.drive_unit import DOFS
-from ..model.orders import shaft_speed_ratios
+from ..model.orders import dof_speed_ratios
 from .parameters import RunData
 
-# the frequency resolution the diagnosis aims at: at least this many Welch averages, and a bin no wider than this
-MIN_AVERAGES = 15
-MAX_BIN_HZ = 5.0
-MIN_BIN_HZ = 1.0
-
-
-def choose_nperseg(fs: float, n_samples: int) -> int:
-    """Segment length: a power of two giving ≥ MIN_AVERAGES averages, a bin ≤ MAX_BIN_HZ wide where the record
-    allows, and never finer than MIN_BIN_HZ (finer bins buy nothing for modes of a few % damping)."""
-    n_max = 2 * n_samples // (MIN_AVERAGES + 1)  # K = 2n/L − 1 ≥ MIN_AVERAGES
-    L = 2 ** int(math.floor(math.log2(max(n_max, 16))))
-    while fs / L > MAX_BIN_HZ and 2 * L <= n_samples // 4:
-        L *= 2
-    while fs / L < MIN_BIN_HZ and L > 64:
-        L //= 2
-    return int(L)
+# the diagnosis's Welch segment rule (≥ MIN_AVERAGES averages, bins of MIN_BIN_HZ–MAX_BIN_HZ); one definition for
+# the package, `spectra.segments`
+choose_nperseg = averaging_segment_length
 
 
 @dataclass
@@ -79,12 +66,7 @@ class RunInfo:
 def mean_rotor_speed(meas, model) -> float:
     """Mean rotor speed [rad/s]: from an angular-velocity channel when there is one (the bench holds the speed only
     on average, the lines sit at the actual speed), else the sidecar's operating point."""
-    ratios = shaft_speed_ratios(model)
-    dof_ratio = {
-        "rotor": 1.0, "pinion1": 1.0, "wheel1": ratios["intermediate"], "pinion2": ratios["intermediate"],
-        "wheel2": ratios["driveshaft"], "driveshaft": ratios["driveshaft"], "chainring": ratios["driveshaft"],
-        "sprocket": ratios["sprocket"],
-    }
+    dof_ratio = dof_speed_ratios(model)
     for ch in meas.channels:
         if ch.quantity == "angular_velocity" and ch.dof in dof_ratio:
             m = float(np.mean(meas.channel(ch.name)))

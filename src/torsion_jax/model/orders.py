@@ -37,6 +37,25 @@ def shaft_speed_ratios(model) -> dict[str, float]:
     return {"rotor": 1.0, "intermediate": s1, "driveshaft": s2, "sprocket": s3}
 
 
+# the shaft each torsional DOF turns with (rotor, intermediate, drive shaft, sprocket)
+DOF_SHAFT = {
+    "rotor": "rotor",
+    "pinion1": "rotor",
+    "wheel1": "intermediate",
+    "pinion2": "intermediate",
+    "wheel2": "driveshaft",
+    "driveshaft": "driveshaft",
+    "chainring": "driveshaft",
+    "sprocket": "sprocket",
+}
+
+
+def dof_speed_ratios(model) -> dict[str, float]:
+    """Speed of each torsional DOF per unit rotor speed: its shaft's `shaft_speed_ratios` (the tooth numbers)."""
+    sp = shaft_speed_ratios(model)
+    return {dof: sp[shaft] for dof, shaft in DOF_SHAFT.items()}
+
+
 def pinion_speed_ratios(model) -> dict[str, float]:
     """Speed of the pinion of each line-of-action element (mesh1, mesh2, chain) per unit rotor speed."""
     sp = shaft_speed_ratios(model)

@@ -13,7 +13,7 @@ from .. import freqresp as fr
 from .. import measurement_chain as mc
 from ..errors import InputError
 from ..model.drive_unit import dof_names
-from ..spectra import welch_numpy, window_statistics
+from ..spectra import resolution_segment_length, welch_numpy, window_statistics
 from .options import FitOptions
 
 TWO_PI = 2.0 * math.pi
@@ -57,12 +57,8 @@ class Campaign(NamedTuple):
     skipped: list[str]
 
 
-def default_nperseg(n_samples: int) -> int:
-    """The fit's Welch segment rule: the largest power of two ≤ n/4, at least 7 Hann segments at 50 % overlap
-    (bin fs/nperseg). The diagnosis has its own rule (`diagnosis.campaign.choose_nperseg`)."""
-    if n_samples < 64:
-        raise ValueError("record too short")
-    return 1 << int(math.floor(math.log2(n_samples / 4.0)))
+# the fit's Welch segment rule (the largest power of two ≤ n/4); one definition for the package, `spectra.segments`
+default_nperseg = resolution_segment_length
 
 
 def band_mask(f: np.ndarray, bands) -> np.ndarray:

@@ -35,8 +35,8 @@ from .designations import (
     unpaired,
 )
 from .estimation import CORRELATED_BINS, TWO_PI, frames, get_window, spectrogram, welch, welch_numpy, window_statistics
+from ..model.orders import DOF_SHAFT
 from .orders import (
-    DOF_SHAFT,
     Campbell,
     angle_from_speed,
     campbell,

@@ -16,21 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
-from ..model.orders import excitation_orders, shaft_speed_ratios
+from ..model.orders import dof_speed_ratios, excitation_orders
 from .estimation import TWO_PI, frames, spectrogram, welch
 from .segments import MIN_SEGMENTS, campbell_segment_length, order_segment_revolutions
 
 # the shaft each DOF of the 8-DOF chain turns with (model/orders.py: speeds follow the tooth numbers)
-DOF_SHAFT = {
-    "rotor": "rotor",
-    "pinion1": "rotor",
-    "wheel1": "intermediate",
-    "pinion2": "intermediate",
-    "wheel2": "driveshaft",
-    "driveshaft": "driveshaft",
-    "chainring": "driveshaft",
-    "sprocket": "sprocket",
-}
 
 
 def _cubic_interp(x, u):
@@ -127,11 +117,10 @@ class Campbell:
 
 def _dof_speed_ratios(model) -> dict[str, float]:
     """Speed of each DOF per unit rotor speed: 1 for the rotor's shaft (rotor, pinion1) without a model; with one,
-    every DOF of `DOF_SHAFT` at its shaft's `model.orders.shaft_speed_ratios` (the tooth numbers)."""
+    every DOF at its shaft's speed ratio (`model.orders.dof_speed_ratios`, the tooth numbers)."""
     if model is None:
         return {"rotor": 1.0, "pinion1": 1.0}
-    sp = shaft_speed_ratios(model)
-    return {dof: sp[shaft] for dof, shaft in DOF_SHAFT.items()}
+    return dof_speed_ratios(model)
 
 
 def reference_speed_rad_s(meas, model=None) -> tuple[np.ndarray, str]:
