@@ -13,7 +13,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("errors", "names", "outputs", "progress", "jaxcache", "linalg", "schemas", "craig_bampton",
      "stats", "measurement_chain"),
     ("model", "model.base", "model.chain", "model.drive_unit", "model.elements", "model.excitation", "model.orders",
-     "model.bodies", "model.embd", "model.linearisation", "design"),
+     "model.bodies", "model.bearings", "model.embd", "model.linearisation", "design"),
     ("measurement", "measurement.channels", "measurement.validate", "measurement.data", "measurement.formats",
      "importer"),
     ("modal", "batched", "freqresp", "freqresp.kernels", "freqresp.lines", "freqresp.operator", "freqresp.tones",

@@ -285,10 +285,6 @@ class DriveUnit(AbstractDriveModel):
 PARAM_SECTIONS: tuple[str, ...] = ("inertia", "radius", "stiffness", "damping", "excitation")
 
 
-def _fields(obj) -> list[str]:
-    return [f.name for f in dataclasses.fields(obj)]
-
-
 def param_names(model, sections: tuple[str, ...] = ("inertia", "stiffness", "damping")) -> list[str]:
     """The `section.key` names of the scalar parameters of `model` in the given sections, in file order.
 
@@ -474,12 +470,6 @@ def load_damping(model: DriveUnit, motor_torque: float, rotor_speed: float) -> F
     """
     ratio = gear_ratio(model)
     return motor_torque * ratio**2 / rotor_speed
-
-
-def force_vector(motor_torque, load_torque) -> Float[Array, " 8"]:
-    """f = [T_in, 0, 0, 0, 0, 0, 0, T_out] [N m] (Eq. 6 with eight entries)."""
-    f = jnp.zeros(len(DOFS))
-    return f.at[0].set(motor_torque).at[7].set(load_torque)
 
 
 # --- the model interface as functions ----------------------------------------------------------------------------
