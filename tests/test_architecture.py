@@ -238,3 +238,12 @@ def test_no_private_name_imported_across_modules():
                 bad += [f"{name}:{node.lineno} {a.name}" for a in node.names
                         if a.name.startswith("_") and not a.name.startswith("__")]
     assert bad == []
+
+
+def test_the_diagnosis_does_not_import_the_fit():
+    """The fit and the diagnosis are two strategies on the one spectral problem (`problem/`): neither reaches into
+    the other (the layers alone would let the diagnosis, one layer up, import the fit)."""
+    _, g = _graph()
+    bad = [f"{m} ({func or 'module level'}) imports {t}" for m, imps in g.items()
+           if m == "diagnose" or m.startswith("diagnosis") for t, func in imps if t == "fit" or t.startswith("fit.")]
+    assert bad == []
