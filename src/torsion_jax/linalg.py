@@ -17,9 +17,8 @@ differentiation through the pivoting.
 
 `solve_tridiagonal(A, b)`: the same for a tridiagonal A (the 8-DOF chain's dynamic stiffness: every element couples
 two neighbouring coordinates), by LAPACK `gtsv`'s elimination with partial pivoting (row interchanges, one fill-in
-diagonal), unrolled over the rows: O(N) per system instead of O(N³). On the 4 runs × 3683 bins of the RDU-1 campaign
-it takes 5 ms where `solve` takes 106 ms, its gradient 35 ms instead of 219 ms (2-core machine, one XLA thread);
-the two agree to 1e-14 (tested).
+diagonal), unrolled over the rows: O(N) per system instead of O(N³) (its speed against `solve`: docs/performance.md,
+"Measurements behind design choices"); the two agree to 1e-14 (tested).
 """
 
 from __future__ import annotations

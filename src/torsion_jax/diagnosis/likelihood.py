@@ -101,8 +101,8 @@ def nll(theta: dp.Theta, prob: Problem, weights: tuple):
 def nll_terms(theta: dp.Theta, prob: Problem) -> tuple:
     """Per-bin terms of `nll` (unweighted), (log P̂ − log S − β_K)² / (2 ψ₁(K)): a tuple over runs of (n_f, n_ch)
     NumPy arrays. Evaluated on the host from `psd_all`, so that every forward evaluation of the search (screening,
-    held-out scores, dispersion, residuals) runs the one compiled model PSD: a separate compiled likelihood cost
-    11–13 s of XLA compilation each on the 2-core machine (RDU-1, 2026-12-21)."""
+    held-out scores, dispersion, residuals) runs the one compiled model PSD: a separate compiled likelihood costs its
+    own XLA compilation (docs/performance.md, "Measurements behind design choices")."""
     S = psd_all(theta, prob)
     out = []
     for i, r in enumerate(prob.runs):

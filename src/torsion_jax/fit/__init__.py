@@ -33,9 +33,9 @@ structure — another unit on the same bench, another start model, or the same c
 the process, and across processes JAX's persistent compilation cache (on for the command line) serves the same
 programs. All three call one traced residual function per structure (`objective.shared_residuals`), so the
 frequency-domain model is traced once. A Levenberg–Marquardt solver on the same Jacobian was measured on the RDU-1
-campaign and not adopted: from the peak-matched start or the design it stops at 2.60 dB (loss 0.358, 57–149
-Jacobians, 28–72 s), where the adam multi-start and L-BFGS reach 2.56 dB (0.346); the campaign's loss has several
-basins and the robust start is what finds the lower one.
+campaign and not adopted: it stops at a higher optimum than the adam multi-start and L-BFGS; the campaign's loss has
+several basins and the robust start is what finds the lower one (the figures: docs/performance.md, "Measurements
+behind design choices").
 """
 
 from __future__ import annotations

@@ -253,10 +253,10 @@ def residuals_and_jacobian(residuals):
     """θ ↦ (r(θ), ∂r/∂θ (n, P)) in one program: the P columns are forward-mode derivatives along the basis
     directions, one after the other (`lax.map` of `jax.jvp`).
 
-    Measured on the RDU-1 campaign (25 parameters, 58,968 residuals): 0.40 s per Jacobian, where `jax.jacfwd` (a
-    `vmap` over the tangents) takes 2.4 s and `jax.linearize` with `lax.map` 0.58 s; batching the tangents
-    multiplies the solves' working set, and XLA on the CPU runs the batched complex arithmetic far slower per
-    tangent than the sequential one."""
+    Faster on the CPU than `jax.jacfwd` (a `vmap` over the tangents) and `jax.linearize` with `lax.map`
+    (docs/performance.md, "Measurements behind design choices"): batching the tangents multiplies the solves'
+    working set, and XLA on the CPU runs the batched complex arithmetic far slower per tangent than the sequential
+    one."""
 
     def rj(theta):
         basis = jnp.eye(theta.shape[0], dtype=theta.dtype)

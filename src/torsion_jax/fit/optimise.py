@@ -283,12 +283,11 @@ def lbfgs_phase(obj: Objective, theta, options: FitOptions, trace=None, t_start=
 
     The loop is compiled with the loss in it (the zoom line search evaluates it inside the loop): a separate program
     from the adam phase's. Three ways of running L-BFGS on the adam phase's program instead were measured, and save
-    most of that compilation (~30 s of a cold fit): optax's `scale_by_lbfgs` direction with SciPy's strong-Wolfe
-    search, SciPy's L-BFGS-B, and this very loop with the loss as a host callback (`jax.pure_callback`, the program's
-    gradient through `jax.custom_vjp`; no deadlock, 11 s for the phase). On the synthetic 3-run unit of
-    `tests/test_fit.py` all three stopped at a loss of 0.128971–0.128987 where this loop stops at 0.128935–0.128939
-    (two runs; ≈ 2–3 nats of log-likelihood), with `stiffness.mesh1` +1.8–2.0 % from the truth against +1.0–1.1 %
-    (its standard error 0.9 %). The stopping test (3 small changes in a row) ends in a long valley of the loss where
+    most of that compilation: optax's `scale_by_lbfgs` direction with SciPy's strong-Wolfe search, SciPy's L-BFGS-B,
+    and this very loop with the loss as a host callback (`jax.pure_callback`, the program's gradient through
+    `jax.custom_vjp`). On the synthetic 3-run unit of `tests/test_fit.py` all three stopped at a higher loss than this
+    loop, with `stiffness.mesh1` further from the truth (the figures: docs/performance.md, "Measurements behind
+    design choices"). The stopping test (3 small changes in a row) ends in a long valley of the loss where
     the point it ends at depends on rounding; until a test that sees the valley (the Gauss–Newton model of the
     residuals over every direction, tried: it then follows `damping.mesh2` to 0) was settled, the loop that reaches the
     lower loss stayed; the fit now ends with Gauss–Newton steps restricted to the directions the data determine
