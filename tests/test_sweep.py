@@ -429,6 +429,7 @@ def test_compiled_once_per_structure(rdu1, ranges):
     names = tuple(r.name for r in ranges)
     sw.sweep(rdu1, ranges, 50, method="random", seed=9, rpm=(1000.0, 2000.0), chunk=16, sensitivities=False)
     compiled = cache_size()
+    assert compiled >= 1  # the sweep ran through the compiled evaluator (else the equalities below say nothing)
     other = [sw.ParamRange(r.name, r.lo, 0.5 * (r.lo + r.hi), r.log) for r in ranges]
     sw.sweep(rdu1, other, 40, method="lhs", seed=1, rpm=(800.0, 2600.0), chunk=16, sensitivities=False)
     changed = tj.set_params(rdu1, {"stiffness.chain": 1.3 * float(tj.get_param(rdu1, "stiffness.chain")),
