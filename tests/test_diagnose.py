@@ -258,6 +258,39 @@ def test_mesh_stiffness_variation_lines_match_the_transient(rdu1):
     assert np.max(np.abs(errs)) < 1.0, errs
 
 
+# --- one preparation of the campaign ----------------------------------------------------------------------------------
+
+
+def test_the_diagnosis_prepares_a_campaign_once_and_starts_its_chain_on_those_runs(rdu1, monkeypatch):
+    """Each steady run is Welch-estimated once (one channel at a time, the diagnosis's rules), and the measurement
+    chain's start is fitted on the very `RunSpectra` the likelihood's arrays come from."""
+    from torsion_jax.diagnosis import core
+    from torsion_jax.problem import runs as pr
+    from torsion_jax.problem import DIAGNOSIS, RunSpectra
+
+    folder = tj.bundled_path("rdu1/campaign")
+    meas = [tj.read_measurement(p) for p in sorted(folder.glob("*.json"))]
+    steady = [m for m in meas if m.run == "steady"]
+    calls, seen = [], []
+    welch = pr.welch_numpy
+    monkeypatch.setattr(pr, "welch_numpy", lambda *a, **k: calls.append(1) or welch(*a, **k))
+
+    def chain(model, runs, options):
+        seen.extend(runs)
+        return jnp.asarray([0.0, 0.0, 0.0]), [jnp.full((len(r.channels),), -30.0) for r in runs]
+
+    monkeypatch.setattr(core, "fit_measurement_chain", chain)
+    prob, infos, skipped = core.build_problem(rdu1, meas)
+    assert len(infos) == len(steady) and [n for n, _ in skipped] == [m.name for m in meas if m.run != "steady"]
+    assert len(calls) == sum(len(i.channels) for i in infos)  # one Welch estimate per run and channel
+    assert all(isinstance(r, RunSpectra) for r in seen) and [id(r) for r in seen] == [id(i.spectra) for i in infos]
+    for i in infos:  # the likelihood's arrays are the prepared run's, by the diagnosis's rules
+        np.testing.assert_array_equal(np.asarray(i.run.P), i.spectra.psd)
+        assert i.spectra.band[0] == max(DIAGNOSIS.band_low_bins * i.spectra.df_hz, DIAGNOSIS.band_low_hz)
+        assert float(i.run.rotor_speed) == pytest.approx(i.spectra.rotor_speed_rpm * math.pi / 30.0, rel=1e-15)
+    np.testing.assert_array_equal(np.asarray(prob.log_floor0), -30.0)
+
+
 # --- bad input → exit 2 ----------------------------------------------------------------------------------------------
 
 

@@ -142,6 +142,13 @@ def test_loss_gradient_matches_finite_differences(campaign):
     obj = F.Objective(start, names, runs, F._theta0(start, names), opts)
     chain = F.fit_measurement_chain(start, runs, opts)  # the loss is a function of the unit and the nuisances
     x0 = obj.join(obj.theta0, chain)
+    # the vector is the raveled parameter pytree: θ, the excitation shape, the floors of each run, by name
+    p0 = obj.parameters(jnp.asarray(x0))
+    assert isinstance(p0, F.FitParameters) and p0.names == tuple(names)
+    np.testing.assert_array_equal(np.asarray(p0.ravel()), x0)
+    np.testing.assert_array_equal(np.asarray(p0.noise), np.asarray(chain[0]))
+    assert [v.shape for v in p0.log_floor] == [(len(r.channels),) for r in runs]
+    assert p0.values() == pytest.approx({n: float(F.get_param(start, n)) for n in names}, rel=1e-12)
     theta = jnp.asarray(x0) + 0.05 * jnp.asarray(np.random.default_rng(0).standard_normal(x0.shape[0]))
     total = jax.jit(obj.total)
     g = np.asarray(jax.jit(jax.grad(obj.total))(theta))

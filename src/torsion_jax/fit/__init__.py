@@ -17,8 +17,8 @@ mean r_k² over all bands, channels and runs (a campaign shares one parameter se
 (Gamma) likelihood mean[ln S + P̂/S] instead. The misfit is reported in dB: RMS of 10·log10 of the ratio over the band
 (`stats.misfit_db`).
 
-**The package.** `objective` (the parameters, θ = ln p, and the `Objective` over x = [θ, measurement chain], its
-compiled programs), `optimise` (the robust start, adam, L-BFGS, the Gauss–Newton finish), `uncertainty` (Laplace
+**The package.** `objective` (the parameters, θ = ln p, with the measurement chain a `FitParameters` pytree, and
+the `Objective` over it and its raveled form x = [θ, measurement chain], its compiled programs), `optimise` (the robust start, adam, L-BFGS, the Gauss–Newton finish), `uncertainty` (Laplace
 covariance, identifiability), `result` (`FitResult`); the prepared runs, the expected spectrum, the residuals, the
 misfit, the nuisance-only fit of the measurement chain and `FitOptions` are the problem's (`torsion_jax.problem`),
 re-exported here.
@@ -64,6 +64,7 @@ from ..problem import (
 from ..problem import PROGRAMS as _PROGRAMS  # noqa: F401 (the name tests/test_fit_calibration.py uses)
 from .objective import (
     DEFAULT_PARAMS,
+    FitParameters,
     Objective,
     chain_names,
     expand_params,
@@ -186,7 +187,8 @@ def fit(
     ident, partner = identifiability(se_all, corr_all, _all_names(names, runs, options), P, options)
     se, corr = se_all[:P], corr_all[:P, :P]
     fitted = np.exp(theta)
-    chain_fit = obj.split(jnp.asarray(x))[1]
+    params_fit = obj.parameters(jnp.asarray(x))
+    chain_fit = params_fit.chain()
     return FitResult(
         model=fitted_model,
         initial_model=model,
@@ -218,6 +220,7 @@ def fit(
         expected_misfit_db=expected_misfit_of(runs),
         noise_bandwidth_hz=float(model.excitation.noise_bandwidth_hz),
         loss_trace=loss_trace,
+        parameters=params_fit,
     )
 
 
@@ -229,6 +232,7 @@ def _all_names(names, runs, options: FitOptions) -> list[str]:
 __all__ = [
     "DEFAULT_PARAMS",
     "FitOptions",
+    "FitParameters",
     "FitResult",
     "Objective",
     "RunSpectra",

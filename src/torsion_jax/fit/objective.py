@@ -1,13 +1,16 @@
-"""The fit's objective: the parameters it selects (`expand_params`, θ = ln p), the loss over the full vector
-x = [θ, measurement chain] (`Objective`), and its compiled programs (the shared traced residuals, the residuals with
-their Jacobian), kept with the problem's programs (`problem.programs`).
+"""The fit's objective: the parameters it selects (`expand_params`, θ = ln p) as a pytree (`FitParameters`: the
+unit's log values and the measurement chain, with the `section.key` names as a view), the loss over it
+(`Objective`), and its compiled programs (the shared traced residuals, the residuals with their Jacobian), kept with
+the problem's programs (`problem.programs`).
 
 **Parameters.** Any subset of the model by `section.key` name or shell pattern (`stiffness.*`, `damping.mesh1`,
 `inertia.rotor`, extension sections such as `freewheel_law.*`), expanded with `fnmatch` over `param_names`. They are
-optimised as θ = ln p (positive by construction). Choice: a flat name → value vector applied with `set_params`
-(`eqx.tree_at`) rather than an `eqx.partition` filter spec, because (i) a fit selects single scalars inside a section
-by name, (ii) the Laplace covariance, the correlation matrix and the scipy baseline need one flat vector, and (iii)
-every phase then runs on one (P,) vector. An optional Gaussian prior pulls θ toward the initial (design)
+optimised as θ = ln p (positive by construction), applied to the model with `set_params` (`eqx.tree_at`) rather than
+an `eqx.partition` filter spec, because a fit selects single scalars inside a section by name. The parameters are
+one `FitParameters` (an `equinox.Module`: θ, the excitation shape, the floors of each run); the optimisers run on
+its raveled form x (`jax.flatten_util.ravel_pytree`, in field order: x = [θ, ln g, ln(f_c/B), ln n, ln N of run 0,
+of run 1, …]), since the Laplace covariance, the correlation matrix, L-BFGS, the Gauss–Newton finish and the SciPy
+baseline each need one flat vector. An optional Gaussian prior pulls θ toward the initial (design)
 values with a stated relative tolerance τ: + (σ₀²/n_eff) Σ ((θ − θ₀)/ln(1+τ))², scaled so that it is the MAP term of
 the same likelihood (σ₀² = trigamma(K_eff), the Welch log-variance).
 """
@@ -27,6 +30,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from .. import freqresp as fr
 from .. import measurement_chain as mc
@@ -117,6 +121,37 @@ def chain_names(runs) -> list[str]:
     return out
 
 
+class FitParameters(eqx.Module):
+    """The fit's parameters as a pytree: the unit's log values θ = ln p of the named parameters and the measurement
+    chain (the excitation shape and each run's sensor floors), with the names as a view (`values`).
+
+    **Fields:** `theta` (P,) [ln of each parameter's unit]; `noise` (3,) (ln g, ln(f_c/B), ln n) or None without
+    the measurement chain; `log_floor` ((n_ch,) per run) [ln unit²/Hz]; `names` (static): the parameters'
+    `section.key` names, in θ's order."""
+
+    theta: Any
+    noise: Any
+    log_floor: tuple
+    names: tuple = eqx.field(static=True)
+
+    def values(self) -> dict[str, float]:
+        """{`section.key`: value} of the unit's parameters (exp θ) — the view a user reads the fit by."""
+        th = np.exp(np.asarray(self.theta, dtype=float))
+        return {n: float(v) for n, v in zip(self.names, th, strict=True)}
+
+    def chain(self):
+        """The measurement chain (noise (3,), [ln floor (n_ch,) per run]), or None when it is not fitted."""
+        return None if self.noise is None else (self.noise, list(self.log_floor))
+
+    def apply(self, model):
+        """`model` with the named parameters set to exp θ."""
+        return model_with(model, self.names, self.theta)
+
+    def ravel(self):
+        """x, the flat vector the optimisers run on (`jax.flatten_util.ravel_pytree`, fields in order)."""
+        return ravel_pytree(self)[0]
+
+
 # --- the objective -------------------------------------------------------------------------------------------------
 
 
@@ -131,8 +166,9 @@ class ObjectiveData(eqx.Module):
 
 @dataclass
 class Objective:
-    """The fit's objective in the full vector x = [θ (P unit parameters, ln p), χ (measurement chain)]:
-    `residuals(x)`, `spectral(x)` (the loss without prior), `total(x)`.
+    """The fit's objective over its parameters (`FitParameters`), on their raveled form x = [θ (P unit parameters,
+    ln p), χ (measurement chain)]: `residuals(x)`, `spectral(x)` (the loss without prior), `total(x)`;
+    `parameters(x)` is the pytree of a vector, `join(θ, chain)` the vector of a pytree's parts.
 
     χ = [ln g, ln(f_c/B), ln n, ln N (n_ch) of run 0, of run 1, …] (`measurement_chain`) when
     `options.measurement_chain`, else empty. `theta0` is the start of the unit parameters (the prior's mean)."""
@@ -175,18 +211,25 @@ class Objective:
         view._bound_to = data
         return view
 
-    def split(self, x):
-        """(θ, chain) of the full vector; chain = (noise (3,), [ln floor per run]) or None."""
+    def parameters(self, x) -> FitParameters:
+        """The `FitParameters` of the vector x (the inverse of `FitParameters.ravel`)."""
         theta = x[: self.n_unit]
         if not self.options.measurement_chain:
-            return theta, None
-        return theta, (x[self.n_unit : self.n_unit + 3], [x[a:b] for a, b in self.floor_slices])
+            return FitParameters(theta=theta, noise=None, log_floor=(), names=tuple(self.names))
+        return FitParameters(theta=theta, noise=x[self.n_unit : self.n_unit + 3],
+                             log_floor=tuple(x[a:b] for a, b in self.floor_slices), names=tuple(self.names))
+
+    def split(self, x):
+        """(θ, chain) of the full vector; chain = (noise (3,), [ln floor per run]) or None."""
+        p = self.parameters(x)
+        return p.theta, p.chain()
 
     def join(self, theta, chain) -> np.ndarray:
-        theta = np.asarray(theta, float)
-        if not self.options.measurement_chain:
-            return theta
-        return np.concatenate([theta, np.asarray(chain[0], float)] + [np.asarray(v, float) for v in chain[1]])
+        """The vector x of θ and the measurement chain (None without it): `FitParameters.ravel`, on the host."""
+        noise = None if chain is None or not self.options.measurement_chain else np.asarray(chain[0], float)
+        floors = () if noise is None else tuple(np.asarray(v, float) for v in chain[1])
+        p = FitParameters(theta=np.asarray(theta, float), noise=noise, log_floor=floors, names=tuple(self.names))
+        return np.asarray(p.ravel())
 
     def residuals(self, x):
         data = getattr(self, "_bound_to", None)
@@ -195,17 +238,16 @@ class Objective:
         return self._residuals(x)
 
     def _residuals(self, x):
-        theta, chain = self.split(x)
+        p = self.parameters(x)
         return log_residuals(
-            model_with(self.model, self.names, theta), self.runs, include_tones=self.options.include_tones,
-            forward=self.forward, chain=chain, biases=self.biases,
+            p.apply(self.model), self.runs, include_tones=self.options.include_tones,
+            forward=self.forward, chain=p.chain(), biases=self.biases,
         )
 
     def spectral(self, x):
         if self.options.loss == "whittle":
-            theta, chain = self.split(x)
-            return whittle(model_with(self.model, self.names, theta), self.runs, self.options.include_tones,
-                            self.forward, chain)
+            p = self.parameters(x)
+            return whittle(p.apply(self.model), self.runs, self.options.include_tones, self.forward, p.chain())
         r = self.residuals(x)
         return jnp.mean(r**2)
 

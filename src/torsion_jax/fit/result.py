@@ -22,7 +22,8 @@ class FitResult:
     `history` (loss per iteration), `skipped` (runs left out and why), `peak_targets`, `visibility`, `runs`,
     `loss_trace` ((seconds since the fit began, loss) after the adam phase, at every L-BFGS chunk and after the
     Gauss–Newton finish: the loss without the robust-start terms, for time-to-loss comparisons), `phases` (seconds of
-    prepare, peaks, adam, lbfgs, gauss_newton, uncertainty). `converged`: the Gauss–Newton finish predicts less than
+    prepare, peaks, adam, lbfgs, gauss_newton, uncertainty), `parameters` (the fitted `fit.FitParameters`: θ, the
+    measurement chain, `values()` by name). `converged`: the Gauss–Newton finish predicts less than
     `ftol` nats left (with `loss="whittle"`: L-BFGS's own test).
     """
 
@@ -56,6 +57,7 @@ class FitResult:
     expected_misfit_db: float = float("nan")
     noise_bandwidth_hz: float = float("nan")
     loss_trace: list = field(default_factory=list)
+    parameters: Any = None
 
     def run_psds(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per run, the expected Welch PSDs (n_b, n_ch) of the design model and of the fitted model on the fit's bins,

@@ -2,12 +2,15 @@
 spectrum of a prepared run under a model, its log residuals and misfit, and the measurement chain fitted with the
 unit fixed.
 
-**Prepared runs** (`runs`). `prepare_runs(model, measurements, options)` → `Campaign(runs, skipped)`: for each steady
-run a `RunSpectra` — the measured Welch PSD (`spectra.welch_numpy`, Hann, 50 % overlap, segment `default_nperseg` or
-`options.nperseg`) on the band's bins (`band_mask`), its statistics K and K_eff (`spectra.window_statistics`), the
-operating point (motor torque [N m], the sidecar's rotor speed [rpm]), the numerical floor of the log loss, the start
-of the sensor floors (`start_floors`) and the frequency model's evaluation plan (`freqresp.make_plan`, fine below
-`narrow_mode_region`); each run left out (ramps) gets a sentence saying why.
+**Prepared runs** (`runs`). `prepare_runs(model, measurements, options, rules)` → `Campaign(runs, skipped)`: for each
+steady run a `RunSpectra` — the measured Welch PSD (`spectra.welch_numpy`, Hann, 50 % overlap) on the band's bins
+(`band_mask`), its statistics K, K_eff and c_bins (`spectra.window_statistics`), the operating point (motor torque
+[N m], rotor speed [rpm]), the numerical floor of the log loss, the start of the sensor floors (`start_floors`) and
+the frequency model's evaluation plan (`freqresp.make_plan`, fine below `narrow_mode_region`); each run left out
+(ramps) gets a sentence saying why. The rules that differ between the fit and the diagnosis — segment length,
+band's lower edge, channels kept, rotor speed from the sidecar or the record, mean removal — are a `Preparation`
+(`FIT`, `DIAGNOSIS`); the diagnosis prepares each campaign once, by `DIAGNOSIS`, and starts its measurement chain
+on those runs.
 
 **Expected spectrum** (`spectrum`). `expected_psd(model, run, extension)` is the one entry into the frequency model
 for a prepared run (`freqresp.psd_from_plan`); `model_psd` adds the measurement chain (the excitation shape and the
@@ -45,16 +48,23 @@ from .programs import (
     structure,
 )
 from .runs import (
+    BAND_TOP_FS,
+    DIAGNOSIS,
+    FIT,
+    TORSIONAL_QUANTITIES,
     Campaign,
+    Preparation,
     RunSpectra,
     as_runs,
     band_mask,
     default_nperseg,
+    measured_rotor_speed_rpm,
     narrow_mode_region,
     prepare_run,
     prepare_runs,
     start_floors,
     steady_runs,
+    usable_channels,
 )
 from .spectrum import (
     FLAT_NOISE,
@@ -69,6 +79,13 @@ from .spectrum import (
 
 __all__ = [
     "ADAM_CLIP_NORM",
+    "BAND_TOP_FS",
+    "DIAGNOSIS",
+    "FIT",
+    "Preparation",
+    "TORSIONAL_QUANTITIES",
+    "measured_rotor_speed_rpm",
+    "usable_channels",
     "ADAM_LR_DIAGNOSIS",
     "ADAM_LR_FIT",
     "AOT",

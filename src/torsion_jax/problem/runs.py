@@ -1,5 +1,10 @@
 """The prepared runs of a campaign: each steady run's measured Welch PSD on the band, its statistics, floors,
-operating point and model evaluation plan (`RunSpectra`), made once per campaign by `prepare_runs` (`Campaign`)."""
+operating point and model evaluation plan (`RunSpectra`), made once per campaign by `prepare_runs` (`Campaign`).
+
+The fit and the diagnosis prepare their runs here, each by its own rules (`Preparation`: `FIT`, `DIAGNOSIS`): the
+segment length, the band's lower edge, which channels are kept, where the rotor speed comes from and how the mean
+is removed. Everything else — the Welch estimate, its statistics, the band's bins, the floors' start, the model's
+evaluation plan — is one code path."""
 
 from __future__ import annotations
 
@@ -13,10 +18,53 @@ from .. import freqresp as fr
 from .. import measurement_chain as mc
 from ..errors import InputError
 from ..model.drive_unit import dof_names
-from ..spectra import resolution_segment_length, welch_numpy, window_statistics
+from ..spectra import averaging_segment_length, resolution_segment_length, welch_numpy, window_statistics
 from .options import FitOptions
 
 TWO_PI = 2.0 * math.pi
+TORSIONAL_QUANTITIES = ("angular_velocity", "angle")  # what a torsional channel measures (`Preparation.channels`)
+
+# The analysis band ends at this fraction of the sample rate, beyond the design's noise bandwidth (with the
+# measurement chain): the sensor floor shows where the unit's response has died out, and the excitation's edge is
+# told apart from the floor only where the response keeps falling below it (a band ending at 1.2 × the noise
+# bandwidth let a golden sample's rotor floor take the edge's place, 20 dB too high). Below Nyquist by the margin
+# of an anti-alias filter's transition.
+BAND_TOP_FS = 0.45
+
+
+@dataclass(frozen=True)
+class Preparation:
+    """The rules by which a strategy prepares its runs; `FIT` and `DIAGNOSIS` are the two the package uses.
+
+    **Fields:**
+    - `segments`: the Welch segment rule — `"resolution"` (`spectra.resolution_segment_length`: the finest bins with
+      ≥ 7 averages; the fit weighs every bin and needs the lines resolved) or `"averaging"`
+      (`spectra.averaging_segment_length`: ≥ 15 averages, bins of 1–5 Hz; the diagnosis's likelihood-ratio
+      statistics need a well-averaged estimate).
+    - `band_low_bins`, `band_low_hz`: the band starts at max(`band_low_bins` · df, `band_low_hz`) (unless the
+      options give bands); the top is `BAND_TOP_FS` · f_s.
+    - `channels`: `"all"` — every channel, one whose DOF or quantity the model cannot take is an `InputError` (the
+      fit: the user chose the channels); `"torsional"` — the angle and angular-velocity channels of a torsional DOF
+      of the model, the others left out with a reason (`RunSpectra.left_out`; the diagnosis runs on whatever the
+      bench recorded).
+    - `speed`: the operating point's rotor speed — `"sidecar"` (the sidecar's) or `"measured"` (the mean of an
+      angular-velocity channel through its DOF's speed ratio, else the sidecar's: the bench holds the speed only on
+      average, and the order lines sit at the actual speed).
+    - `mean`: `"segment"` — the mean removed per Welch segment; `"record"` — the record's mean removed from each
+      channel first, then per segment (the same estimate up to rounding).
+    """
+
+    segments: str = "resolution"
+    band_low_bins: float = 2.0
+    band_low_hz: float = 0.0
+    channels: str = "all"
+    speed: str = "sidecar"
+    mean: str = "segment"
+
+
+FIT = Preparation()
+DIAGNOSIS = Preparation(segments="averaging", band_low_bins=4.0, band_low_hz=8.0, channels="torsional",
+                        speed="measured", mean="record")
 
 
 @dataclass(frozen=True)
@@ -28,7 +76,10 @@ class RunSpectra:
     numerical floor P_f of the log loss; `plan` (`freqresp.PsdPlan`); `df_hz`; `n_segments` K and `k_eff`
     (effective averages, Welch 1967 for Hann at 50 % overlap); `full_f`, `full_psd` the whole measured spectrum
     (plots); `sensor_floor0` (n_ch,) the start value of the sensor floors (lowest running median of the band,
-    `measurement_chain.estimate_floor`).
+    `measurement_chain.estimate_floor`); `c_bins` the neighbouring-bin correlation of the estimate
+    (`spectra.window_statistics`); `band` (lo, hi) [Hz] the band's edges; `nperseg`, `sample_rate_hz`, `record_s`;
+    `left_out` ((channel, reason), …) the channels the preparation left out (`Preparation.channels`); `source` the
+    sidecar's path. The rotor speed is the `Preparation.speed` rule's.
     """
 
     name: str
@@ -47,6 +98,13 @@ class RunSpectra:
     full_f: np.ndarray = field(repr=False, default=None)
     full_psd: np.ndarray = field(repr=False, default=None)
     sensor_floor0: np.ndarray | None = None
+    c_bins: float = 1.0
+    band: tuple[float, float] = (0.0, 0.0)
+    nperseg: int = 0
+    sample_rate_hz: float = 0.0
+    record_s: float = 0.0
+    left_out: tuple = ()
+    source: str = ""
 
 
 class Campaign(NamedTuple):
@@ -101,21 +159,35 @@ def narrow_mode_region(model, runs_op, df_hz: float) -> tuple[float, int]:
     return f_fine, over
 
 
-def prepare_runs(model, measurements, options: FitOptions = FitOptions()) -> Campaign:
-    """Measured spectra of the steady runs and their model evaluation plans.
+def prepare_runs(model, measurements, options: FitOptions = FitOptions(), rules: Preparation = FIT) -> Campaign:
+    """Measured spectra of the steady runs and their model evaluation plans, by the preparation `rules`.
 
     **Returns:** a `Campaign` `(runs, skipped)`: the prepared steady runs and, for each run left out, a sentence
-    saying why (ramp runs: their speed, hence the order lines and the load damping, change over the record).
+    saying why (ramp runs: their speed, hence the order lines and the load damping, change over the record; under
+    `"torsional"` channels, a run with none).
 
-    **Raises:** `InputError` when no steady run is left, a channel names a DOF the model lacks, or a record is too
-    short for the band.
+    **Raises:** `InputError` when no steady run is left, a channel names a DOF the model lacks (under `"all"`
+    channels), or a record is too short for the band.
     """
-    steady, skipped = steady_runs(model, measurements)
-    return Campaign([prepare_run(model, meas, options) for meas in steady], skipped)
+    steady, skipped = steady_runs(model, measurements, rules)
+    runs = []
+    for meas in steady:
+        keep, _ = usable_channels(model, meas, rules)
+        if not keep:
+            skipped.append(f"{meas.path or meas.name}: run '{meas.name}' skipped: no channel the torsional model can "
+                           "predict (an angle or angular velocity of a torsional DOF).")
+            continue
+        runs.append(prepare_run(model, meas, options, rules))
+    if not runs:
+        first = measurements[0].path if measurements else "<no measurement>"
+        raise InputError(f"{first}: no steady run with a usable channel among the measurements; expected at least one "
+                         "steady run with an angle or angular-velocity channel of a torsional DOF.")
+    return Campaign(runs, skipped)
 
 
-def steady_runs(model, measurements) -> tuple[list, list[str]]:
-    """The steady runs, their channels checked against the model; a sentence for each run left out."""
+def steady_runs(model, measurements, rules: Preparation = FIT) -> tuple[list, list[str]]:
+    """The steady runs, their channels checked against the model (under `"all"` channels); a sentence for each run
+    left out."""
     skipped, steady = [], []
     names = tuple(dof_names(model))
     for meas in measurements:
@@ -123,13 +195,17 @@ def steady_runs(model, measurements) -> tuple[list, list[str]]:
         if meas.run != "steady":
             skipped.append(f"{where}: run '{meas.run}' skipped: the fit uses steady runs (constant operating point).")
             continue
-        for ch in meas.channels:
-            if ch.dof not in names:
-                raise InputError(f"{where}: channel '{ch.name}' has dof {ch.dof!r}; expected one of {', '.join(names)}.")
-            if ch.quantity not in fr.QUANTITIES:
-                raise InputError(
-                    f"{where}: channel '{ch.name}' has quantity {ch.quantity!r}; expected one of {', '.join(fr.QUANTITIES)}."
-                )
+        if rules.channels == "all":
+            for ch in meas.channels:
+                if ch.dof not in names:
+                    raise InputError(
+                        f"{where}: channel '{ch.name}' has dof {ch.dof!r}; expected one of {', '.join(names)}."
+                    )
+                if ch.quantity not in fr.QUANTITIES:
+                    raise InputError(
+                        f"{where}: channel '{ch.name}' has quantity {ch.quantity!r}; expected one of "
+                        f"{', '.join(fr.QUANTITIES)}."
+                    )
         steady.append(meas)
     if not steady:
         first = measurements[0].path if measurements else "<no measurement>"
@@ -137,51 +213,102 @@ def steady_runs(model, measurements) -> tuple[list, list[str]]:
     return steady, skipped
 
 
-def prepare_run(model, meas, options: FitOptions) -> RunSpectra:
-    """One steady run's Welch spectra in the band, its floors and its model evaluation plan."""
+def usable_channels(model, meas, rules: Preparation = FIT) -> tuple[list[int], list[tuple[str, str]]]:
+    """(the data columns the preparation keeps, [(channel, reason) for each one left out]) of `meas` under `rules`:
+    every channel under `"all"`; under `"torsional"` those measuring an angle or angular velocity of a torsional DOF
+    of the drive unit."""
+    if rules.channels == "all":
+        return list(range(len(meas.channels))), []
+    from ..model.drive_unit import DOFS
+
+    keep, out = [], []
+    for i, ch in enumerate(meas.channels):
+        if ch.dof not in DOFS:
+            out.append((ch.name, f"DOF '{ch.dof}' is not a torsional DOF"))
+        elif ch.quantity not in TORSIONAL_QUANTITIES:
+            out.append((ch.name, f"quantity '{ch.quantity}' is not modelled by the diagnosis"))
+        else:
+            keep.append(i)
+    return keep, out
+
+
+def measured_rotor_speed_rpm(meas, model) -> float:
+    """Mean rotor speed [rpm]: from an angular-velocity channel of a torsional DOF when there is one (through the
+    DOF's speed ratio), else the sidecar's operating point (`Preparation.speed` = `"measured"`)."""
+    from ..model.orders import dof_speed_ratios
+
+    dof_ratio = dof_speed_ratios(model)
+    for ch in meas.channels:
+        if ch.quantity == "angular_velocity" and ch.dof in dof_ratio:
+            m = float(np.mean(meas.channel(ch.name)))
+            if m > 0:
+                return m / dof_ratio[ch.dof] * 30.0 / math.pi
+    return float(meas.rotor_speed_rpm)
+
+
+def prepare_run(model, meas, options: FitOptions = FitOptions(), rules: Preparation = FIT) -> RunSpectra:
+    """One steady run's Welch spectra in the band, its floors and its model evaluation plan, by `rules`."""
     fs = float(meas.sample_rate_hz)
     n = meas.n_samples
     where = meas.path or meas.name
-    chs = ", ".join(c.name for c in meas.channels)
+    keep, left_out = usable_channels(model, meas, rules)
+    chans = [meas.channels[i] for i in keep]
+    chs = ", ".join(c.name for c in chans)
     if n < 64:
         raise InputError(
             f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least 64 for a Welch estimate."
         )
-    nperseg = options.nperseg or default_nperseg(n)
+    if options.nperseg:
+        nperseg = int(options.nperseg)
+    elif rules.segments == "averaging":
+        nperseg = averaging_segment_length(fs, n)
+    else:
+        nperseg = default_nperseg(n)
     if nperseg > n:
         raise InputError(
             f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least the Welch segment "
-            f"length nperseg = {nperseg}."
+            f"length nperseg = {nperseg} ({nperseg / fs:.2f} s of data)."
         )
     df = fs / nperseg
-    f, P = welch_numpy(meas.data.T, fs, nperseg)
-    P = P.T
-    top = 0.45 * fs if options.measurement_chain else min(float(model.excitation.noise_bandwidth_hz), 0.45 * fs)
-    bands = options.bands or ((2.0 * df, top),)
+    if rules.mean == "record":
+        Ps = []
+        for i in keep:
+            x = np.asarray(meas.data[:, i], dtype=np.float64)
+            f, Pi = welch_numpy(x - x.mean(), fs, nperseg)
+            Ps.append(Pi)
+        P = np.stack(Ps, axis=1)
+    else:
+        f, P = welch_numpy(np.asarray(meas.data)[:, keep].T, fs, nperseg)
+        P = P.T
+    top = BAND_TOP_FS * fs if options.measurement_chain else min(float(model.excitation.noise_bandwidth_hz),
+                                                                  BAND_TOP_FS * fs)
+    lo = max(rules.band_low_bins * df, rules.band_low_hz)
+    bands = options.bands or ((lo, top),)
     mask = band_mask(f, bands) & (f > 0)
     if mask.sum() < 8:
         raise InputError(
             f"{meas.path or meas.name}: the bands {list(bands)} hold {int(mask.sum())} bins at df = {df:.3g} Hz; "
             "expected at least 8 (a longer record or wider bands)."
         )
-    k_eff, _, K = window_statistics(nperseg, n)
+    k_eff, c_bins, K = window_statistics(nperseg, n)
     Pb = P[mask]
     floor0 = None
     if options.measurement_chain:
-        floor0 = start_floors(str(where), meas.name, [c.name for c in meas.channels],
-                              [c.quantity for c in meas.channels], Pb, f[mask], k_eff)
+        floor0 = start_floors(str(where), meas.name, [c.name for c in chans], [c.quantity for c in chans], Pb,
+                              f[mask], k_eff)
         floor = floor0 * 1e-2
     else:
         floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
-    f_fine, over = narrow_mode_region(model, [(float(meas.motor_torque_Nm), float(meas.mean_rotor_speed_rpm))], df)
+    rpm = measured_rotor_speed_rpm(meas, model) if rules.speed == "measured" else float(meas.mean_rotor_speed_rpm)
+    f_fine, over = narrow_mode_region(model, [(float(meas.motor_torque_Nm), rpm)], df)
     plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
     return RunSpectra(
         name=meas.name,
         motor_torque_Nm=float(meas.motor_torque_Nm),
-        rotor_speed_rpm=float(meas.mean_rotor_speed_rpm),
-        channels=tuple(c.name for c in meas.channels),
-        dofs=tuple(c.dof for c in meas.channels),
-        quantities=tuple(c.quantity for c in meas.channels),
+        rotor_speed_rpm=rpm,
+        channels=tuple(c.name for c in chans),
+        dofs=tuple(c.dof for c in chans),
+        quantities=tuple(c.quantity for c in chans),
         freqs_hz=f[mask],
         psd=Pb,
         floor=floor,
@@ -192,6 +319,13 @@ def prepare_run(model, meas, options: FitOptions) -> RunSpectra:
         full_f=f,
         full_psd=P,
         sensor_floor0=floor0,
+        c_bins=c_bins,
+        band=tuple(float(b) for b in (bands[0][0], bands[-1][1])),
+        nperseg=nperseg,
+        sample_rate_hz=fs,
+        record_s=n / fs,
+        left_out=tuple(left_out),
+        source=str(where),
     )
 
 
