@@ -261,9 +261,10 @@ def test_mesh_stiffness_variation_lines_match_the_transient(rdu1):
 # --- one preparation of the campaign ----------------------------------------------------------------------------------
 
 
-def test_the_diagnosis_prepares_a_campaign_once_and_starts_its_chain_on_those_runs(rdu1, monkeypatch):
-    """Each steady run is Welch-estimated once (one channel at a time, the diagnosis's rules), and the measurement
-    chain's start is fitted on the very `RunSpectra` the likelihood's arrays come from."""
+def test_the_diagnosis_runs_are_the_problems_prepared_runs_by_its_rules(rdu1, monkeypatch):
+    """Each steady run is Welch-estimated once by the diagnosis's rules (one channel at a time) for its likelihood,
+    whose arrays are those of the problem's `RunSpectra`; the measurement chain's start is fitted on the runs
+    prepared by the fit's rules (`diagnosis.core._chain_start`, stubbed here)."""
     from torsion_jax.diagnosis import core
     from torsion_jax.problem import runs as pr
     from torsion_jax.problem import DIAGNOSIS, RunSpectra
@@ -275,19 +276,20 @@ def test_the_diagnosis_prepares_a_campaign_once_and_starts_its_chain_on_those_ru
     welch = pr.welch_numpy
     monkeypatch.setattr(pr, "welch_numpy", lambda *a, **k: calls.append(1) or welch(*a, **k))
 
-    def chain(model, runs, options):
-        seen.extend(runs)
-        return jnp.asarray([0.0, 0.0, 0.0]), [jnp.full((len(r.channels),), -30.0) for r in runs]
+    def chain(model, measurements, infos, log_floor0):
+        seen.extend(infos)
+        return np.zeros(3), np.full(np.shape(log_floor0), -30.0)
 
-    monkeypatch.setattr(core, "fit_measurement_chain", chain)
+    monkeypatch.setattr(core, "_chain_start", chain)
     prob, infos, skipped = core.build_problem(rdu1, meas)
     assert len(infos) == len(steady) and [n for n, _ in skipped] == [m.name for m in meas if m.run != "steady"]
     assert len(calls) == sum(len(i.channels) for i in infos)  # one Welch estimate per run and channel
-    assert all(isinstance(r, RunSpectra) for r in seen) and [id(r) for r in seen] == [id(i.spectra) for i in infos]
+    assert all(isinstance(i.spectra, RunSpectra) for i in infos) and seen == infos
     for i in infos:  # the likelihood's arrays are the prepared run's, by the diagnosis's rules
         np.testing.assert_array_equal(np.asarray(i.run.P), i.spectra.psd)
         assert i.spectra.band[0] == max(DIAGNOSIS.band_low_bins * i.spectra.df_hz, DIAGNOSIS.band_low_hz)
-        assert float(i.run.rotor_speed) == pytest.approx(i.spectra.rotor_speed_rpm * math.pi / 30.0, rel=1e-15)
+        assert float(i.run.rotor_speed) == i.spectra.rotor_speed_rad_s
+        assert i.spectra.rotor_speed_rpm == pytest.approx(i.spectra.rotor_speed_rad_s * 30.0 / math.pi, rel=1e-15)
     np.testing.assert_array_equal(np.asarray(prob.log_floor0), -30.0)
 
 

@@ -34,6 +34,14 @@ from .stats import welch_median_bias
 
 NOISE_PARAMS = ("noise_level", "noise_cutoff", "noise_order")
 NOISE_START = np.array([0.0, 0.0, math.log(4.0)])
+# The range of the excitation shape (ln g, ln(f_c/B), ln n) in the nuisance-only fit (`fit_nuisances`): a level
+# within e^±3 of the design's, a corner between 0.14 B and 4.5 B, an edge of order 0.5 to 30 (a current controller
+# or an anti-alias low-pass is 2nd to 8th order; 30 is a wall on any bin grid). The fit's and the diagnosis's own
+# fits are not bounded: on a record whose noise edge is sharper than any finite order (the synthetic generator's
+# band limit) the optimum is at n → ∞ and their first-order fits stop where their step count ends (docs/diagnose.md,
+# "One preparation per campaign").
+NOISE_LOWER = np.array([-3.0, -2.0, math.log(0.5)])
+NOISE_UPPER = np.array([3.0, 1.5, math.log(30.0)])
 # A channel whose measured PSD rises less than this far above its own floor on fewer than INFORMATIVE_FRACTION of
 # the band's bins carries no response of the unit (first principles: 6 dB = the response is three times the floor;
 # a running median over RUNNING_BINS bins has a Welch scatter well below 1 dB, so noise alone does not reach it).
@@ -147,8 +155,8 @@ def fit_nuisances(S_bb, S_lines, f, P, beta, bandwidth_hz, *, noise0=None, log_f
             out.append((lP[r] - np.log(S) - beta[r]).ravel())
         return np.concatenate(out)
 
-    lo = np.concatenate([[-3.0, -2.0, math.log(0.5)], np.full(sum(nc), -200.0)])
-    hi = np.concatenate([[3.0, 1.5, math.log(30.0)], np.full(sum(nc), 200.0)])
+    lo = np.concatenate([NOISE_LOWER, np.full(sum(nc), -200.0)])
+    hi = np.concatenate([NOISE_UPPER, np.full(sum(nc), 200.0)])
     x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
     sol = least_squares(res, x0, bounds=(lo, hi), method="trf", x_scale=1.0, max_nfev=200)
     nz, lf = unpack(sol.x)
@@ -159,7 +167,9 @@ __all__ = [
     "INFORMATIVE_DB",
     "check_informative",
     "NOISE_PARAMS",
+    "NOISE_LOWER",
     "NOISE_START",
+    "NOISE_UPPER",
     "estimate_floor",
     "fit_nuisances",
     "informative_fraction",

@@ -12,7 +12,6 @@ angular-velocity channel (the fit's: the sidecar's). The model is evaluated on a
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import jax.numpy as jnp
@@ -22,7 +21,7 @@ from ..model.drive_unit import DOFS
 from ..problem import DIAGNOSIS, FitOptions, RunSpectra, usable_channels
 from ..problem import prepare_run as _prepare
 from ..spectra import averaging_segment_length
-from .parameters import RunData
+from ..problem import RunData
 
 # the diagnosis's Welch segment rule (≥ MIN_AVERAGES averages, bins of MIN_BIN_HZ–MAX_BIN_HZ); one definition for
 # the package, `spectra.segments`
@@ -67,7 +66,7 @@ def prepare_run(meas, model, *, nperseg: int | None = None, index: int = 0):
         P=jnp.asarray(sp.psd),
         k_eff=jnp.asarray(sp.k_eff),
         motor_torque=jnp.asarray(sp.motor_torque_Nm),
-        rotor_speed=jnp.asarray(sp.rotor_speed_rpm * math.pi / 30.0),
+        rotor_speed=jnp.asarray(sp.rotor_speed_rad_s),
         fs=jnp.asarray(sp.sample_rate_hz),
         record_s=jnp.asarray(sp.record_s),
         excess=jnp.zeros(sp.psd.shape),

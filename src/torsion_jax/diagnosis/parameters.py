@@ -41,6 +41,7 @@ from .. import freqresp as fr
 from .. import measurement_chain as _mc
 from ..model.drive_unit import DOFS, ELEMENTS, damping_vector, inertia_vector, stiffness_vector
 from ..model.orders import emag_orders
+from ..problem import RunData, expected_psd  # noqa: F401 (RunData: the run's arrays, the problem's; re-exported)
 
 TWO_PI = 2.0 * math.pi
 MESHES = fr.MESHES
@@ -206,42 +207,6 @@ def unravel(z, like: Theta) -> Theta:
 # --- the campaign as arrays -----------------------------------------------------------------------------------------
 
 
-class RunData(eqx.Module):
-    """One steady run, prepared for the likelihood (arrays only; static channel layout).
-
-    **Fields:**
-    - `freqs` (n_f,): Welch bin frequencies inside the analysis band, contiguous [Hz].
-    - `P` (n_f, n_ch): measured Welch PSD [(rad/s)²/Hz or rad²/Hz].
-    - `k_eff`: effective number of independent averages of the Welch estimate [-].
-    - `motor_torque`: mean motor torque T_in [N m]; `rotor_speed`: mean rotor speed ω1 [rad/s].
-    - `fs`: sample rate [Hz]; `record_s`: record length n/f_s [s] (the slowest speed fluctuation that is not part
-      of the measured mean speed, see `freqresp.angle_structure`); `nperseg`: Welch segment length (static).
-    - `excess` (n_f, n_ch): power added to the model PSD by accepted simulated extensions (`diagnosis.simulated`)
-      [unit²/Hz], zeros otherwise.
-    - `index`: the run's row in `Theta.log_floor` (its sensor floors).
-    - `out_dofs`, `velocity`: static channel DOF indices (of the 8-DOF order) and whether each channel is an
-      angular velocity.
-    - `wander_cos` (m+1, n_g): the cosines of the line-wander integral at the run's lags
-      (`freqresp.wander_cosines` of the design's motor-noise bandwidth and the segment nperseg/fs), computed once
-      when the run is prepared; every model PSD of the run uses them (the likelihood's `theta` scales inertias,
-      stiffnesses and dampings, never that bandwidth). None: computed in each evaluation.
-    """
-
-    freqs: Any
-    P: Any
-    k_eff: Any
-    motor_torque: Any
-    rotor_speed: Any
-    fs: Any
-    record_s: Any
-    excess: Any
-    index: Any
-    nperseg: int = eqx.field(static=True)
-    out_dofs: tuple[int, ...] = eqx.field(static=True)
-    velocity: tuple[bool, ...] = eqx.field(static=True)
-    wander_cos: Any = None
-
-
 class Context(eqx.Module):
     """What the likelihood needs of the design besides its parameters: the noise RMS (the unit of `Theta.ripple`), the
     lateral masses of the bearing candidate, the EMAG orders and mesh harmonics modelled, the floors' shape."""
@@ -333,16 +298,12 @@ def sensor_floor(theta: Theta, run: RunData):
 
 
 def run_psd(theta: Theta, model, ctx: Context, run: RunData):
-    """Expected Welch PSD (n_f, n_ch) of the run's channels under the model `theta` (`freqresp.welch_psd_model`),
+    """Expected Welch PSD (n_f, n_ch) of the run's channels under the model `theta` (`problem.expected_psd` of the
+    scaled model with the candidates as its extension, on the run's uniform bins: `freqresp.welch_psd_model`),
     plus the power `run.excess` of simulated extensions (zeros unless one is measured or accepted; the sum bounded
     below by `EXCESS_MIN_FACTOR` times the model), plus its floors."""
-    S = fr.welch_psd_model(
-        scaled_model(model, theta), run.motor_torque, run.rotor_speed, run.freqs,
-        dofs=tuple(DOFS[i] for i in run.out_dofs),
-        quantities=tuple("angular_velocity" if v else "angle" for v in run.velocity),
-        segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise_params(theta),
-        extension=extension(theta, ctx, run.motor_torque), wander_cos=run.wander_cos,
-    )
+    S = expected_psd(scaled_model(model, theta), run, extension(theta, ctx, run.motor_torque),
+                     noise=noise_params(theta))
     return jnp.maximum(S + run.excess, EXCESS_MIN_FACTOR * S) + sensor_floor(theta, run)
 
 

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import numpy as np
 
 from .. import freqresp as fr
@@ -71,7 +72,8 @@ DIAGNOSIS = Preparation(segments="averaging", band_low_bins=4.0, band_low_hz=8.0
 class RunSpectra:
     """One steady run prepared for the loss: measured Welch PSD on the band bins and the model evaluation plan.
 
-    **Fields:** `name`; `motor_torque_Nm`, `rotor_speed_rpm` (the sidecar's operating point); `channels`, `dofs`,
+    **Fields:** `name`; `motor_torque_Nm`, `rotor_speed_rpm` and `rotor_speed_rad_s` (the operating point: the rotor
+    speed by the `Preparation.speed` rule, in the unit of each consumer, the one computed from the other); `channels`, `dofs`,
     `quantities` (static); `freqs_hz` (n_b,) the band's bins; `psd` (n_b, n_ch) measured; `floor` (n_ch,) the
     numerical floor P_f of the log loss; `plan` (`freqresp.PsdPlan`); `df_hz`; `n_segments` K and `k_eff`
     (effective averages, Welch 1967 for Hann at 50 % overlap); `full_f`, `full_psd` the whole measured spectrum
@@ -85,6 +87,7 @@ class RunSpectra:
     name: str
     motor_torque_Nm: float
     rotor_speed_rpm: float
+    rotor_speed_rad_s: float
     channels: tuple[str, ...]
     dofs: tuple[str, ...]
     quantities: tuple[str, ...]
@@ -105,6 +108,44 @@ class RunSpectra:
     record_s: float = 0.0
     left_out: tuple = ()
     source: str = ""
+
+
+class RunData(eqx.Module):
+    """One prepared steady run as arrays on its uniform band bins (static channel layout): the form in which the
+    diagnosis's likelihood evaluates the frequency model (`expected_psd` → `freqresp.welch_psd_model`), stacked and
+    `vmap`ped over the runs of one shape. Made from a `RunSpectra` (`diagnosis.campaign.prepare_run`).
+
+    **Fields:**
+    - `freqs` (n_f,): Welch bin frequencies inside the analysis band, contiguous [Hz].
+    - `P` (n_f, n_ch): measured Welch PSD [(rad/s)²/Hz or rad²/Hz].
+    - `k_eff`: effective number of independent averages of the Welch estimate [-].
+    - `motor_torque`: mean motor torque T_in [N m]; `rotor_speed`: mean rotor speed ω1 [rad/s].
+    - `fs`: sample rate [Hz]; `record_s`: record length n/f_s [s] (the slowest speed fluctuation that is not part
+      of the measured mean speed, see `freqresp.angle_structure`); `nperseg`: Welch segment length (static).
+    - `excess` (n_f, n_ch): power added to the model PSD by accepted simulated extensions (`diagnosis.simulated`)
+      [unit²/Hz], zeros otherwise.
+    - `index`: the run's row in `Theta.log_floor` (its sensor floors).
+    - `out_dofs`, `velocity`: static channel DOF indices (of the 8-DOF order) and whether each channel is an
+      angular velocity.
+    - `wander_cos` (m+1, n_g): the cosines of the line-wander integral at the run's lags
+      (`freqresp.wander_cosines` of the design's motor-noise bandwidth and the segment nperseg/fs), computed once
+      when the run is prepared; every model PSD of the run uses them (the likelihood's `theta` scales inertias,
+      stiffnesses and dampings, never that bandwidth). None: computed in each evaluation.
+    """
+
+    freqs: Any
+    P: Any
+    k_eff: Any
+    motor_torque: Any
+    rotor_speed: Any
+    fs: Any
+    record_s: Any
+    excess: Any
+    index: Any
+    nperseg: int = eqx.field(static=True)
+    out_dofs: tuple[int, ...] = eqx.field(static=True)
+    velocity: tuple[bool, ...] = eqx.field(static=True)
+    wander_cos: Any = None
 
 
 class Campaign(NamedTuple):
@@ -232,8 +273,8 @@ def usable_channels(model, meas, rules: Preparation = FIT) -> tuple[list[int], l
     return keep, out
 
 
-def measured_rotor_speed_rpm(meas, model) -> float:
-    """Mean rotor speed [rpm]: from an angular-velocity channel of a torsional DOF when there is one (through the
+def measured_rotor_speed_rad_s(meas, model) -> float:
+    """Mean rotor speed [rad/s]: from an angular-velocity channel of a torsional DOF when there is one (through the
     DOF's speed ratio), else the sidecar's operating point (`Preparation.speed` = `"measured"`)."""
     from ..model.orders import dof_speed_ratios
 
@@ -242,8 +283,13 @@ def measured_rotor_speed_rpm(meas, model) -> float:
         if ch.quantity == "angular_velocity" and ch.dof in dof_ratio:
             m = float(np.mean(meas.channel(ch.name)))
             if m > 0:
-                return m / dof_ratio[ch.dof] * 30.0 / math.pi
-    return float(meas.rotor_speed_rpm)
+                return m / dof_ratio[ch.dof]
+    return float(meas.rotor_speed_rpm) * math.pi / 30.0
+
+
+def measured_rotor_speed_rpm(meas, model) -> float:
+    """`measured_rotor_speed_rad_s` in rpm."""
+    return measured_rotor_speed_rad_s(meas, model) * 30.0 / math.pi
 
 
 def prepare_run(model, meas, options: FitOptions = FitOptions(), rules: Preparation = FIT) -> RunSpectra:
@@ -299,13 +345,19 @@ def prepare_run(model, meas, options: FitOptions = FitOptions(), rules: Preparat
         floor = floor0 * 1e-2
     else:
         floor = np.median(Pb, axis=0) * 10.0 ** (-options.floor_db / 10.0)
-    rpm = measured_rotor_speed_rpm(meas, model) if rules.speed == "measured" else float(meas.mean_rotor_speed_rpm)
+    if rules.speed == "measured":
+        rad_s = measured_rotor_speed_rad_s(meas, model)
+        rpm = rad_s * 30.0 / math.pi
+    else:
+        rpm = float(meas.mean_rotor_speed_rpm)
+        rad_s = rpm * math.pi / 30.0
     f_fine, over = narrow_mode_region(model, [(float(meas.motor_torque_Nm), rpm)], df)
     plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
     return RunSpectra(
         name=meas.name,
         motor_torque_Nm=float(meas.motor_torque_Nm),
         rotor_speed_rpm=rpm,
+        rotor_speed_rad_s=rad_s,
         channels=tuple(c.name for c in chans),
         dofs=tuple(c.dof for c in chans),
         quantities=tuple(c.quantity for c in chans),

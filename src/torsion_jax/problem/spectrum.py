@@ -15,13 +15,17 @@ from .. import measurement_chain as mc
 from .. import stats
 from .options import FitOptions
 from .programs import runs_program
-from .runs import RunSpectra, as_runs
+from ..model.drive_unit import DOFS
+from .runs import RunData, RunSpectra, as_runs
 
 
-def expected_psd(model, run: RunSpectra, extension=None, *, include_tones: bool = True, noise=None):
+def expected_psd(model, run, extension=None, *, include_tones: bool = True, noise=None):
     """Expected Welch PSD (n_b, n_ch) of the prepared run `run` under `model`, on its band's bins and channels: the
-    frequency-domain model at the run's operating point (`freqresp.psd_from_plan` on `run.plan`) — the one entry of
-    the problem into the frequency model.
+    frequency-domain model at the run's operating point — the one entry of the problem into the frequency model, for
+    the fit (a `RunSpectra`: `freqresp.psd_from_plan` on `run.plan`, its nodes fine where resonances are narrow) and
+    the diagnosis (a `RunData`: `freqresp.welch_psd_model` on the uniform bins, traceable and `vmap`pable over runs
+    of one shape, with the run's line-wander cosines). The two evaluate the same model; the candidate causes of the
+    diagnosis are its `extension`.
 
     **Arguments:**
     - `extension`: a `freqresp.Extension` (candidate causes) or None.
@@ -30,6 +34,13 @@ def expected_psd(model, run: RunSpectra, extension=None, *, include_tones: bool 
 
     **Returns:** S (n_b, n_ch) [unit²/Hz], without sensor floors.
     """
+    if isinstance(run, RunData):
+        return fr.welch_psd_model(
+            model, run.motor_torque, run.rotor_speed, run.freqs, dofs=tuple(DOFS[i] for i in run.out_dofs),
+            quantities=tuple("angular_velocity" if v else "angle" for v in run.velocity),
+            segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise, extension=extension,
+            include_tones=include_tones, wander_cos=run.wander_cos,
+        )
     return fr.psd_from_plan(
         model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs, quantity=run.quantities,
         include_tones=include_tones, noise=noise, extension=extension,
