@@ -261,10 +261,9 @@ def test_mesh_stiffness_variation_lines_match_the_transient(rdu1):
 # --- one preparation of the campaign ----------------------------------------------------------------------------------
 
 
-def test_the_diagnosis_runs_are_the_problems_prepared_runs_by_its_rules(rdu1, monkeypatch):
-    """Each steady run is Welch-estimated once by the diagnosis's rules (one channel at a time) for its likelihood,
-    whose arrays are those of the problem's `RunSpectra`; the measurement chain's start is fitted on the runs
-    prepared by the fit's rules (`diagnosis.core._chain_start`, stubbed here)."""
+def test_the_diagnosis_prepares_a_campaign_once_and_starts_its_chain_on_those_runs(rdu1, monkeypatch):
+    """Each steady run is Welch-estimated once (one channel at a time, the diagnosis's rules), and the measurement
+    chain's start is fitted on the very `RunSpectra` the likelihood's arrays come from."""
     from torsion_jax.diagnosis import core
     from torsion_jax.problem import runs as pr
     from torsion_jax.problem import DIAGNOSIS, RunSpectra
@@ -276,21 +275,41 @@ def test_the_diagnosis_runs_are_the_problems_prepared_runs_by_its_rules(rdu1, mo
     welch = pr.welch_numpy
     monkeypatch.setattr(pr, "welch_numpy", lambda *a, **k: calls.append(1) or welch(*a, **k))
 
-    def chain(model, measurements, infos, log_floor0):
-        seen.extend(infos)
-        return np.zeros(3), np.full(np.shape(log_floor0), -30.0)
+    def chain(model, runs, options):
+        seen.extend(runs)
+        return jnp.asarray([0.0, 0.0, 0.0]), [jnp.full((len(r.channels),), -30.0) for r in runs]
 
-    monkeypatch.setattr(core, "_chain_start", chain)
+    monkeypatch.setattr(core, "fit_measurement_chain", chain)
     prob, infos, skipped = core.build_problem(rdu1, meas)
     assert len(infos) == len(steady) and [n for n, _ in skipped] == [m.name for m in meas if m.run != "steady"]
     assert len(calls) == sum(len(i.channels) for i in infos)  # one Welch estimate per run and channel
-    assert all(isinstance(i.spectra, RunSpectra) for i in infos) and seen == infos
+    assert all(isinstance(r, RunSpectra) for r in seen) and [id(r) for r in seen] == [id(i.spectra) for i in infos]
     for i in infos:  # the likelihood's arrays are the prepared run's, by the diagnosis's rules
         np.testing.assert_array_equal(np.asarray(i.run.P), i.spectra.psd)
         assert i.spectra.band[0] == max(DIAGNOSIS.band_low_bins * i.spectra.df_hz, DIAGNOSIS.band_low_hz)
         assert float(i.run.rotor_speed) == i.spectra.rotor_speed_rad_s
         assert i.spectra.rotor_speed_rpm == pytest.approx(i.spectra.rotor_speed_rad_s * 30.0 / math.pi, rel=1e-15)
     np.testing.assert_array_equal(np.asarray(prob.log_floor0), -30.0)
+
+
+def test_the_excitation_shape_stays_in_the_range_of_the_nuisance_only_fit():
+    """Inside the range the diagnosis's excitation shape is the parameter itself (value and gradient); beyond it the
+    shape stays at the bound with zero gradient, so a noise edge sharper than any finite order (optimum n → ∞) gives
+    a converged fit at the bound instead of one that drifts as long as it runs."""
+    from torsion_jax import measurement_chain as mc
+
+    th = dp.neutral_theta(2)
+    inside = dp.replace(th, log_noise=jnp.asarray(0.1), log_noise_cut=jnp.asarray(-0.2),
+                        log_noise_order=jnp.asarray(math.log(6.0)))
+    np.testing.assert_array_equal(np.asarray(dp.noise_params(inside)), [0.2, -0.2, math.log(6.0)])
+    beyond = dp.replace(th, log_noise=jnp.asarray(2.0), log_noise_cut=jnp.asarray(-5.0),
+                        log_noise_order=jnp.asarray(9.0))
+    np.testing.assert_array_equal(np.asarray(dp.noise_params(beyond)), [mc.NOISE_UPPER[0], mc.NOISE_LOWER[1],
+                                                                         mc.NOISE_UPPER[2]])
+    g = jax.grad(lambda t: jnp.sum(dp.noise_params(t) * jnp.asarray([1.0, 2.0, 3.0])))
+    gi, gb = g(inside), g(beyond)
+    assert (float(gi.log_noise), float(gi.log_noise_cut), float(gi.log_noise_order)) == (2.0, 2.0, 3.0)
+    assert (float(gb.log_noise), float(gb.log_noise_cut), float(gb.log_noise_order)) == (0.0, 0.0, 0.0)
 
 
 # --- bad input → exit 2 ----------------------------------------------------------------------------------------------
@@ -362,12 +381,10 @@ def _diagnose_case(truth):
 # Measured on this machine (seed 7, synthetic campaigns with the reference bench's sensor floor, band to 0.45 fs with
 # the measurement chain): every case but one is diagnosed exactly (the cause at its location and nothing else). The
 # miss names no false cause.
-KNOWN_MISSES: dict[str, str] = {
-    "freewheel_nonlinear_stiffness": (
-        "missed, nothing false: the freewheel candidate does not pass the acceptance test (2026-12-16, Wald-form "
-        "Diebold–Mariano guard at 1e-4/m; with the former demeaned guard its z was 1.3 < 2.33)"
-    ),
-}
+# Cases the diagnosis misses (strict xfail: a find turns the test red, to be moved out of here). Empty since the
+# excitation shape's range (`measurement_chain.NOISE_UPPER`): the exponential freewheel (seed 7), missed since
+# 2026-12-16 while the unbounded noise-edge order drifted, is found.
+KNOWN_MISSES: dict[str, str] = {}
 
 
 class _HiddenCase:

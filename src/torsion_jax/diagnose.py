@@ -150,12 +150,14 @@ def measurement_chain_json(d: Diagnosis) -> dict:
 
 def excitation_nuisance_json(d: Diagnosis) -> dict:
     """The fitted motor-noise level factor and edge (corner [Hz], order) of the final model (nuisances)."""
-    th = d.search.z_final
+    from .diagnosis.parameters import noise_params
+
+    nz = np.asarray(noise_params(d.search.z_final))  # within the family's range (`measurement_chain.NOISE_UPPER`)
     B = float(d.design_model.excitation.noise_bandwidth_hz)
     return {
-        "noise_level_factor": float(np.exp(2.0 * float(th.log_noise))),
-        "noise_corner_hz": B * float(np.exp(float(th.log_noise_cut))),
-        "noise_order": float(np.exp(float(th.log_noise_order))),
+        "noise_level_factor": float(np.exp(float(nz[0]))),
+        "noise_corner_hz": B * float(np.exp(float(nz[1]))),
+        "noise_order": float(np.exp(float(nz[2]))),
         "design_noise_bandwidth_hz": B,
     }
 

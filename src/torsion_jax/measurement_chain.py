@@ -34,14 +34,16 @@ from .stats import welch_median_bias
 
 NOISE_PARAMS = ("noise_level", "noise_cutoff", "noise_order")
 NOISE_START = np.array([0.0, 0.0, math.log(4.0)])
-# The range of the excitation shape (ln g, ln(f_c/B), ln n) in the nuisance-only fit (`fit_nuisances`): a level
-# within e^±3 of the design's, a corner between 0.14 B and 4.5 B, an edge of order 0.5 to 30 (a current controller
-# or an anti-alias low-pass is 2nd to 8th order; 30 is a wall on any bin grid). The fit's and the diagnosis's own
-# fits are not bounded: on a record whose noise edge is sharper than any finite order (the synthetic generator's
-# band limit) the optimum is at n → ∞ and their first-order fits stop where their step count ends (docs/diagnose.md,
-# "One preparation per campaign").
+# The range of the excitation shape (ln g, ln(f_c/B), ln n): a level within e^±3 of the design's, a corner between
+# 0.14 B and 4.5 B, an edge of order 0.5 to 256. Analog edges (a current controller, an anti-alias low-pass) are of
+# order 2 to 8; a digital band limit (a generator's, a recorder's decimation filter) is a wall, which order 256
+# resolves to a few bins (at 2 % above the corner it is 44 dB down). The nuisance-only fit (`fit_nuisances`) is
+# bounded by it and the diagnosis's fits clip to it (`diagnosis.parameters.noise_params`). Without an upper bound a
+# wall has its optimum at n → ∞, where a first-order fit never converges and stops where its step count ends: on the
+# synthetic campaigns (a wall at B) a start moved by 0.01 moved a candidate's Wald z from 13 to 3 (docs/diagnose.md,
+# "One preparation per campaign"). The bound of the order was 30 before; the fit's own phases are not bounded.
 NOISE_LOWER = np.array([-3.0, -2.0, math.log(0.5)])
-NOISE_UPPER = np.array([3.0, 1.5, math.log(30.0)])
+NOISE_UPPER = np.array([3.0, 1.5, math.log(256.0)])
 # A channel whose measured PSD rises less than this far above its own floor on fewer than INFORMATIVE_FRACTION of
 # the band's bins carries no response of the unit (first principles: 6 dB = the response is three times the floor;
 # a running median over RUNNING_BINS bins has a Welch scatter well below 1 dB, so noise alone does not reach it).

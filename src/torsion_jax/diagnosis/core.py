@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
-from ..problem import FitOptions, fit_measurement_chain, prepare_runs
+from ..problem import FitOptions, fit_measurement_chain
 from . import parameters as dp
 from . import likelihood as lk
 from .campaign import prepare_run
@@ -57,46 +57,19 @@ def build_problem(model, measurements, *, nperseg=None):
     floors = []
     for info in infos:
         floors.append(jnp.asarray(FLOOR_REL * np.median(np.asarray(info.run.P), axis=0)))
-    # start of the measurement chain: the data's lowest running median for each floor, then the nuisance-only fit of
-    # the design model (floors and the motor-noise edge; SciPy least squares on one compiled evaluation), so that
-    # every diagnosis fit starts its nuisances near their optimum
+    # start of the measurement chain: the nuisance-only fit of the design model on the same prepared runs
+    # (`problem.fit_measurement_chain`: floors and the motor-noise edge, SciPy least squares on one compiled
+    # evaluation, from the data's lowest running median for each floor), so that every diagnosis fit starts its
+    # nuisances near their optimum
     log_floor0 = np.full(floor_shape, -60.0)
-    for r, info in enumerate(infos):
-        log_floor0[r, : len(info.channels)] = np.log(info.floor0)
     noise0 = None
     if infos:
-        noise0, log_floor0 = _chain_start(model, measurements, infos, log_floor0)
+        noise, lf = fit_measurement_chain(model, [i.spectra for i in infos], FitOptions(progress=False))
+        noise0 = np.asarray(noise)
+        for r, v in enumerate(lf):
+            log_floor0[r, : len(infos[r].channels)] = np.asarray(v)
     prob = lk.make_problem([i.run for i in infos], model, ctx, floors, log_floor0, noise0)
     return prob, infos, skipped
-
-
-def _chain_start(model, measurements, infos, log_floor0):
-    """(noise (3,) or None, log_floor0) from `problem.fit_measurement_chain` of the design on the same steady runs
-    prepared by the `problem.FIT` rules (the fit's segment rule and band, the sidecar's speed).
-
-    The start is kept on the fit's preparation although the diagnosis's own runs are at hand: started on those, the
-    diagnosis's nuisance fits end elsewhere on campaigns whose motor-noise edge is sharper than the chain's family
-    (the synthetic generator's), and two hidden-effect decisions moved (docs/diagnose.md, "One preparation per
-    campaign")."""
-    from ..errors import InputError
-
-    names = {i.name for i in infos}
-    steady = [m for m in measurements if m.run == "steady" and m.name in names]
-    opts = FitOptions(progress=False)
-    try:
-        runs, _ = prepare_runs(model, steady, opts)
-    except InputError:
-        return None, log_floor0  # a channel the fit's model cannot take: keep the data's own floor starts
-    noise, lf = fit_measurement_chain(model, runs, opts)
-    out = np.array(log_floor0)
-    by_run = {r.name: (r, np.asarray(v)) for r, v in zip(runs, lf, strict=True)}
-    for k, info in enumerate(infos):
-        if info.name in by_run:
-            r, v = by_run[info.name]
-            for c, ch in enumerate(info.channels):
-                if ch in r.channels:
-                    out[k, c] = v[r.channels.index(ch)]
-    return np.asarray(noise), out
 
 
 def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=None) -> Diagnosis:

@@ -119,8 +119,11 @@ def neutral_theta(n_emag: int, log_floor=None, noise=None) -> Theta:
 
 
 def noise_params(theta: Theta):
-    """The measurement chain's excitation shape (ln g, ln(f_c/B), ln n) of `theta` (g on the PSD: 2·log_noise)."""
-    return jnp.stack([2.0 * theta.log_noise, theta.log_noise_cut, theta.log_noise_order])
+    """The measurement chain's excitation shape (ln g, ln(f_c/B), ln n) of `theta` (g on the PSD: 2·log_noise),
+    clipped to the family's range (`measurement_chain.NOISE_LOWER`, `NOISE_UPPER`, the nuisance-only fit's bounds):
+    inside it the values pass unchanged, beyond it the shape stays at the bound and its gradient is zero."""
+    raw = jnp.stack([2.0 * theta.log_noise, theta.log_noise_cut, theta.log_noise_order])
+    return jnp.clip(raw, jnp.asarray(_mc.NOISE_LOWER), jnp.asarray(_mc.NOISE_UPPER))
 
 
 # --- entries, masks and the raveled vector ----------------------------------------------------------------------------
