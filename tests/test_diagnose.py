@@ -238,8 +238,12 @@ def test_mesh_stiffness_variation_lines_match_the_transient(rdu1):
     ctx = dp.make_context(base, f_max_hz=f_top, rotor_speed_min=float(info.run.rotor_speed))
     th = dp.neutral_theta(len(ctx.emag))
     p_msv = jnp.asarray([depth, math.log((eps - 1) / (2 - eps)), math.log(width), 0.0])
-    th = eqx.tree_at(lambda t: (t.log_noise, t.msv), th, (jnp.asarray(-30.0), th.msv.at[0].set(p_msv)))
-    S = np.asarray(jax.jit(dp.run_psd)(th, base, ctx, info.run))
+    th = eqx.tree_at(lambda t: t.msv, th, th.msv.at[0].set(p_msv))
+    # no broadband noise, as in the transient: the model's noise RMS scaled by e^-30 (the excitation shape's level is a
+    # nuisance with a bounded range, `measurement_chain.NOISE_LOWER`, so the noise is switched off in the model)
+    quiet = eqx.tree_at(lambda m: m.excitation.motor_torque_noise_Nm, base,
+                        base.excitation.motor_torque_noise_Nm * math.exp(-30.0))
+    S = np.asarray(jax.jit(dp.run_psd)(th, quiet, ctx, info.run))
     P = np.asarray(info.run.P)
     f = np.asarray(info.run.freqs)
     f_mesh = int(base.teeth.pinion1) * float(info.run.rotor_speed) / (2 * math.pi)
