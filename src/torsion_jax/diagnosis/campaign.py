@@ -18,10 +18,9 @@ import jax.numpy as jnp
 
 from .. import freqresp as fr
 from ..model.drive_unit import DOFS
-from ..problem import DIAGNOSIS, FitOptions, RunSpectra, usable_channels
+from ..problem import DIAGNOSIS, FitOptions, RunData, RunSpectra, usable_channels
 from ..problem import prepare_run as _prepare
 from ..spectra import averaging_segment_length
-from ..problem import RunData
 
 # the diagnosis's Welch segment rule (≥ MIN_AVERAGES averages, bins of MIN_BIN_HZ–MAX_BIN_HZ); one definition for
 # the package, `spectra.segments`

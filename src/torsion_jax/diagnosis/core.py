@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..problem import FitOptions, fit_measurement_chain
-from . import parameters as dp
 from . import likelihood as lk
+from . import parameters as dp
 from .campaign import prepare_run
 from .search import SearchResult, run_search
 

@@ -73,8 +73,8 @@ class RunSpectra:
     """One steady run prepared for the loss: measured Welch PSD on the band bins and the model evaluation plan.
 
     **Fields:** `name`; `motor_torque_Nm`, `rotor_speed_rpm` and `rotor_speed_rad_s` (the operating point: the rotor
-    speed by the `Preparation.speed` rule, in the unit of each consumer, the one computed from the other); `channels`, `dofs`,
-    `quantities` (static); `freqs_hz` (n_b,) the band's bins; `psd` (n_b, n_ch) measured; `floor` (n_ch,) the
+    speed by the `Preparation.speed` rule, in the unit of each consumer, the one computed from the other);
+    `channels`, `dofs`, `quantities` (static); `freqs_hz` (n_b,) the band's bins; `psd` (n_b, n_ch) measured; `floor` (n_ch,) the
     numerical floor P_f of the log loss; `plan` (`freqresp.PsdPlan`); `df_hz`; `n_segments` K and `k_eff`
     (effective averages, Welch 1967 for Hann at 50 % overlap); `full_f`, `full_psd` the whole measured spectrum
     (plots); `sensor_floor0` (n_ch,) the start value of the sensor floors (lowest running median of the band,
@@ -292,8 +292,10 @@ def measured_rotor_speed_rpm(meas, model) -> float:
     return measured_rotor_speed_rad_s(meas, model) * 30.0 / math.pi
 
 
-def prepare_run(model, meas, options: FitOptions = FitOptions(), rules: Preparation = FIT) -> RunSpectra:
-    """One steady run's Welch spectra in the band, its floors and its model evaluation plan, by `rules`."""
+def prepare_run(model, meas, options: FitOptions | None = None, rules: Preparation = FIT) -> RunSpectra:
+    """One steady run's Welch spectra in the band, its floors and its model evaluation plan, by `rules` (`options`:
+    the segment length, bands and floors of `FitOptions`, default `FitOptions()`)."""
+    options = FitOptions() if options is None else options
     fs = float(meas.sample_rate_hz)
     n = meas.n_samples
     where = meas.path or meas.name
