@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import shutil
@@ -152,6 +153,18 @@ def test_writer_rejects_invalid():
     bad.data[3, 0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         write_measurement(bad, Path(tempfile.mkdtemp()) / "x.json")
+
+
+@pytest.mark.parametrize("name", ["rotor_speed ", " rotor", "a,b", "two\nlines", "time_s", "x" * 81, ""])
+def test_writer_rejects_a_channel_name_the_reader_rejects(name, tmp_path):
+    """One rule for both: a name the reader refuses (surrounding blanks, comma, line break, the time column, over 80
+    characters, empty) is refused by the writer before anything is written."""
+    m = _synthetic()
+    bad = copy.copy(m)
+    bad.channels = (dataclasses.replace(m.channels[0], name=name),) + tuple(m.channels[1:])
+    with pytest.raises(ValueError, match="the reader's rule"):
+        write_measurement(bad, tmp_path / "x.json")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_resolve_design_for(written, tmp_path, rdu1):

@@ -34,6 +34,16 @@ CHANNEL_OPTIONAL = tuple(k for k in _CHANNEL_SCHEMA["properties"] if k not in CH
 CHANNEL_NAME_MAX = _CHANNEL_SCHEMA["properties"]["name"]["maxLength"]
 # the CSV data file's first column, so no channel may take its name
 TIME_COLUMN = "time_s"
+# what a channel name must be, for the reader's and the writer's messages
+CHANNEL_NAME_RULE = (f"a name of at most {CHANNEL_NAME_MAX} characters without commas, line breaks, surrounding "
+                     f"blanks, and not '{TIME_COLUMN}'")
+
+
+def valid_channel_name(name) -> bool:
+    """Whether `name` can be a channel name in both formats (`CHANNEL_NAME_RULE`): one UFF58 id1 record and one CSV
+    column header, not the time column's. The reader and the writer apply the same rule."""
+    return (isinstance(name, str) and bool(name) and name == name.strip() and "," not in name and "\n" not in name
+            and "\r" not in name and name != TIME_COLUMN and len(name) <= CHANNEL_NAME_MAX)
 # the shortest record the readers, the writer and the importer accept
 MIN_SAMPLES = 16
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import InputError, require_file
 from .channels import (
-    CHANNEL_NAME_MAX,
+    CHANNEL_NAME_RULE,
     CHANNEL_OPTIONAL,
     CHANNEL_REQUIRED,
     DATA_FORMATS,
@@ -45,6 +45,7 @@ from .channels import (
     SIDECAR_REQUIRED,
     TIME_COLUMN,
     Channel,
+    valid_channel_name,
 )
 from .data import Measurement
 from .validate import check_plausibility, check_samples, check_time_axis, rate_mismatch, speed_factors
@@ -251,14 +252,8 @@ def _parse_sidecar(path: Path, obj: dict, dofs: Sequence[str]) -> _Sidecar:
         where = f"channels[{i}]"
         _check_keys(path, ch, where, CHANNEL_REQUIRED, CHANNEL_OPTIONAL)
         name = _string(path, ch, where, "name", nonempty=True)
-        if name != name.strip() or "," in name or "\n" in name or name == TIME_COLUMN or len(name) > CHANNEL_NAME_MAX:
-            raise _fail(
-                path,
-                f"{where}.name",
-                name,
-                f"a name of at most {CHANNEL_NAME_MAX} characters without commas, line breaks, surrounding blanks, and "
-                f"not '{TIME_COLUMN}'",
-            )
+        if not valid_channel_name(name):
+            raise _fail(path, f"{where}.name", name, CHANNEL_NAME_RULE)
         if name in seen:
             raise _fail(path, f"{where}.name", name, "a channel name used once")
         seen.add(name)
@@ -608,8 +603,11 @@ def _validate_for_write(meas: Measurement) -> None:
     if not (meas.sample_rate_hz > 0 and math.isfinite(meas.sample_rate_hz)):
         raise ValueError(f"{where}: sample_rate_hz {meas.sample_rate_hz!r}; expected a positive number.")
     names = [c.name for c in meas.channels]
-    if len(set(names)) != len(names) or any(("," in n or n == TIME_COLUMN or not n) for n in names):
-        raise ValueError(f"{where}: channel names {names!r}; expected unique names without commas.")
+    bad = [n for n in names if not valid_channel_name(n)]
+    if bad:
+        raise ValueError(f"{where}: channel name {bad[0]!r}; expected {CHANNEL_NAME_RULE} (the reader's rule).")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{where}: channel names {names!r}; expected each name used once.")
     for c in meas.channels:
         if QUANTITY_UNITS.get(c.quantity) != c.unit:
             raise ValueError(f"{where}: channel {c.name!r} quantity {c.quantity!r} unit {c.unit!r}; expected SI units.")
