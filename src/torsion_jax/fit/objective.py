@@ -219,11 +219,6 @@ class Objective:
         return FitParameters(theta=theta, noise=x[self.n_unit : self.n_unit + 3],
                              log_floor=tuple(x[a:b] for a, b in self.floor_slices), names=tuple(self.names))
 
-    def split(self, x):
-        """(θ, chain) of the full vector; chain = (noise (3,), [ln floor per run]) or None."""
-        p = self.parameters(x)
-        return p.theta, p.chain()
-
     def join(self, theta, chain) -> np.ndarray:
         """The vector x of θ and the measurement chain (None without it): `FitParameters.ravel`, on the host."""
         noise = None if chain is None or not self.options.measurement_chain else np.asarray(chain[0], float)
