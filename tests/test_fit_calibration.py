@@ -11,6 +11,7 @@ Welch noise of the records, (10/ln 10)·√ψ₁(K_eff) = 1.53 dB for 9 segments
 it within 10 %.
 """
 
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -119,14 +120,34 @@ def test_campaigns_of_one_structure_share_programs(rdu1, fits):
     opts = FitOptions(progress=False)
     obj_a, obj_b = (F.Objective(rdu1, res.names, res.runs, F._theta0(rdu1, res.names), opts) for res in (a, b))
     assert obj_a.structure == obj_b.structure
-    n_programs = len(F._PROGRAMS)
-    rj = F._jacobian_program(obj_b)
-    assert len(F._PROGRAMS) == n_programs and rj.func.compiled is not None  # the fits' program, nothing new
     x = jnp.asarray(obj_b.join(np.log(b.fitted), b.chain))
-    r_shared = np.asarray(rj(x)[0])
+    rj = F._jacobian_program(obj_b)
+    with count_traces() as traces:
+        r_shared = np.asarray(rj(x)[0])
+    assert traces == [], traces  # the fits' program, nothing traced or compiled again
     r_own = np.asarray(jax.jit(obj_b._residuals)(x))
     assert np.max(np.abs(r_shared - r_own)) < 1e-9
-    assert np.max(np.abs(r_shared - np.asarray(rj.func(obj_a.data, x)[0]))) > 1e-3  # the numbers do differ
+    assert np.max(np.abs(r_shared - np.asarray(F._jacobian_program(obj_a)(x)[0]))) > 1e-3  # the numbers differ
+
+
+@contextlib.contextmanager
+def count_traces():
+    """The JAX programs traced (or compiled) inside the block, from JAX's public monitoring events: a program found in
+    the cache of compiled programs makes none."""
+    import jax.monitoring
+
+    events: list = []
+    active = [True]
+
+    def listener(event, duration, **kwargs):
+        if active[0] and event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration"):
+            events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield events
+    finally:
+        active[0] = False
 
 
 def _copy_run(src_dir, dst, name="rated"):

@@ -64,9 +64,10 @@ def log_variance_jax(k_eff):
 
 
 def log_residual(P, S, floor, beta, xp=np):
-    """d = ln(P̂ + P_f) − ln(S + P_f) − β_K for P̂, S of shape (n, c) and floors P_f (c,); `xp` = `np` or `jnp`
-    (inside a traced function)."""
-    fl = xp.asarray(floor)[None, :]
+    """d = ln(P̂ + P_f) − ln(S + P_f) − β_K for P̂, S of shape (…, n, c) and floors P_f (…, c) (one per channel;
+    leading axes: runs stacked); `xp` = `np` or `jnp` (inside a traced function). The one residual of the spectral
+    problem: the fit's least squares and the diagnosis's log-likelihood are functions of it."""
+    fl = xp.asarray(floor)[..., None, :]
     return xp.log(xp.asarray(P) + fl) - xp.log(S + fl) - beta
 
 

@@ -76,7 +76,9 @@ def _group_psd(th: dp.Theta, prob: "Problem", g: int):
 
 
 def nll(theta: dp.Theta, prob: Problem, weights: tuple):
-    """Negative log-likelihood of the log-periodogram: Σ w (log P̂ − log S − β_K)² / (2 ψ₁(K)).
+    """Negative log-likelihood of the log-periodogram: Σ w (log P̂ − log S − β_K)² / (2 ψ₁(K)), on the problem's one
+    residual, the bias-corrected log residual d = ln(P̂ + P_f) − ln(S + P_f) − β_K (`stats.log_residual`, the fit's
+    too).
 
     For a Welch estimate P̂ = S χ²_{2K}/2K, log P̂ − log S has mean β_K = ψ(K) − log K and variance ψ₁(K) (digamma,
     trigamma). The Gaussian likelihood of the logs is the Whittle likelihood's robust companion: quadratic in the
@@ -86,14 +88,11 @@ def nll(theta: dp.Theta, prob: Problem, weights: tuple):
     total = 0.0
     for g, idx in enumerate(prob.group_index):
         grp = prob.groups[g]
-        fl = jnp.stack([prob.floors[i] for i in idx])[:, None, :]
+        fl = jnp.stack([prob.floors[i] for i in idx])
         w = jnp.stack([weights[i] for i in idx])[:, :, None]
-        S = _group_psd(theta, prob, g) + fl
-        P = grp.P + fl
         K = grp.k_eff[:, None, None]
-        beta = stats.log_bias_jax(K)
-        var = stats.log_variance_jax(K)
-        t = (jnp.log(P) - jnp.log(S) - beta) ** 2 / (2.0 * var)
+        d = stats.log_residual(grp.P, _group_psd(theta, prob, g), fl, stats.log_bias_jax(K), xp=jnp)
+        t = d**2 / (2.0 * stats.log_variance_jax(K))
         total = total + jnp.sum(w * t)
     return total
 

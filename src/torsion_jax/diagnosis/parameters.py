@@ -92,6 +92,16 @@ class Theta(eqx.Module):
     log_noise_order: Any
     log_floor: Any
 
+    def factors(self) -> dict[str, float]:
+        """{`section.key`: factor on the design value} of the unit's scaled parameters (`inertia.<dof>`,
+        `stiffness.<element>`, `damping.<element>`, the model's own names): the view a user reads the unit by."""
+        out = {}
+        for section, names, logs in (("inertia", DOFS, self.log_inertia), ("stiffness", ELEMENTS, self.log_stiffness),
+                                     ("damping", ELEMENTS, self.log_damping)):
+            for n, v in zip(names, np.asarray(logs, dtype=float), strict=True):
+                out[f"{section}.{n}"] = math.exp(float(v))
+        return out
+
 
 def neutral_theta(n_emag: int, log_floor=None, noise=None) -> Theta:
     """The design model (every cause off) with the measurement chain at its start: the floors `log_floor`

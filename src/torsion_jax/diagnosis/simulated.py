@@ -23,14 +23,12 @@ of each fold, as the search does for every candidate (fit on one fold of bins, s
 
 from __future__ import annotations
 
-import math
-
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import scipy.stats
 
-from ..model.drive_unit import DOFS, ELEMENTS, set_params
+from ..model.drive_unit import get_param, set_params
 from . import parameters as dp
 from . import likelihood as lk
 from ..spectra import welch_numpy
@@ -60,13 +58,7 @@ def separation_fraction(prob: lk.Problem, th: dp.Theta) -> np.ndarray:
 
 def model_at(model, th: dp.Theta):
     """The design `model` with the base-parameter factors of `th` (inertias, stiffnesses, dampings) applied."""
-    vals = {}
-    for j, dof in enumerate(DOFS):
-        vals[f"inertia.{dof}"] = float(getattr(model.inertia, dof)) * math.exp(float(th.log_inertia[j]))
-    for j, e in enumerate(ELEMENTS):
-        vals[f"stiffness.{e}"] = float(getattr(model.stiffness, e)) * math.exp(float(th.log_stiffness[j]))
-        vals[f"damping.{e}"] = float(getattr(model.damping, e)) * math.exp(float(th.log_damping[j]))
-    return set_params(model, vals)
+    return set_params(model, {n: float(get_param(model, n)) * f for n, f in th.factors().items()})
 
 
 def _smooth(x: np.ndarray, k: int) -> np.ndarray:

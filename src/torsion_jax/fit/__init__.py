@@ -28,7 +28,7 @@ with the robust-start terms at weight w (the adam phase, w annealed to 0), the L
 their Jacobian (the misfits before and after, and the uncertainty). They take the fit's numbers as arguments — the
 model's arrays, each run's measured PSD, floors, Welch bias, operating point and evaluation plan
 (`problem.RunArrays`), the prior's mean — and are kept by the structure of the model and runs (`problem.structure`:
-the design's form, the channels, the band's bins, the array shapes; `problem.program`). A second fit of the same
+the design's form, the channels, the band's bins, the array shapes; `problem.program`, `eqx.filter_jit`). A second fit of the same
 structure — another unit on the same bench, another start model, or the same campaign again — compiles nothing in
 the process, and across processes JAX's persistent compilation cache (on for the command line) serves the same
 programs. All three call one traced residual function per structure (`objective.shared_residuals`), so the
@@ -61,7 +61,6 @@ from ..problem import (
     prepare_runs,
     release_programs,
 )
-from ..problem import PROGRAMS as _PROGRAMS  # noqa: F401 (the name tests/test_fit_calibration.py uses)
 from .objective import (
     DEFAULT_PARAMS,
     FitParameters,

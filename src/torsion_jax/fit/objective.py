@@ -22,7 +22,6 @@ import dataclasses
 import fnmatch
 import functools
 import math
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -38,9 +37,6 @@ from .. import stats
 from ..errors import InputError
 from ..model.drive_unit import get_param, param_names, set_params
 from ..problem import (
-    AOT,
-    PROGRAMS_KEPT,
-    RELEASED_WITH,
     FitOptions,
     RunSpectra,
     bind_run,
@@ -260,29 +256,20 @@ class Objective:
 
 # --- its compiled programs -----------------------------------------------------------------------------------------
 
-RESIDUALS: OrderedDict = OrderedDict()
-RELEASED_WITH.append(RESIDUALS)  # `problem.release_programs` empties it with the problem's programs
-
-
 def shared_residuals(obj: "Objective"):
-    """`jax.jit((x, data) ↦ r)` of `obj`'s structure, one per structure: the fit's programs all call it, so JAX
-    traces the residuals (the frequency-domain model of every run, ~1.5 s of Python on the RDU-1 campaigns) once
-    and transforms the one trace (JVP for the Jacobian, VJP for the gradients, the L-BFGS line search's calls)."""
-    key = obj.structure
-    hit = RESIDUALS.get(key)
-    if hit is None:
-        hit = RESIDUALS[key] = jax.jit(lambda x, data: obj.bound(data)._residuals(x))
-        while len(RESIDUALS) > PROGRAMS_KEPT:
-            RESIDUALS.popitem(last=False)
-    return hit
+    """(x, data) ↦ r of `obj`'s structure, one compiled program per structure (`problem.program`): the fit's
+    programs all call it, so JAX traces the residuals (the frequency-domain model of every run, ~1.5 s of Python on
+    the RDU-1 campaigns) once and transforms the one trace (JVP for the Jacobian, VJP for the gradients, the L-BFGS
+    line search's calls)."""
+    return program(("residuals", obj.structure), lambda x, data: obj.bound(data)._residuals(x), (obj.forward,))
 
 
 def objective_program(tag, obj: "Objective", extra, make):
     """The compiled program (data, *args) ↦ make(obj.bound(data))(*args), one per (tag, `obj.structure`, `extra`),
     returned bound to `obj.data`: call it with `*args`. It is built on the first objective of its structure; a later
     one of the same structure runs it on its own numbers."""
-    prog = program((tag, obj.structure) + tuple(extra), (obj.forward,),
-                    lambda: AOT(lambda data, *args: make(obj.bound(data))(*args)))
+    prog = program((tag, obj.structure) + tuple(extra), lambda data, *args: make(obj.bound(data))(*args),
+                   (obj.forward,))
     return functools.partial(prog, obj.data)
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import optax
 
 from .. import freqresp as fr
-from ..problem import AOT, FitOptions, RunSpectra, array_shapes, model_psd, program, runs_program
+from ..problem import FitOptions, RunSpectra, array_shapes, model_psd, program, runs_program
 from ..spectra import parabolic_peak
 from .objective import Objective, model_with, objective_program, residuals_and_jacobian
 
@@ -170,7 +170,7 @@ def peak_levenberg(model, names, theta0, targets, T0, iters: int = 6):
             theta)
 
     key = ("peak-levenberg", static, array_shapes(dyn), tuple(names), tuple(idx.tolist()))
-    rj = program(key, (), lambda: AOT(rj_of))
+    rj = program(key, rj_of)
     T = jnp.asarray(T0, dtype=jnp.float64)
     theta = np.asarray(theta0, float)
     mu = 1e-2

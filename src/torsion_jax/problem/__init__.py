@@ -22,8 +22,9 @@ sensor floors) or a user's `forward`. The log residual of bin k is
 (`misfit_from_residuals`, `misfit_db`, both `stats.misfit_db`). `fit_measurement_chain` is the nuisance-only fit:
 the sensor floors and the motor-noise edge with the unit fixed, which the fit and the diagnosis both start from.
 
-**Programs** (`programs`). The compiled programs take the problem's numbers as arguments (`RunArrays`) and are kept
-by the structure of the model and runs (`structure`, `program`, `runs_program`; `release_programs` frees them).
+**Programs** (`programs`). The compiled programs take the problem's numbers as arguments (`RunArrays`) and are
+compiled by `eqx.filter_jit` once per structure of the model and runs (`structure`, `ProgramSpec`, `program`,
+`runs_program`; `release_programs` frees them).
 
 **Options** (`options`). `FitOptions` (the preparation's segment, bands and floors, and the fit's settings) and the
 optimiser defaults of the fit and the diagnosis (`ADAM_LR_FIT`, `ADAM_LR_DIAGNOSIS`, `ADAM_CLIP_NORM`).
@@ -33,10 +34,7 @@ from __future__ import annotations
 
 from .options import ADAM_CLIP_NORM, ADAM_LR_DIAGNOSIS, ADAM_LR_FIT, FitOptions
 from .programs import (
-    AOT,
-    PROGRAMS,
-    PROGRAMS_KEPT,
-    RELEASED_WITH,
+    ProgramSpec,
     RunArrays,
     array_shapes,
     bind_run,
@@ -44,6 +42,7 @@ from .programs import (
     program,
     release_programs,
     run_arrays,
+    run_program,
     runs_program,
     structure,
 )
@@ -92,13 +91,10 @@ __all__ = [
     "usable_channels",
     "ADAM_LR_DIAGNOSIS",
     "ADAM_LR_FIT",
-    "AOT",
     "Campaign",
     "FLAT_NOISE",
     "FitOptions",
-    "PROGRAMS",
-    "PROGRAMS_KEPT",
-    "RELEASED_WITH",
+    "ProgramSpec",
     "RunArrays",
     "RunSpectra",
     "array_shapes",
@@ -119,6 +115,7 @@ __all__ = [
     "program",
     "release_programs",
     "run_arrays",
+    "run_program",
     "runs_program",
     "start_floors",
     "steady_runs",

@@ -6,13 +6,14 @@ model's static part and array shapes, and per run the channels, DOFs, quantities
 static choices (`structure`). A second campaign of one design with the same channels, record settings and bands,
 or another model of the same form, therefore compiles nothing in the process; across processes JAX's persistent
 compilation cache (the command line's, `jaxcache`) serves the same programs, whose text holds no campaign's numbers.
-The fit's objective programs (`fit.objective`) are kept here too.
+The fit's objective programs (`fit.objective`) are made here too. `eqx.filter_jit` keeps the compiled programs
+(in JAX's caches: `jax.clear_caches` frees them), selected by a `ProgramSpec`, the static argument that holds the
+structure's key.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections import OrderedDict
 from typing import Any
 
 import equinox as eqx
@@ -89,55 +90,64 @@ def chain_arrays(chain):
     return (jnp.asarray(chain[0]), [jnp.asarray(v) for v in chain[1]])
 
 
-# --- the cache ---------------------------------------------------------------------------------------------------
-
-PROGRAMS: OrderedDict = OrderedDict()
-PROGRAMS_KEPT = 16  # compiled programs kept (least recently used dropped): a few objectives' worth
-# caches of other modules that hold compiled programs of this structure (`fit.objective`'s traced residuals),
-# emptied with this one by `release_programs`
-RELEASED_WITH: list = []
+# --- the compiled programs ------------------------------------------------------------------------------------
 
 
-def program(key, keep, build):
-    """The compiled program `key` from the cache, built by `build()` on a miss.
+class ProgramSpec:
+    """The static part of a compiled program: the key of its structure (`structure` and the static choices that
+    shape it) and the function it compiles. Equal, and of equal hash, exactly when the keys are: `eqx.filter_jit`
+    keeps one compiled program per key, built on the first function of its key (a later spec of the same key runs
+    that program on its own arguments). `keep` holds the objects whose `id` is in the key (a user's `forward`
+    function), so that an id cannot be reused by another object while the program lives."""
 
-    The programs take their numbers as arguments (the model's arrays, the runs' spectra and plans: `RunArrays`) and
-    are keyed by the structure of the model and runs (`structure`) and the static choices that shape them. `keep`
-    holds the objects whose `id` is in the key (a user's `forward` function), so that an id cannot be reused by
-    another object while the entry lives."""
-    hit = PROGRAMS.get(key)
-    if hit is not None:
-        PROGRAMS.move_to_end(key)
-        return hit[1]
-    prog = build()
-    PROGRAMS[key] = (keep, prog)
-    while len(PROGRAMS) > PROGRAMS_KEPT:
-        PROGRAMS.popitem(last=False)
-    return prog
+    __slots__ = ("key", "fn", "keep", "_hash")
+
+    def __init__(self, key, fn, keep=()):
+        self.key, self.fn, self.keep = key, fn, tuple(keep)
+        self._hash = hash(key)
+
+    def __hash__(self) -> int:
+        return self._hash
+
+    def __eq__(self, other) -> bool:
+        return self is other or (
+            isinstance(other, ProgramSpec) and self._hash == other._hash and self.key == other.key
+        )
+
+
+@eqx.filter_jit
+def run_program(spec: ProgramSpec, *args):
+    """`spec.fn(*args)`, compiled by `eqx.filter_jit`: the arrays of `args` are the program's arguments, `spec`
+    (static, compared by its key) and the other leaves of `args` select the program."""
+    return spec.fn(*args)
+
+
+def program(key, fn, keep=()):
+    """The compiled program of `fn` under `key`: a function of `fn`'s arguments, compiled (`run_program`,
+    `eqx.filter_jit`) once per `key` and argument shapes. The programs take their numbers as arguments (the model's
+    arrays, the runs' spectra and plans: `RunArrays`) and are keyed by the structure of the model and runs
+    (`structure`) and the static choices that shape them. `keep`: objects whose `id` is in `key`.
+
+    Python numbers among the arguments are passed as (weakly typed) arrays, as `jax.jit` would trace them, so that
+    a new value (a weight annealed over the steps) runs the same program rather than compiling another."""
+    spec = ProgramSpec(key, fn, keep)
+
+    def call(*args):
+        return run_program(spec, *jax.tree_util.tree_map(as_argument, args))
+
+    return call
+
+
+def as_argument(v):
+    """A Python number as an array (a traced argument of `run_program`), anything else as it is."""
+    return jnp.asarray(v) if isinstance(v, (bool, int, float, complex)) else v
 
 
 def release_programs() -> None:
-    """Drop the kept programs (`program`, and the caches registered in `RELEASED_WITH`); with `jax.clear_caches()`
-    this frees every compiled program of the problem and the fit (each executable holds memory mappings of its own;
-    the test suite releases them after every module)."""
-    PROGRAMS.clear()
-    for cache in RELEASED_WITH:
-        cache.clear()
-
-
-class AOT:
-    """`jax.jit(fn)`, compiled ahead of time on the first call's shapes (`lower(...).compile()`) and then called
-    directly (one compile per function, no retrace on later calls). The stalls once seen in multi-run fits were a
-    deadlock of jaxlib's batched LAPACK kernels, removed by `torsion_jax.linalg.solve` (see that module)."""
-
-    def __init__(self, fn):
-        self.jitted = jax.jit(fn)
-        self.compiled = None
-
-    def __call__(self, *args):
-        if self.compiled is None:
-            self.compiled = self.jitted.lower(*args).compile()
-        return self.compiled(*args)
+    """Free every compiled program of the problem and the fit (`jax.clear_caches`: `eqx.filter_jit` keeps them in
+    JAX's caches). Each executable holds memory mappings of its own; the test suite releases them after every
+    module."""
+    jax.clear_caches()
 
 
 def runs_program(tag, model, runs, make, extra=(), keep=(), args=()):
@@ -147,7 +157,7 @@ def runs_program(tag, model, runs, make, extra=(), keep=(), args=()):
     dyn, static, rdata, key = structure(model, runs)
     runs = list(runs)
 
-    def build():
-        return jax.jit(lambda d, rd, *a: make(eqx.combine(d, static), [bind_run(r, x) for r, x in zip(runs, rd)], *a))
+    def run(d, rd, *a):
+        return make(eqx.combine(d, static), [bind_run(r, x) for r, x in zip(runs, rd)], *a)
 
-    return program((tag, key) + tuple(extra), keep, build)(dyn, rdata, *args)
+    return program((tag, key) + tuple(extra), run, keep)(dyn, rdata, *args)
