@@ -9,6 +9,13 @@ two units, shortened, in `tests/data/calibration/`. Every unit is diagnosed with
 keeps only the first S seconds of each record, for a quick look); a campaign is *exact* when the accepted causes
 equal the expected ones (cause and location), nothing more. The last line is `ratio: N`, N = exact campaigns / all.
 
+**Estimates against the truth.** For every accepted cause whose size is known — the calibration units' labels
+(`SIZES.json` of CALIBRATION_DIR, else the repository's `tests/data/calibration/SIZES.json`: the sizes the labels
+state, as the names of the estimates) and the synthetic campaigns' drawn sizes where the generator's parameter is the
+estimate's (`ratio`, `half_clearance_m`, `depth` = half the generator's (c_max − c_min)/c̄) — the bench prints
+estimate / truth with its standard error and whether the 95 % interval and 3 standard errors cover the truth, and
+the coverage over all of them.
+
 `--synthetic-seeds` adds, per seed, the hidden-effect campaigns of `SYNTHETIC` made by `torsion_jax.synthetic` (2 s
 records, the design perturbed by the seed, sizes drawn from the documented ranges) in laws that differ from the
 diagnosis's candidates (`synthetic.FORMS`: a trapezoidal stiffness variation against the tanh-edged rectangle, a
@@ -72,8 +79,42 @@ def confusion_table(rows) -> str:
     return "\n".join(out)
 
 
+def _synthetic_sizes(effects) -> dict:
+    """{(cause, location): {estimate name: (size, about)}} of a synthetic campaign's drawn effects, where the
+    generator's parameter is the estimate's (`torsion_jax.synthetic.add_effect`)."""
+    out = {}
+    for e in effects:
+        p = e["parameters"]
+        key = (e["cause"], e["location"])
+        if e["cause"] == "parameter_error":
+            out[key] = {"ratio": (p["ratio"], False)}
+        elif e["cause"] == "gear_backlash":
+            out[key] = {"half_clearance_m": (p["half_clearance_m"], False)}
+        elif e["cause"] == "mesh_stiffness_variation":
+            out[key] = {"depth": (0.5 * p["depth"], False)}  # ± about the mean: half the step
+    return out
+
+
+def estimate_rows(accepted, sizes: dict) -> list[dict]:
+    """estimate / truth of each accepted cause's estimates that `sizes` ({(cause, location): {name: (size, about)}})
+    knows."""
+    rows = []
+    for f in accepted:
+        known = sizes.get((f.cause, f.location), {})
+        for e in f.estimates or []:
+            if e["name"] not in known:
+                continue
+            truth, about = known[e["name"]]
+            se = e["std_error"]
+            lo, hi = e["interval_95"]
+            rows.append(dict(cause=f.cause, location=f.location, name=e["name"], value=e["value"], std_error=se,
+                             truth=truth, about=about, ratio=e["value"] / truth, in_95=bool(lo <= truth <= hi),
+                             within_3se=bool(se is not None and abs(e["value"] - truth) <= 3 * se)))
+    return rows
+
+
 def _synthetic_campaigns(seeds, root: Path):
-    """(name, measurements, design model, expected) of the synthetic set, made in `root`."""
+    """(name, measurements, design model, expected, sizes) of the synthetic set, made in `root`."""
     from torsion_jax.measurement import resolve_design_for
     from torsion_jax.synthetic import make_campaign
 
@@ -83,7 +124,8 @@ def _synthetic_campaigns(seeds, root: Path):
             eff = [tuple(x.format(mesh=mesh) for x in e) for e in effects]
             truth = make_campaign(root / f"{name.replace(' ', '_')}-{seed}", eff, seed=seed, duration_s=2.0)
             meas = [tj.read_measurement(p) for p in truth["sidecars"]]
-            yield f"{name} (seed {seed})", meas, resolve_design_for(meas, None), {(e[0], e[1]) for e in eff}
+            yield (f"{name} (seed {seed})", meas, resolve_design_for(meas, None), {(e[0], e[1]) for e in eff},
+                   _synthetic_sizes(truth["effects"]))
 
 
 def main() -> None:
@@ -100,18 +142,25 @@ def main() -> None:
         p.name for p in root.iterdir() if (p / "LABEL.json").exists())
     model = tj.load_design(args.design)
 
+    sizes_file = root / "SIZES.json"
+    if not sizes_file.exists():
+        sizes_file = Path(__file__).resolve().parents[1] / "tests" / "data" / "calibration" / "SIZES.json"
+    label_sizes = json.loads(sizes_file.read_text())["units"] if sizes_file.exists() else {}
+
     def campaigns():
         for unit in units:
             label = json.loads((root / unit / "LABEL.json").read_text())
-            yield unit, _campaign(root / unit, args.seconds), model, {tuple(e) for e in label["expected"]}
+            expected = {tuple(e) for e in label["expected"]}
+            sizes = {k: {n: tuple(v) for n, v in label_sizes.get(unit, {}).items()} for k in expected}
+            yield unit, _campaign(root / unit, args.seconds), model, expected, sizes
         if args.synthetic_seeds:
             import tempfile
 
             with tempfile.TemporaryDirectory() as tmp:
                 yield from _synthetic_campaigns(args.synthetic_seeds, Path(tmp))
 
-    rows = []
-    for unit, meas, design, expected in campaigns():
+    rows, est_rows = [], []
+    for unit, meas, design, expected, sizes in campaigns():
         t0 = time.perf_counter()
         d = diagnose(design, meas)
         wall = time.perf_counter() - t0
@@ -121,6 +170,8 @@ def main() -> None:
                    missed=sorted(expected - acc), false=sorted(acc - expected), seconds=round(wall, 1),
                    misfit_db=[round(d.baseline_misfit_db, 2), round(d.final_misfit_db, 2)],
                    findings=[f.as_json() for f in d.search.findings])
+        row["estimates"] = estimate_rows(d.search.accepted, sizes)
+        est_rows += [dict(unit=unit) | r for r in row["estimates"]]
         rows.append(row)
         print(f"{unit:<36} expected {sorted(expected)}  accepted {accepted}  {'EXACT' if row['exact'] else ''}"
               f"  ({wall:.0f} s, misfit {row['misfit_db'][0]} → {row['misfit_db'][1]} dB)", flush=True)
@@ -131,6 +182,17 @@ def main() -> None:
     mean_t = sum(r["seconds"] for r in rows) / max(len(rows), 1)
     print(f"\ncampaigns {len(rows)}, exact {n_exact}, missed causes {n_missed}, false causes {n_false}, "
           f"mean time per campaign {mean_t:.0f} s")
+    if est_rows:
+        print("\nestimates of accepted causes whose size is known (estimate / truth; 95 % interval and 3 SE cover it?)")
+        for r in est_rows:
+            se = "—" if r["std_error"] is None else f"{r['std_error']:.3g}"
+            print(f"  {r['unit']:<36} {r['name']:<26} {r['value']:.4g} ± {se} / {r['truth']:.4g}{' (about)' if r['about'] else ''}"
+                  f" = {r['ratio']:.3f}  in 95 %: {'yes' if r['in_95'] else 'no'}  within 3 SE: "
+                  f"{'yes' if r['within_3se'] else 'no'}")
+        n = len(est_rows)
+        print(f"coverage: 95 % intervals {sum(r['in_95'] for r in est_rows)}/{n}, 3 SE "
+              f"{sum(r['within_3se'] for r in est_rows)}/{n}, within 15 % "
+              f"{sum(abs(r['ratio'] - 1) <= 0.15 for r in est_rows)}/{n}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     print(f"ratio: {n_exact / max(len(rows), 1):.3f}")

@@ -25,7 +25,7 @@ LAYERS: list[tuple[str, ...]] = [
      "sweep.sampling", "sweep.margins", "sweep.evaluate", "sweep.devices", "sweep.io", "sweep.run", "sweep.improve",
      "tolerance", "ladder"),
     ("diagnosis", "diagnosis.parameters", "diagnosis.likelihood", "diagnosis.candidates", "diagnosis.campaign",
-     "diagnosis.simulated", "diagnosis.search", "diagnosis.discrepancies", "diagnosis.core", "diagnose"),
+     "diagnosis.simulated", "diagnosis.estimates", "diagnosis.search", "diagnosis.discrepancies", "diagnosis.core", "diagnose"),
     ("report", "report._layout", "report.spectra", "report.fit", "report.ladder", "report.sweep",
      "report.diagnose"),
     ("commands", "commands.modes", "commands.simulate", "commands.spectrum", "commands.fit", "commands.diagnose",

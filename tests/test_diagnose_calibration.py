@@ -26,6 +26,9 @@ ROOT = Path(__file__).parent / "data" / "calibration"
 # fails its xfail, so the list stays true). Empty since the load-proportional torque-ripple law and the backlash
 # candidate's added rattle power (docs/diagnose.md): all seven units are diagnosed exactly.
 KNOWN_MISSES: set[str] = set()
+# the labels' sizes as the names of the estimates (docs/formats.md, "Estimates"): {unit: {name: (size, about)}}, from
+# each LABEL.json's text (SIZES.json says how); `about` where the label says "about" (known to ±15 % only)
+SIZES = json.loads((ROOT / "SIZES.json").read_text())["units"]
 
 
 class _Unit:
@@ -49,6 +52,27 @@ class _Unit:
             request.applymarker(pytest.mark.xfail(strict=True, reason="known miss (docs/diagnose.md)"))
         _, _, obj, expected = result
         assert {(a["cause"], a["location"]) for a in obj["accepted"]} == expected
+
+    def test_estimates_cover_the_label(self, result):
+        """Every accepted cause carries estimates with standard errors, and those the label sizes lie within 3
+        standard errors of it (or within 15 % where the label says "about"). The names are exactly the label's: a
+        size reported that the label does not have (a ripple order the unit lacks) fails."""
+        _, _, obj, _ = result
+        for a in obj["accepted"]:
+            assert a["estimates"], a
+            for e in a["estimates"]:
+                assert np.isfinite(e["value"]) and e["std_error"] is not None and e["std_error"] > 0, e
+                lo, hi = e["interval_95"]
+                assert lo < e["value"] < hi, e
+        sizes = SIZES.get(self.unit, {})
+        if sizes:
+            (a,) = obj["accepted"]
+            est = {e["name"]: e for e in a["estimates"]}
+            assert set(est) == set(sizes), (set(est), set(sizes))
+            for name, (truth, about) in sizes.items():
+                e = est[name]
+                allowed = max(3.0 * e["std_error"], 0.15 * truth if about else 0.0)
+                assert abs(e["value"] - truth) <= allowed, (name, e, truth)
 
     def test_findings_carry_local_evidence(self, result):
         _, _, obj, _ = result
@@ -102,8 +126,11 @@ class TestRotorShaft(_Unit):
         from torsion_jax.diagnose import summary_text
         from torsion_jax.report.diagnose import write_report
 
+        from torsion_jax.schemas import validate
+
         _, d, obj, _ = result
         assert obj["schema"] == "torsion-jax/diagnosis/1"
+        validate(obj, "diagnosis-1")
         assert obj["final_misfit_db"] < obj["baseline_misfit_db"]
         assert obj["discrepancies"] and {"measurement", "channel", "kind", "designation"} <= set(obj["discrepancies"][0])
         gains = [f["gain_db"] for f in obj["findings"]]
@@ -116,6 +143,9 @@ class TestRotorShaft(_Unit):
             assert heading in text
         assert len(list(tmp_path.glob("*.png"))) >= len(d.infos)
         assert "rotorshaft" in summary_text(d) or "rotor shaft" in summary_text(d)
+        # the estimate, with its standard error and interval, in the summary and the report
+        assert "ratio 0.7" in summary_text(d) and "±" in summary_text(d) and "95 % interval" in summary_text(d)
+        assert "Estimates (± standard error, 95 % interval): ratio 0.7" in text
 
 
 class TestBearingMesh1(_Unit):
@@ -130,8 +160,8 @@ class TestBacklashMesh1(_Unit):
     unit = "gear_backlash-mesh1"
 
     def test_the_clearance_found(self, result):
-        """The label: a half clearance of about 30 µm; the accepted one on the candidate's grid (2–200 µm, steps of
-        √10) within one step of it."""
+        """The label: a half clearance of about 30 µm; the accepted one (refined on its likelihood profile from the
+        candidate's grid, 2–200 µm in steps of √10) within one grid step of it."""
         _, _, obj, _ = result
         (a,) = obj["accepted"]
         assert 30e-6 / 10**0.5 <= a["parameters"]["half_clearance_m"] <= 30e-6 * 10**0.5, a["parameters"]

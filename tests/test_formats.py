@@ -50,6 +50,12 @@ def test_schemas_reject_what_the_formats_forbid():
     diag = dict(ex["diagnosis-1"], accepted=[{"cause": "gremlins", "location": "mesh1", "gain_db": 1.0}])
     with pytest.raises(jsonschema.ValidationError):
         validate(diag, "diagnosis-1")
+    good = ex["diagnosis-1"]["accepted"][0]
+    for bad in ({k: v for k, v in good.items() if k != "estimates"},  # an accepted cause without estimates
+                dict(good, estimates=[dict(good["estimates"][0], name="size")]),  # a name outside the vocabulary
+                dict(good, estimates=[dict(good["estimates"][0], std_error=-1.0)])):
+        with pytest.raises(jsonschema.ValidationError):
+            validate(dict(ex["diagnosis-1"], accepted=[bad]), "diagnosis-1")
     fit = {k: v for k, v in ex["fit-1"].items() if k != "misfit_after_db"}
     with pytest.raises(jsonschema.ValidationError, match="misfit_after_db"):
         validate(fit, "fit-1")

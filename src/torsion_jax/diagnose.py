@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .diagnosis.core import Diagnosis, diagnose_campaign
+from .diagnosis.estimates import estimates_text
 
 SCHEMA = "torsion-jax/diagnosis/1"
 
@@ -122,7 +123,8 @@ def diagnosis_json(d: Diagnosis) -> dict:
         "discrepancies": d.discrepancies,
         "findings": [f.as_json() for f in d.search.findings],
         "accepted": [{"cause": f.cause, "location": f.location, "gain_db": round(f.gain_db, 3),
-                      "parameters": f.parameters} for f in d.search.accepted],
+                      "parameters": f.parameters, "estimates": list(f.estimates or [])}
+                     for f in d.search.accepted],
         "runs": [{"measurement": i.name, "motor_torque_Nm": i.motor_torque_Nm, "rotor_speed_rpm": i.rotor_speed_rpm,
                   "channels": list(i.channels), "band_hz": list(i.band), "welch_segments": i.K,
                   "nperseg": i.run.nperseg} for i in d.infos],
@@ -173,11 +175,15 @@ def _plain(f) -> str:
         pct = abs(r - 1) * 100
         return f"the {what} is {pct:.0f} % {word} than designed ({f.location} × {r:.2f})"
     if f.cause == "motor_torque_ripple":
+        # the orders the data resolve from zero (`estimates`), where the estimates are made
+        resolved = None if f.estimates is None else {float(e["name"].split("_")[1]) for e in f.estimates}
+        keep = (lambda o, a: a > 1e-4) if resolved is None else (lambda o, a: float(o) in resolved)  # noqa: E731
         if p.get("law") == "proportional_to_torque":
             amps = ", ".join(f"order {o:g}: {100 * a:.2f} %" for o, a in zip(p["orders"], p["amplitude_rel"])
-                             if a > 1e-4)
+                             if keep(o, a))
             return f"the motor has torque ripple proportional to its torque ({amps} of the mean torque)"
-        amps = ", ".join(f"order {o:g}: {a * 1000:.1f} mN m" for o, a in zip(p["orders"], p["amplitude_Nm"]) if a > 1e-4)
+        amps = ", ".join(f"order {o:g}: {a * 1000:.1f} mN m" for o, a in zip(p["orders"], p["amplitude_Nm"])
+                         if keep(o, a))
         return f"the motor has torque ripple independent of load ({amps})"
     if f.cause == "gear_backlash":
         return f"{f.location} has backlash (half clearance {p['half_clearance_m'] * 1e6:.0f} µm)"
@@ -202,6 +208,8 @@ def summary_text(d: Diagnosis) -> str:
                                                        else "; what the model misses is listed below as not explained."))
     for f in d.search.accepted:
         lines.append(f"- {_plain(f)}; gain {f.gain_db:.1f} dB")
+        if f.estimates:
+            lines.append(f"    {estimates_text(f.estimates)}")
     big = sorted(unexplained, key=lambda u: -abs(u["size_db"] or 0.0))
     for u in big[:6]:
         lines.append(f"- not explained: {_unexplained_words(u)}")

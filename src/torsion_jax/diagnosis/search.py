@@ -33,6 +33,7 @@ import scipy.stats
 
 from .. import stats
 from ..stats import dm_statistic
+from . import estimates as _est
 from . import likelihood as lk
 from . import parameters as dp
 from . import simulated as _sim
@@ -77,6 +78,9 @@ class Finding:
     local: dict | None = None  # `local_evidence`: what it explains where it acts
     dm_z: float = 0.0  # campaign-wide Diebold–Mariano z (the accept decision's form)
     superseded_by: str | None = None  # significant at its step, but another cause was accepted there (`supersede`)
+    estimates: list | None = None  # an accepted cause's sizes with standard errors (`diagnosis.estimates`)
+    candidate: Any = None  # the candidate it measured (a Theta candidate; None for a simulated one)
+    refine: Any = None  # a significant simulated candidate: () ↦ (estimate, size, excess), run on acceptance
 
     def as_json(self) -> dict:
         out = {
@@ -90,6 +94,8 @@ class Finding:
             out["local"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in self.local.items()}
         if self.superseded_by is not None:
             out["superseded_by"] = self.superseded_by
+        if self.estimates is not None:
+            out["estimates"] = self.estimates
         return out
 
 
@@ -252,7 +258,7 @@ def _local_text(loc: dict) -> str:
             f"z = {loc['z']:.1f}; elsewhere z = {loc['elsewhere_z']:.1f}")
 
 
-def _dispersion(z, prob: lk.Problem, weights: tuple) -> float:
+def dispersion(z, prob: lk.Problem, weights: tuple) -> float:
     """φ ≥ 1: the dispersion of the model's residuals on the weighted bins, φ = c_res · mean(d²)/ψ₁(K), with
     d = log P̂ − log S − β_K and c_res = 1 + 2 Σ_{m≤8} (1 − m/9) ρ_m / c_window, the Bartlett-weighted
     autocorrelation of d over neighbouring bins relative to what the window alone causes: a model whose errors are
@@ -365,18 +371,19 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
             say(f"step {step}: gear_backlash {mesh}: simulation failed ({'; '.join(sim.failures[-2:])}); not measured")
             continue
         f, line = _backlash_finding(prob, probs, ok_b, st, mesh=mesh, runs=runs, infos=infos,
-                                    contact_loss=sep[:, s_idx], thresholds=(thr, thr_dm), c_bins=c_bins)
+                                    contact_loss=sep[:, s_idx], thresholds=(thr, thr_dm), c_bins=c_bins, sim=sim)
         out.append(f)
         say(f"step {step}: gear_backlash {mesh} {line}; {sim.seconds:.0f} s simulated")
     return out
 
 
-def _backlash_problems(prob, sim, mesh: str, runs: list) -> tuple[list, list]:
-    """The problem of each clearance of `simulated.BACKLASH_GRID_M` whose runs all simulated: the power the clearance
-    of `mesh` adds, on top of what accepted simulated extensions add already. **Returns:** (problems, clearances)."""
+def _backlash_problems(prob, sim, mesh: str, runs: list, clearances=None) -> tuple[list, list]:
+    """The problem of each clearance of `clearances` (default `simulated.BACKLASH_GRID_M`) whose runs all simulated:
+    the power the clearance of `mesh` adds, on top of what accepted simulated extensions add already.
+    **Returns:** (problems, clearances)."""
     base_excess = _sim.current_excess(prob)
     probs, ok_b = [], []
-    for b in _sim.BACKLASH_GRID_M:
+    for b in (_sim.BACKLASH_GRID_M if clearances is None else clearances):
         excess = [m.copy() for m in base_excess]
         good = True
         for i in runs:
@@ -392,7 +399,7 @@ def _backlash_problems(prob, sim, mesh: str, runs: list) -> tuple[list, list]:
 
 
 def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contact_loss, thresholds,
-                      c_bins) -> tuple[Finding, str]:
+                      c_bins, sim) -> tuple[Finding, str]:
     """The held-out test of the clearance of `mesh` from the problems of its grid (`_backlash_problems`), against the
     current model of the step `st`. **Returns:** (the finding, its line for the log)."""
     z_cur, z_cur_A, z_cur_B = st.z_cur, st.z_cur_A, st.z_cur_B
@@ -411,7 +418,7 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
     z_c_A = _fit_nuisances(pA, _chain_start(z_cur_A, prob), noise_mask, WA)
     z_c_B = _fit_nuisances(pB, _chain_start(z_cur_B, prob), noise_mask, WB)
     cand_held = float(_eval(pA, [z_c_A], WB)[0]) + float(_eval(pB, [z_c_B], WA)[0])
-    phi = 0.5 * (_dispersion(z_c_A, pA, WB) + _dispersion(z_c_B, pB, WA))
+    phi = 0.5 * (dispersion(z_c_A, pA, WB) + dispersion(z_c_B, pB, WA))
     lam = 2.0 * (st.cur_held - cand_held) / (c_bins * phi)
     (z_dem, _), res = hac_statistic((z_cur_A, z_cur_B), (z_c_A, z_c_B), prob, (WA, WB), 1, "demeaned",
                                     prob_c=(pA, pB), return_residuals=True)
@@ -422,8 +429,25 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
     b_best = ok_b[kAll]
     significant = bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB)
     z_f = z_cur
+    refine = None
     if significant:  # the accepted model: its measurement chain fitted to the whole campaign with the clearance
         z_f = _fit_nuisances(probs[kAll], _chain_start(z_cur, prob), noise_mask, W_all)
+
+        def refine():
+            """(the clearance's estimate, its clearance, the power it adds per run): the whole-campaign likelihood
+            profile at the accepted model's measurement chain (`estimates.refine_clearance`), run on acceptance."""
+            made: dict = {}
+
+            def nll_at(b):
+                p, _ = _backlash_problems(prob, sim, mesh, runs, [b])
+                if not p:
+                    return float("inf")
+                made[b] = p[0]
+                return float(_eval(p[0], [z_f], W_all)[0])
+
+            est, b_est = _est.refine_clearance(nll_at, ok_b, c_bins=c_bins,
+                                               phi=dispersion(z_f, probs[kAll], W_all))
+            return est, b_est, _sim.current_excess(made[b_est])
     f = Finding(
         cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
         significant=significant, z=z_f, step=st.step,
@@ -435,7 +459,7 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
             f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
             f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} ({DM_FORM} form; demeaned form z = {z_dem:.1f}); "
             f"{_local_text(loc)}"),
-        excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm),
+        excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm), refine=refine,
     )
     line = (f"(simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), "
             f"φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f})")
@@ -498,7 +522,7 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
     against the current model of the step `st`. **Returns:** (the finding, its line for the log)."""
     WA, WB, mis_cur, m_tests = st.WA, st.WB, st.mis_cur, st.m_tests
     ctx = prob.ctx
-    phi = 0.5 * (_dispersion(z_c[0], prob, WB) + _dispersion(z_c[1], prob, WA))
+    phi = 0.5 * (dispersion(z_c[0], prob, WB) + dispersion(z_c[1], prob, WA))
     lam = 2.0 * (st.cur_held - cand_held) / (c_bins * phi)  # the likelihood-ratio statistic, for the record
     (z_dem, _), res = hac_statistic((st.z_cur_A, st.z_cur_B), z_c, prob, (WA, WB), c.n_params, "demeaned",
                                     return_residuals=True)
@@ -656,12 +680,42 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
             t0 = time.time()
             best.z = _fit(prob, [best_start[ci]], [cands[ci].mask(z_cur)], [W_all], lk.FIT_STEPS)[0]
             best.parameters = parameters_of(cands[ci], best.z, design_model, ctx.emag)
+            best.candidate = cands[ci]
             timing[f"step{step}_full_fit"] = time.time() - t0
+        if best.refine is not None:  # a simulated cause: its size refined on the likelihood profile
+            t0 = time.time()
+            est, b_est, best.excess = best.refine()
+            best.estimates = [est]
+            best.parameters = best.parameters | {"half_clearance_m": b_est}
+            timing[f"step{step}_refine"] = time.time() - t0
+            say(f"step {step}: {best.cause} {best.location} refined on its likelihood profile in "
+                f"{timing[f'step{step}_refine']:.1f} s: {_est.estimate_text(est)}")
         rec.accepted.append(best)
         rec.accepted_at[step] = best
         z_cur = best.z
         if best.excess is not None:
             prob = _sim.with_excess(prob, best.excess)
         say(f"step {step}: accepted {best.cause} {best.location}")
+    if rec.accepted:
+        t0 = time.time()
+        add_estimates(rec.accepted, z_cur, prob, W_all, c_bins=c_bins, design_model=design_model)
+        timing["estimates"] = time.time() - t0
+        say(f"estimates with standard errors in {timing['estimates']:.1f} s")
     return SearchResult(z_design=z_base, z_final=z_cur, findings=rec.ranked(), accepted=rec.accepted, timing=timing,
                         log=messages, problem=prob)
+
+
+def add_estimates(accepted: list, z, prob: lk.Problem, weights: tuple, *, c_bins: float, design_model) -> None:
+    """Set `estimates` of each accepted Theta cause (a simulated cause has its own, from its profile): one joint
+    quasi-likelihood covariance of every entry the final model `z` frees — the accepted causes' parameters and the
+    measurement chain — at the final model's dispersion (`diagnosis.estimates`)."""
+    fitted = [f for f in accepted if f.candidate is not None]
+    if not fitted:
+        return
+    mask = dp.nuisance_mask(z)
+    for f in fitted:
+        mask = dp.union(mask, f.candidate.mask(z))
+    phi = dispersion(z, prob, weights)
+    index, cov = _est.covariance(z, mask, prob, weights, c_bins=c_bins, phi=phi)
+    for f in fitted:
+        f.estimates = _est.cause_estimates(f.candidate, z, index, cov, design_model, prob.ctx.emag)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..diagnosis.estimates import estimates_text
 from ._layout import db, model_db
 
 
@@ -121,6 +122,8 @@ def write_report(d, obj: dict, out: Path) -> None:
             "; what the model misses is listed below as not explained."))
     for k, a in enumerate(obj["accepted"], 1):
         L.append(f"{k}. `{a['cause']}` at `{a['location']}`: gain {a['gain_db']:.2f} dB — {a['parameters']}")
+        if a.get("estimates"):
+            L.append(f"   Estimates (± standard error, 95 % interval): {estimates_text(a['estimates'])}.")
     L += ["", "## Not explained (final model vs measurement, same detector as the discrepancies)", ""]
     if not unexplained:
         L.append("Nothing: the final model leaves no discrepancy beyond the detector's thresholds.")

@@ -1,0 +1,73 @@
+"""The accepted causes' estimates (`diagnosis.estimates`) against closed forms: the delta method and the ripple
+orders' resolution on a stated covariance, and the clearance's profile refinement on a profile of known minimum and
+curvature. (Their coverage of real sizes is tested on the calibration units, tests/test_diagnose_calibration.py.)"""
+
+import math
+
+import numpy as np
+import pytest
+
+from torsion_jax.diagnosis import estimates as E
+from torsion_jax.diagnosis import parameters as dp
+from torsion_jax.diagnosis.candidates import Candidate
+from torsion_jax.model.drive_unit import ELEMENTS
+
+
+def _entries_cov(z, entries, variances):
+    """(index, cov) of `covariance`'s form: the given entries of `z`, independent, with the given variances."""
+    index = np.asarray([_pos(z, e) for e in entries])
+    order = np.argsort(index)
+    return index[order], np.diag(np.asarray(variances, dtype=float)[order])
+
+
+def _pos(z, entry):
+    """The position of `entry` in the raveled `Theta`."""
+    return int(np.flatnonzero(np.asarray(dp.ravel(dp.mask(dp.host(z), [entry]))) > 0)[0])
+
+
+def test_ratio_and_its_interval_by_the_delta_method():
+    z = dp.host(dp.neutral_theta(2))
+    j = ELEMENTS.index("rotorshaft")
+    z = dp.set_entries(z, {("log_stiffness", (j,)): math.log(0.8)})
+    cand = Candidate("parameter_error", "stiffness.rotorshaft", free=[("log_stiffness", (j,))])
+    index, cov = _entries_cov(z, [("log_stiffness", (j,))], [0.01**2])
+    (e,) = E.cause_estimates(cand, z, index, cov, None, (24.0, 48.0))
+    assert e["name"] == "ratio" and e["unit"] == "1"
+    assert e["value"] == pytest.approx(0.8, rel=1e-12)
+    assert e["std_error"] == pytest.approx(0.8 * 0.01, rel=1e-12)  # d exp(θ) = exp(θ) dθ
+    lo, hi = e["interval_95"]
+    assert lo == pytest.approx(0.8 * math.exp(-1.959964 * 0.01), rel=1e-6)
+    assert hi == pytest.approx(0.8 * math.exp(1.959964 * 0.01), rel=1e-6)
+
+
+def test_only_the_ripple_orders_resolved_from_zero_are_listed():
+    """Order 24 at (3, 4) with unit variances: |a| = 5, Wald 25 > χ²₂(0.999) = 13.8, listed with σ_a = 1 (the
+    gradient of |a| is the unit vector). Order 48 at (0.5, 0): Wald 0.25, not listed."""
+    z = dp.host(dp.neutral_theta(2))
+    z = dp.replace(z, ripple=np.array([[3.0, 4.0], [0.5, 0.0]]), ripple_law=np.array(1.0))
+    entries = [("ripple", (0, 0)), ("ripple", (0, 1)), ("ripple", (1, 0)), ("ripple", (1, 1))]
+    index, cov = _entries_cov(z, entries, [1.0, 1.0, 1.0, 1.0])
+    cand = Candidate("motor_torque_ripple", "motor", free=entries)
+    est = E.cause_estimates(cand, z, index, cov, None, (24.0, 48.0))
+    assert [e["name"] for e in est] == ["order_24_rel"]
+    assert est[0]["value"] == pytest.approx(5 * dp.RIPPLE_REL_UNIT)
+    assert est[0]["std_error"] == pytest.approx(1 * dp.RIPPLE_REL_UNIT)
+
+
+def test_the_clearance_from_a_profile_of_known_minimum_and_curvature():
+    """nll(b) = A (ln b − ln b*)² with b* = 27 µm between grid points: the refinement finds b* to its tolerance, and
+    Var(ln b) = c·φ/(2A) + CLEARANCE_MODEL_SD² (the closed form of the parabola's curvature)."""
+    grid = 2e-6 * 10 ** (np.arange(5) / 2)
+    A, b_star, c, phi = 800.0, 27e-6, 1.9, 2.0
+    est, b = E.refine_clearance(lambda x: A * (math.log(x) - math.log(b_star)) ** 2, grid, c_bins=c, phi=phi)
+    assert abs(math.log(b / b_star)) < E.CLEARANCE_XATOL
+    assert est["value"] == b and est["unit"] == "m"
+    s = math.sqrt(c * phi / (2 * A) + E.CLEARANCE_MODEL_SD**2)
+    assert est["std_error"] == pytest.approx(b * s, rel=1e-3)
+
+
+def test_a_clearance_at_the_grid_edge_is_not_resolved():
+    grid = 2e-6 * 10 ** (np.arange(5) / 2)
+    est, b = E.refine_clearance(lambda x: -math.log(x), grid, c_bins=1.9, phi=1.0)  # falls all the way to 200 µm
+    assert b == pytest.approx(grid[-1]) and est["std_error"] is None
+    assert "not resolved" in E.estimate_text(est)
