@@ -152,8 +152,53 @@ class TestBearingMesh1(_Unit):
     unit = "bearing_compliance-mesh1"
 
 
+def _decision(obj) -> tuple[set, dict]:
+    """(the accepted causes, {(cause, location, estimate name): value}) of a diagnosis.json object."""
+    accepted = {(a["cause"], a["location"]) for a in obj["accepted"]}
+    return accepted, {(a["cause"], a["location"], e["name"]): e["value"] for a in obj["accepted"] for e in a["estimates"]}
+
+
+def _same_decision(a, b, rel=0.01):
+    (acc_a, est_a), (acc_b, est_b) = a, b
+    assert acc_a == acc_b, (acc_a, acc_b)
+    assert set(est_a) == set(est_b), (set(est_a), set(est_b))
+    for k, v in est_a.items():
+        assert abs(est_b[k] - v) <= rel * abs(v), (k, v, est_b[k])
+
+
 class TestFreewheel(_Unit):
+    """The unit of the weakest calibration effect (the freewheel law), also the reproducibility check of issue 32:
+    the decision and the estimates must not move with rounding."""
+
     unit = "freewheel_nonlinear_stiffness"
+
+    def test_reproducible_from_starts_perturbed_by_1e_9(self, result):
+        """Diagnosed again with the measurement chain's start perturbed by 1e-9: the same accepted causes, the
+        estimates within 1 %."""
+        meas, _, obj, _ = result
+        again = diagnosis_json(diagnose(tj.load_design("rdu1"), meas, start_jitter=1e-9))
+        _same_decision(_decision(obj), _decision(again))
+
+    def test_reproducible_with_the_other_xla_threading(self, result, tmp_path):
+        """Diagnosed by the command line in a process whose XLA runs the other way (multi-threaded where this
+        worker is single-threaded, and the reverse): the same accepted causes, the estimates within 1 %."""
+        import os
+        import subprocess
+        import sys
+
+        _, _, obj, _ = result
+        env = dict(os.environ)
+        flags = env.get("XLA_FLAGS", "")
+        single = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+        env["XLA_FLAGS"] = flags.replace(single, "").strip() if "multi_thread_eigen=false" in flags else (
+            f"{flags} {single}".strip())
+        out = tmp_path / "o"
+        proc = subprocess.run([sys.executable, "-m", "torsion_jax.cli", "diagnose", "--design", "rdu1",
+                               str(ROOT / self.unit), "--out", str(out), "--quiet"], env=env, capture_output=True,
+                              text=True, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        other = json.loads((out / "diagnosis.json").read_text())
+        _same_decision(_decision(obj), _decision(other))
 
 
 class TestBacklashMesh1(_Unit):

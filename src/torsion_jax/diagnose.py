@@ -22,7 +22,7 @@ SCHEMA = "torsion-jax/diagnosis/1"
 __all__ = ["diagnose", "diagnosis_json", "summary_text", "Diagnosis"]
 
 
-def diagnose(model, measurements, *, progress=None, log=None) -> Diagnosis:
+def diagnose(model, measurements, *, progress=None, log=None, start_jitter: float = 0.0) -> Diagnosis:
     """Diagnose a campaign against a design model.
 
     **Arguments:**
@@ -30,12 +30,14 @@ def diagnose(model, measurements, *, progress=None, log=None) -> Diagnosis:
     - `measurements`: a sequence of `Measurement` (`read_measurement`); steady runs are fitted, ramps are skipped
       with a stated reason.
     - `progress`, `log`: optional callables taking a message.
+    - `start_jitter`: perturb the measurement chain's start by this much (a reproducibility check: the decisions and
+      estimates must not move with it; 0 by default).
 
     **Returns:** a `Diagnosis` (`diagnosis_json` turns it into the object of docs/formats.md).
     """
     from .diagnosis.discrepancies import find_discrepancies
 
-    d = diagnose_campaign(model, list(measurements), progress=progress, log=log)
+    d = diagnose_campaign(model, list(measurements), progress=progress, log=log, start_jitter=start_jitter)
     d.discrepancies = find_discrepancies(model, d.infos, d.problem, d.search.z_design)
     # what the final model (accepted causes and measurement chain) still misses: the same detector, and only what
     # lies beyond the Welch noise where it is (`_beyond_noise`)

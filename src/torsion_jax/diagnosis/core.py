@@ -72,7 +72,8 @@ def build_problem(model, measurements, *, nperseg=None):
     return prob, infos, skipped
 
 
-def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=None) -> Diagnosis:
+def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=None,
+                      start_jitter: float = 0.0) -> Diagnosis:
     """Diagnose `measurements` (a list of `Measurement`) against the design `model` (see `diagnose.diagnose`)."""
     t0 = time.time()
     prob, infos, skipped = build_problem(model, measurements, nperseg=nperseg)
@@ -81,7 +82,7 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
 
         raise InputError("no steady run with a usable channel among the measurements; expected at least one steady run.")
     c_bins = float(np.mean([i.c_bins for i in infos]))
-    res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos)
+    res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos, start_jitter=start_jitter)
     base = lk.misfit_db(res.z_design, prob)
     final = lk.misfit_db(res.z_final, res.problem)
     d = Diagnosis(design_model=model, infos=infos, skipped=skipped, problem=prob, search=res,

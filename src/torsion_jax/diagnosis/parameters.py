@@ -194,6 +194,15 @@ def mask(like: Theta, entries=(), fields=()) -> Theta:
     return set_entries(out, vals)
 
 
+def jitter(theta: Theta, where: Theta, scale: float, seed: int = 0) -> Theta:
+    """`theta` with `scale` · N(0, 1) added to the entries where the 0/1 `where` is 1 (a reproducibility check's
+    perturbed start; host-side)."""
+    z = np.asarray(ravel(host(theta)), dtype=np.float64)
+    m = np.asarray(ravel(host(where)), dtype=np.float64)
+    z = z + scale * m * np.random.default_rng(seed).standard_normal(z.shape)
+    return host(unravel(jnp.asarray(z), host(theta)))
+
+
 def nuisance_mask(like: Theta) -> Theta:
     """The mask of the measurement chain: fitted in every fit, never a cause."""
     return mask(like, fields=NUISANCES)

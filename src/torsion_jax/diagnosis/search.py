@@ -77,6 +77,7 @@ class Finding:
     excess: list | None = None  # a simulated candidate's power added to the model PSD, per run
     local: dict | None = None  # `local_evidence`: what it explains where it acts
     dm_z: float = 0.0  # campaign-wide Diebold–Mariano z (the accept decision's form)
+    dm_threshold: float = float("nan")  # its threshold (the model-error guard, at ALPHA_DM over the step's tests)
     superseded_by: str | None = None  # significant at its step, but another cause was accepted there (`supersede`)
     estimates: list | None = None  # an accepted cause's sizes with standard errors (`diagnosis.estimates`)
     candidate: Any = None  # the candidate it measured (a Theta candidate; None for a simulated one)
@@ -88,7 +89,11 @@ class Finding:
             "parameters": self.parameters, "evidence": self.evidence,
             "statistic": round(self.statistic, 2), "threshold": round(self.threshold, 2),
             "n_params": self.n_params, "significant": self.significant, "step": self.step,
-            "dm_z": round(self.dm_z, 2),
+            "dm_z": round(self.dm_z, 2), "dm_threshold": round(self.dm_threshold, 2),
+            # how far each test of the acceptance sits from its threshold (all three > 0: significant)
+            "margins": {"likelihood_ratio": round(self.statistic - self.threshold, 2),
+                        "dm_z": round(self.dm_z - self.dm_threshold, 2),
+                        "gain_db": round(self.gain_db - MIN_GAIN_DB, 3)},
         }
         if self.local is not None:
             out["local"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in self.local.items()}
@@ -459,7 +464,7 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
             f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
             f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} ({DM_FORM} form; demeaned form z = {z_dem:.1f}); "
             f"{_local_text(loc)}"),
-        excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm), refine=refine,
+        excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm), dm_threshold=thr_dm, refine=refine,
     )
     line = (f"(simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), "
             f"φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f})")
@@ -545,7 +550,7 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
             f"{DM_FORM} form; demeaned form z = {z_dem:.1f}); "
             + _local_text(loc)
         ),
-        local=loc, dm_z=float(zdm),
+        local=loc, dm_z=float(zdm), dm_threshold=thr_dm,
     )
     line = (f"gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} "
             f"(demeaned {z_dem:.2f}); {_local_text(loc)}")
@@ -616,12 +621,17 @@ class _Record:
         return sorted(latest.values(), key=lambda f: -f.gain_db)
 
 
-def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, log=None, infos=None) -> SearchResult:
-    """The extend–fit–measure loop on a prepared campaign (see the module docstring)."""
+def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, log=None, infos=None,
+               start_jitter: float = 0.0) -> SearchResult:
+    """The extend–fit–measure loop on a prepared campaign (see the module docstring). `start_jitter`: the
+    measurement chain's start perturbed by that much (N(0, 1) times it, in its log units), for reproducibility
+    checks; 0 (the default) starts where the nuisance-only fit put it."""
     ctx = prob.ctx
     n_emag = len(ctx.emag)
     z0 = dp.host(dp.neutral_theta(n_emag, prob.log_floor0, prob.noise0))
     noise_mask = dp.nuisance_mask(z0)  # the measurement chain: refitted in every fit
+    if start_jitter:
+        z0 = dp.jitter(z0, noise_mask, start_jitter)
     W_all = lk.all_weights(prob)
     weights = (W_all, *lk.fold_weights(prob))
     timing: dict[str, float] = {}
