@@ -71,3 +71,16 @@ def test_a_clearance_at_the_grid_edge_is_not_resolved():
     est, b = E.refine_clearance(lambda x: -math.log(x), grid, c_bins=1.9, phi=1.0)  # falls all the way to 200 µm
     assert b == pytest.approx(grid[-1]) and est["std_error"] is None
     assert "not resolved" in E.estimate_text(est)
+
+
+def test_the_stiffness_variation_depth_carries_its_shape_uncertainty():
+    """depth = half the rectangle's step p₀, Var(ln depth) = Var(p₀)/p₀² + MSV_SHAPE_SD² (closed form)."""
+    z = dp.host(dp.neutral_theta(2))
+    z = dp.set_entries(z, {("msv", (1, 0)): 0.2})
+    index, cov = _entries_cov(z, [("msv", (1, 0))], [0.01**2])
+    cand = Candidate("mesh_stiffness_variation", "mesh2", free=[("msv", (1, 0))])
+    (e,) = E.cause_estimates(cand, z, index, cov, None, (24.0,))
+    s = math.sqrt((0.01 / 0.2) ** 2 + E.MSV_SHAPE_SD**2)
+    assert e["name"] == "depth" and e["value"] == pytest.approx(0.1)
+    assert e["std_error"] == pytest.approx(0.1 * s)
+    assert e["interval_95"][0] == pytest.approx(0.1 * math.exp(-1.959964 * s), rel=1e-6)

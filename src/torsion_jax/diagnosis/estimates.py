@@ -18,9 +18,10 @@ step `FD_STEP`: no further program is compiled.
 **A cause's size** is a function of those entries (the delta method gives its standard error): a parameter's
 ratio exp(θ); a ripple order's amplitude |(re, im)| (listed only where it is resolved from zero: |a|²/σ_a² above the
 χ²₂ quantile at `RESOLVED_ALPHA`); the stiffness variation's ± relative variation about the mean (half the
-single/double-contact step, the rectangle's `depth`); the bearing stiffness and the freewheel law's k0 and T_ref
+single/double-contact step, the rectangle's `depth`, with the shape's uncertainty `MSV_SHAPE_SD` added); the bearing
+stiffness and the freewheel law's k0 and T_ref
 (exp of their log entries). The 95 % interval is taken where the entry is fitted — in log space for positive sizes
-(so it stays positive), directly for ripple amplitudes and the stiffness variation.
+(so it stays positive), directly for ripple amplitudes.
 
 **Gear backlash** is simulated, not an entry of `Theta`: once accepted, its clearance is refined on the likelihood
 profile (`refine_clearance`): bounded Brent in ln b between the best grid point's neighbours, each evaluation a
@@ -59,6 +60,13 @@ CURVATURE_WINDOW = 0.5
 # simulator* only. Set on the one labelled clearance, calibration unit C3 (half clearance about 30 µm): its profile's
 # minimum is at 20 µm with a statistical standard error of 0.3 µm, ln(30/20) = 0.41. Not fitted to any other unit.
 CLEARANCE_MODEL_SD = 0.4
+# the stiffness variation's shape uncertainty in ln(depth), added in quadrature to the statistical one: the mesh
+# lines fix the variation's harmonics, and the step of a tanh-edged rectangle that reproduces them depends on the true
+# shape (contact ratio, the transitions' form). Set on the synthetic campaigns whose generator law differs from the
+# candidate's (a trapezoid with linear ramps, studies/bench_diagnose_accuracy.py, seeds 1–3, six campaigns, three
+# independent shapes): the RMS of ln(estimate / truth) was 0.33 (0.65–1.43 × the truth) where the statistical
+# standard errors were 2–7 %. Checked, not set, on the calibration unit C4 (11.3 % for "about ±10 %", ln 0.12).
+MSV_SHAPE_SD = 0.33
 
 
 def _residuals(z_flat, prob: lk.Problem, like: dp.Theta):
@@ -152,8 +160,11 @@ def cause_estimates(cand, z: dp.Theta, index, cov, design_model, emag_orders) ->
     if cand.cause == "mesh_stiffness_variation":
         s = 0 if cand.location == "mesh1" else 1
         e = ("msv", (s, 0))
-        # ± relative variation about the mean: half the single/double-contact step `depth` of the rectangle
-        return [_linear_estimate("depth", "1", 0.5 * abs(dp.get(z, e)), 0.5 * math.sqrt(max(var(e), 0.0)))]
+        # ± relative variation about the mean: half the single/double-contact step `depth` of the rectangle, in log
+        # space with the shape's uncertainty added (`MSV_SHAPE_SD`)
+        p0 = abs(dp.get(z, e))
+        var_log = max(var(e), 0.0) / p0**2 + MSV_SHAPE_SD**2
+        return [_log_estimate("depth", "1", 0.5, math.log(p0), var_log)]
     if cand.cause == "bearing_compliance":
         s = 0 if cand.location == "mesh1" else 1
         e = ("log_bearing", (s,))
