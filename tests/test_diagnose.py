@@ -348,6 +348,7 @@ CASES = {
     # generator laws that differ from the candidate's (synthetic.FORMS)
     "mesh_stiffness_trapezoid": [("mesh_stiffness_variation", "mesh1", "trapezoid")],
     "freewheel_cubic": [("freewheel_nonlinear_stiffness", "freewheel", "cubic")],
+    "freewheel_two_stage": [("freewheel_nonlinear_stiffness", "freewheel", "two_stage")],
 }
 SEED = 7
 
@@ -424,8 +425,9 @@ class _HiddenCase:
 # own clearance, the same tanh-edged stiffness pulse, the eMBD bearings, a stiffness factor) check the diagnosis's
 # consistency with its own simulator, not diagnosis: they run with `-m slow`. The default set diagnoses the seven
 # independent calibration units instead (tests/test_diagnose_calibration.py: the same causes on the reference bench),
-# and the synthetic cases whose generator law differs from the candidate's: the exponential and the cubic freewheel
-# against the tangent law, the trapezoidal stiffness variation against the tanh-edged rectangle.
+# and the synthetic cases whose generator law differs from the candidate's: the cubic and the two-stage freewheel
+# against the tangent law, the trapezoidal stiffness variation against the tanh-edged rectangle. The "exponential"
+# freewheel is the candidate's own tangent law (k(T) = k0 (1 + T/T_ref)): consistency, with `-m slow`.
 CIRCULAR = pytest.mark.slow
 
 
@@ -449,7 +451,10 @@ class TestHiddenMeshStiffnessVariation(_HiddenCase):
     name = "mesh_stiffness_variation"
 
 
+@CIRCULAR
 class TestHiddenFreewheel(_HiddenCase):
+    """The exponential law, whose tangent stiffness is the candidate's own law."""
+
     name = "freewheel_nonlinear_stiffness"
 
 
@@ -463,6 +468,14 @@ class TestHiddenFreewheelCubic(_HiddenCase):
     """A cubic torque–twist law against the candidate's tangent law."""
 
     name = "freewheel_cubic"
+
+
+class TestHiddenFreewheelTwoStage(_HiddenCase):
+    """Two springs in stages (a knee at half the rated freewheel torque, a table law) against the candidate's tangent
+    law. Found at seeds 7, 1 and 2 (2026-12-24), with the model-error guard's margin thin at seed 7 (Diebold–Mariano
+    z 0.11 above its level; 4.41 and 1.27 at seeds 1 and 2): the same numbers with XLA single- and multi-threaded."""
+
+    name = "freewheel_two_stage"
 
 
 @CIRCULAR

@@ -121,3 +121,29 @@ def test_cubic_freewheel_form_has_the_drawn_stiffening(rdu1):
     assert k / float(rdu1.stiffness.freewheel) == pytest.approx(p["stiffening_at_rated"], rel=1e-5)
     with pytest.raises(tj.InputError, match="form 'square'"):
         syn.add_effect(rdu1, "freewheel_nonlinear_stiffness", "freewheel", np.random.default_rng(3), form="square")
+
+
+def test_two_stage_freewheel_form_has_its_knee_and_the_drawn_stiffening(rdu1):
+    """The two-stage law: the design stiffness k₀ well below its knee, the drawn factor × k₀ at the rated freewheel
+    torque (finite differences of the law, the twist found by SciPy), and its tangent is not the candidate's
+    k₀ (1 + T/T_ref), which rises linearly from zero torque."""
+    import jax.numpy as jnp
+    import scipy.optimize
+
+    from torsion_jax.model import elements as el
+    from torsion_jax.model.drive_unit import static_element_loads
+
+    m, p = syn.add_effect(rdu1, "freewheel_nonlinear_stiffness", "freewheel", np.random.default_rng(3),
+                          form="two_stage")
+    assert p["law"] == "two_stage"
+    k0 = float(rdu1.stiffness.freewheel)
+    T = lambda x: float(el._drive_torque(m.freewheel_law, jnp.asarray(x)))  # noqa: E731
+
+    def tangent(torque):
+        th = scipy.optimize.brentq(lambda x: T(x) - torque, 1e-12, 1.0, xtol=1e-15)
+        return (T(th * (1 + 1e-6)) - T(th * (1 - 1e-6))) / (2e-6 * th)
+
+    t = float(static_element_loads(rdu1, 4.0)[ELEMENTS.index("freewheel")])
+    assert tangent(t) / k0 == pytest.approx(p["stiffening_at_rated"], rel=1e-4)
+    assert tangent(0.1 * p["knee_torque_Nm"]) / k0 == pytest.approx(1.0, rel=1e-3)
+    assert tangent(0.5 * p["knee_torque_Nm"]) / k0 == pytest.approx(1.0, rel=0.05)  # flat below the knee

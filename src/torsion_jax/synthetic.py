@@ -31,6 +31,7 @@ must find it tests consistency, not diagnosis. Two causes can be made in another
 | | `trapezoid` | linear ramps of 5–15 % of a mesh cycle (uniform) on each edge, 12 Fourier harmonics | as above |
 | `freewheel_nonlinear_stiffness` | `exponential` (default) | T = T_ref (e^{k₀θ/T_ref} − 1) | tangent law k(T) = k₀ (1 + \|T\|/T_ref) |
 | | `cubic` | T = k₀ θ (1 + (θ/θ_ref)²) | as above |
+| | `two_stage` | two springs in stages: k₀ up to a knee at `TWO_STAGE_KNEE` × the rated freewheel torque, the stiffer stage above (a torque–twist table, PCHIP between its points) | as above |
 
 The size of either form is drawn from the same range as the default (depth and contact ratio; the tangent stiffness
 at the rated freewheel torque).
@@ -67,8 +68,11 @@ RANGES = {
 
 FORMS = {
     "mesh_stiffness_variation": ("rectangle", "trapezoid"),
-    "freewheel_nonlinear_stiffness": ("exponential", "cubic"),
+    "freewheel_nonlinear_stiffness": ("exponential", "cubic", "two_stage"),
 }
+# the `two_stage` freewheel's knee, as a fraction of the rated run's freewheel torque: the part-load run (1 of 4 N m)
+# lies below it, the rated run above (a pawl-spring pack whose second stage engages between them)
+TWO_STAGE_KNEE = 0.5
 TRAPEZOID_RAMP = (0.05, 0.15)  # ramp length of the trapezoid form [mesh cycles], each edge
 TRAPEZOID_HARMONICS = 12
 
@@ -166,6 +170,15 @@ def add_effect(model, cause: str, location: str, rng, *, rated_torque: float = 4
                                   smoothing_rad=0.01 * theta_ref)
             return eqx.tree_at(lambda m: m.freewheel_law, model, law, is_leaf=none_leaf), dict(
                 law="cubic", theta_ref_rad=theta_ref, stiffening_at_rated=factor)
+        if form == "two_stage":
+            # T = k0 θ up to the knee θ_k, then k0 θ_k + factor·k0 (θ − θ_k): the tangent at the rated torque is
+            # factor · k0 (the same size as the other forms); a table of the two lines, PCHIP between its points
+            theta_k = TWO_STAGE_KNEE * t_fw / k0
+            twist = theta_k * np.array([0.0, 0.5, 0.9, 1.1, 1.5, 3.0, 10.0])
+            torque = np.where(twist <= theta_k, k0 * twist, k0 * theta_k + factor * k0 * (twist - theta_k))
+            law = el.FreewheelLaw(kind="table", twist_rad=twist, torque_Nm=torque, smoothing_rad=0.01 * theta_k)
+            return eqx.tree_at(lambda m: m.freewheel_law, model, law, is_leaf=none_leaf), dict(
+                law="two_stage", knee_torque_Nm=TWO_STAGE_KNEE * t_fw, stiffening_at_rated=factor)
         t_ref = t_fw / (factor - 1.0)
         law = el.FreewheelLaw(kind="exponential", k0=float(model.stiffness.freewheel), torque_ref_Nm=t_ref,
                               smoothing_rad=0.01 * t_ref / float(model.stiffness.freewheel))
