@@ -191,8 +191,8 @@ def _plain(f) -> str:
         return f"{f.location} has backlash (half clearance {p['half_clearance_m'] * 1e6:.0f} µm)"
     if f.cause == "mesh_stiffness_variation":
         lo, hi = sorted((p["contact_ratio"], p["contact_ratio_mirror"]))
-        return (f"the {f.location} stiffness varies over the mesh cycle (depth {p['depth_rel']:.2f}, contact ratio "
-                f"{lo:.2f} or {hi:.2f})")
+        return (f"the {f.location} stiffness varies over the mesh cycle (single/double-contact step "
+                f"{p['depth_rel']:.2f} of the mean, contact ratio {lo:.2f} or {hi:.2f})")
     if f.cause == "freewheel_nonlinear_stiffness":
         return f"the freewheel stiffens with load (k0 {p['k0_Nm_per_rad']:.0f} N m/rad, T_ref {p['torque_ref_Nm']:.1f} N m)"
     if f.cause == "bearing_compliance":
