@@ -195,31 +195,34 @@ def refine_clearance(nll_at, grid, *, c_bins: float, phi: float) -> tuple[dict, 
     edge, or where the fitted parabola is not convex, the clearance is bounded by the grid only (`std_error` None).
 
     **Returns:** (the estimate, the clearance [m] of the lowest evaluated point)."""
-    x = np.log(np.asarray(grid, dtype=np.float64))
+    b_grid = [float(b) for b in grid]
+    x = np.log(np.asarray(b_grid))
     evals: dict[float, float] = {}
+    clearance: dict[float, float] = {}  # x ↦ the clearance evaluated there (the grid's own values at its points)
 
-    def f(xx):
+    def f(xx, b=None):
         xx = float(xx)
         if xx not in evals:
-            evals[xx] = float(nll_at(math.exp(xx)))
+            clearance[xx] = math.exp(xx) if b is None else b
+            evals[xx] = float(nll_at(clearance[xx]))
         return evals[xx]
 
-    vals = [f(xx) for xx in x]
+    vals = [f(xx, b) for xx, b in zip(x, b_grid, strict=True)]
     k = int(np.argmin(vals))
     if k == 0 or k == len(x) - 1 or not np.isfinite(vals[k]):
-        return _grid_only(np.exp(x), k) | {"value": math.exp(float(x[k]))}, math.exp(float(x[k]))
+        return _grid_only(np.asarray(b_grid), k), b_grid[k]
     scipy.optimize.minimize_scalar(f, bounds=(x[k - 1], x[k + 1]), method="bounded",
                                    options={"xatol": CLEARANCE_XATOL})
     pts = sorted((xx, v) for xx, v in evals.items() if np.isfinite(v))
     x_best = min(pts, key=lambda t: t[1])[0]
+    val = clearance[x_best]
     near = [(xx, v) for xx, v in pts if abs(xx - x_best) <= CURVATURE_WINDOW]
     if len(near) < 3:
         near = [(xx, v) for xx, v in pts if x[k - 1] <= xx <= x[k + 1]]
     xs, vs = np.array([t[0] for t in near]), np.array([t[1] for t in near])
     a2 = float(np.polyfit(xs - x_best, vs, 2)[0]) if len(near) >= 3 else float("nan")
-    val = math.exp(x_best)
     if not a2 > 0:
-        return _grid_only(np.exp(x), k) | {"value": val}, val
+        return _grid_only(np.asarray(b_grid), k) | {"value": val}, val
     s = math.sqrt(c_bins * phi / (2.0 * a2) + CLEARANCE_MODEL_SD**2)
     return ({"name": "half_clearance_m", "value": val, "std_error": val * s, "unit": "m",
              "interval_95": [math.exp(x_best - Z95 * s), math.exp(x_best + Z95 * s)]}, val)

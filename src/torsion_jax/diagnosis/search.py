@@ -452,7 +452,7 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
 
             est, b_est = _est.refine_clearance(nll_at, ok_b, c_bins=c_bins,
                                                phi=dispersion(z_f, probs[kAll], W_all))
-            return est, b_est, _sim.current_excess(made[b_est])
+            return est, b_est, _sim.current_excess(made.get(b_est, probs[kAll]))
     f = Finding(
         cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
         significant=significant, z=z_f, step=st.step,
