@@ -84,3 +84,18 @@ def test_the_stiffness_variation_depth_carries_its_shape_uncertainty():
     assert e["name"] == "depth" and e["value"] == pytest.approx(0.1)
     assert e["std_error"] == pytest.approx(0.1 * s)
     assert e["interval_95"][0] == pytest.approx(0.1 * math.exp(-1.959964 * s), rel=1e-6)
+
+
+def test_a_refinement_whose_simulations_fail_keeps_the_grid_point():
+    """Every clearance off the grid fails (inf): the estimate is the grid's best point, evaluated at the grid's own
+    value (so the search finds the simulation it made for it)."""
+    grid = [2e-6 * 10 ** (k / 2) for k in range(5)]
+    seen = []
+
+    def nll(b):
+        seen.append(b)
+        return 100.0 * (math.log(b) - math.log(20e-6)) ** 2 if b in grid else float("inf")
+
+    est, b = E.refine_clearance(nll, grid, c_bins=1.9, phi=1.0)
+    assert b == grid[2] and est["value"] == grid[2]
+    assert seen[:5] == grid  # the grid's own floats, not exp(log(b))
