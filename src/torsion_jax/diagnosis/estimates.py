@@ -13,7 +13,7 @@ independent χ² draws: c_bins, the correlation of neighbouring Welch bins (the 
 factor the likelihood-ratio test uses), and φ ≥ 1, the dispersion of the final model's residuals (`search.
 dispersion`: mean d²/ψ₁ with the residuals' own correlation across bins), which widens every interval by what the
 model still gets wrong. J is taken by central differences of the one compiled model PSD (`likelihood.psd_all`) with
-step `FD_STEP`: no further program is compiled.
+step `FD_STEP` (`likelihood.jacobian`, the fits' Gauss–Newton polish uses the same): no further program is compiled.
 
 **A cause's size** is a function of those entries (the delta method gives its standard error): a parameter's
 ratio exp(θ); a ripple order's amplitude |(re, im)| (listed only where it is resolved from zero: |a|²/σ_a² above the
@@ -35,17 +35,15 @@ from __future__ import annotations
 
 import math
 
-import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 import scipy.stats
 
-from .. import stats
 from ..model.drive_unit import ELEMENTS, get_param
 from . import likelihood as lk
 from . import parameters as dp
 
-FD_STEP = 1e-4  # central-difference step on the raveled Theta (log factors, amplitudes in their units: O(1) entries)
+FD_STEP = lk.FD_STEP  # central-difference step of the Jacobian (`likelihood.jacobian`)
 RESOLVED_ALPHA = 1e-3  # a ripple order is resolved from zero when |a|²/σ_a² exceeds the χ²₂ quantile at 1 − α
 Z95 = float(scipy.stats.norm.ppf(0.975))
 # the clearance's refinement on its likelihood profile: Brent's tolerance in ln b (3 %: a tenth of the narrowest
@@ -69,17 +67,6 @@ CLEARANCE_MODEL_SD = 0.4
 MSV_SHAPE_SD = 0.33
 
 
-def _residuals(z_flat, prob: lk.Problem, like: dp.Theta):
-    """The standardised residuals d/√ψ₁(K) of every run, (n_f, n_ch) each, of the raveled Theta `z_flat`."""
-    S = lk.psd_all(dp.unravel(jnp.asarray(z_flat), like), prob)
-    out = []
-    for i, r in enumerate(prob.runs):
-        k = float(r.k_eff)
-        d = stats.log_residual(np.asarray(r.P), np.asarray(S[i]), np.asarray(prob.floors[i]), stats.log_bias(k))
-        out.append(d / math.sqrt(stats.log_variance(k)))
-    return out
-
-
 def covariance(z: dp.Theta, mask: dp.Theta, prob: lk.Problem, weights: tuple, *, c_bins: float, phi: float):
     """The quasi-likelihood Laplace covariance of the entries of `z` where `mask` is 1 (module docstring).
 
@@ -89,14 +76,7 @@ def covariance(z: dp.Theta, mask: dp.Theta, prob: lk.Problem, weights: tuple, *,
     like = dp.host(z)
     z0 = np.asarray(dp.ravel(like), dtype=np.float64)
     index = np.flatnonzero(np.asarray(dp.ravel(dp.host(mask))) > 0)
-    sw = [np.sqrt(np.asarray(w, dtype=np.float64))[:, None] for w in weights]
-    cols = []
-    for j in index:
-        e = np.zeros_like(z0)
-        e[j] = FD_STEP
-        rp, rm = _residuals(z0 + e, prob, like), _residuals(z0 - e, prob, like)
-        cols.append(np.concatenate([(s * (a - b)).ravel() for s, a, b in zip(sw, rp, rm, strict=True)]) / (2 * FD_STEP))
-    J = np.stack(cols, axis=1)
+    J = lk.jacobian(z0, index, prob, like, weights)
     info = J.T @ J
     cov = c_bins * phi * np.linalg.pinv(info, rcond=1e-10, hermitian=True)
     return index, cov

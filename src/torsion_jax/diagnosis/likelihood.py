@@ -8,6 +8,8 @@ one compiled fit is called in a Python loop for every candidate, fold and start.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -18,8 +20,8 @@ from .. import stats
 from ..problem import ADAM_CLIP_NORM, ADAM_LR_DIAGNOSIS
 from . import parameters as dp
 
-FIT_STEPS = 100  # Adam steps of a fit whose result is reported (the accepted candidate on the whole campaign)
-CV_STEPS = 50  # Adam steps of the cross-validation fits (from the best grid start; the grid spacing is ~0.15 in log)
+FIT_STEPS = 50  # Adam steps of a fit whose result is reported (the accepted candidate on the whole campaign), before its polish
+CV_STEPS = 20  # Adam steps of the cross-validation fits (from the best grid start; the grid spacing is ~0.15 in log), before their polish
 ADAM_LR = ADAM_LR_DIAGNOSIS  # the diagnosis's learning rate (`problem.options`, where the fit's stands beside it)
 
 
@@ -164,18 +166,153 @@ def _fit_one(z0, mask, prob: Problem, weights: tuple, steps: int):
 _fit_one_jit = eqx.filter_jit(_fit_one)
 
 
-def fit(theta0: dp.Theta, mask: dp.Theta, prob: Problem, weights: tuple, steps: int = FIT_STEPS):
+def fit(theta0: dp.Theta, mask: dp.Theta, prob: Problem, weights: tuple, steps: int = FIT_STEPS, *,
+        polish: bool = True):
     """Adam (optax, gradients clipped to global norm 1) of `theta0` over the entries where the 0/1 `mask` is 1, on the
-    bin weights `weights`; the best point of the path is returned. One compiled program per campaign shape serves
-    every candidate, fold and start, and both step counts (`steps` is traced).
+    bin weights `weights`, from whose best point a Gauss–Newton polish (`polish_fit`) converges the fit to its
+    stated tolerance. One compiled program per campaign shape serves every candidate, fold and start, and both step
+    counts (`steps` is traced); the polish runs the compiled model PSD only.
 
     The optimiser runs on the raveled `Theta` (`parameters.ravel`) with the mask as a gradient filter: a candidate
     frees single entries of a field, which a leaf-wise filter (`optax.masked`, `eqx.partition`) cannot express.
+    Adam alone (`polish=False`) stops where its step count ends: in the flat directions of a weak candidate (a
+    freewheel law's reference torque beside the sensor floors) that is not converged, and a start perturbed by 1e-9
+    or another XLA threading moved an estimate by 0.4 of its standard error.
 
     **Returns:** `(theta, nll)`: the fitted `Theta` (NumPy leaves) and its negative log-likelihood.
     """
     z, v = _fit_one_jit(dp.ravel(theta0), dp.ravel(mask), prob, weights, jnp.asarray(steps, dtype=jnp.int32))
-    return _unravel_host(z, prob), float(v)
+    th, v = _unravel_host(z, prob), float(v)
+    if polish:
+        th, v, _ = polish_fit(th, mask, prob, weights)
+    return th, v
+
+
+# --- the Gauss–Newton polish ---------------------------------------------------------------------------------------
+# The stated tolerance of every fit: the Gauss–Newton decrement ½ gᵀ H⁻¹ g (the decrease of the negative
+# log-likelihood still to be had, in nats) below `POLISH_TOL`. First principles: a statistic of the search is
+# 2 Δnll / (c_bins φ) with c_bins φ ≥ 1, so 1e-3 nats moves none by more than 0.002 against thresholds of 10 and
+# more, and leaves each fitted entry within √(2 · 1e-3) ≈ 0.045 of its standard error from the optimum.
+POLISH_TOL = 1e-3
+POLISH_MAX_ITER = 30  # Levenberg iterations at most: 1–4 from a fold fit's Adam point on the calibration units, 7–12 for
+# the ripple and stiffness-variation candidates, 16 on a large-misfit run (RDU-1's first steady run, 450 nats from its
+# optimum after 20 Adam steps): with large residuals Gauss–Newton converges linearly, not quadratically
+POLISH_RCOND = 1e-8  # eigen-directions of H below this fraction of its largest are not determined by the data: left alone
+FD_STEP = 1e-4  # central-difference step of the Jacobian on the raveled Theta (log factors, amplitudes: O(1) entries)
+
+
+def standardised_residuals(z_flat, prob: Problem, like: dp.Theta, weights: tuple | None = None) -> np.ndarray:
+    """r = √w · d/√ψ₁(K) of every bin and channel of every run, flattened (d the bias-corrected log residual of
+    `nll`): nll = ½ Σ r² exactly. From the compiled model PSD (`psd_all`) of the raveled `Theta` `z_flat`
+    (shaped like `like`); `weights` None: every bin at weight 1."""
+    S = psd_all(dp.unravel(jnp.asarray(z_flat), like), prob)
+    out = []
+    for i, r in enumerate(prob.runs):
+        k = float(r.k_eff)
+        d = stats.log_residual(np.asarray(r.P), np.asarray(S[i]), np.asarray(prob.floors[i]), stats.log_bias(k))
+        d = d / np.sqrt(stats.log_variance(k))
+        if weights is not None:
+            d = np.sqrt(np.asarray(weights[i], dtype=np.float64))[:, None] * d
+        out.append(d.ravel())
+    return np.concatenate(out)
+
+
+def _floor_columns(like: dp.Theta, prob: Problem) -> dict:
+    """{raveled position of a sensor floor entry: the positions of its residuals in `standardised_residuals`}. A
+    floor (run r, channel c) changes that run's channel only, so all floors share one pair of evaluations in
+    `jacobian` (a Curtis–Powell–Reid grouping of columns with disjoint supports)."""
+    lf = np.asarray(like.log_floor)
+    if lf.size == 0:
+        return {}
+    pos = np.flatnonzero(np.asarray(dp.ravel(dp.mask(like, fields=("log_floor",)))) > 0)
+    offsets, out = [0], {}
+    for r in prob.runs:
+        offsets.append(offsets[-1] + r.P.shape[0] * r.P.shape[1])
+    for k, j in enumerate(pos):
+        ri, c = divmod(k, lf.shape[1])
+        if ri < len(prob.runs) and c < prob.runs[ri].P.shape[1]:
+            n_f, n_c = prob.runs[ri].P.shape
+            out[int(j)] = offsets[ri] + np.arange(n_f) * n_c + c
+        else:
+            out[int(j)] = np.zeros(0, dtype=int)  # a padded channel: no residual depends on it
+    return out
+
+
+def jacobian(z_flat, index, prob: Problem, like: dp.Theta, weights: tuple | None = None) -> np.ndarray:
+    """∂r/∂z of `standardised_residuals` over the raveled entries `index`, (n_bins·n_ch, len(index)), by central
+    differences of step `FD_STEP` (no program beyond the model PSD is compiled); the sensor floors among them share
+    one pair of evaluations (`_floor_columns`). A column whose residuals are not finite at either side (an entry at
+    the edge of the model's domain) is zero: that direction gets no information."""
+    z_flat = np.asarray(z_flat, dtype=np.float64)
+    floors = _floor_columns(dp.host(like), prob)
+
+    def diff(e):
+        c = (standardised_residuals(z_flat + e, prob, like, weights)
+             - standardised_residuals(z_flat - e, prob, like, weights)) / (2 * FD_STEP)
+        return np.where(np.isfinite(c), c, 0.0)
+
+    cols = {}
+    grouped = [int(j) for j in index if int(j) in floors]
+    if grouped:
+        e = np.zeros_like(z_flat)
+        e[grouped] = FD_STEP
+        c = diff(e)
+        for j in grouped:
+            col = np.zeros_like(c)
+            col[floors[j]] = c[floors[j]]
+            cols[j] = col
+    for j in index:
+        if int(j) not in cols:
+            e = np.zeros_like(z_flat)
+            e[j] = FD_STEP
+            cols[int(j)] = diff(e)
+    return np.stack([cols[int(j)] for j in index], axis=1)
+
+
+def polish_fit(theta: dp.Theta, mask: dp.Theta, prob: Problem, weights: tuple, *, tol: float = POLISH_TOL,
+               max_iter: int = POLISH_MAX_ITER):
+    """Levenberg–Marquardt on nll = ½ Σ r² (`standardised_residuals`) over the entries where `mask` is 1, from
+    `theta`, to the decrement ½ gᵀ H⁻¹ g < `tol` (g = Jᵀr, H = JᵀJ, the Gauss–Newton Hessian, `jacobian`). Each step
+    solves (H + μ λ_max) δ = −g in the eigenbasis of H (Levenberg; directions the data do not determine, eigenvalues
+    below `POLISH_RCOND` of the largest λ_max, are left alone), is kept only where the likelihood falls, and μ adapts
+    (÷4 kept, ×8 rejected). A point that is not finite is returned unchanged.
+
+    **Returns:** `(theta, nll, info)` with info {"iterations", "decrement", "converged"}."""
+    like = dp.host(theta)
+    z = np.asarray(dp.ravel(like), dtype=np.float64)
+    index = np.flatnonzero(np.asarray(dp.ravel(dp.host(mask))) > 0)
+    r = standardised_residuals(z, prob, like, weights)
+    f = 0.5 * float(r @ r)
+    info = {"iterations": 0, "decrement": math.inf, "converged": False}
+    if not np.isfinite(f) or index.size == 0:
+        return like, f, info | {"converged": index.size == 0}
+    mu = 1e-3
+    for it in range(max_iter):
+        J = jacobian(z, index, prob, like, weights)
+        g, H = J.T @ r, J.T @ J
+        w, V = np.linalg.eigh(H)
+        w_max = max(float(w[-1]), 1e-300)
+        keep = w > POLISH_RCOND * w_max
+        w, V = w[keep], V[:, keep]
+        gv = V.T @ g
+        dec = 0.5 * float(np.sum(gv**2 / w))
+        info = {"iterations": it, "decrement": dec, "converged": dec < tol}
+        if dec < tol:
+            break
+        for _ in range(10):  # Levenberg: a damped step until the likelihood falls
+            zt = z.copy()
+            zt[index] -= V @ (gv / (w + mu * w_max))
+            rt = standardised_residuals(zt, prob, like, weights)
+            ft = 0.5 * float(rt @ rt)
+            if np.isfinite(ft) and ft < f:
+                z, r, f, mu = zt, rt, ft, max(mu / 4.0, 1e-12)
+                break
+            mu *= 8.0
+        else:
+            break  # no damped step lowers the likelihood: the point is the optimum to rounding
+    else:
+        info["iterations"] = max_iter
+    return _unravel_host(z, prob), f, info
 
 
 @eqx.filter_jit

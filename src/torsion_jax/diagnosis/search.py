@@ -143,7 +143,8 @@ class SearchResult:
 def _fit(prob, Z0, M, Ws, steps: int = lk.CV_STEPS) -> list:
     """`likelihood.fit` of each start `Theta` of `Z0` over its mask `M[k]` on the bin weights `Ws[k]` (one compiled
     program serves every call), `steps` Adam steps (`likelihood.CV_STEPS` for the cross-validation fits,
-    `FIT_STEPS` for a reported one). **Returns:** the fitted `Theta`s."""
+    `FIT_STEPS` for a reported one), each converged by the polish (`likelihood.polish_fit`). **Returns:** the fitted
+    `Theta`s."""
     return [lk.fit(z0, m, prob, w, steps)[0] for z0, m, w in zip(Z0, M, Ws)]
 
 
