@@ -241,8 +241,8 @@ def _floor_columns(like: dp.Theta, prob: Problem) -> dict:
 def jacobian(z_flat, index, prob: Problem, like: dp.Theta, weights: tuple | None = None) -> np.ndarray:
     """∂r/∂z of `standardised_residuals` over the raveled entries `index`, (n_bins·n_ch, len(index)), by central
     differences of step `FD_STEP` (no program beyond the model PSD is compiled); the sensor floors among them share
-    one pair of evaluations (`_floor_columns`). A column whose residuals are not finite at either side (an entry at
-    the edge of the model's domain) is zero: that direction gets no information."""
+    one pair of evaluations (`_floor_columns`). Where a residual is not finite at either side (an entry at the edge
+    of the model's domain), its derivative is taken as zero: that bin gives the direction no information."""
     z_flat = np.asarray(z_flat, dtype=np.float64)
     floors = _floor_columns(dp.host(like), prob)
 
