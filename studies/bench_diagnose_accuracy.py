@@ -16,6 +16,13 @@ estimate's (`ratio`, `half_clearance_m`, `depth` = half the generator's (c_max �
 estimate / truth with its standard error and whether the 95 % interval and 3 standard errors cover the truth, and
 the coverage over all of them.
 
+**Margins and power.** Every candidate measured (its last measurement) is listed as *true* (its cause and location
+are the campaign's) or *false*, with its margins to the three thresholds of acceptance (likelihood ratio, the
+model-error guard's Diebold–Mariano z, the gain in dB; all three > 0: significant): the closest true and false
+candidates to the guard are printed, which is how far the guard's level sits from a changed decision on these
+campaigns. The power is the fraction of true effects accepted, split into effects alone in their campaign and effects
+beside another one.
+
 `--synthetic-seeds` adds, per seed, the hidden-effect campaigns of `SYNTHETIC` made by `torsion_jax.synthetic` (2 s
 records, the design perturbed by the seed, sizes drawn from the documented ranges) in laws that differ from the
 diagnosis's candidates (`synthetic.FORMS`: a trapezoidal stiffness variation against the tanh-edged rectangle, a
@@ -48,7 +55,8 @@ def _campaign(folder: Path, seconds: float | None):
     return out
 
 
-# (name, effects): effects as (cause, location[, form]); the location of the stiffness variation alternates with the seed
+# (name, effects): effects as (cause, location[, form]); the location of the stiffness variation alternates with the
+# seed
 SYNTHETIC = (
     ("synthetic no effect", ()),
     ("synthetic msv trapezoid", (("mesh_stiffness_variation", "{mesh}", "trapezoid"),)),
@@ -61,7 +69,8 @@ SYNTHETIC = (
 def confusion_table(rows) -> str:
     """True causes (rows: a campaign's expected causes joined by '+', 'none' for a golden sample; campaigns with the
     same truth summed) × accepted causes (columns; 'none': nothing accepted)."""
-    causes = sorted({c for r in rows for c, _ in r["expected"]} | {c for r in rows for c, _ in r["accepted"]} | {"none"})
+    causes = sorted({c for r in rows for c, _ in r["expected"]}
+                    | {c for r in rows for c, _ in r["accepted"]} | {"none"})
     table: dict[str, dict[str, int]] = {}
     for r in rows:
         true = " + ".join(sorted(c for c, _ in r["expected"])) or "none"
@@ -73,9 +82,9 @@ def confusion_table(rows) -> str:
     w0 = max(len(t) for t in table) + 2
     widths = [max(len(c), 4) + 2 for c in causes]
     out = ["confusion (rows: true causes, campaigns with the same truth summed; columns: accepted causes)",
-           " " * w0 + "".join(f"{c:>{w}}" for c, w in zip(causes, widths))]
+           " " * w0 + "".join(f"{c:>{w}}" for c, w in zip(causes, widths, strict=True))]
     for true, cnt in table.items():
-        out.append(f"{true:<{w0}}" + "".join(f"{cnt[c]:>{w}}" for c, w in zip(causes, widths)))
+        out.append(f"{true:<{w0}}" + "".join(f"{cnt[c]:>{w}}" for c, w in zip(causes, widths, strict=True)))
     return "\n".join(out)
 
 
@@ -93,6 +102,48 @@ def _synthetic_sizes(effects) -> dict:
         elif e["cause"] == "mesh_stiffness_variation":
             out[key] = {"depth": (0.5 * p["depth"], False)}  # ± about the mean: half the step
     return out
+
+
+def margin_rows(unit: str, findings, expected, accepted) -> list[dict]:
+    """Each measured candidate of a campaign: true (cause and location expected) or false, accepted or not, its
+    margins to the thresholds (`Finding.as_json()['margins']`)."""
+    rows = []
+    for f in findings:
+        j = f.as_json()
+        m = j["margins"]
+        rows.append(dict(unit=unit, cause=f.cause, location=f.location, true=(f.cause, f.location) in expected,
+                         accepted=(f.cause, f.location) in accepted, step=f.step,
+                         lr=m["likelihood_ratio"], dm=m["dm_z"], gain=m["gain_db"], dm_z=j["dm_z"],
+                         dm_threshold=j["dm_threshold"]))
+    return rows
+
+
+def margin_report(rows: list[dict], campaigns: list[dict]) -> str:
+    """The candidates nearest the model-error guard (true ones that pass the likelihood-ratio test, false ones that
+    pass it too), and the power alone / beside another effect."""
+    out = ["margins to the model-error guard (dm_z − level) of the candidates that pass the likelihood-ratio test "
+           "(true: the campaign's cause; * accepted)"]
+    passing = sorted((r for r in rows if r["lr"] > 0), key=lambda r: (not r["true"], r["dm"]))
+    for r in passing:
+        out.append(f"  {'true ' if r['true'] else 'false'}{'*' if r['accepted'] else ' '} {r['unit']:<36} "
+                   f"{r['cause']} {r['location']:<10} step {r['step']}  dm_z {r['dm_z']:.2f} (level "
+                   f"{r['dm_threshold']:.2f}, margin {r['dm']:+.2f})  LR margin {r['lr']:+.1f}  gain margin "
+                   f"{r['gain']:+.3f} dB")
+    t = [r["dm"] for r in passing if r["true"]]
+    f = [r["dm"] for r in passing if not r["true"]]
+    out.append(f"closest true candidate to the guard: margin {min(t):+.2f}" if t else "no true candidate passes")
+    out.append(f"closest false candidate to the guard: margin {max(f):+.2f}" if f
+               else "no false candidate passes the likelihood-ratio test")
+    alone = [c for c in campaigns if len(c["expected"]) == 1]
+    beside = [c for c in campaigns if len(c["expected"]) > 1]
+
+    def power(cs):
+        n = sum(len(c["expected"]) for c in cs)
+        k = sum(len(set(map(tuple, c["expected"])) & set(map(tuple, c["accepted"]))) for c in cs)
+        return f"{k}/{n}" + (f" = {k / n:.2f}" if n else "")
+
+    out.append(f"power: effects alone {power(alone)}, effects beside another {power(beside)}")
+    return "\n".join(out)
 
 
 def estimate_rows(accepted, sizes: dict) -> list[dict]:
@@ -159,7 +210,7 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as tmp:
                 yield from _synthetic_campaigns(args.synthetic_seeds, Path(tmp))
 
-    rows, est_rows = [], []
+    rows, est_rows, mrows = [], [], []
     for unit, meas, design, expected, sizes in campaigns():
         t0 = time.perf_counter()
         d = diagnose(design, meas)
@@ -172,6 +223,7 @@ def main() -> None:
                    findings=[f.as_json() for f in d.search.findings])
         row["estimates"] = estimate_rows(d.search.accepted, sizes)
         est_rows += [dict(unit=unit) | r for r in row["estimates"]]
+        mrows += margin_rows(unit, d.search.findings, expected, acc)
         rows.append(row)
         print(f"{unit:<36} expected {sorted(expected)}  accepted {accepted}  {'EXACT' if row['exact'] else ''}"
               f"  ({wall:.0f} s, misfit {row['misfit_db'][0]} → {row['misfit_db'][1]} dB)", flush=True)
@@ -182,11 +234,13 @@ def main() -> None:
     mean_t = sum(r["seconds"] for r in rows) / max(len(rows), 1)
     print(f"\ncampaigns {len(rows)}, exact {n_exact}, missed causes {n_missed}, false causes {n_false}, "
           f"mean time per campaign {mean_t:.0f} s")
+    print("\n" + margin_report(mrows, rows))
     if est_rows:
         print("\nestimates of accepted causes whose size is known (estimate / truth; 95 % interval and 3 SE cover it?)")
         for r in est_rows:
             se = "—" if r["std_error"] is None else f"{r['std_error']:.3g}"
-            print(f"  {r['unit']:<36} {r['name']:<26} {r['value']:.4g} ± {se} / {r['truth']:.4g}{' (about)' if r['about'] else ''}"
+            about = " (about)" if r["about"] else ""
+            print(f"  {r['unit']:<36} {r['name']:<26} {r['value']:.4g} ± {se} / {r['truth']:.4g}{about}"
                   f" = {r['ratio']:.3f}  in 95 %: {'yes' if r['in_95'] else 'no'}  within 3 SE: "
                   f"{'yes' if r['within_3se'] else 'no'}")
         n = len(est_rows)
