@@ -10,6 +10,7 @@ import pytest
 
 import torsion_jax as tj
 from torsion_jax import freqresp as fr
+from torsion_jax.problem import narrow_mode_region
 
 FS = 20480.0
 NPERSEG = 8192
@@ -146,20 +147,26 @@ def test_broadband_psd_matches_transient_simulator(rdu1, sims):
         assert np.sqrt(np.mean((r[:, c] - bias) ** 2)) < 2.0 * np.sqrt(polygamma(1, K)), c
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limitation: the plan truncates the Hann kernel at ±4 bins, so the leakage of a strong narrow peak "
-    "into a dip more than 4 bins away is lost (3.4 % at 30 Hz on the driveshaft channel, light load)",
-)
 def test_kernel_smoothing_against_brute_force(rdu1):
-    """The plan's fine quadrature of a narrow resonance equals a brute-force convolution with the Hann kernel."""
+    """The plan's fine quadrature of a narrow resonance equals a brute-force convolution with the Hann kernel, also
+    in the drive shaft's dip at 30 Hz, 4 bins above the light-load freewheel mode (3.4 % lost when the kernel was cut
+    at ±4 bins; 0.17 % at ±8); and the diagnosis's entry (`welch_psd_model` with `fine_bins`) gives the same."""
     T, rpm = 0.03, 1680.0  # light load: the freewheel mode near 20 Hz is narrow (ζf ≈ 0.35 Hz ≪ df)
-    fb = np.arange(5, 30) * DF  # bins whose ±4-bin kernel stays above 0 Hz (the plan drops the negative-frequency image)
+    fb = np.arange(5, 30) * DF
     S = np.asarray(fr.response_psd(rdu1, T, rpm, fb, df_hz=DF, fine_below_hz=80.0, oversample=32, include_tones=False))
     nu = np.arange(0.01, 100.0, 0.005)
     Sn = np.asarray(fr.response_psd(rdu1, T, rpm, nu, include_tones=False))
     ref = np.array([np.trapezoid(Sn * fr.hann_kernel_np((fk - nu) / DF)[:, None], nu, axis=0) / DF for fk in fb])
-    np.testing.assert_allclose(S, ref, rtol=2e-2)
+    np.testing.assert_allclose(S, ref, rtol=5e-3)
+    D = fr.welch_psd_model(rdu1, T, rpm * 2 * math.pi / 60, jnp.asarray(fb), dofs=("rotor", "driveshaft"),
+                           quantities=("angular_velocity",) * 2, segment_s=1.0 / DF, record_s=4.0,
+                           include_tones=False, fine_bins=fb.size, oversample=32)
+    np.testing.assert_allclose(np.asarray(D), ref, rtol=5e-3)
+    # at the bins' centres (no kernel) the 15 Hz bin, two bins under the mode, is 16 dB short
+    C = fr.welch_psd_model(rdu1, T, rpm * 2 * math.pi / 60, jnp.asarray(fb), dofs=("rotor", "driveshaft"),
+                           quantities=("angular_velocity",) * 2, segment_s=1.0 / DF, record_s=4.0, include_tones=False)
+    k15 = int(np.argmin(np.abs(fb - 15.0)))
+    assert 10 * np.log10(ref[k15, 0] / float(C[k15, 0])) > 10.0
 
 
 def test_gradient_matches_finite_differences(rdu1):
@@ -261,6 +268,14 @@ def test_fit_and_diagnosis_entries_are_one_model(rdu1):
                                quantities=("angular_velocity",) * 2, segment_s=0.4, record_s=2.0, noise=noise,
                                floor=floor)
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9)
+        # with the kernel quadrature of the narrow modes (the fit's `fine_below_hz`, the diagnosis's `fine_bins`)
+        f_fine, over = narrow_mode_region(rdu1, [(T, 1680.0)], 2.5)
+        a2 = fr.psd_from_plan(rdu1, T, 1680.0, fr.make_plan(f, 2.5, fine_below_hz=f_fine, oversample=over,
+                                                             record_s=2.0), noise=noise, floor=floor)
+        b2 = fr.welch_psd_model(rdu1, T, 1680.0 * 2 * math.pi / 60, jnp.asarray(f), dofs=("rotor", "driveshaft"),
+                                quantities=("angular_velocity",) * 2, segment_s=0.4, record_s=2.0, noise=noise,
+                                floor=floor, fine_bins=int(np.sum(f < f_fine)), oversample=over)
+        np.testing.assert_allclose(np.asarray(a2), np.asarray(b2), rtol=1e-9)
         # a band with a gap (the fit's `bands`) takes the same values on its bins
         sel = (f < 1500) | (f > 2500)
         c = fr.psd_from_plan(rdu1, T, 1680.0, fr.make_plan(f[sel], 2.5, record_s=2.0), noise=noise, floor=floor)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
-from ..problem import FitOptions, fit_measurement_chain
+from ..problem import FitOptions, fit_measurement_chain, narrow_mode_region
 from . import likelihood as lk
 from . import parameters as dp
 from .campaign import prepare_run
@@ -33,6 +33,23 @@ class Diagnosis:
     timing: dict = field(default_factory=dict)
 
 
+def smooth_narrow_modes(model, infos) -> None:
+    """Set each run's kernel quadrature (`RunData.fine_bins`, `oversample`) from the narrow resonances of the whole
+    campaign (`problem.narrow_mode_region` over every run's operating point, at the run's bin width): at light load
+    the freewheel mode near 20 Hz is narrower than a bin (ζf ≈ 0.4 Hz at df = 2.5 Hz), and the response at a bin's
+    centre misses what the Hann kernel's main lobe gathers from it two bins away (15 Hz on the golden sample:
+    −43 dB at the centre, −27 dB through the kernel, −28 dB measured). One setting for the campaign keeps its runs
+    of one shape one compiled group."""
+    import dataclasses
+
+    ops = [(float(i.motor_torque_Nm), float(i.rotor_speed_rpm)) for i in infos]
+    for info in infos:
+        r = info.run
+        f_fine, over = narrow_mode_region(model, ops, float(r.fs) / r.nperseg)
+        n_fine = int(np.sum(np.asarray(r.freqs) < f_fine))
+        info.run = dataclasses.replace(r, fine_bins=n_fine, oversample=over if n_fine else 1)
+
+
 def build_problem(model, measurements, *, nperseg=None):
     """The campaign's steady runs as a likelihood `Problem`; ramps and unusable runs are skipped with a reason."""
     infos, skipped = [], []
@@ -47,6 +64,7 @@ def build_problem(model, measurements, *, nperseg=None):
             skipped.append((m.name, "no channel the torsional model can predict"))
             continue
         infos.append(info)
+    smooth_narrow_modes(model, infos)
     n_ch = max((len(i.channels) for i in infos), default=0)
     floor_shape = (len(infos), n_ch)
     if infos:

@@ -60,7 +60,7 @@ def make_problem(runs, model, ctx, floors, log_floor0=None, noise0=None) -> "Pro
 
     keys: dict = {}
     for i, r in enumerate(runs):
-        k = (r.freqs.shape[0], r.P.shape[1], r.nperseg, r.out_dofs, r.velocity)
+        k = (r.freqs.shape[0], r.P.shape[1], r.nperseg, r.out_dofs, r.velocity, r.fine_bins, r.oversample)
         keys.setdefault(k, []).append(i)
     groups, index = [], []
     for k, idx in keys.items():

@@ -86,20 +86,54 @@ def _line_structure(lin, op, segment_s, record_s, noise, m: int = LINE_LAGS, cos
                            ex.noise_bandwidth_hz, line_lags(segment_s, m), record_s, cosines)
 
 
+def _fine_nodes(f0, df, fine_bins: int, oversample: int, half_width_bins: int):
+    """Nodes (n_n,) of the kernel quadrature of the lowest `fine_bins` bins of a uniform grid f_k = f₀ + k·df: spacing
+    df/`oversample` from f₀ − `half_width_bins`·df (nodes ≤ 0 are moved to a tiny positive frequency and weighted 0
+    by `_fine_smooth`)."""
+    j = jnp.arange((fine_bins - 1 + 2 * half_width_bins) * oversample + 1)
+    nu = f0 + (j / oversample - half_width_bins) * df
+    return jnp.where(nu > 0.0, nu, 1e-3 * df / oversample)
+
+
+def _fine_smooth(S_nodes, f0, df, fine_bins: int, oversample: int, half_width_bins: int):
+    """(fine_bins, n_ch): bin b is Σ_u K(u) S(f_b − u·df) / Σ_u K(u) over u = −hw … hw in steps 1/`oversample`
+    (the Hann kernel, nodes ≤ 0 dropped): what `make_plan` does for its fine bins, on `_fine_nodes`."""
+    u = np.arange(-half_width_bins * oversample, half_width_bins * oversample + 1) / oversample
+    idx = np.arange(fine_bins)[:, None] * oversample + np.arange(u.size)[None, :]  # (fine_bins, J), static
+    nu = f0 + (jnp.asarray(idx) / oversample - half_width_bins) * df
+    w = jnp.asarray(hann_kernel_np(-u))[None, :] * (nu > 0.0)
+    w = w / jnp.sum(w, axis=1, keepdims=True)
+    return jnp.einsum("bj,bjc->bc", w, S_nodes[jnp.asarray(idx)])
+
+
 def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, quantities, segment_s, record_s,
                     noise=None, floor=None, extension: Extension | None = None, include_tones: bool = True,
-                    matrices=None, wander_cos=None):
+                    matrices=None, wander_cos=None, fine_bins: int = 0, oversample: int = 1,
+                    half_width_bins: int = 8):
     """Expected Welch PSD (n_b, n_ch) of a run on the uniform bin grid `freqs` (f_k = f₀ + k/T, may be traced):
     broadband response at the bin frequencies plus the wandering order lines of a Hann segment T = `segment_s` [s]
     over a record `record_s` [s] long, plus the sensor floors `floor` (n_ch,) [unit²/Hz]. The same model as
     `psd_from_plan` (whose plan fixes the bins statically); `dofs` names or indices, `quantities` one per DOF.
     `wander_cos`: the run's `wander_cosines(model.excitation.noise_bandwidth_hz, segment_s)`, computed once where the
-    model PSD of one run is evaluated many times (the same values; None computes them here)."""
+    model PSD of one run is evaluated many times (the same values; None computes them here).
+    `fine_bins`, `oversample`, `half_width_bins` (static): the lowest `fine_bins` bins integrate the broadband
+    response against the Hann kernel over ±`half_width_bins` bins on nodes df/`oversample` apart, as `make_plan`'s
+    `fine_below_hz` bins do (resonances narrower than a few bins: at a bin's centre S misses what the kernel's main
+    lobe gathers from a mode one or two bins away); 0: S at the bin frequencies."""
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
-    res = _response(model, T, w1, freqs, dofs, tuple(quantities), noise=noise, extension=extension,
+    n_b = freqs.shape[0]
+    fine_bins = min(int(fine_bins), n_b)
+    nodes = freqs
+    if fine_bins > 0:
+        df = 1.0 / segment_s
+        nodes = jnp.concatenate([freqs, _fine_nodes(freqs[0], df, fine_bins, oversample, half_width_bins)])
+    res = _response(model, T, w1, nodes, dofs, tuple(quantities), noise=noise, extension=extension,
                     include_tones=include_tones, matrices=matrices)
-    S = res.broadband
+    S = res.broadband[:n_b]
+    if fine_bins > 0:
+        sm = _fine_smooth(res.broadband[n_b:], freqs[0], df, fine_bins, oversample, half_width_bins)
+        S = jnp.concatenate([sm, S[fine_bins:]], axis=0)
     if include_tones:
         Dth = _line_structure(res.lin, res.op, segment_s, record_s, noise, cosines=wander_cos)
         S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], res.f0, res.orders, Dth=Dth, T=segment_s,
@@ -163,13 +197,16 @@ def make_plan(
     *,
     fine_below_hz: float = 0.0,
     oversample: int = 8,
-    half_width_bins: int = 4,
+    half_width_bins: int = 8,
     line_shape: str = "hann",
     record_s: float | None = None,
 ) -> PsdPlan:
     """Build a `PsdPlan`: bins below `fine_below_hz` integrate S against the Hann kernel K on a grid of spacing
     df/`oversample` over ±`half_width_bins` bins (for resonances narrower than a few bins); other bins take S at the
-    bin frequency (S smooth on the bin scale: the kernel's effect is second order).
+    bin frequency (S smooth on the bin scale: the kernel's effect is second order). ±8 bins: the kernel's sidelobes
+    fall as u⁻⁶, and a narrow peak 40 dB over a dip 5–8 bins away still leaks into it (the light-load freewheel mode
+    at 20 Hz into the drive shaft's dip at 30 Hz: 3.4 % lost at ±4 bins, 0.17 % at ±8, against a brute-force
+    convolution).
 
     **Arguments:**
     - `freqs_hz`: bin frequencies (Welch grid, k·df) [Hz], concrete; `df_hz`: Welch bin width [Hz] or None.

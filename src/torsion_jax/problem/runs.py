@@ -131,6 +131,10 @@ class RunData(eqx.Module):
       (`freqresp.wander_cosines` of the design's motor-noise bandwidth and the segment nperseg/fs), computed once
       when the run is prepared; every model PSD of the run uses them (the likelihood's `theta` scales inertias,
       stiffnesses and dampings, never that bandwidth). None: computed in each evaluation.
+    - `fine_bins`, `oversample` (static): the lowest `fine_bins` bins integrate the broadband response against the
+      Hann kernel on nodes df/`oversample` apart (`freqresp.welch_psd_model`; below `narrow_mode_region`, where a
+      resonance is narrower than a few bins); 0: the response at the bin frequencies. The diagnosis sets them once
+      for a campaign (`diagnosis.core.build_problem`), so that its runs of one shape stay one compiled group.
     """
 
     freqs: Any
@@ -146,6 +150,8 @@ class RunData(eqx.Module):
     out_dofs: tuple[int, ...] = eqx.field(static=True)
     velocity: tuple[bool, ...] = eqx.field(static=True)
     wander_cos: Any = None
+    fine_bins: int = eqx.field(static=True, default=0)
+    oversample: int = eqx.field(static=True, default=1)
 
 
 class Campaign(NamedTuple):

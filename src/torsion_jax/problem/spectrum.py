@@ -39,7 +39,8 @@ def expected_psd(model, run, extension=None, *, include_tones: bool = True, nois
             model, run.motor_torque, run.rotor_speed, run.freqs, dofs=tuple(DOFS[i] for i in run.out_dofs),
             quantities=tuple("angular_velocity" if v else "angle" for v in run.velocity),
             segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise, extension=extension,
-            include_tones=include_tones, wander_cos=run.wander_cos,
+            include_tones=include_tones, wander_cos=run.wander_cos, fine_bins=run.fine_bins,
+            oversample=run.oversample,
         )
     return fr.psd_from_plan(
         model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs, quantity=run.quantities,
