@@ -42,8 +42,11 @@ from .candidates import Candidate, build_candidates
 ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop (likelihood-ratio test)
 # level of the model-error-robust guard (Diebold–Mariano, Wald form, HAC variance), Bonferroni over the candidates of
 # a step as the likelihood-ratio test: set on the reference-bench calibration units (docs/diagnose.md): among their
-# candidates that pass the likelihood-ratio test, the true causes reach z ≥ 4.8 and the false ones z ≤ 3.6; α = 1e-4/m
-# (z ≈ 4.1 for m = 5) lies between. The demeaned form (classical DM) is recorded too: its variance holds the gain of a
+# candidates that pass the likelihood-ratio test, the true causes reached z ≥ 4.8 and the false ones z ≤ 3.6; α =
+# 1e-4/m (z ≈ 4.1 for m = 5) lay between. Re-checked with converged fits (2026-12-24, calibration units and synthetic
+# seeds 1–3): the weakest accepted true cause sits at z 4.77 (bearing unit), one false candidate at z 4.80 (a
+# bearing in the rotor-shaft unit, outranked at its step by the true cause): the level alone does not separate them
+# (docs/diagnose.md, "Margins"). The demeaned form (classical DM) is recorded too: its variance holds the gain of a
 # concentrated effect and caps z near √(runs × channels) (it missed the freewheel unit at z 2.31 < 2.33).
 ALPHA_DM = 1e-4
 DM_FORM = "wald"  # the variance form the accept decision uses (see `hac_statistic`)
