@@ -46,13 +46,16 @@ def decision(obj) -> tuple[set, dict]:
     return acc, est
 
 
-def compare(a, b) -> tuple[bool, float]:
-    """(same accepted causes and estimate names, the largest relative difference of the estimates)."""
+def compare(a, b) -> tuple[bool, float, str]:
+    """(same accepted causes and estimate names, the largest relative difference of the estimates, its estimate)."""
     (acc_a, est_a), (acc_b, est_b) = a, b
     if acc_a != acc_b or set(est_a) != set(est_b):
-        return False, float("inf")
-    rel = max((abs(est_b[k] - v) / max(abs(v), 1e-300) for k, v in est_a.items()), default=0.0)
-    return True, rel
+        return False, float("inf"), ""
+    rel = {k: abs(est_b[k] - v) / max(abs(v), 1e-300) for k, v in est_a.items()}
+    if not rel:
+        return True, 0.0, ""
+    k = max(rel, key=rel.get)
+    return True, rel[k], f"{k[0]} {k[1]} {k[2]}: {est_a[k]:.4g} / {est_b[k]:.4g}"
 
 
 def other_threading_env() -> dict:
@@ -129,17 +132,19 @@ def main() -> None:
             jit = diagnosis_json(diagnose(model, meas, start_jitter=1e-9))
             sidecars = write_short(meas, tmp / f"cli-in-{i}")
             cli = via_cli(sidecars, design, tmp / f"cli-out-{i}")
-            ok_j, rel_j = compare(decision(base), decision(jit))
-            ok_c, rel_c = compare(decision(base), decision(cli))
+            ok_j, rel_j, worst_j = compare(decision(base), decision(jit))
+            ok_c, rel_c, worst_c = compare(decision(base), decision(cli))
             same = ok_j and ok_c and max(rel_j, rel_c) <= args.rel
             row = dict(campaign=name, accepted=sorted(decision(base)[0]), jitter_same_causes=ok_j,
-                       jitter_max_rel=rel_j, threading_same_causes=ok_c, threading_max_rel=rel_c, reproduces=same,
-                       min_margin=min_margin(base), seconds=round(time.perf_counter() - t0, 1))
+                       jitter_max_rel=rel_j, jitter_worst=worst_j, threading_same_causes=ok_c,
+                       threading_max_rel=rel_c, threading_worst=worst_c, reproduces=same,
+                       min_margin=min_margin(base), seconds=round(time.perf_counter() - t0, 1),
+                       diagnosis=base)
             rows.append(row)
             print(f"{name:<40} accepted {row['accepted']}  1e-9 start: {'same' if ok_j else 'DIFFERENT'} "
-                  f"(max rel {rel_j:.2e})  other threading: {'same' if ok_c else 'DIFFERENT'} (max rel {rel_c:.2e})"
-                  f"  smallest margin {row['min_margin']}  {'REPRODUCES' if same else 'MOVES'}  ({row['seconds']} s)",
-                  flush=True)
+                  f"(max rel {rel_j:.2e}, {worst_j})  other threading: {'same' if ok_c else 'DIFFERENT'} "
+                  f"(max rel {rel_c:.2e}, {worst_c})  smallest margin {row['min_margin']}  "
+                  f"{'REPRODUCES' if same else 'MOVES'}  ({row['seconds']} s)", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
     n = sum(r["reproduces"] for r in rows)

@@ -194,9 +194,11 @@ def fit(theta0: dp.Theta, mask: dp.Theta, prob: Problem, weights: tuple, steps: 
 # 2 Δnll / (c_bins φ) with c_bins φ ≥ 1, so 1e-3 nats moves none by more than 0.002 against thresholds of 10 and
 # more, and leaves each fitted entry within √(2 · 1e-3) ≈ 0.045 of its standard error from the optimum.
 POLISH_TOL = 1e-3
-POLISH_MAX_ITER = 30  # Levenberg iterations at most: 1–4 from a fold fit's Adam point on the calibration units, 7–12 for
-# the ripple and stiffness-variation candidates, 16 on a large-misfit run (RDU-1's first steady run, 450 nats from its
-# optimum after 20 Adam steps): with large residuals Gauss–Newton converges linearly, not quadratically
+POLISH_MAX_ITER = 80  # Levenberg iterations at most: 1–4 from a fold fit's Adam point on the calibration units, 7–12 for
+# the ripple and stiffness-variation candidates, 16 on a large-misfit run (RDU-1's first steady run, light load, 450
+# nats from its optimum after 20 Adam steps) before the diagnosis saw narrow modes through the Welch kernel, 51 on that
+# run since (2026-12-24; the cap was 30, and tests/test_polish.py failed on it): with large residuals Gauss–Newton
+# converges linearly, not quadratically
 POLISH_RCOND = 1e-8  # eigen-directions of H below this fraction of its largest are not determined by the data: left alone
 FD_STEP = 1e-4  # central-difference step of the Jacobian on the raveled Theta (log factors, amplitudes: O(1) entries)
 
