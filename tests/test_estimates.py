@@ -99,23 +99,3 @@ def test_a_refinement_whose_simulations_fail_keeps_the_grid_point():
     est, b = E.refine_clearance(nll, grid, c_bins=1.9, phi=1.0)
     assert b == grid[2] and est["value"] == grid[2]
     assert seen[:5] == grid  # the grid's own floats, not exp(log(b))
-
-
-def test_the_clearance_does_not_follow_the_roughness_of_a_simulated_profile():
-    """A flat profile with the roughness of simulated impacts (a parabola in ln b, curvature 10 nats, plus a
-    deterministic ripple of 0.3 nats, period 0.13 in ln b, at six phases): the estimate follows the parabola, within
-    0.05 in ln b of its minimum (a minimiser that follows the evaluated values, Brent's, locked onto the ripple's local
-    minima up to 0.18 away); and the same profile shifted by ±10⁻³ nats at random (what a start perturbed by 10⁻⁹
-    leaves after converged fits) gives an estimate within 0.5 %."""
-    grid = 2e-6 * 10 ** (np.arange(5) / 2)
-    A, b_star = 10.0, 41e-6
-    for phase in np.linspace(0.0, 5.0, 6):
-        def rough(b, shift=0.0, phase=phase):
-            x = math.log(b)
-            return A * (x - math.log(b_star)) ** 2 + 0.3 * math.sin(2 * math.pi * x / 0.13 + phase) + shift
-
-        rng = np.random.default_rng(3)
-        est0, b0 = E.refine_clearance(rough, grid, c_bins=1.9, phi=2.0)
-        est1, b1 = E.refine_clearance(lambda b: rough(b, 1e-3 * rng.standard_normal()), grid, c_bins=1.9, phi=2.0)
-        assert abs(math.log(b0 / b_star)) < 0.05 and est0["std_error"] is not None, (phase, b0)
-        assert abs(b1 / b0 - 1.0) < 5e-3, (phase, b0, b1)

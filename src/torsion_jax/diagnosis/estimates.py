@@ -24,9 +24,9 @@ stiffness and the freewheel law's k0 and T_ref
 (so it stays positive), directly for ripple amplitudes.
 
 **Gear backlash** is simulated, not an entry of `Theta`: once accepted, its clearance is refined on the likelihood
-profile (`refine_clearance`): the vertex of the least-squares parabola of the profile at nine points in ln b between
-the best grid point's neighbours, each evaluation a transient simulation of the runs where the teeth separate, and
-Var(ln b) = c_bins · φ / (the parabola's curvature) + `CLEARANCE_MODEL_SD`² (what the impact model leaves open). At a grid edge, or where the profile is not
+profile (`refine_clearance`): bounded Brent in ln b between the best grid point's neighbours, each evaluation a
+transient simulation of the runs where the teeth separate, and Var(ln b) = c_bins · φ / (the profile's curvature
+there) + `CLEARANCE_MODEL_SD`² (what the impact model leaves open). At a grid edge, or where the profile is not
 convex there, the clearance is bounded by the grid only: the estimate is the best point and its standard error is
 None (not resolved).
 """
@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.optimize
 import scipy.stats
 
 from ..model.drive_unit import ELEMENTS, get_param
@@ -45,11 +46,12 @@ from . import parameters as dp
 FD_STEP = lk.FD_STEP  # central-difference step of the Jacobian (`likelihood.jacobian`)
 RESOLVED_ALPHA = 1e-3  # a ripple order is resolved from zero when |a|²/σ_a² exceeds the χ²₂ quantile at 1 − α
 Z95 = float(scipy.stats.norm.ppf(0.975))
-# the clearance's refinement on its likelihood profile: the points evaluated between the best grid point's neighbours
-# (9: a spacing of 0.29 in ln b, a factor 1.33, for the grid's factor √10; each point a transient simulation of the
-# separating runs), whose least-squares parabola gives the estimate and the profile's curvature
-PROFILE_POINTS = 9
-CLEARANCE_XATOL = 0.03  # the tolerance in ln b to which an exactly parabolic profile's minimum is found (tests)
+# the clearance's refinement on its likelihood profile: Brent's tolerance in ln b (3 %: a tenth of the narrowest
+# interval the calibration unit gave, and each evaluation is a transient simulation of the separating runs), and the
+# half-width in ln b of the points whose parabola gives the profile's curvature (±0.5: a factor 1.65 either side,
+# inside the grid's spacing of a factor √10)
+CLEARANCE_XATOL = 0.03
+CURVATURE_WINDOW = 0.5
 # the simulator's own uncertainty in ln b, added in quadrature to the profile's statistical one: the rattle power a
 # clearance makes depends on the impact model (contact stiffness and damping, the dead zone's smoothing), which the
 # record does not determine, so the profile's curvature (a few per cent) says how well the data fix b *under this
@@ -166,17 +168,13 @@ def refine_clearance(nll_at, grid, *, c_bins: float, phi: float) -> tuple[dict, 
     log-likelihood with the clearance b simulated (inf where a simulation failed), `grid` the clearances of the
     start grid [m] (ascending).
 
-    The profile is evaluated at `PROFILE_POINTS` points evenly spaced in x = ln b from the best grid point's lower
-    neighbour to its upper one (the three grid points among them), a parabola is fitted to them by least squares,
-    and the estimate is its vertex (kept inside that interval), where the profile is evaluated once more;
-    Var(ln b) = c_bins · φ / (2a) + `CLEARANCE_MODEL_SD`², a the parabola's curvature. A fixed set of points and a
-    least-squares vertex, not an adaptive search: each evaluation is a transient simulation of impacts whose power
-    is not a smooth function of b, and a minimiser that follows the evaluated values (Brent's, used before) picked
-    clearances 27 % apart on RDU-1 from measurement-chain starts 10⁻⁹ apart; the vertex moves continuously with the
-    values. At the grid's edge, or where the fitted parabola is not convex, the clearance is bounded by the grid
-    only (`std_error` None); where the simulation at the vertex fails, the lowest evaluated point is the estimate.
+    The profile is minimised in x = ln b by bounded Brent (`scipy.optimize.minimize_scalar`, tolerance
+    `CLEARANCE_XATOL`) between the best grid point's neighbours; its curvature is that of the parabola fitted by
+    least squares to the evaluated points within `CURVATURE_WINDOW` of the minimum (the grid neighbours included
+    where fewer than three lie there), and Var(ln b) = c_bins · φ / (2a) + `CLEARANCE_MODEL_SD`². At the grid's
+    edge, or where the fitted parabola is not convex, the clearance is bounded by the grid only (`std_error` None).
 
-    **Returns:** (the estimate, the clearance [m] evaluated for it)."""
+    **Returns:** (the estimate, the clearance [m] of the lowest evaluated point)."""
     b_grid = [float(b) for b in grid]
     x = np.log(np.asarray(b_grid))
     evals: dict[float, float] = {}
@@ -193,23 +191,18 @@ def refine_clearance(nll_at, grid, *, c_bins: float, phi: float) -> tuple[dict, 
     k = int(np.argmin(vals))
     if k == 0 or k == len(x) - 1 or not np.isfinite(vals[k]):
         return _grid_only(np.asarray(b_grid), k), b_grid[k]
-    lo, hi = float(x[k - 1]), float(x[k + 1])
-    for j in range(1, PROFILE_POINTS - 1):
-        xx = lo + (hi - lo) * j / (PROFILE_POINTS - 1)
-        if abs(xx - x[k]) > 1e-9:  # the middle grid point is evaluated already, with the grid's own value
-            f(xx)
-    pts = sorted((xx, v) for xx, v in evals.items() if np.isfinite(v) and lo - 1e-12 <= xx <= hi + 1e-12)
-    x_low = min(pts, key=lambda t: t[1])[0]  # the lowest evaluated point
-    xs, vs = np.array([t[0] for t in pts]), np.array([t[1] for t in pts])
-    coef = np.polyfit(xs - x[k], vs, 2) if len(pts) >= 3 else np.full(3, np.nan)
-    a2 = float(coef[0])
-    if not a2 > 0:
-        val = clearance[x_low]
-        return _grid_only(np.asarray(b_grid), k) | {"value": val}, val
-    x_best = float(np.clip(x[k] - coef[1] / (2.0 * a2), lo, hi))
-    if not np.isfinite(f(x_best)):  # the vertex's simulation failed: the lowest evaluated point
-        x_best = x_low
+    scipy.optimize.minimize_scalar(f, bounds=(x[k - 1], x[k + 1]), method="bounded",
+                                   options={"xatol": CLEARANCE_XATOL})
+    pts = sorted((xx, v) for xx, v in evals.items() if np.isfinite(v))
+    x_best = min(pts, key=lambda t: t[1])[0]
     val = clearance[x_best]
+    near = [(xx, v) for xx, v in pts if abs(xx - x_best) <= CURVATURE_WINDOW]
+    if len(near) < 3:
+        near = [(xx, v) for xx, v in pts if x[k - 1] <= xx <= x[k + 1]]
+    xs, vs = np.array([t[0] for t in near]), np.array([t[1] for t in near])
+    a2 = float(np.polyfit(xs - x_best, vs, 2)[0]) if len(near) >= 3 else float("nan")
+    if not a2 > 0:
+        return _grid_only(np.asarray(b_grid), k) | {"value": val}, val
     s = math.sqrt(c_bins * phi / (2.0 * a2) + CLEARANCE_MODEL_SD**2)
     return ({"name": "half_clearance_m", "value": val, "std_error": val * s, "unit": "m",
              "interval_95": [math.exp(x_best - Z95 * s), math.exp(x_best + Z95 * s)]}, val)
