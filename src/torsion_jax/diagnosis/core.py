@@ -43,9 +43,13 @@ def smooth_narrow_modes(model, infos) -> None:
     import dataclasses
 
     ops = [(float(i.motor_torque_Nm), float(i.rotor_speed_rpm)) for i in infos]
+    region: dict[float, tuple[float, int]] = {}  # per bin width: the campaign's modes are computed once for each
     for info in infos:
         r = info.run
-        f_fine, over = narrow_mode_region(model, ops, float(r.fs) / r.nperseg)
+        df = float(r.fs) / r.nperseg
+        if df not in region:
+            region[df] = narrow_mode_region(model, ops, df)
+        f_fine, over = region[df]
         n_fine = int(np.sum(np.asarray(r.freqs) < f_fine))
         info.run = dataclasses.replace(r, fine_bins=n_fine, oversample=over if n_fine else 1)
 

@@ -273,9 +273,9 @@ def jacobian(z_flat, index, prob: Problem, like: dp.Theta, weights: tuple | None
 
 def polish_fit(theta: dp.Theta, mask: dp.Theta, prob: Problem, weights: tuple, *, tol: float = POLISH_TOL,
                max_iter: int = POLISH_MAX_ITER):
-    """Levenberg (isotropic damping in the eigenbasis of H) on nll = ½ Σ r² (`standardised_residuals`) over the entries where `mask` is 1, from
-    `theta`, to the decrement ½ gᵀ H⁻¹ g < `tol` (g = Jᵀr, H = JᵀJ, the Gauss–Newton Hessian, `jacobian`). Each step
-    solves (H + μ λ_max) δ = −g in the eigenbasis of H (Levenberg; directions the data do not determine, eigenvalues
+    """Levenberg (isotropic damping in the eigenbasis of H) on nll = ½ Σ r² (`standardised_residuals`) over the
+    entries where `mask` is 1, from `theta`, to the decrement ½ gᵀ H⁻¹ g < `tol` (g = Jᵀr, H = JᵀJ, the Gauss–Newton
+    Hessian, `jacobian`). Each step solves (H + μ λ_max) δ = −g in the eigenbasis of H (Levenberg; directions the data do not determine, eigenvalues
     below `POLISH_RCOND` of the largest λ_max, are left alone), is kept only where the likelihood falls, and μ adapts
     (÷4 kept, ×8 rejected). A point that is not finite is returned unchanged.
 

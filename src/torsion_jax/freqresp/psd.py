@@ -88,22 +88,19 @@ def _line_structure(lin, op, segment_s, record_s, noise, m: int = LINE_LAGS, cos
 
 def _fine_nodes(f0, df, fine_bins: int, oversample: int, half_width_bins: int):
     """Nodes (n_n,) of the kernel quadrature of the lowest `fine_bins` bins of a uniform grid f_k = f₀ + k·df: spacing
-    df/`oversample` from f₀ − `half_width_bins`·df (nodes ≤ 0 are moved to a tiny positive frequency and weighted 0
-    by `_fine_smooth`)."""
+    df/`oversample` from f₀ − `half_width_bins`·df; some may be ≤ 0 (`_fine_smooth` weights them 0)."""
     j = jnp.arange((fine_bins - 1 + 2 * half_width_bins) * oversample + 1)
-    nu = f0 + (j / oversample - half_width_bins) * df
-    return jnp.where(nu > 0.0, nu, 1e-3 * df / oversample)
+    return f0 + (j / oversample - half_width_bins) * df
 
 
-def _fine_smooth(S_nodes, f0, df, fine_bins: int, oversample: int, half_width_bins: int):
+def _fine_smooth(S_nodes, nodes, fine_bins: int, oversample: int, half_width_bins: int):
     """(fine_bins, n_ch): bin b is Σ_u K(u) S(f_b − u·df) / Σ_u K(u) over u = −hw … hw in steps 1/`oversample`
     (the Hann kernel, nodes ≤ 0 dropped): what `make_plan` does for its fine bins, on `_fine_nodes`."""
     u = np.arange(-half_width_bins * oversample, half_width_bins * oversample + 1) / oversample
-    idx = np.arange(fine_bins)[:, None] * oversample + np.arange(u.size)[None, :]  # (fine_bins, J), static
-    nu = f0 + (jnp.asarray(idx) / oversample - half_width_bins) * df
-    w = jnp.asarray(hann_kernel_np(-u))[None, :] * (nu > 0.0)
+    idx = jnp.asarray(np.arange(fine_bins)[:, None] * oversample + np.arange(u.size)[None, :])  # (fine_bins, J)
+    w = jnp.asarray(hann_kernel_np(u))[None, :] * (nodes[idx] > 0.0)
     w = w / jnp.sum(w, axis=1, keepdims=True)
-    return jnp.einsum("bj,bjc->bc", w, S_nodes[jnp.asarray(idx)])
+    return jnp.einsum("bj,bjc->bc", w, S_nodes[idx])
 
 
 def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, quantities, segment_s, record_s,
@@ -126,13 +123,14 @@ def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, q
     fine_bins = min(int(fine_bins), n_b)
     nodes = freqs
     if fine_bins > 0:
-        df = 1.0 / segment_s
-        nodes = jnp.concatenate([freqs, _fine_nodes(freqs[0], df, fine_bins, oversample, half_width_bins)])
+        fine = _fine_nodes(freqs[0], 1.0 / segment_s, fine_bins, oversample, half_width_bins)
+        # nodes ≤ 0 evaluated at a tiny positive frequency, weighted 0
+        nodes = jnp.concatenate([freqs, jnp.where(fine > 0.0, fine, 1e-3 / (segment_s * oversample))])
     res = _response(model, T, w1, nodes, dofs, tuple(quantities), noise=noise, extension=extension,
                     include_tones=include_tones, matrices=matrices)
     S = res.broadband[:n_b]
     if fine_bins > 0:
-        sm = _fine_smooth(res.broadband[n_b:], freqs[0], df, fine_bins, oversample, half_width_bins)
+        sm = _fine_smooth(res.broadband[n_b:], fine, fine_bins, oversample, half_width_bins)
         S = jnp.concatenate([sm, S[fine_bins:]], axis=0)
     if include_tones:
         Dth = _line_structure(res.lin, res.op, segment_s, record_s, noise, cosines=wander_cos)
