@@ -300,3 +300,64 @@ def test_bad_design_is_refused_before_anything_is_written(tmp_path):
     rc, err = _run(["import", str(src), *MAP, "--torque", "4", "--rpm", "1680", "--design", str(bad),
                     "--out", str(tmp_path / "o" / "r.json")])
     assert rc == 2 and "stiffness.chain" in err and str(bad) in err and not (tmp_path / "o").exists()
+
+
+def test_cut_off_last_row_is_named(tmp_path):
+    src = _bench_csv(tmp_path / "bench.csv", delim=",", decimal=".", preamble=False)
+    text = src.read_text(encoding="cp1252").rstrip("\n")
+    src.write_text(text[: text.rfind(",")] + "\n", encoding="cp1252")  # the last row loses its last field
+    line = _refused(tmp_path, src, rf"line {N + 1} \(the last\) .* has 3 fields where the {N - 1} data rows above "
+                                   r"have 4: the file looks cut off")
+    assert "no block of data rows" not in line
+
+
+def test_malformed_row_near_the_end_is_named(tmp_path):
+    def short(rows):
+        rows[N - 10] = rows[N - 10][:2]
+
+    src = _bench_csv(tmp_path / "bench.csv", delim=",", decimal=".", preamble=False, tweak=short)
+    _refused(tmp_path, src, rf"line {N - 10 + 2} .* is not a row of 4 numbers like the data rows around it")
+
+
+def test_time_s_column_is_the_time_base(tmp_path):
+    """`time_s` (what `torsion-jax simulate` writes) is recognised as the time column, as 'Time [s]' is."""
+    t, w1, w6, _ = _signals()
+    src = tmp_path / "sim.csv"
+    src.write_text("time_s,rotor_speed,driveshaft_speed\n"
+                   + "\n".join(f"{a:.9f},{b:.6f},{c:.6f}" for a, b, c in zip(t, w1, w6, strict=True)) + "\n")
+    rc, err = _import(src, tmp_path / "o" / "r.json",
+                      mapping=["--channel", "rotor_speed=rotor:rpm", "--channel", "driveshaft_speed=driveshaft:rpm"])
+    assert rc == 0, err
+    assert read_measurement(tmp_path / "o" / "r.json").sample_rate_hz == FS
+
+
+@pytest.mark.parametrize("command", ["spectrum", "diagnose", "fit", "ladder"])
+def test_out_that_is_a_file_exits_2_before_any_work(tmp_path, command):
+    """`--out` that is an existing file, or lies under one, is refused before any work (no FileExistsError after it)."""
+    blocker = tmp_path / "taken"
+    blocker.write_text("not a folder")
+    meas = str(tj.bundled_path("rdu1/campaign/rated.json"))
+    head = [command, "rdu1", meas] if command == "ladder" else [command, meas]
+    for out, why in ((blocker, "is an existing file"), (blocker / "sub", "lies under")):
+        rc, err = _run([*head, "--out", str(out)])
+        assert rc == 2 and why in err and "Error" not in err, err
+        assert err.count("\n") == 1
+    assert blocker.read_text() == "not a folder"
+
+
+def test_sidecar_out_that_is_a_folder_exits_2(tmp_path):
+    rc, err = _run(["simulate", "rdu1", "--torque", "4", "--rpm", "1680", "--duration", "0.1", "--out", str(tmp_path)])
+    assert rc == 2 and "is an existing folder" in err
+
+
+def test_help_shows_every_default_and_loads_no_jax():
+    """`--help` states the defaults (0 included) and imports neither JAX nor the library (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from torsion_jax.cli import main\n"
+            "try:\n    main(['sweep', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('JAX' if 'jax' in sys.modules else 'NOJAX')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().endswith("NOJAX"), out
+    assert "seed of the sampling (default: 0)" in out and "(default: lhs)" in out

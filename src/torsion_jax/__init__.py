@@ -3,15 +3,19 @@
 float64 is switched on at import (`jax_enable_x64`): every array in the package is double precision.
 
 The public API below is re-exported explicitly, name by name, but each submodule is imported on first use (PEP 562
-`__getattr__`): `import torsion_jax` costs JAX and nothing else, so the CLI's `modes` never imports diffrax or the
-plotting stack. `from torsion_jax import simulate_like` works as before.
+`__getattr__`): `import torsion_jax` loads nothing (float64 is set through `JAX_ENABLE_X64` for JAX's first import,
+or on JAX's config when it is loaded already), so `--help` is instant and the CLI's `modes` never imports diffrax or
+the plotting stack. `from torsion_jax import simulate_like` works as before.
 """
 
 import importlib as _importlib
+import os as _os
+import sys as _sys
 
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
+if "jax" in _sys.modules:  # JAX already imported: switch float64 on now
+    _sys.modules["jax"].config.update("jax_enable_x64", True)
+else:  # JAX reads its flags from the environment when first imported: `import torsion_jax` itself does not load it
+    _os.environ["JAX_ENABLE_X64"] = "1"
 
 # public name -> (submodule, attribute)
 _EXPORTS = {

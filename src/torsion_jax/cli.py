@@ -22,9 +22,9 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         h = action.help or ""
-        if "%(default)" not in h and action.default not in (None, False, "", argparse.SUPPRESS) and (
-            action.option_strings or action.nargs in ("?", "*")
-        ):
+        d = action.default
+        shown = d is not None and d is not False and d != "" and d is not argparse.SUPPRESS  # 0 is a default too
+        if "(default" not in h and shown and (action.option_strings or action.nargs in ("?", "*")):
             h += " (default: %(default)s)"
         return h
 
@@ -37,6 +37,8 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's own convention, kept short)
         self.exit(2, f"{self.prog}: {message}\n")
 
+
+FILE_OUTPUTS = ("simulate", "import")  # commands whose --out is a sidecar path; the others write a folder
 
 # One example per command, shown at the end of its --help.
 EXAMPLES = {
@@ -109,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit parameters to measured spectra")
     _design_arg(p, optional=True)
     p.add_argument("measurements", nargs="+", help="measurement sidecars MEAS.json")
-    p.add_argument("--params", nargs="+", default=None, help="parameter names or patterns (stiffness.*)")
+    p.add_argument("--params", nargs="+", default=None,
+                   help="parameter names or patterns (default: stiffness.* damping.*)")
     p.add_argument("--out", required=True, help="output folder")
 
     p = sub.add_parser("diagnose", help="what the model gets wrong, the causes, the extended model, the gain")
@@ -126,9 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
     _design_arg(p)
     p.add_argument("--param", action="append", required=True, help="NAME=LO:HI, repeatable")
     p.add_argument("--samples", type=int, required=True, help="number of designs")
-    p.add_argument("--method", choices=("lhs", "random", "grid"), default="lhs")
+    p.add_argument("--method", choices=("lhs", "random", "grid"), default="lhs",
+                   help="sampling of the ranges: Latin hypercube, uniform random, or a full grid")
     p.add_argument("--rpm", default=None, help="speed range RPM_LO:RPM_HI for the resonance margins")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the sampling")
     p.add_argument("--chunk", type=int, default=2048, help="designs per batch (larger suits GPUs)")
     p.add_argument(
         "--op", action="append", default=None, dest="op",
@@ -233,6 +237,10 @@ def main(argv: list[str] | None = None) -> int:
                     f"{args.measurement}: names {len(found)} measurement sidecars; expected exactly one MEAS.json."
                 )
             (args.measurement,) = found
+        if getattr(args, "out", None) is not None:  # before any work: an output that cannot be written fails now
+            from .outputs import check_output_path
+
+            check_output_path(args.out, folder=args.command not in FILE_OUTPUTS)
         print(_command(args.command)(args))
         return 0
     except InputError as exc:

@@ -39,7 +39,7 @@ DELIMITERS = (";", "\t", ",", "|")
 TIME_TOLERANCE_PERIODS = 0.45
 # a --sample-rate and the time column must agree this closely
 SAMPLE_RATE_AGREEMENT = 1e-3
-_TIME_NAME = re.compile(r"^\s*(time|t|zeit|temps|tiempo)\b", re.IGNORECASE)
+_TIME_NAME = re.compile(r"^\s*(time|t|zeit|temps|tiempo)(\b|_)", re.IGNORECASE)  # 'Time [s]', 'time_s', 't'…
 _TIME_UNITS = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "min": 60.0}
 
 
@@ -97,6 +97,30 @@ def _sniff(lines: list[str]) -> tuple[str, str, int]:
     return "", "", -1
 
 
+def _broken_row(path: Path, lines: list[str]) -> str | None:
+    """Why a file whose data block was not found cannot be read, where one row is to blame: the data block found
+    without its last line (a record cut off while written) or with one malformed line in its last 50 (a row with
+    another number of fields, a cell that is not a number). **Returns:** the sentence, or None."""
+    if len(lines) > 5:
+        d, decimal, first = _sniff(lines[:-1])
+        if d:
+            n = len(next(csv.reader([lines[first]], delimiter=d)))
+            got = next(csv.reader([lines[-1]], delimiter=d), [])
+            what = (f"has {len(got)} fields where the {len(lines) - 1 - first} data rows above have {n}"
+                    if len(got) != n else "holds a cell that is not a number")
+            return (f"{path}: line {len(lines)} (the last) {lines[-1][:60]!r} {what}: the file looks cut off; "
+                    "expected complete rows (delete that line to import the rows above it).")
+    tail0 = max(0, len(lines) - 50)
+    for k in range(len(lines) - 1, tail0 - 1, -1):
+        rest = lines[:k] + lines[k + 1:]
+        d, decimal, first = _sniff(rest)
+        if d and first <= k:
+            n = len(next(csv.reader([rest[first]], delimiter=d)))
+            return (f"{path}: line {k + 1} {lines[k][:60]!r} is not a row of {n} numbers like the data rows around "
+                    f"it (delimiter {d!r}, decimal mark {decimal!r}); expected one row of numbers per line.")
+    return None
+
+
 def read_csv_export(path: str | Path) -> tuple[list[str], list[list[str]], str, int]:
     """The header names, the data rows (cells as text), the decimal mark and the file line of the first data row.
 
@@ -112,6 +136,9 @@ def read_csv_export(path: str | Path) -> tuple[list[str], list[list[str]], str, 
         raise InputError(f"{path}: is empty; expected a bench export with a header row and data rows.")
     d, decimal, first = _sniff(lines)
     if not d:
+        why = _broken_row(path, lines)
+        if why:
+            raise InputError(why)
         raise InputError(
             f"{path}: no block of data rows found (last row {lines[-1][:60]!r}); expected rows of numbers separated "
             "by ',', ';', tab or '|', the same number in every row."
@@ -160,7 +187,7 @@ def _numeric_column(path: Path, rows: list[list[str]], j: int, name: str, decima
             ) from None
     if not np.all(np.isfinite(out)):
         i = int(np.flatnonzero(~np.isfinite(out))[0])
-        raise InputError(f"{path}: line {line0 + i}, column {name!r} holds {out[i]!r}; expected a finite number.")
+        raise InputError(f"{path}: line {line0 + i}, column {name!r} holds {float(out[i])}; expected a finite number.")
     return out
 
 

@@ -47,6 +47,32 @@ def to_json(obj: Any) -> str:
     return json.dumps(clean(obj), indent=2, default=_default)
 
 
+def check_output_path(out: str | Path, *, folder: bool, option: str = "--out") -> None:
+    """Refuse, before any work, an output the command could not write: a folder output (`folder`) that is an existing
+    file or lies under one, a file output that is an existing folder or lies under a file, or a place without write
+    permission. Raises `InputError` (one sentence: the option, the path, what is wrong, what is expected)."""
+    from .errors import InputError
+
+    out = Path(out)
+    what = "an output folder" if folder else "a sidecar path RUN.json"
+    if str(out) == "":
+        raise InputError(f"{option}: value ''; expected {what}.")
+    if out.exists():
+        if folder and not out.is_dir():
+            raise InputError(f"{option}: {str(out)!r} is an existing file; expected {what} (new or existing).")
+        if not folder and out.is_dir():
+            raise InputError(f"{option}: {str(out)!r} is an existing folder; expected {what}.")
+    anc = out if (folder and out.exists()) else out.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if anc.exists() and not anc.is_dir():
+        raise InputError(f"{option}: {str(out)!r} lies under {str(anc)!r}, which is a file; expected {what} in a "
+                         "folder.")
+    if anc.exists() and not os.access(anc, os.W_OK | os.X_OK):
+        raise InputError(f"{option}: {str(out)!r} cannot be written ({str(anc)!r} is not writable); expected {what} "
+                         "in a writable folder.")
+
+
 def write_text_atomic(path: str | Path, text: str) -> None:
     """Write `text` to `path` via a temporary file in the same folder and an atomic rename."""
     path = Path(path)

@@ -56,7 +56,15 @@ def run_simulate(args) -> str:
         raise InputError(f"--format {fmt!r}; expected csv or uff58.")
     model = load_design(args.design)
     bw = float(model.excitation.noise_bandwidth_hz)
+    from ..progress import Progress
+
+    bar = Progress("simulate", total=None, unit="run")
+    what = f"ramp {rpm[0]:g} -> {rpm[1]:g} rpm" if isinstance(rpm, tuple) else f"{rpm:g} rpm"
+    bar.note(f"{model.name}: {torque:g} N m, {what}, {dur:g} s at {fs:g} Hz: solving the transient (diffrax; "
+             "a fresh compilation cache adds its compilation, tens of seconds)")
     meas = simulate(model, torque, rpm, dur, sample_rate_hz=fs, seed=seed, name=out.stem)
+    bar.note(f"solved in {bar.elapsed_s:.0f} s ({meas.provenance['num_steps']} solver steps); writing {out}")
+    bar.close()
     from ..design import resolve_design_path
 
     meas.design = resolve_design_path(args.design).resolve()

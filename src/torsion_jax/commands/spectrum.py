@@ -50,7 +50,9 @@ def run_spectrum(args) -> str:
         from ..modal import damped_modes, frequencies_hz
 
         modes_hz = np.asarray(frequencies_hz(model))
-    for m, nper in zip(meas_list, specs, strict=True):
+    for k, (m, nper) in enumerate(zip(meas_list, specs, strict=True)):
+        bar.note(f"run {k + 1}/{len(meas_list)} {m.name}: Welch PSD ({nper} samples per segment) and peaks"
+                 + ("; its simulated twin" if model is not None else ""))
         fs = float(m.sample_rate_hz)
         df = fs / nper
         rpm, spread, src = speed_stats(m, model, nper)
@@ -94,6 +96,7 @@ def run_spectrum(args) -> str:
         obj["design"] = model.name
         obj["comparison"] = t7["comparison"]
         obj["unmatched"] = t7["unmatched"]
+    bar.note(f"writing {args.out} (spectrum.json, psd.csv, PNGs)")
     with atomic_dir(args.out) as tmp:
         from ..outputs import write_text_atomic
 
