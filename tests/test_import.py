@@ -361,3 +361,33 @@ def test_help_shows_every_default_and_loads_no_jax():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().endswith("NOJAX"), out
     assert "seed of the sampling (default: 0)" in out and "(default: lhs)" in out
+
+
+def test_a_sample_rate_that_puts_the_orders_off_the_design_is_named(tmp_path):
+    """The RDU-1 rated run (independent bench, EMAG lines at orders 24 and 48) exported without a time column: at
+    the recorder's 20480 Hz it imports; at --sample-rate 12800 its lines sit at orders 15 and 30, none the design's,
+    and the message names the rate that puts them on orders 24 and 48."""
+    m = read_measurement(tj.bundled_path("rdu1/campaign/rated.json"))
+    rpm_per = 60 / (2 * math.pi)
+    src = tmp_path / "export.csv"
+    src.write_text("Motor [rpm];Shaft [rpm]\n" + "\n".join(
+        f"{a * rpm_per:.5f};{b * rpm_per:.6f}" for a, b in m.data[:, :2]) + "\n")
+    mapping = ["--channel", "Motor [rpm]=rotor:rpm", "--channel", "Shaft [rpm]=driveshaft:rpm"]
+    line = _refused(tmp_path, src, r"--sample-rate 12800 Hz puts the rotor channel's strongest lines at orders .*"
+                                   r"at 20480 Hz they are orders .*23\.9", "--sample-rate", "12800", mapping=mapping)
+    assert "is it 20480 Hz?" in line
+    rc, err = _import(src, tmp_path / "ok" / "rated.json", "--sample-rate", "20480", mapping=mapping)
+    assert rc == 0, err
+
+
+def test_the_order_check_passes_every_bundled_steady_run_at_its_rate():
+    """No false alarm: every steady run of the bundled campaign at its own rate (the check names a rate only where
+    another one puts every strong line on the design's orders)."""
+    from torsion_jax.measurement.validate import check_rate_against_orders
+    from torsion_jax.model.orders import excitation_orders
+
+    orders = [o.order for o in excitation_orders(tj.load_design("rdu1"))]
+    for p in sorted(tj.bundled_path("rdu1/campaign").glob("*.json")):
+        m = read_measurement(p)
+        if m.run == "steady":
+            check_rate_against_orders(m.data, m.channels, m.rotor_speed_rpm, m.sample_rate_hz, orders, where=p.name)

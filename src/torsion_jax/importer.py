@@ -361,6 +361,7 @@ def import_export(
         notes=notes or f"imported from {src.name}",
         source=str(src),
         provenance={"imported_from": src.name, "channels": list(channel_specs)},
+        rate_option="--sample-rate" if sample_rate_hz is not None else None,
     )
     data_out = out.with_suffix(".csv" if data_format == "csv" else ".uff")
     if src.resolve() in (out.resolve(), data_out.resolve()):

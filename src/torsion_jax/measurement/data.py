@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import InputError
 from .channels import DEFAULT_DOFS, MIN_SAMPLES, QUANTITY_UNITS, Channel, mean_rotor_speed_rpm
-from .validate import check_plausibility, check_samples, speed_factors
+from .validate import check_plausibility, check_rate_against_orders, check_samples, speed_factors
 
 
 @dataclass
@@ -202,6 +202,7 @@ def build_measurement(
     notes: str = "",
     source: str = "arrays",
     provenance: dict | None = None,
+    rate_option: str | None = None,
 ) -> Measurement:
     """Convert raw signals to a validated SI `Measurement` (the common end of `from_arrays` and the importer).
 
@@ -214,6 +215,8 @@ def build_measurement(
       check; written to the sidecar.
     - `name`, `unit_under_test`, `notes`, `provenance`: as in `Measurement`.
     - `source`: what the sentences name first (the export file, or `"signals"` for `from_arrays`).
+    - `rate_option`: the option that gave the sample rate (`"--sample-rate"`), when a person typed it: a steady run
+      with a design then has its rate checked against the design's excitation orders (`check_rate_against_orders`).
 
     **Returns:** the `Measurement`, after the checks of `check_samples` and `check_plausibility`.
     """
@@ -245,6 +248,11 @@ def build_measurement(
                 )
     op = "--rpm" if source != "signals" else "rotor_speed_rpm"
     check_plausibility(si, channels, run, rpm, speed_factors(design), where=source, sidecar=op)
+    if rate_option is not None and design is not None and run == "steady":
+        from ..model.orders import excitation_orders
+
+        check_rate_against_orders(si, channels, float(rpm), float(sample_rate_hz),
+                                  [o.order for o in excitation_orders(design_model)], where=source, option=rate_option)
     return Measurement(
         name=name,
         unit_under_test=unit_under_test,

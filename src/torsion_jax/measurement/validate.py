@@ -213,3 +213,73 @@ def check_plausibility(
             f"expected {expected:.6g} rad/s ({expected * _RPM_PER_RAD_S:.6g} rpm) from the operating point "
             f"{n_bar:g} rpm ({sidecar}){via} within {PLAUSIBILITY_RTOL:.0%}, found {dev:+.1%}: {hint}."
         )
+
+
+# --- the sample rate against the design's excitation orders (`torsion-jax import --sample-rate`) -----------------
+# Sample rates of acquisition systems (powers of two and the 2.56·2ⁿ / 10·2ⁿ families of DSP front ends, audio rates):
+# the rates a wrong --sample-rate is most often mistaken for.
+COMMON_RATES_HZ = (1024.0, 2048.0, 2560.0, 4096.0, 5120.0, 8192.0, 10240.0, 12800.0, 16384.0, 20480.0, 25600.0,
+                   32768.0, 40960.0, 44100.0, 48000.0, 51200.0, 65536.0, 96000.0, 102400.0, 128000.0, 192000.0,
+                   204800.0)
+# lines counted: at least this prominent in the rotor channel's PSD [dB over their surroundings] (a tonal excitation
+# stands 20–40 dB over the broadband response; a resonance of the noise-excited unit is broad and lower)
+ORDER_LINE_PROMINENCE_DB = 15.0
+ORDER_LINES = 3  # the most prominent lines checked
+ORDER_REL_TOL = 0.01  # a line sits on an order within 1 % (speed wander of a steady run, well under it) or one bin
+HIGH_ORDER = 8.0
+
+
+def order_lines(x: np.ndarray, fs: float, rotor_hz: float) -> tuple[list[float], float]:
+    """The frequencies [Hz] of the `ORDER_LINES` most prominent lines of the signal `x` (Welch PSD, bins of at most
+    an eighth of the rotor frequency), between half the rotor frequency and 0.45 fs, and the bin width [Hz]."""
+    import scipy.signal
+
+    n = x.size
+    nper = 1 << max(6, int(math.ceil(math.log2(8.0 * fs / max(rotor_hz, 1e-9)))))
+    nper = min(nper, 1 << int(math.floor(math.log2(max(n // 4, 64)))))
+    f, P = scipy.signal.welch(x - x.mean(), fs=fs, nperseg=nper)
+    L = 10.0 * np.log10(np.maximum(P, 1e-300))
+    band = (f > 0.5 * rotor_hz) & (f < 0.45 * fs)
+    idx, props = scipy.signal.find_peaks(np.where(band, L, L.min()), prominence=ORDER_LINE_PROMINENCE_DB)
+    order = np.argsort(-props["prominences"])[:ORDER_LINES]
+    return [float(f[idx[k]]) for k in order], float(f[1] - f[0])
+
+
+def check_rate_against_orders(si: np.ndarray, channels: Sequence[Channel], rpm: float, fs: float,
+                              orders: Sequence[float], *, where: str, option: str = "--sample-rate") -> None:
+    """A given sample rate must put the rotor channel's strongest lines on the design's excitation orders where
+    another common rate would: when none of its `ORDER_LINES` most prominent lines sits on an order of `rpm` at `fs`,
+    but every one does at one of `COMMON_RATES_HZ` (at least two lines, one of them at an order ≥ `HIGH_ORDER`), the
+    rate given is wrong (the lines' frequencies scale with it).
+    A run whose lines are not orders at any rate (resonances only) passes: the check names a rate only on evidence."""
+    j = next((k for k, c in enumerate(channels) if c.dof == "rotor" and c.quantity == "angular_velocity"), None)
+    if j is None or not orders or not (rpm > 0):
+        return
+    f_rot = rpm / 60.0
+    lines, df = order_lines(np.asarray(si[:, j], dtype=np.float64), fs, f_rot)
+    if len(lines) < 2:
+        return
+    ords = np.asarray(sorted(orders), dtype=np.float64)
+
+    def on_orders(scale: float) -> list[bool]:
+        out = []
+        for f in lines:
+            o = f * scale / f_rot
+            tol = ORDER_REL_TOL * ords + df * scale / f_rot
+            out.append(bool(np.any(np.abs(ords - o) <= tol)))
+        return out
+
+    if any(on_orders(1.0)):
+        return
+    for rate in COMMON_RATES_HZ:
+        r = rate / fs
+        # evidence: every line on an order at that rate, one of them a high order (≥ 8: EMAG and mesh orders, sparse
+        # there, so that a chance match of low orders, dense below 5, names no rate)
+        if abs(r - 1.0) > 1e-3 and all(on_orders(r)) and max(lines) * r / f_rot >= HIGH_ORDER:
+            at = ", ".join(f"{f / f_rot:.2f}" for f in lines)
+            then = ", ".join(f"{f * rate / fs / f_rot:.2f}" for f in lines)
+            raise InputError(
+                f"{where}: {option} {fs:g} Hz puts the rotor channel's strongest lines at orders {at} of {rpm:g} rpm, "
+                f"none an excitation order of the design; at {rate:g} Hz they are orders {then}, the design's: "
+                f"expected the recorder's sample rate (is it {rate:g} Hz?)."
+            )
