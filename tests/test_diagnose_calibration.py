@@ -105,6 +105,11 @@ class TestGoldenSample(_Unit):
             f, P = scipy.signal.welch(m.channel("rotor_speed"), fs=m.sample_rate_hz, window="hann", nperseg=8192)
             top = 10 * np.log10(np.mean(P[(f > 8500) & (f < 9200)]))
             assert chain[m.name]["rotor_speed"]["noise_floor_db"] < top - 3.0
+            assert chain[m.name]["driveshaft_speed"]["resolved"] is True  # it dominates 6–9 kHz
+            rot = chain[m.name]["rotor_speed"]
+            if not rot["resolved"]:  # under the response: an upper bound, never a number like 1e-67
+                assert rot["upper_bound"] is True and rot["noise_floor"] >= rot["fitted_floor"] * (1 - 1e-12)
+            assert rot["noise_floor_db"] > -200.0
         ex = obj["excitation_nuisance"]
         assert 0.9 < ex["noise_level_factor"] < 1.1 and 4500 < ex["noise_corner_hz"] < 5500
 

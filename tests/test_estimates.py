@@ -99,3 +99,35 @@ def test_a_refinement_whose_simulations_fail_keeps_the_grid_point():
     est, b = E.refine_clearance(nll, grid, c_bins=1.9, phi=1.0)
     assert b == grid[2] and est["value"] == grid[2]
     assert seen[:5] == grid  # the grid's own floats, not exp(log(b))
+
+
+def test_the_clearance_does_not_move_with_a_chaotic_simulation():
+    """The rattle of a clearance is a chaotic transient: a clearance 1e-12 away simulates other impacts. Modelled by
+    a profile whose fine structure depends on the exact clearance; two profiles 1e-9 apart in their smooth part (a
+    perturbed start) give the same clearance and estimate, because the refinement evaluates on its lattice."""
+    grid = [2e-6 * 10 ** (k / 2) for k in range(5)]
+
+    def profile(eps):
+        return lambda b: (800.0 * (math.log(b) - math.log(27e-6)) ** 2 * (1.0 + eps)
+                          + 3.0 * math.sin(1e12 * b))  # the chaotic part: changes at 1e-12 m
+
+    (e0, b0), (e1, b1) = (E.refine_clearance(profile(eps), grid, c_bins=1.9, phi=2.0) for eps in (0.0, 1e-9))
+    assert b0 == b1 and e0["value"] == e1["value"]
+    assert e1["std_error"] == pytest.approx(e0["std_error"], rel=1e-6)  # the curvature scales with 1 + 1e-9
+    x = math.log(b0) / E.CLEARANCE_LATTICE
+    assert b0 in grid or abs(x - round(x)) < 1e-9  # on the lattice (or a grid point)
+
+
+def test_other_optima_the_data_do_not_reject_widen_the_interval():
+    est = [{"name": "torque_ref_Nm", "value": 80.0, "std_error": 4.0, "unit": "N m", "interval_95": [72.0, 88.0]},
+           {"name": "k0_Nm_per_rad", "value": 1000.0, "std_error": 20.0, "unit": "N m/rad",
+            "interval_95": [960.0, 1040.0]}]
+    again = [{"name": "torque_ref_Nm", "value": 81.0}, {"name": "k0_Nm_per_rad", "value": 1004.0}]  # within ½ SE
+    other = [{"name": "torque_ref_Nm", "value": 61.0}, {"name": "k0_Nm_per_rad", "value": 1000.0000001}]
+    E.cover_other_optima(est, [again, other])
+    t, k = est
+    assert t["other_optima"] == [61.0] and t["interval_95"] == [61.0, 88.0]
+    assert t["std_error"] == pytest.approx(19.0 / 1.959964, rel=1e-5)
+    # the other optimum's k0 is the estimate's own value: listed (it belongs to another optimum) but within the interval
+    assert k["other_optima"] == [1000.0000001] and k["std_error"] == 20.0 and k["interval_95"] == [960.0, 1040.0]
+    assert E.other_optimum_threshold(2) == pytest.approx(5.991, abs=1e-3)

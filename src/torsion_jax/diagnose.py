@@ -12,6 +12,8 @@ frequency-domain model, `freqresp`), `campaign` (Welch spectra and their statist
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .diagnosis.core import Diagnosis, diagnose_campaign
@@ -138,17 +140,44 @@ def diagnosis_json(d: Diagnosis) -> dict:
     }
 
 
+# a floor is seen when it raises the model PSD by more than half a bin's Welch scatter (`search.LOCAL_CHANGE` ·
+# √ψ₁(K), the rule by which a candidate "acts" on a bin) in at least this many bins of its channel
+FLOOR_SEEN_BINS = 3
+
+
 def measurement_chain_json(d: Diagnosis) -> dict:
-    """The fitted sensor floors of the final model: `{run: {channel: {noise_floor, noise_floor_db}}}` (nuisance
-    parameters of the measurement, fitted in every step; never causes)."""
+    """The fitted sensor floors of the final model: `{run: {channel: {noise_floor, noise_floor_db, resolved}}}`
+    [unit²/Hz, dB re 1 unit²/Hz] (nuisance parameters of the measurement, fitted in every step; never causes).
+
+    A floor is `resolved` when it raises the final model's PSD by more than half a bin's Welch scatter,
+    ln(1 + floor/S) > ½√ψ₁(K), in at least `FLOOR_SEEN_BINS` bins of the band. Otherwise it lies under the unit's
+    response everywhere and its fitted value means nothing (it drifts to any small number): `noise_floor` is then
+    the upper bound, the largest floor that would still stay under that change in all but `FLOOR_SEEN_BINS − 1`
+    bins, with `upper_bound: true` and the value the fit left as `fitted_floor`."""
+    from . import stats
+    from .diagnosis import likelihood as lk
+    from .diagnosis.search import LOCAL_CHANGE
+
     th = d.search.z_final
     lf = np.asarray(th.log_floor)
+    S_all = lk.psd_all(th, d.search.problem)
     out = {}
     for r, info in enumerate(d.infos):
-        out[info.name] = {
-            ch: {"noise_floor": float(np.exp(lf[r, c])), "noise_floor_db": float(10.0 * lf[r, c] / np.log(10.0))}
-            for c, ch in enumerate(info.channels)
-        }
+        run = d.search.problem.runs[r]
+        lim = math.expm1(LOCAL_CHANGE * math.sqrt(stats.log_variance(float(run.k_eff))))  # floor/S_response
+        S = np.asarray(S_all[r])
+        out[info.name] = {}
+        for c, ch in enumerate(info.channels):
+            floor = float(np.exp(lf[r, c]))
+            resp = np.maximum(S[:, c] - floor, 1e-300)  # the unit's response (and the fixed floor) without it
+            seen = int(np.sum(floor / resp > lim))
+            if seen >= FLOOR_SEEN_BINS:
+                entry = {"noise_floor": floor, "resolved": True}
+            else:
+                ub = float(np.sort(resp)[min(FLOOR_SEEN_BINS - 1, resp.size - 1)] * lim)
+                entry = {"noise_floor": ub, "resolved": False, "upper_bound": True, "fitted_floor": floor}
+            entry["noise_floor_db"] = float(10.0 * math.log10(entry["noise_floor"]))
+            out[info.name][ch] = entry
     return out
 
 

@@ -61,5 +61,8 @@ def run_diagnose(args) -> str:
 
         write_report(d, obj, tmp)
         _write_psd_table(d, tmp)
-    return summary_text(d) + f"\nwrote {out / 'diagnosis.json'} and {out / 'report.md'}"
+        # the search's own account, step by step: the current model's likelihood, every candidate's statistics,
+        # the optimum of each start of an accepted cause's fit
+        (tmp / "search.log").write_text("\n".join(d.search.log) + "\n")
+    return summary_text(d) + f"\nwrote {out / 'diagnosis.json'}, {out / 'report.md'} and {out / 'search.log'}"
 

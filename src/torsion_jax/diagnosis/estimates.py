@@ -52,6 +52,11 @@ Z95 = float(scipy.stats.norm.ppf(0.975))
 # inside the grid's spacing of a factor √10)
 CLEARANCE_XATOL = 0.03
 CURVATURE_WINDOW = 0.5
+# the lattice in ln b on which the refinement evaluates (1 %, a third of Brent's tolerance and a fortieth of the
+# clearance's standard error): the rattle of a clearance is a chaotic transient, so a clearance 1e-12 away simulates
+# other impacts and another excess spectrum (RDU-1: 70 nats apart at step 2, and the freewheel law fitted after it
+# moved 27 %); evaluated on the lattice, a start perturbed by 1e-9 reaches the same clearances and the same spectra
+CLEARANCE_LATTICE = 0.01
 # the simulator's own uncertainty in ln b, added in quadrature to the profile's statistical one: the rattle power a
 # clearance makes depends on the impact model (contact stiffness and damping, the dead zone's smoothing), which the
 # record does not determine, so the profile's curvature (a few per cent) says how well the data fix b *under this
@@ -169,7 +174,8 @@ def refine_clearance(nll_at, grid, *, c_bins: float, phi: float) -> tuple[dict, 
     start grid [m] (ascending).
 
     The profile is minimised in x = ln b by bounded Brent (`scipy.optimize.minimize_scalar`, tolerance
-    `CLEARANCE_XATOL`) between the best grid point's neighbours; its curvature is that of the parabola fitted by
+    `CLEARANCE_XATOL`) between the best grid point's neighbours, each trial point rounded to the lattice
+    `CLEARANCE_LATTICE` in x (the simulated rattle is chaotic in b); its curvature is that of the parabola fitted by
     least squares to the evaluated points within `CURVATURE_WINDOW` of the minimum (the grid neighbours included
     where fewer than three lie there), and Var(ln b) = c_bins · φ / (2a) + `CLEARANCE_MODEL_SD`². At the grid's
     edge, or where the fitted parabola is not convex, the clearance is bounded by the grid only (`std_error` None).
@@ -181,7 +187,7 @@ def refine_clearance(nll_at, grid, *, c_bins: float, phi: float) -> tuple[dict, 
     clearance: dict[float, float] = {}  # x ↦ the clearance evaluated there (the grid's own values at its points)
 
     def f(xx, b=None):
-        xx = float(xx)
+        xx = float(xx) if b is not None else round(float(xx) / CLEARANCE_LATTICE) * CLEARANCE_LATTICE
         if xx not in evals:
             clearance[xx] = math.exp(xx) if b is None else b
             evals[xx] = float(nll_at(clearance[xx]))
@@ -206,6 +212,48 @@ def refine_clearance(nll_at, grid, *, c_bins: float, phi: float) -> tuple[dict, 
     s = math.sqrt(c_bins * phi / (2.0 * a2) + CLEARANCE_MODEL_SD**2)
     return ({"name": "half_clearance_m", "value": val, "std_error": val * s, "unit": "m",
              "interval_95": [math.exp(x_best - Z95 * s), math.exp(x_best + Z95 * s)]}, val)
+
+
+def other_optimum_threshold(n_params: int) -> float:
+    """The χ²_p quantile at 0.95: another optimum of an accepted cause's likelihood whose quasi-likelihood ratio
+    against the best, 2 Δnll / (c_bins φ), lies below it is not rejected by the data at 95 % (first principles: the
+    region a 95 % profile-likelihood interval covers)."""
+    return float(scipy.stats.chi2.ppf(0.95, max(int(n_params), 1)))
+
+
+# another optimum's value within this many of the estimate's (curvature) standard errors is the same optimum reached
+# again: the polish converges to 10⁻³ nats, so two runs into one optimum differ by a few per cent of an SE in a stiff
+# direction and more along a flat one (RDU-1's freewheel law: k0 1005.1 and 1002.3 N m/rad, SE 39, the same nll)
+SAME_OPTIMUM_SE = 0.5
+
+
+def cover_other_optima(estimates: list[dict], others: list[list[dict]], rel_tol: float = 1e-3) -> None:
+    """Widen `estimates` (in place) to cover the values at other optima the data do not reject (`others`: the
+    estimates at each such optimum): the curvature at the best optimum says nothing about a second one, so the
+    95 % interval is extended to hold every such value, the standard error raised to (largest distance)/1.96 where
+    that is larger, and the values listed as `other_optima`. An optimum whose every value lies within
+    `SAME_OPTIMUM_SE` standard errors of the estimate (within `rel_tol` where there is none) is the same optimum
+    reached twice."""
+
+    def same(a: dict) -> bool:
+        e = next((x for x in estimates if x["name"] == a["name"]), None)
+        if e is None:
+            return True
+        tol = SAME_OPTIMUM_SE * e["std_error"] if e.get("std_error") else rel_tol * max(abs(e["value"]), 1e-300)
+        return abs(a["value"] - e["value"]) <= tol
+
+    others = [o for o in others if not all(same(a) for a in o)]
+    for e in estimates:
+        alts = [a["value"] for o in others for a in o if a["name"] == e["name"]]
+        if not alts:
+            continue
+        e["other_optima"] = alts
+        far = max(abs(a - e["value"]) for a in alts)
+        if e.get("std_error") is not None:
+            e["std_error"] = max(float(e["std_error"]), far / Z95)
+        if e.get("interval_95"):
+            lo, hi = e["interval_95"]
+            e["interval_95"] = [min([lo, *alts]), max([hi, *alts])]
 
 
 # --- in words -------------------------------------------------------------------------------------------------

@@ -61,6 +61,7 @@ MIN_GAIN_DB = 0.05
 LOCAL_CHANGE = 0.5
 N_SHORTLIST = 5  # candidates measured by cross-validation per step (ranked by their in-sample grid profile)
 MAX_STEPS = 4
+N_FULL_STARTS = 3  # grid starts of the accepted candidate's fit to the whole campaign (the lowest optimum is kept)
 
 
 @dataclass
@@ -85,6 +86,8 @@ class Finding:
     estimates: list | None = None  # an accepted cause's sizes with standard errors (`diagnosis.estimates`)
     candidate: Any = None  # the candidate it measured (a Theta candidate; None for a simulated one)
     refine: Any = None  # a significant simulated candidate: () ↦ (estimate, size, excess), run on acceptance
+    optima: list | None = None  # an accepted Theta cause: its fit from each of its best grid starts (`_full_fit`)
+    optima_phi: float = 1.0  # the dispersion of its best optimum (the scale of the optima's likelihood ratios)
 
     def as_json(self) -> dict:
         out = {
@@ -480,6 +483,18 @@ def _chain_start(th: dp.Theta, prob) -> dp.Theta:
     return dp.replace(th, log_floor=np.asarray(prob.log_floor0))
 
 
+def _full_fit(prob, cand: Candidate, starts: list, z_cur: dp.Theta, W_all) -> tuple[dp.Theta, list]:
+    """The accepted candidate fitted to the whole campaign from each of its best `N_FULL_STARTS` grid starts (the
+    screening's order), the lowest optimum kept. A likelihood with more than one optimum (a freewheel law's k0 and
+    T_ref on RDU-1) is otherwise settled by which start wins the screening, which a 1e-9 perturbation carried through
+    the earlier steps can change. **Returns:** (the lowest optimum, [{"nll", "theta"} of every start, lowest first])."""
+    m = cand.mask(z_cur)
+    fits = [lk.fit(z0, m, prob, W_all, lk.FIT_STEPS) for z0 in starts[:N_FULL_STARTS]]
+    order = sorted(range(len(fits)), key=lambda k: fits[k][1] if np.isfinite(fits[k][1]) else np.inf)
+    optima = [{"nll": float(fits[k][1]), "theta": fits[k][0]} for k in order]
+    return optima[0]["theta"], optima
+
+
 def _fit_nuisances(prob_c, th0: dp.Theta, noise_mask: dp.Theta, W) -> dp.Theta:
     """The measurement chain of `th0` fitted under the problem `prob_c` on the bin weights `W` (the unit fixed)."""
     return _fit(prob_c, [th0], [noise_mask], [W])[0]
@@ -487,7 +502,8 @@ def _fit_nuisances(prob_c, th0: dp.Theta, noise_mask: dp.Theta, W) -> dp.Theta:
 
 def _screen(prob, cands, z_cur, W_all):
     """The in-sample profile of every candidate on its start grid (forward evaluations only). **Returns:**
-    ({candidate: best start}, {candidate: its negative log-likelihood}, the current model's, number of starts)."""
+    ({candidate: its starts, best first}, {candidate: its best negative log-likelihood}, the current model's, number
+    of starts)."""
     starts, owner = [], []
     for ci, c in enumerate(cands):
         for st in c.starts:
@@ -502,9 +518,9 @@ def _screen(prob, cands, z_cur, W_all):
         sel = np.where(owner == ci)[0]
         v = vals[sel]
         v = np.where(np.isfinite(v), v, np.inf)
-        j = sel[int(np.argmin(v))]
-        best_start[ci] = starts[j]
-        best_val[ci] = float(vals[j])
+        order = sel[np.argsort(v, kind="stable")]
+        best_start[ci] = [starts[j] for j in order if np.isfinite(vals[j])] or [starts[order[0]]]
+        best_val[ci] = float(vals[order[0]])
     return best_start, best_val, nll_cur, len(starts)
 
 
@@ -569,7 +585,7 @@ def _cross_validate(prob, cands, short, best_start, z_cur, *, step, noise_mask, 
     for ci in short:
         m = cands[ci].mask(z_cur)
         for w in (WA, WB):  # the full-campaign fit is made for the accepted candidate only
-            Z0.append(best_start[ci])
+            Z0.append(best_start[ci][0])
             M.append(m)
             Wfit.append(w)
     # the current model refitted (noise only) on each fold
@@ -662,7 +678,8 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         t0 = time.time()
         best_start, best_val, nll_cur, n_starts = _screen(prob, cands, z_cur, W_all)
         timing[f"step{step}_screen"] = time.time() - t0
-        say(f"step {step}: screened {n_starts} starts of {len(cands)} candidates in {timing[f'step{step}_screen']:.1f} s")
+        say(f"step {step}: screened {n_starts} starts of {len(cands)} candidates in {timing[f'step{step}_screen']:.1f} s "
+            f"(the current model's negative log-likelihood {nll_cur:.3f})")
         short = _shortlist(cands, best_val, nll_cur)
         rec.last_step = step
         rec.screened[step] = {c.key: bool(best_val[ci] < nll_cur) for ci, c in enumerate(cands)}
@@ -692,7 +709,11 @@ def run_search(prob: lk.Problem, design_model, *, c_bins: float, progress=None, 
         if best.excess is None:  # the accepted extension fitted to the whole campaign
             ci = next(ci for ci in short if cands[ci].key == (best.cause, best.location))
             t0 = time.time()
-            best.z = _fit(prob, [best_start[ci]], [cands[ci].mask(z_cur)], [W_all], lk.FIT_STEPS)[0]
+            best.z, best.optima = _full_fit(prob, cands[ci], best_start[ci], z_cur, W_all)
+            best.optima_phi = dispersion(best.z, prob, W_all)
+            say(f"step {step}: {best.cause} {best.location} fitted to the campaign from its best "
+                f"{len(best.optima)} grid starts: negative log-likelihoods "
+                + ", ".join(f"{o['nll']:.3f}" for o in best.optima))
             best.parameters = parameters_of(cands[ci], best.z, design_model, ctx.emag)
             best.candidate = cands[ci]
             timing[f"step{step}_full_fit"] = time.time() - t0
@@ -733,3 +754,11 @@ def add_estimates(accepted: list, z, prob: lk.Problem, weights: tuple, *, c_bins
     index, cov = _est.covariance(z, mask, prob, weights, c_bins=c_bins, phi=phi)
     for f in fitted:
         f.estimates = _est.cause_estimates(f.candidate, z, index, cov, design_model, prob.ctx.emag)
+        if f.optima and len(f.optima) > 1:  # other optima the data do not reject widen the intervals
+            others = []
+            for o in f.optima[1:]:
+                lr = 2.0 * (o["nll"] - f.optima[0]["nll"]) / (c_bins * f.optima_phi)
+                if np.isfinite(lr) and lr < _est.other_optimum_threshold(f.candidate.n_params):
+                    others.append(_est.cause_estimates(f.candidate, o["theta"], index, cov, design_model,
+                                                       prob.ctx.emag))
+            _est.cover_other_optima(f.estimates, others)

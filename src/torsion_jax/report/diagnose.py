@@ -143,7 +143,11 @@ def write_report(d, obj: dict, out: Path) -> None:
         L += ["| measurement | channel | sensor floor [unit²/Hz] | dB |", "| --- | --- | --- | --- |"]
         for run, chans in chain.items():
             for ch, v in chans.items():
-                L.append(f"| {run} | {ch} | {v['noise_floor']:.3g} | {v['noise_floor_db']:.1f} |")
+                if v.get("upper_bound"):
+                    L.append(f"| {run} | {ch} | under the response: ≤ {v['noise_floor']:.2g} (not resolved) | "
+                             f"≤ {v['noise_floor_db']:.1f} |")
+                else:
+                    L.append(f"| {run} | {ch} | {v['noise_floor']:.3g} | {v['noise_floor_db']:.1f} |")
     for title, z, prob in (("design model", d.search.z_design, d.problem),
                            ("final model", d.search.z_final, _final_problem(d))):
         rows = _table7_rows(d, z, prob)
