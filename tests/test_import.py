@@ -391,3 +391,11 @@ def test_the_order_check_passes_every_bundled_steady_run_at_its_rate():
         m = read_measurement(p)
         if m.run == "steady":
             check_rate_against_orders(m.data, m.channels, m.rotor_speed_rpm, m.sample_rate_hz, orders, where=p.name)
+
+
+def test_messages_print_plain_numbers():
+    from torsion_jax.cli import plain_numbers
+
+    assert plain_numbers("holds np.float64(nan); expected np.int64(3) or np.float32(1.5)") == (
+        "holds nan; expected 3 or 1.5")
+    assert plain_numbers("no numpy here (1.5)") == "no numpy here (1.5)"

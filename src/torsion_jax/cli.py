@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import traceback
 from pathlib import Path
@@ -217,6 +218,15 @@ def expand_measurement_args(items: list[str]) -> list[str]:
     return out
 
 
+_NUMPY_SCALAR = re.compile(r"\bnp\.(?:float|int|uint|complex|bool_?)\w*\(([^()]*)\)")
+
+
+def plain_numbers(text: str) -> str:
+    """`text` with NumPy scalar reprs written as plain numbers (`np.float64(nan)` → `nan`): a message is read by a
+    person, whatever type the value had where it was formatted."""
+    return _NUMPY_SCALAR.sub(r"\1", text)
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # the program itself; calls with explicit arguments (tests, scripts) leave JAX's config alone
         from .jaxcache import enable_persistent_cache
@@ -244,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_command(args.command)(args))
         return 0
     except InputError as exc:
-        print(f"torsion-jax {args.command}: {exc}", file=sys.stderr)
+        print(f"torsion-jax {args.command}: {plain_numbers(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"torsion-jax {args.command}: interrupted", file=sys.stderr)
@@ -253,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("TORSION_JAX_DEBUG"):
             traceback.print_exc()
         print(
-            f"torsion-jax {args.command}: internal error: {type(exc).__name__}: {exc} "
+            f"torsion-jax {args.command}: internal error: {type(exc).__name__}: {plain_numbers(str(exc))} "
             "(set TORSION_JAX_DEBUG=1 for the traceback)",
             file=sys.stderr,
         )
