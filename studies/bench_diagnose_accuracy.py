@@ -1,13 +1,16 @@
 """Accuracy of the diagnosis on labelled campaigns: a confusion table, exact / missed / false causes, time per campaign.
 
     python studies/bench_diagnose_accuracy.py CALIBRATION_DIR [--design rdu1] [--units none motor_torque_ripple …]
-                                              [--seconds S] [--synthetic-seeds 1 2 3] [--json OUT.json]
+                                              [--seconds S] [--synthetic-seeds 1 2 3] [--rerecord HZ]
+                                              [--json OUT.json]
 
 CALIBRATION_DIR holds one folder per labelled unit: its steady-run sidecars and a `LABEL.json` whose `expected` lists
 the causes a correct diagnosis names, as `[cause, location]` pairs (empty for a golden sample). The repository ships
 two units, shortened, in `tests/data/calibration/`. Every unit is diagnosed with the default settings (`--seconds`
 keeps only the first S seconds of each record, for a quick look); a campaign is *exact* when the accepted causes
 equal the expected ones (cause and location), nothing more. The last line is `ratio: N`, N = exact campaigns / all.
+`--rerecord HZ` diagnoses the calibration units as another lab would record them: each steady run resampled to HZ
+through a polyphase anti-alias filter, written as CSV and read back (`rerecord`), then cut to `--seconds`.
 
 **Estimates against the truth.** For every accepted cause whose size is known — the calibration units' labels
 (`SIZES.json` of CALIBRATION_DIR, else the repository's `tests/data/calibration/SIZES.json`: the sizes the labels
@@ -42,12 +45,22 @@ import torsion_jax as tj
 from torsion_jax.diagnose import diagnose
 
 
-def _campaign(folder: Path, seconds: float | None):
+def rerecord(m, rate_hz: float, folder: Path, data_format: str = "csv"):
+    """The measurement `m` as another lab's recorder would give it (`Measurement.resampled`: a polyphase anti-alias
+    filter), written as a sidecar with a `data_format` data file into `folder` and read back (the reader's path)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    return tj.read_measurement(tj.write_measurement(m.resampled(rate_hz), folder / f"{m.name}.json",
+                                                    data_format=data_format))
+
+
+def _campaign(folder: Path, seconds: float | None, rerecord_hz: float | None = None, tmp: Path | None = None):
     out = []
     for p in sorted(folder.glob("*.json")):
         if p.name == "LABEL.json":
             continue
         m = tj.read_measurement(p)
+        if rerecord_hz and m.run == "steady":
+            m = rerecord(m, rerecord_hz, tmp / folder.name)
         if seconds:
             n = int(round(seconds * m.sample_rate_hz))
             m = dataclasses.replace(m, data=m.data[:n].copy())
@@ -186,9 +199,14 @@ def main() -> None:
     ap.add_argument("--units", nargs="*", default=None)
     ap.add_argument("--seconds", type=float, default=None)
     ap.add_argument("--synthetic-seeds", type=int, nargs="*", default=())
+    ap.add_argument("--rerecord", type=float, default=None, metavar="HZ",
+                    help="re-record each calibration unit's steady runs at HZ as CSV (another lab's bench)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     root = Path(args.calibration)
+    import tempfile
+
+    rec_tmp = Path(tempfile.mkdtemp(prefix="rerecord-"))
     units = args.units if args.units is not None else sorted(
         p.name for p in root.iterdir() if (p / "LABEL.json").exists())
     model = tj.load_design(args.design)
@@ -203,7 +221,7 @@ def main() -> None:
             label = json.loads((root / unit / "LABEL.json").read_text())
             expected = {tuple(e) for e in label["expected"]}
             sizes = {k: {n: tuple(v) for n, v in label_sizes.get(unit, {}).items()} for k in expected}
-            yield unit, _campaign(root / unit, args.seconds), model, expected, sizes
+            yield unit, _campaign(root / unit, args.seconds, args.rerecord, rec_tmp), model, expected, sizes
         if args.synthetic_seeds:
             import tempfile
 

@@ -399,3 +399,21 @@ def test_messages_print_plain_numbers():
     assert plain_numbers("holds np.float64(nan); expected np.int64(3) or np.float32(1.5)") == (
         "holds nan; expected 3 or 1.5")
     assert plain_numbers("no numpy here (1.5)") == "no numpy here (1.5)"
+
+
+def test_resampled_keeps_the_band_and_the_mean():
+    """`Measurement.resampled`: a recorder at half the rate keeps the mean speed and a 672 Hz line (EMAG order 24 at
+    1680 rpm) to 0.05 dB, halves the sample count, and is refused for a rate that is not positive."""
+    n, fs = 20480, 20480.0
+    t = np.arange(n) / fs
+    w = 175.9 + 0.3 * np.sin(2 * np.pi * 672.0 * t + 0.1) + 1e-4 * np.random.default_rng(0).standard_normal(n)
+    m = Measurement.from_arrays({"w": w * 60 / (2 * np.pi)}, {"w": "rotor:rpm"}, sample_rate_hz=fs,
+                                motor_torque_Nm=4.0, rotor_speed_rpm=1680.0)
+    r = m.resampled(10240.0, seconds=0.5)
+    assert r.sample_rate_hz == 10240.0 and r.n_samples == 5120
+    x = r.data[:, 0]
+    assert abs(x.mean() - 175.9) < 1e-3
+    amp = 2 * abs(np.fft.rfft(x - x.mean())[int(672 * 0.5)]) / x.size
+    assert abs(20 * np.log10(amp / 0.3)) < 0.05
+    with pytest.raises(InputError):
+        m.resampled(0.0)

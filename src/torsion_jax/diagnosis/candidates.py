@@ -18,7 +18,13 @@ STIFFNESS_LOG_GRID = np.linspace(math.log(0.4), math.log(2.5), 13)
 DAMPING_LOG_GRID = np.linspace(math.log(0.2), math.log(5.0), 9)
 FREEWHEEL_TS_GRID = np.geomspace(1.0, 1000.0, 7)  # stiffening torque of the freewheel law [N m]
 FREEWHEEL_K0_LOG = np.log([0.5, 0.7, 1.0, 1.4])
-BEARING_GRID = np.geomspace(3e6, 3e9, 10)  # lateral bearing stiffness [N/m] (ball bearings 1e7–1e8, PHYSICS §3)
+# lateral bearing stiffness [N/m]: the range of rolling-element bearings of this size class (ball bearings 1e7–1e8,
+# PHYSICS §3), widened a decade either way — a physical range of the part, not of one unit. Not relative to the
+# stage's mesh stiffness (tried on 2026-12-24: 0.375–375 × k_mesh, the same grid on stage 1, 3.75e7–3.75e10 on the
+# steel stage 2): on the rotor-shaft calibration unit a false `bearing_compliance mesh2` then passed all three tests
+# (guard margin +5.46, Λ margin +3204) and was kept out only by the true cause's larger Λ; with this grid it sits
+# below the likelihood-ratio threshold. Bearings of both stages are alike while their meshes differ 12×.
+BEARING_GRID = np.geomspace(3e6, 3e9, 10)
 RIPPLE_LEVELS = np.array([0.03, 0.1, 0.3, 1.0])  # start amplitudes of the load-independent law [noise RMS]
 # start amplitudes of the load-proportional law [% of the mean motor torque]: 0.1–3 %, the span of current-harmonic
 # torque ripple of permanent-magnet motors under field-oriented control (first principles, not fitted)

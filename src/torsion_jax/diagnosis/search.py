@@ -378,7 +378,7 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
             if sim is None or sim.key != key:
                 sim = _sim.BacklashSimulator(_sim.model_at(design_model, z_cur), infos, key=key)
                 sim_cache["sim"] = sim
-        probs, ok_b = _backlash_problems(prob, sim, mesh, runs)
+        probs, ok_b = _backlash_problems(prob, sim, mesh, runs, _sim.backlash_grid_m(design_model, mesh))
         if not probs:
             say(f"step {step}: gear_backlash {mesh}: simulation failed ({'; '.join(sim.failures[-2:])}); not measured")
             continue
@@ -389,13 +389,13 @@ def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepte
     return out
 
 
-def _backlash_problems(prob, sim, mesh: str, runs: list, clearances=None) -> tuple[list, list]:
-    """The problem of each clearance of `clearances` (default `simulated.BACKLASH_GRID_M`) whose runs all simulated:
+def _backlash_problems(prob, sim, mesh: str, runs: list, clearances) -> tuple[list, list]:
+    """The problem of each clearance of `clearances` [m] (the grid: `simulated.backlash_grid_m`) whose runs all simulated:
     the power the clearance of `mesh` adds, on top of what accepted simulated extensions add already.
     **Returns:** (problems, clearances)."""
     base_excess = _sim.current_excess(prob)
     probs, ok_b = [], []
-    for b in (_sim.BACKLASH_GRID_M if clearances is None else clearances):
+    for b in clearances:
         excess = [m.copy() for m in base_excess]
         good = True
         for i in runs:

@@ -17,7 +17,8 @@ form made the held-out likelihood worse at every clearance, Λ −1786; the diff
 log-likelihood from 22,100 to 7,100 at the labelled ~30 µm). Where the teeth cannot lose contact (the linear model's dynamic mesh
 force stays far below the static one, `separation_fraction`), the clearance does nothing and the run is not simulated.
 
-The candidate's one parameter, the half clearance b, is chosen on a log grid (`BACKLASH_GRID_M`) by the likelihood
+The candidate's one parameter, the half clearance b, is chosen on a log grid relative to the stage's module
+(`backlash_grid_m`) by the likelihood
 of each fold, as the search does for every candidate (fit on one fold of bins, score on the other).
 """
 
@@ -33,9 +34,26 @@ from . import parameters as dp
 from . import likelihood as lk
 from ..spectra import welch_numpy
 
-# half clearances of the grid [m]: fine-pitch gears (a few µm) to worn or loose ones (0.2 mm); once the teeth lose
-# contact the rattle depends on the clearance only weakly, so a coarse grid suffices
-BACKLASH_GRID_M = np.geomspace(2e-6, 2e-4, 5)
+# half clearances of the grid, relative to the stage's module m = 2 r / z of its pinion: a clearance is a
+# geometric allowance, and the backlash tolerances of spur gears (DIN 3967, ISO 21771, AGMA 2002) are stated per
+# module and centre distance — from fine-pitch gears with almost none (0.0025 m) to worn or loose ones (0.25 m). Not
+# the static mesh deflection: that scales with the load, the clearance does not. Once the teeth lose contact the
+# rattle depends on the clearance only weakly, so a coarse grid suffices. RDU-1 stage 1 (m = 0.8 mm): 2–200 µm.
+BACKLASH_GRID_MODULES = np.geomspace(0.0025, 0.25, 5)
+
+
+def module_m(model, mesh: str) -> float:
+    """The module of a gear stage [m]: 2 × the pinion's pitch radius / its tooth count (`mesh1`: pinion1, `mesh2`:
+    pinion2)."""
+    pinion = {"mesh1": "pinion1", "mesh2": "pinion2"}[mesh]
+    return 2.0 * float(getattr(model.radius, pinion)) / float(getattr(model.teeth, pinion))
+
+
+def backlash_grid_m(model, mesh: str) -> np.ndarray:
+    """The half clearances of the backlash candidate of `mesh` [m]: `BACKLASH_GRID_MODULES` × its module, rounded
+    to 3 significant digits (the rattle of a clearance is a chaotic transient: a clearance one rounding away, 2r/z
+    computed another way, would simulate other impacts)."""
+    return np.array([float(f"{b:.3g}") for b in BACKLASH_GRID_MODULES * module_m(model, mesh)])
 # a run is simulated where the linear model's Gaussian mesh force would fall below zero at least this fraction of
 # the time (1e-4: the teeth lose contact about once a second at a 1 kHz mode); below it backlash cannot act
 SEPARATION_MIN = 1e-4

@@ -101,6 +101,27 @@ class Measurement:
         """
         return from_arrays(signals, channels, **kwargs)
 
+    def resampled(self, rate_hz: float, seconds: float | None = None) -> Measurement:
+        """The record as a recorder at `rate_hz` would give it: resampled through a polyphase anti-alias filter
+        (`scipy.signal.resample_poly`, Kaiser window; the record's ends extended linearly, so the mean speed makes no
+        edge transient), then cut to its first `seconds`. The rate ratio is taken as a fraction with a denominator
+        up to 1000 (20480 → 10240, 25600, 51200 exactly). Angle channels resample as any signal."""
+        import dataclasses
+        from fractions import Fraction
+
+        import scipy.signal
+
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise InputError(f"{self.name}: resampling rate {float(rate_hz)}; expected a positive rate [Hz].")
+        fr = Fraction(float(rate_hz) / float(self.sample_rate_hz)).limit_denominator(1000)
+        data = self.data
+        if fr != 1:
+            data = scipy.signal.resample_poly(self.data, fr.numerator, fr.denominator, axis=0, padtype="line")
+        if seconds is not None:
+            data = data[: int(round(seconds * rate_hz))]
+        return dataclasses.replace(self, data=np.ascontiguousarray(data, dtype=np.float64),
+                                   sample_rate_hz=float(rate_hz))
+
     def rotor_speed_at(self, t: np.ndarray) -> np.ndarray:
         """The nominal rotor speed of the operating point at times `t` [rpm]: constant, or the linear ramp."""
         t = np.asarray(t, dtype=float)
