@@ -234,3 +234,35 @@ class TestMotorTorqueRipple(_Unit):
         amp = dict(zip(p["orders"], p["amplitude_rel"]))
         assert sorted(amp, key=amp.get)[-2:] in ([24.0, 48.0], [48.0, 24.0]), amp
         assert 0.006 <= amp[24.0] <= 0.024 and 0.0025 <= amp[48.0] <= 0.01, amp
+
+
+# --- the same units as another lab's recorder gives them (issue: any bench) ------------------------------------------
+RERECORD_HZ = 10240.0
+
+
+class _Rerecorded(_Unit):
+    """The unit re-recorded as another lab would: each steady run resampled to `RERECORD_HZ` through a polyphase
+    anti-alias filter (`Measurement.resampled`), written as CSV and read back, then diagnosed with the defaults.
+    Half the rate, a band to 4.6 kHz, another file format: the same labels must come out, with no false cause and
+    the labelled sizes covered (the base class's tests)."""
+
+    @pytest.fixture(scope="class")
+    def result(self, tmp_path_factory):
+        folder = ROOT / self.unit
+        out = tmp_path_factory.mktemp(f"rerecorded-{self.unit}")
+        meas = []
+        for p in sorted(folder.glob("*.json")):
+            if p.name == "LABEL.json":
+                continue
+            m = tj.read_measurement(p).resampled(RERECORD_HZ)
+            meas.append(tj.read_measurement(tj.write_measurement(m, out / p.name, data_format="csv")))
+        assert all(m.sample_rate_hz == RERECORD_HZ and m.path.with_suffix(".csv").exists() for m in meas)
+        d = diagnose(tj.load_design("rdu1"), meas)
+        label = json.loads((folder / "LABEL.json").read_text())
+        return meas, d, diagnosis_json(d), {tuple(e) for e in label["expected"]}
+
+
+for _unit in sorted(p.name for p in ROOT.iterdir() if (p / "LABEL.json").exists()):
+    _name = "TestRerecorded_" + "".join(w.capitalize() for w in _unit.replace("-", "_").split("_"))
+    globals()[_name] = type(_name, (_Rerecorded,), {"unit": _unit})
+del _unit, _name
