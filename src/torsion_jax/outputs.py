@@ -55,8 +55,6 @@ def check_output_path(out: str | Path, *, folder: bool, option: str = "--out") -
 
     out = Path(out)
     what = "an output folder" if folder else "a sidecar path RUN.json"
-    if str(out) == "":
-        raise InputError(f"{option}: value ''; expected {what}.")
     if out.exists():
         if folder and not out.is_dir():
             raise InputError(f"{option}: {str(out)!r} is an existing file; expected {what} (new or existing).")
