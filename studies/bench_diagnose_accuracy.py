@@ -2,7 +2,7 @@
 
     python studies/bench_diagnose_accuracy.py CALIBRATION_DIR [--design rdu1] [--units none motor_torque_ripple …]
                                               [--seconds S] [--synthetic-seeds 1 2 3] [--rerecord HZ]
-                                              [--json OUT.json]
+                                              [--benches encoder lowpass] [--bench-seeds 1 2 3] [--json OUT.json]
 
 CALIBRATION_DIR holds one folder per labelled unit: its steady-run sidecars and a `LABEL.json` whose `expected` lists
 the causes a correct diagnosis names, as `[cause, location]` pairs (empty for a golden sample). The repository ships
@@ -25,6 +25,11 @@ model-error guard's Diebold–Mariano z, the gain in dB; all three > 0: signific
 candidates to the guard are printed, which is how far the guard's level sits from a changed decision on these
 campaigns. The power is the fraction of true effects accepted, split into effects alone in their campaign and effects
 beside another one.
+
+`--benches encoder lowpass` adds campaigns recorded on other benches (`torsion_jax.synthetic.BENCHES`: encoder
+speeds by edge timing at 25,600 Hz, other loads, speed and channel names; vibrometers at 10,240 Hz through a declared
+8th-order anti-alias filter): each cause alone and one without effect, per `--bench-seeds` (default 1 2 3;
+`--bench-causes` picks campaigns). The table then has a column per bench, with the chain's forms found.
 
 `--synthetic-seeds` adds, per seed, the hidden-effect campaigns of `SYNTHETIC` made by `torsion_jax.synthetic` (2 s
 records, the design perturbed by the seed, sizes drawn from the documented ranges) in laws that differ from the
@@ -192,6 +197,62 @@ def _synthetic_campaigns(seeds, root: Path):
                    _synthetic_sizes(truth["effects"]))
 
 
+# the campaigns of `--benches`: each cause alone (the default forms) and one without effect, per seed
+BENCH_CAMPAIGNS = (
+    ("none", ()),
+    ("parameter_error", (("parameter_error", "stiffness.driveshaft"),)),
+    ("motor_torque_ripple", (("motor_torque_ripple", "motor"),)),
+    ("gear_backlash", (("gear_backlash", "{mesh}"),)),
+    ("mesh_stiffness_variation", (("mesh_stiffness_variation", "{mesh}"),)),
+    ("freewheel_nonlinear_stiffness", (("freewheel_nonlinear_stiffness", "freewheel"),)),
+)
+
+
+def _bench_campaigns(benches, seeds, causes, root: Path):
+    """(name, measurements, design model, expected, sizes, bench) of the campaigns recorded on each bench of
+    `synthetic.BENCHES` named in `benches` (`synthetic.make_bench_campaign`), made in `root`."""
+    from torsion_jax.measurement import resolve_design_for
+    from torsion_jax.synthetic import make_bench_campaign
+
+    for bench in benches:
+        for seed in seeds:
+            mesh = "mesh1" if seed % 2 else "mesh2"
+            for name, effects in BENCH_CAMPAIGNS:
+                if causes and name not in causes:
+                    continue
+                eff = [tuple(x.format(mesh=mesh) for x in e) for e in effects]
+                truth = make_bench_campaign(root / f"{bench}-{name}-{seed}", bench, eff, seed=seed)
+                meas = [tj.read_measurement(p) for p in truth["sidecars"]]
+                yield (f"{name} (seed {seed})", meas, resolve_design_for(meas, None), {(e[0], e[1]) for e in eff},
+                       _synthetic_sizes(truth["effects"]), bench)
+
+
+def bench_table(rows) -> str:
+    """Per bench: campaigns, exact, missed and false causes, and the chain's forms found (a column per bench)."""
+    benches = []
+    for r in rows:
+        if r["bench"] not in benches:
+            benches.append(r["bench"])
+    lines = ["| | " + " | ".join(benches) + " |", "| --- |" + " --- |" * len(benches)]
+    def col(fn):
+        return " | ".join(str(fn([r for r in rows if r["bench"] == b])) for b in benches)
+    lines.append("| campaigns | " + col(len) + " |")
+    lines.append("| exact | " + col(lambda rs: sum(r["exact"] for r in rs)) + " |")
+    lines.append("| missed causes | " + col(lambda rs: sum(len(r["missed"]) for r in rs)) + " |")
+    lines.append("| false causes | " + col(lambda rs: sum(len(r["false"]) for r in rs)) + " |")
+    def forms(rs):
+        out = {}
+        for r in rs:
+            for ch, f in r["chain_forms"].items():
+                out.setdefault(ch, {}).setdefault(f, 0)
+                out[ch][f] += 1
+        return "; ".join(f"{ch}: " + ", ".join(f"{f} {n}" for f, n in fs.items()) for ch, fs in out.items())
+    lines.append("| chain forms (channel: form × campaigns) | " + col(forms) + " |")
+    lines.append("| mean s per campaign | " + col(lambda rs: round(sum(r["seconds"] for r in rs) / max(len(rs), 1)))
+                 + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("calibration")
@@ -201,6 +262,11 @@ def main() -> None:
     ap.add_argument("--synthetic-seeds", type=int, nargs="*", default=())
     ap.add_argument("--rerecord", type=float, default=None, metavar="HZ",
                     help="re-record each calibration unit's steady runs at HZ as CSV (another lab's bench)")
+    ap.add_argument("--benches", nargs="*", default=(), metavar="BENCH",
+                    help="add campaigns recorded on these benches of torsion_jax.synthetic.BENCHES (encoder, "
+                         "lowpass, reference): each cause and none, per --bench-seeds")
+    ap.add_argument("--bench-seeds", type=int, nargs="*", default=(1, 2, 3))
+    ap.add_argument("--bench-causes", nargs="*", default=(), help="only these campaigns of BENCH_CAMPAIGNS")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     root = Path(args.calibration)
@@ -221,15 +287,22 @@ def main() -> None:
             label = json.loads((root / unit / "LABEL.json").read_text())
             expected = {tuple(e) for e in label["expected"]}
             sizes = {k: {n: tuple(v) for n, v in label_sizes.get(unit, {}).items()} for k in expected}
-            yield unit, _campaign(root / unit, args.seconds, args.rerecord, rec_tmp), model, expected, sizes
+            yield (unit, _campaign(root / unit, args.seconds, args.rerecord, rec_tmp), model, expected, sizes,
+                   "calibration" if args.rerecord is None else f"calibration {args.rerecord:g} Hz")
         if args.synthetic_seeds:
             import tempfile
 
             with tempfile.TemporaryDirectory() as tmp:
-                yield from _synthetic_campaigns(args.synthetic_seeds, Path(tmp))
+                for c in _synthetic_campaigns(args.synthetic_seeds, Path(tmp)):
+                    yield c + ("synthetic reference",)
+        if args.benches:
+            import tempfile
+
+            with tempfile.TemporaryDirectory() as tmp:
+                yield from _bench_campaigns(args.benches, args.bench_seeds, args.bench_causes, Path(tmp))
 
     rows, est_rows, mrows = [], [], []
-    for unit, meas, design, expected, sizes in campaigns():
+    for unit, meas, design, expected, sizes, bench in campaigns():
         t0 = time.perf_counter()
         d = diagnose(design, meas)
         wall = time.perf_counter() - t0
@@ -238,14 +311,18 @@ def main() -> None:
         row = dict(unit=unit, expected=sorted(expected), accepted=accepted, exact=acc == expected,
                    missed=sorted(expected - acc), false=sorted(acc - expected), seconds=round(wall, 1),
                    misfit_db=[round(d.baseline_misfit_db, 2), round(d.final_misfit_db, 2)],
-                   findings=[f.as_json() for f in d.search.findings])
+                   findings=[f.as_json() for f in d.search.findings], bench=bench,
+                   chain_forms={ch: cc.form for i in d.infos
+                                for ch, cc in zip(i.channels, i.spectra.chain or (), strict=False)})
         row["estimates"] = estimate_rows(d.search.accepted, sizes)
         est_rows += [dict(unit=unit) | r for r in row["estimates"]]
         mrows += margin_rows(unit, d.search.findings, expected, acc)
         rows.append(row)
-        print(f"{unit:<36} expected {sorted(expected)}  accepted {accepted}  {'EXACT' if row['exact'] else ''}"
+        print(f"[{bench}] {unit:<36} expected {sorted(expected)}  accepted {accepted}  "
+              f"{'EXACT' if row['exact'] else ''}"
               f"  ({wall:.0f} s, misfit {row['misfit_db'][0]} → {row['misfit_db'][1]} dB)", flush=True)
     print("\n" + confusion_table(rows))
+    print("\n" + bench_table(rows))
     n_exact = sum(r["exact"] for r in rows)
     n_missed = sum(len(r["missed"]) for r in rows)
     n_false = sum(len(r["false"]) for r in rows)

@@ -146,8 +146,10 @@ FLOOR_SEEN_BINS = 3
 
 
 def measurement_chain_json(d: Diagnosis) -> dict:
-    """The fitted sensor floors of the final model: `{run: {channel: {noise_floor, noise_floor_db, resolved}}}`
-    [unit²/Hz, dB re 1 unit²/Hz] (nuisance parameters of the measurement, fitted in every step; never causes).
+    """The fitted sensor floors of the final model: `{run: {channel: {noise_floor, noise_floor_db, resolved, form,
+    …}}}` [unit²/Hz, dB re 1 unit²/Hz] (nuisance parameters of the measurement, fitted in every step; never causes).
+    `noise_floor` is the floor's PSD at the band's top bin (everywhere for a white floor); the chain's form, its
+    evidence and its physical sizes are `measurement_chain.chain_entry`'s.
 
     A floor is `resolved` when it raises the final model's PSD by more than half a bin's Welch scatter,
     ln(1 + floor/S) > ½√ψ₁(K), in at least `FLOOR_SEEN_BINS` bins of the band. Otherwise it lies under the unit's
@@ -157,6 +159,7 @@ def measurement_chain_json(d: Diagnosis) -> dict:
     from . import stats
     from .diagnosis import likelihood as lk
     from .diagnosis.search import LOCAL_CHANGE
+    from .measurement_chain import chain_entry
 
     th = d.search.z_final
     lf = np.asarray(th.log_floor)
@@ -167,16 +170,23 @@ def measurement_chain_json(d: Diagnosis) -> dict:
         lim = math.expm1(LOCAL_CHANGE * math.sqrt(stats.log_variance(float(run.k_eff))))  # floor/S_response
         S = np.asarray(S_all[r])
         out[info.name] = {}
+        shape = np.ones(S.shape) if run.floor_shape is None else np.asarray(run.floor_shape)
         for c, ch in enumerate(info.channels):
-            floor = float(np.exp(lf[r, c]))
-            resp = np.maximum(S[:, c] - floor, 1e-300)  # the unit's response (and the fixed floor) without it
-            seen = int(np.sum(floor / resp > lim))
+            floor = float(np.exp(lf[r, c]))  # the floor at the band's top bin (its shape is 1 there)
+            fl = floor * shape[:, c]
+            resp = np.maximum(S[:, c] - fl, 1e-300)  # the unit's response (and the fixed floor) without it
+            seen = int(np.sum(fl / resp > lim))
             if seen >= FLOOR_SEEN_BINS:
                 entry = {"noise_floor": floor, "resolved": True}
             else:
-                ub = float(np.sort(resp)[min(FLOOR_SEEN_BINS - 1, resp.size - 1)] * lim)
+                ratio = resp / np.maximum(shape[:, c], 1e-300)  # the largest level each bin leaves unseen
+                ub = float(np.sort(ratio)[min(FLOOR_SEEN_BINS - 1, ratio.size - 1)] * lim)
                 entry = {"noise_floor": ub, "resolved": False, "upper_bound": True, "fitted_floor": floor}
             entry["noise_floor_db"] = float(10.0 * math.log10(entry["noise_floor"]))
+            sp = info.spectra
+            if sp.chain is not None:
+                entry = entry | chain_entry(sp.chain[c], float(sp.sample_rate_hz), float(sp.freqs_hz[-1]),
+                                            entry["noise_floor"], sp.quantities[c])
             out[info.name][ch] = entry
     return out
 

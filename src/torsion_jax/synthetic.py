@@ -40,6 +40,7 @@ at the rated freewheel torque).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import equinox as eqx
@@ -218,6 +219,154 @@ def design_toml(model, name: str | None = None) -> str:
               f"chain_polygon_m = {f(ex.chain_polygon_m)}"]
     lines += ["", "[test_bench]", 'load = "viscous"', f"freewheel_locked = {'true' if model.test_bench.freewheel_locked else 'false'}", ""]
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class Bench:
+    """A test bench and its measurement chain, as the synthetic campaigns record them.
+
+    **Fields:**
+    - `name`; `sample_rate_hz`; `rotor_speed_rpm`; `runs` ((name, motor torque [N m]) pairs); `duration_s`.
+    - `sensor`: `vibrometer` (the speed itself, plus a white floor `sensor_floor` [(rad/s)²/Hz]) or `encoder` (the
+      angle sampled at f_s with edge-timing jitter `timer_jitter_s` — an angle error ω·δt, δt Gaussian — and
+      quantised to `counts_per_rev` counts per revolution, the speed taken as the difference of successive angles
+      times f_s; `sensor_floor` then adds white electronic noise to that speed, 0: none).
+    - `anti_alias`: the recorder's low-pass (order, corner [Hz]), a causal Butterworth filter on the recorded
+      signal (`scipy.signal.sosfilt`), or None.
+    - `channels`: the channel names for the rotor and the drive shaft.
+    - `declare`: write the sensor and the filter into the sidecars (`sensor_model`, `anti_alias_filter`), else leave
+      them for the diagnosis to find.
+    """
+
+    name: str = "reference"
+    sample_rate_hz: float = 20480.0
+    rotor_speed_rpm: float = 1680.0
+    runs: tuple = RUNS
+    duration_s: float = 2.0
+    sensor: str = "vibrometer"
+    sensor_floor: float = 3.5e-11
+    timer_jitter_s: float = 0.0
+    counts_per_rev: float = 0.0
+    anti_alias: tuple | None = None
+    channels: tuple = ("rotor_speed", "driveshaft_speed")
+    declare: bool = False
+
+
+# The benches of the accuracy benchmark (`studies/bench_diagnose_accuracy.py --benches`): the reference bench
+# (vibrometers, 20,480 Hz, 1,680 rpm, 4 / 1 / 0.03 N m, the defaults of `make_campaign`), an encoder bench (speeds
+# by edge timing at 25,600 Hz: a floor rising 40 dB per decade, 0.56 ns timer jitter — 1.2e-7 rad on the rotor at
+# 2,100 rpm — and 2^26 counts per revolution, three other loads at another speed, other channel names) and a
+# vibrometer bench at 10,240 Hz through an 8th-order anti-alias low-pass at 4 kHz, two loads, 3 s records, whose
+# sidecars declare the sensor and the filter (an undeclared low-pass is not in the chain's family:
+# `measurement_chain`). The encoder bench declares nothing: its floor's form is for the diagnosis to find.
+BENCHES = {
+    "reference": Bench(),
+    "encoder": Bench(name="encoder", sample_rate_hz=25600.0, rotor_speed_rpm=2100.0,
+                     runs=(("high_load", 3.0), ("mid_load", 1.5), ("low_load", 0.3)), sensor="encoder",
+                     sensor_floor=0.0, timer_jitter_s=5.6e-10, counts_per_rev=2.0**26,
+                     channels=("motor_encoder", "output_encoder")),
+    "lowpass": Bench(name="lowpass", sample_rate_hz=10240.0, rotor_speed_rpm=1400.0,
+                     runs=(("load_a", 2.5), ("load_b", 0.5)), duration_s=3.0, sensor="vibrometer",
+                     sensor_floor=5e-11, anti_alias=(8, 4000.0), channels=("motor_speed", "output_speed"),
+                     declare=True),
+}
+
+
+def record_through(bench: Bench, truth_model, torque: float, *, seed: int, name: str, unit_under_test: str,
+                   noise_seed: int):
+    """One steady run of `truth_model` as `bench` records it (see `Bench`): the transient simulation
+    (`simulate.simulate`) at the bench's rate, then its sensors and recorder."""
+    import dataclasses
+
+    import scipy.signal
+
+    from .measurement import Channel
+    from .model.orders import dof_speed_ratios
+    from .simulate import simulate
+
+    fs = float(bench.sample_rate_hz)
+    rng = np.random.default_rng(noise_seed)
+    dofs = ("rotor", "driveshaft")
+    if bench.sensor == "encoder":
+        # the angle at n + 1 sample instants, so that the differenced speed has n samples
+        chans = tuple((f"{d}_angle", d, "angle") for d in dofs)
+        meas = simulate(truth_model, float(torque), float(bench.rotor_speed_rpm), float(bench.duration_s) + 1.0 / fs,
+                        sample_rate_hz=fs, seed=seed, name=name, unit_under_test=unit_under_test, channels=chans)
+        ratios = dof_speed_ratios(truth_model)
+        omega = np.array([float(bench.rotor_speed_rpm) * math.pi / 30.0 * abs(float(ratios[d])) for d in dofs])
+        theta = np.asarray(meas.data, float)
+        theta = theta + omega[None, :] * bench.timer_jitter_s * rng.standard_normal(theta.shape)
+        if bench.counts_per_rev > 0:
+            q = 2.0 * math.pi / float(bench.counts_per_rev)
+            theta = np.round(theta / q) * q
+        data = np.diff(theta, axis=0) * fs
+        sensor = f"encoder (edge timing, jitter {bench.timer_jitter_s:.3g} s, {bench.counts_per_rev:.4g} counts/rev)"
+    else:
+        chans = tuple((f"{d}_speed", d) for d in dofs)
+        meas = simulate(truth_model, float(torque), float(bench.rotor_speed_rpm), float(bench.duration_s),
+                        sample_rate_hz=fs, seed=seed, name=name, unit_under_test=unit_under_test, channels=chans)
+        data = np.asarray(meas.data, float)
+        sensor = "laser rotational vibrometer"
+    if bench.sensor_floor > 0:
+        sigma = math.sqrt(float(bench.sensor_floor) * fs / 2.0)  # white: σ² = N f_s / 2
+        data = data + sigma * rng.standard_normal(data.shape)
+    if bench.anti_alias is not None:
+        order, corner = bench.anti_alias
+        sos = scipy.signal.butter(int(order), float(corner), fs=fs, output="sos")
+        mean = data.mean(axis=0)
+        data = scipy.signal.sosfilt(sos, data - mean, axis=0) + mean
+    channels = tuple(
+        Channel(name=nm, dof=d, quantity="angular_velocity", unit="rad/s", sensor=sensor,
+                sensor_model=({"type": bench.sensor} if bench.declare else None))
+        for nm, d in zip(bench.channels, dofs, strict=True)
+    )
+    extra = {}
+    if bench.declare and bench.anti_alias is not None:
+        extra["anti_alias_filter"] = {"order": float(bench.anti_alias[0]), "corner_hz": float(bench.anti_alias[1])}
+    return dataclasses.replace(meas, channels=channels, data=np.ascontiguousarray(data), run="steady", **extra)
+
+
+def make_bench_campaign(out_dir, bench: Bench | str, effects=(), *, seed: int = 0, base="rdu1", perturb: float = 0.15,
+                        data_format: str = "csv", duration_s: float | None = None) -> dict:
+    """A synthetic campaign with hidden `effects` recorded on `bench` (a `Bench` or a `BENCHES` name), written as
+    `make_campaign` writes one (`design.toml`, sidecars, `truth.txt` with the bench)."""
+    if isinstance(bench, str):
+        if bench not in BENCHES:
+            raise InputError(f"bench {bench!r}; expected one of {', '.join(BENCHES)}.")
+        bench = BENCHES[bench]
+    if duration_s is not None:
+        import dataclasses
+
+        bench = dataclasses.replace(bench, duration_s=float(duration_s))
+    from .measurement import write_measurement
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    design = load_design(base)
+    design = perturbed_design(design, seed, perturb) if perturb > 0 else design
+    name = f"{design.name}-synthetic"
+    write_text_atomic(out / "design.toml", design_toml(design, name=name))
+    rng = np.random.default_rng(10_000 + seed)
+    truth_model, truths = design, []
+    for effect in effects:
+        cause, location = effect[0], effect[1]
+        form = effect[2] if len(effect) > 2 else None
+        truth_model, params = add_effect(truth_model, cause, location, rng, form=form)
+        truths.append(dict(cause=cause, location=location, parameters=params))
+    sidecars = []
+    for k, (run, torque) in enumerate(bench.runs):
+        meas = record_through(bench, truth_model, float(torque), seed=seed * 100 + k, name=run,
+                              unit_under_test=f"{name} seed {seed} (synthetic, hidden effects, bench {bench.name})",
+                              noise_seed=20_000 + seed * 100 + k)
+        meas.design = out / "design.toml"
+        meas.notes = f"synthetic steady run at {torque} N m on the {bench.name} bench"
+        sidecars.append(str(write_measurement(meas, out / f"{run}.json", data_format=data_format)))
+    import dataclasses
+
+    truth = dict(design=str(out / "design.toml"), sidecars=sidecars, effects=truths, seed=seed, perturb=perturb,
+                 duration_s=bench.duration_s, sample_rate_hz=bench.sample_rate_hz, bench=dataclasses.asdict(bench))
+    write_text_atomic(out / TRUTH_FILE, to_json(truth))
+    return truth
 
 
 def make_campaign(

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from .. import freqresp as fr
 from ..model.drive_unit import DOFS
-from ..problem import DIAGNOSIS, FitOptions, RunData, RunSpectra, usable_channels
+from ..problem import DIAGNOSIS, FitOptions, RunData, RunSpectra, chain_gain, chain_shape, usable_channels
 from ..problem import prepare_run as _prepare
 from ..spectra import averaging_segment_length
 
@@ -74,5 +74,16 @@ def prepare_run(meas, model, *, nperseg: int | None = None, index: int = 0):
         out_dofs=tuple(DOFS.index(d) for d in sp.dofs),
         velocity=tuple(q == "angular_velocity" for q in sp.quantities),
         wander_cos=fr.wander_cosines(model.excitation.noise_bandwidth_hz, L / sp.sample_rate_hz),
+        gain=jnp.asarray(chain_gain(sp)),
+        floor_shape=jnp.asarray(chain_shape(sp)),
     )
     return RunInfo(spectra=sp, run=run), list(left_out)
+
+
+def with_chain(info: RunInfo, spectra: RunSpectra) -> RunInfo:
+    """`info` with the measurement chain's forms of `spectra` (`problem.choose_measurement_chain`) in its arrays."""
+    import dataclasses
+
+    run = dataclasses.replace(info.run, gain=jnp.asarray(chain_gain(spectra)),
+                              floor_shape=jnp.asarray(chain_shape(spectra)))
+    return RunInfo(spectra=spectra, run=run)

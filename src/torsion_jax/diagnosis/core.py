@@ -8,10 +8,16 @@ from dataclasses import dataclass, field
 import jax.numpy as jnp
 import numpy as np
 
-from ..problem import FitOptions, fit_measurement_chain, narrow_mode_region
+from ..problem import (
+    FitOptions,
+    choose_forms_at,
+    choose_measurement_chain,
+    fit_measurement_chain,
+    narrow_mode_region,
+)
 from . import likelihood as lk
 from . import parameters as dp
-from .campaign import prepare_run
+from .campaign import prepare_run, with_chain
 from .search import SearchResult, run_search
 
 FLOOR_REL = 1e-6  # numerical floor of the log-PSD, relative to the channel's median level (60 dB below it)
@@ -56,6 +62,13 @@ def smooth_narrow_modes(model, infos) -> None:
 
 def build_problem(model, measurements, *, nperseg=None):
     """The campaign's steady runs as a likelihood `Problem`; ramps and unusable runs are skipped with a reason."""
+    infos, skipped = prepare_infos(model, measurements, nperseg=nperseg)
+    prob, infos = problem_of(model, infos)
+    return prob, infos, skipped
+
+
+def prepare_infos(model, measurements, *, nperseg=None):
+    """The campaign's steady runs prepared (`RunInfo`s, kernel quadrature set) and the runs skipped with a reason."""
     infos, skipped = [], []
     for m in measurements:
         if m.run != "steady":
@@ -69,6 +82,13 @@ def build_problem(model, measurements, *, nperseg=None):
             continue
         infos.append(info)
     smooth_narrow_modes(model, infos)
+    return infos, skipped
+
+
+def problem_of(model, infos, *, forms_chosen: bool = False):
+    """The likelihood `Problem` of prepared runs: the measurement chain's forms chosen at the design (unless
+    `forms_chosen`: the infos carry them) and its start fitted. **Returns:** `(problem, infos)`."""
+    infos = list(infos)
     n_ch = max((len(i.channels) for i in infos), default=0)
     floor_shape = (len(infos), n_ch)
     if infos:
@@ -86,12 +106,37 @@ def build_problem(model, measurements, *, nperseg=None):
     log_floor0 = np.full(floor_shape, -60.0)
     noise0 = None
     if infos:
+        # the floor's form per channel (white, encoder, both; a declared low-pass), chosen once at the design
+        if not forms_chosen:
+            # at the design only declared forms: an undeclared channel's form is tested at the final model
+            chosen = choose_measurement_chain(model, [i.spectra for i in infos], FitOptions(progress=False),
+                                              undeclared="white")
+            infos = [with_chain(i, sp) for i, sp in zip(infos, chosen, strict=True)]
         noise, lf = fit_measurement_chain(model, [i.spectra for i in infos], FitOptions(progress=False))
         noise0 = np.asarray(noise)
         for r, v in enumerate(lf):
             log_floor0[r, : len(infos[r].channels)] = np.asarray(v)
     prob = lk.make_problem([i.run for i in infos], model, ctx, floors, log_floor0, noise0)
-    return prob, infos, skipped
+    return prob, infos
+
+
+def forms_at_final(model, infos, prob, theta):
+    """The infos with the chain's forms chosen again at the search's final model `theta` (its PSD without floors
+    and transfer, `lk.psd_all`): where the design did not explain a channel its form was not tested, and the
+    explained unit lets it be. **Returns:** `(infos, changed)`."""
+    S_all = lk.psd_all(theta, prob)
+    lf = np.asarray(theta.log_floor)
+    S_unit = []
+    for r in range(len(infos)):
+        run = prob.runs[r]
+        S = np.asarray(S_all[r])
+        nc = S.shape[1]
+        fl = np.exp(lf[r, :nc])[None, :] * np.asarray(run.floor_shape)
+        S_unit.append(np.maximum(S - fl, 1e-300) / np.asarray(run.gain))
+    spectra = choose_forms_at(model, [i.spectra for i in infos], [np.zeros_like(u) for u in S_unit], S_unit)
+    changed = any(a.form != b.form for i, sp in zip(infos, spectra, strict=True)
+                  for a, b in zip(i.spectra.chain, sp.chain, strict=True))
+    return [with_chain(i, sp) for i, sp in zip(infos, spectra, strict=True)], changed
 
 
 def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=None,
@@ -105,6 +150,18 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
         raise InputError("no steady run with a usable channel among the measurements; expected at least one steady run.")
     c_bins = float(np.mean([i.c_bins for i in infos]))
     res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos, start_jitter=start_jitter)
+    # the chain's forms again at the final model; where one changed, the search once more with them
+    infos2, changed = forms_at_final(model, infos, res.problem, res.z_final)
+    if changed:
+        if log is not None:
+            log("measurement chain: " + ", ".join(
+                f"{ch} {a.form} -> {b.form}" for ch, a, b in zip(infos[0].channels, infos[0].spectra.chain,
+                                                                    infos2[0].spectra.chain, strict=False)
+                if a.form != b.form) + " at the final model; the search again with these forms")
+        prob, infos = problem_of(model, infos2, forms_chosen=True)
+        res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos,
+                         start_jitter=start_jitter)
+
     base = lk.misfit_db(res.z_design, prob)
     final = lk.misfit_db(res.z_final, res.problem)
     d = Diagnosis(design_model=model, infos=infos, skipped=skipped, problem=prob, search=res,

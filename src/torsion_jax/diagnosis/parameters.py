@@ -312,11 +312,13 @@ EXCESS_MIN_FACTOR = 0.1
 
 
 def sensor_floor(theta: Theta, run: RunData):
-    """(1, n_ch) white sensor floors of the run (the measurement chain; added after the unit's model)."""
+    """(1, n_ch) white sensor floors of the run, or (n_f, n_ch) floors of the chain's forms (their level times the
+    run's `floor_shape`; the measurement chain, added after the unit's model)."""
     n_ch = len(run.out_dofs)
     if theta.log_floor.size == 0:
         return jnp.zeros((1, n_ch))
-    return jnp.exp(theta.log_floor[run.index, :n_ch])[None, :]
+    fl = jnp.exp(theta.log_floor[run.index, :n_ch])[None, :]
+    return fl if run.floor_shape is None else fl * run.floor_shape
 
 
 def run_psd(theta: Theta, model, ctx: Context, run: RunData):
@@ -326,7 +328,10 @@ def run_psd(theta: Theta, model, ctx: Context, run: RunData):
     below by `EXCESS_MIN_FACTOR` times the model), plus its floors."""
     S = expected_psd(scaled_model(model, theta), run, extension(theta, ctx, run.motor_torque),
                      noise=noise_params(theta))
-    return jnp.maximum(S + run.excess, EXCESS_MIN_FACTOR * S) + sensor_floor(theta, run)
+    S = jnp.maximum(S + run.excess, EXCESS_MIN_FACTOR * S)
+    if run.gain is not None:  # the measurement chain's transfer on the signal (differencing, a declared low-pass)
+        S = run.gain * S
+    return S + sensor_floor(theta, run)
 
 
 def mesh_force_statistics(theta: Theta, model, ctx: Context, run: RunData, *, n_grid: int = 400):

@@ -53,6 +53,7 @@ from ..problem import (
     RunSpectra,
     default_nperseg,
     expected_psd,
+    choose_measurement_chain,
     fit_measurement_chain,
     log_residuals,
     misfit_db,
@@ -133,6 +134,8 @@ def fit(
     if runs is None:
         runs, skipped = prepare_runs(model, measurements, options)
     runs = list(runs)
+    if options.measurement_chain:  # the floor's form per channel (white, encoder, both), chosen at the design
+        runs = choose_measurement_chain(model, runs, options, forward)
     theta0 = log_parameters(model, names)
     obj = Objective(model, names, runs, theta0, options, forward)
     n_evals = 0

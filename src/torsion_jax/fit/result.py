@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from .. import stats
+from ..measurement_chain import chain_entry
 from ..problem import RunSpectra, chain_arrays, model_psd, runs_program
 
 
@@ -93,7 +94,11 @@ class FitResult:
                     ub = float(r.sensor_floor0[c])
                     entry = {"noise_floor": ub, "noise_floor_db": stats.DB_PER_NEPER * math.log(ub), "upper_bound": True,
                              "fitted_floor": math.exp(lf)}
-                out[r.name][ch] = entry | {"std_error_db": sdb, "resolved": resolved}
+                entry = entry | {"std_error_db": sdb, "resolved": resolved}
+                if r.chain is not None:
+                    entry = entry | chain_entry(r.chain[c], float(r.sample_rate_hz), float(r.freqs_hz[-1]),
+                                                entry["noise_floor"], r.quantities[c])
+                out[r.name][ch] = entry
                 k += 1
         return out
 

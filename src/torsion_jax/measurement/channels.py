@@ -27,6 +27,7 @@ DEFAULT_DOFS: tuple[str, ...] = DOFS
 
 # the keys of the sidecar's top level and of one channel object, required and optional
 SIDECAR_REQUIRED = tuple(_SCHEMA["required"])
+SENSOR_TYPES = tuple(_CHANNEL_SCHEMA["properties"]["sensor_model"]["properties"]["type"]["enum"])
 SIDECAR_OPTIONAL = tuple(k for k in _PROPS if k not in SIDECAR_REQUIRED)
 CHANNEL_REQUIRED = tuple(_CHANNEL_SCHEMA["required"])
 CHANNEL_OPTIONAL = tuple(k for k in _CHANNEL_SCHEMA["properties"] if k not in CHANNEL_REQUIRED)
@@ -58,6 +59,9 @@ class Channel:
     - `quantity`: `angular_velocity` or `angle`.
     - `unit`: the SI unit of the quantity (`rad/s`, `rad`).
     - `sensor`: free-text description.
+    - `sensor_model`: what the lab declares of the sensor, `{"type": "vibrometer" | "encoder", "counts_per_rev":
+      …, "timer_resolution_s": …}` (the last two optional, informative), or None (the floor's form is chosen from
+      the data).
     """
 
     name: str
@@ -65,6 +69,7 @@ class Channel:
     quantity: str
     unit: str
     sensor: str = ""
+    sensor_model: dict | None = None
 
 
 def mean_rotor_speed_rpm(run: str, rotor_speed_rpm: float | tuple[float, float]) -> float:

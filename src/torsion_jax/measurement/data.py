@@ -39,6 +39,8 @@ class Measurement:
     - `notes`: free text.
     - `path`: the sidecar the measurement was read from (or `None`).
     - `provenance`: free-form metadata of how the run was made (a simulated run records its seed and solver here).
+    - `anti_alias_filter`: the recorder's declared low-pass `{"order": n, "corner_hz": f_c}` (Butterworth
+      magnitude), or None.
     """
 
     name: str
@@ -54,6 +56,7 @@ class Measurement:
     notes: str = ""
     path: Path | None = None
     provenance: dict = field(default_factory=dict)
+    anti_alias_filter: dict | None = None
 
     @property
     def n_samples(self) -> int:

@@ -41,6 +41,7 @@ from .channels import (
     MIN_SAMPLES,
     QUANTITY_UNITS,
     RUNS,
+    SENSOR_TYPES,
     SIDECAR_OPTIONAL,
     SIDECAR_REQUIRED,
     TIME_COLUMN,
@@ -267,7 +268,8 @@ def _parse_sidecar(path: Path, obj: dict, dofs: Sequence[str]) -> _Sidecar:
         if unit != QUANTITY_UNITS[quantity]:
             raise _fail(path, f"{where}.unit", unit, f'"{QUANTITY_UNITS[quantity]}" for quantity {quantity} (SI)')
         sensor = _string(path, ch, where, "sensor") if "sensor" in ch else ""
-        channels.append(Channel(name, dof, quantity, unit, sensor))
+        sensor_model = _sensor_model(path, ch, where, quantity) if "sensor_model" in ch else None
+        channels.append(Channel(name, dof, quantity, unit, sensor, sensor_model))
 
     design = None
     if "design" in obj:
@@ -278,8 +280,10 @@ def _parse_sidecar(path: Path, obj: dict, dofs: Sequence[str]) -> _Sidecar:
     if not isinstance(provenance, dict):
         raise _fail(path, "provenance", provenance, "a JSON object")
 
+    anti_alias = _anti_alias(path, obj, fs) if "anti_alias_filter" in obj else None
     data_path = path.parent / fname
     meta = dict(
+        anti_alias_filter=anti_alias,
         unit_under_test=uut,
         arrangement=arrangement,
         run=run,
@@ -389,7 +393,37 @@ def read_measurement(
         notes=m["notes"],
         path=path,
         provenance=m["provenance"],
+        anti_alias_filter=m["anti_alias_filter"],
     )
+
+
+def _sensor_model(path: Path, ch: dict, where: str, quantity: str) -> dict:
+    """A channel's `sensor_model` checked: `type` one of `SENSOR_TYPES`, the optional numbers positive."""
+    sm = ch["sensor_model"]
+    w = _join(where, "sensor_model")
+    if not isinstance(sm, dict):
+        raise _fail(path, w, sm, 'a JSON object such as {"type": "encoder"}')
+    _check_keys(path, sm, w, ("type",), ("counts_per_rev", "timer_resolution_s"))
+    if sm["type"] not in SENSOR_TYPES:
+        raise _fail(path, _join(w, "type"), sm["type"], f"one of: {', '.join(SENSOR_TYPES)}")
+    out = {"type": sm["type"]}
+    for k in ("counts_per_rev", "timer_resolution_s"):
+        if k in sm:
+            out[k] = _number(path, sm, w, k, positive=True)
+    return out
+
+
+def _anti_alias(path: Path, obj: dict, fs: float) -> dict:
+    """The sidecar's `anti_alias_filter` checked: a positive order and a corner below Nyquist."""
+    aa = obj["anti_alias_filter"]
+    if not isinstance(aa, dict):
+        raise _fail(path, "anti_alias_filter", aa, 'a JSON object {"order": n, "corner_hz": f}')
+    _check_keys(path, aa, "anti_alias_filter", ("order", "corner_hz"), ())
+    order = _number(path, aa, "anti_alias_filter", "order", positive=True)
+    corner = _number(path, aa, "anti_alias_filter", "corner_hz", positive=True)
+    if not corner < fs / 2:
+        raise _fail(path, "anti_alias_filter.corner_hz", corner, f"a corner below Nyquist ({fs / 2:g} Hz)")
+    return {"order": order, "corner_hz": corner}
 
 
 # --- CSV --------------------------------------------------------------------------------------------------------------
@@ -635,12 +669,14 @@ def sidecar_dict(meas: Measurement, data_file: str, data_format: str, sidecar_di
             "sample_rate_hz": int(fs) if fs.is_integer() else fs,
             "duration_s": meas.n_samples / fs,
             "data": {"file": data_file, "format": data_format},
-            "channels": [dataclasses.asdict(c) for c in meas.channels],
+            "channels": [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in meas.channels],
             "notes": meas.notes,
         }
     )
     if meas.provenance:
         obj["provenance"] = meas.provenance
+    if meas.anti_alias_filter is not None:
+        obj["anti_alias_filter"] = dict(meas.anti_alias_filter)
     return obj
 
 

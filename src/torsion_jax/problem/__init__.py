@@ -69,6 +69,10 @@ from .runs import (
 )
 from .spectrum import (
     FLAT_NOISE,
+    chain_gain,
+    chain_shape,
+    choose_forms_at,
+    choose_measurement_chain,
     expected_psd,
     fit_measurement_chain,
     log_residuals,
@@ -102,6 +106,10 @@ __all__ = [
     "band_mask",
     "bind_run",
     "chain_arrays",
+    "chain_gain",
+    "chain_shape",
+    "choose_forms_at",
+    "choose_measurement_chain",
     "default_nperseg",
     "expected_psd",
     "fit_measurement_chain",

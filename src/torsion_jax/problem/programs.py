@@ -39,6 +39,8 @@ class RunArrays(eqx.Module):
     nodes_hz: jax.Array
     index: jax.Array
     weight: jax.Array
+    signal_gain: jax.Array
+    floor_shape: jax.Array
 
 
 def run_arrays(run: RunSpectra) -> RunArrays:
@@ -49,6 +51,8 @@ def run_arrays(run: RunSpectra) -> RunArrays:
         motor_torque_Nm=jnp.asarray(run.motor_torque_Nm, dtype=jnp.float64),
         rotor_speed_rpm=jnp.asarray(run.rotor_speed_rpm, dtype=jnp.float64),
         nodes_hz=jnp.asarray(p.nodes_hz), index=jnp.asarray(p.index), weight=jnp.asarray(p.weight),
+        signal_gain=jnp.ones(np.shape(run.psd)) if run.signal_gain is None else jnp.asarray(run.signal_gain),
+        floor_shape=jnp.ones(np.shape(run.psd)) if run.floor_shape is None else jnp.asarray(run.floor_shape),
     )
 
 
@@ -59,6 +63,7 @@ def bind_run(run: RunSpectra, d: RunArrays) -> RunSpectra:
     return dataclasses.replace(
         run, psd=d.psd, floor=d.floor, motor_torque_Nm=d.motor_torque_Nm, rotor_speed_rpm=d.rotor_speed_rpm,
         plan=plan, n_segments=None, k_eff=None, full_f=None, full_psd=None, sensor_floor0=None,
+        signal_gain=d.signal_gain, floor_shape=d.floor_shape, chain=None,
     )
 
 

@@ -81,7 +81,10 @@ class RunSpectra:
     `measurement_chain.estimate_floor`); `c_bins` the neighbouring-bin correlation of the estimate
     (`spectra.window_statistics`); `band` (lo, hi) [Hz] the band's edges; `nperseg`, `sample_rate_hz`, `record_s`;
     `left_out` ((channel, reason), …) the channels the preparation left out (`Preparation.channels`); `source` the
-    sidecar's path. The rotor speed is the `Preparation.speed` rule's.
+    sidecar's path. The rotor speed is the `Preparation.speed` rule's. The measurement chain's forms: `chain` (a
+    `measurement_chain.ChannelChain` per channel, None until chosen: `problem.choose_measurement_chain`) and their
+    arrays `signal_gain` / `floor_shape` (n_b, n_ch) (None: white floors, no filter); `declared` the sidecar's
+    `(sensor, lowpass)` per channel (None where it says nothing).
     """
 
     name: str
@@ -108,6 +111,10 @@ class RunSpectra:
     record_s: float = 0.0
     left_out: tuple = ()
     source: str = ""
+    chain: tuple | None = None
+    signal_gain: np.ndarray | None = field(repr=False, default=None)
+    floor_shape: np.ndarray | None = field(repr=False, default=None)
+    declared: tuple = ()
 
 
 class RunData(eqx.Module):
@@ -131,6 +138,8 @@ class RunData(eqx.Module):
       (`freqresp.wander_cosines` of the design's motor-noise bandwidth and the segment nperseg/fs), computed once
       when the run is prepared; every model PSD of the run uses them (the likelihood's `theta` scales inertias,
       stiffnesses and dampings, never that bandwidth). None: computed in each evaluation.
+    - `gain`, `floor_shape` (n_f, n_ch): the measurement chain's signal gain and floor shapes (`RunSpectra`'s;
+      ones for a white floor without filter).
     - `fine_bins`, `oversample` (static): the lowest `fine_bins` bins integrate the broadband response against the
       Hann kernel on nodes df/`oversample` apart (`freqresp.welch_psd_model`; below `narrow_mode_region`, where a
       resonance is narrower than a few bins); 0: the response at the bin frequencies. The diagnosis sets them once
@@ -150,6 +159,8 @@ class RunData(eqx.Module):
     out_dofs: tuple[int, ...] = eqx.field(static=True)
     velocity: tuple[bool, ...] = eqx.field(static=True)
     wander_cos: Any = None
+    gain: Any = None
+    floor_shape: Any = None
     fine_bins: int = eqx.field(static=True, default=0)
     oversample: int = eqx.field(static=True, default=1)
 
@@ -298,6 +309,19 @@ def measured_rotor_speed_rpm(meas, model) -> float:
     return measured_rotor_speed_rad_s(meas, model) * 30.0 / math.pi
 
 
+def declared_chain(meas, chans) -> tuple:
+    """Per channel of `chans`, what the sidecar declares of its measurement chain: `(sensor type or None, low-pass
+    (order, corner [Hz]) or None)`, or None where it declares nothing."""
+    aa = meas.anti_alias_filter
+    lp = None if aa is None else (float(aa["order"]), float(aa["corner_hz"]))
+    out = []
+    for c in chans:
+        sm = c.sensor_model
+        typ = None if sm is None else sm["type"]
+        out.append(None if typ is None and lp is None else (typ, lp))
+    return tuple(out)
+
+
 def prepare_run(model, meas, options: FitOptions | None = None, rules: Preparation = FIT) -> RunSpectra:
     """One steady run's Welch spectra in the band, its floors and its model evaluation plan, by `rules` (`options`:
     the segment length, bands and floors of `FitOptions`, default `FitOptions()`)."""
@@ -386,6 +410,7 @@ def prepare_run(model, meas, options: FitOptions | None = None, rules: Preparati
         record_s=n / fs,
         left_out=tuple(left_out),
         source=str(where),
+        declared=declared_chain(meas, chans),
     )
 
 

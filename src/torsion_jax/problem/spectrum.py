@@ -13,9 +13,9 @@ import numpy as np
 from .. import freqresp as fr
 from .. import measurement_chain as mc
 from .. import stats
+from ..model.drive_unit import DOFS
 from .options import FitOptions
 from .programs import runs_program
-from ..model.drive_unit import DOFS
 from .runs import RunData, RunSpectra, as_runs
 
 
@@ -57,8 +57,11 @@ def model_psd(model, run: RunSpectra, include_tones: bool = True, forward=None, 
         S = forward(model, run)
     else:
         S = expected_psd(model, run, include_tones=include_tones, noise=noise)
+    if run.signal_gain is not None:
+        S = jnp.asarray(run.signal_gain) * S
     if chain is not None:
-        S = S + jnp.exp(chain[1][i_run])[None, :]
+        fl = jnp.exp(chain[1][i_run])[None, :]
+        S = S + (fl if run.floor_shape is None else fl * jnp.asarray(run.floor_shape))
     return S
 
 
@@ -143,12 +146,90 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
     comps = runs_program("chain-parts", model, runs, parts, (id(forward), options.include_tones), (forward,))
     S_bb = [np.asarray(a) for a, _ in comps]
     S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
-    beta = [stats.log_bias(r.k_eff) for r in runs]
-    f0 = [np.log(np.asarray(r.sensor_floor0)) for r in runs]
-    noise, lf = mc.fit_nuisances(
-        S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], beta,
-        float(model.excitation.noise_bandwidth_hz), noise0=mc.NOISE_START, log_floor0=f0,
-    )
+    noise, lf = _nuisance_fit(model, runs, S_bb, S_lines)
     if forward is not None:
         noise = mc.NOISE_START
     return jnp.asarray(noise), [jnp.asarray(v) for v in lf]
+
+
+def _nuisance_fit(model, runs, S_bb, S_lines):
+    beta = [stats.log_bias(r.k_eff) for r in runs]
+    gains = None if all(r.signal_gain is None for r in runs) else [chain_gain(r) for r in runs]
+    shapes = None if all(r.floor_shape is None for r in runs) else [chain_shape(r) for r in runs]
+    f0 = []
+    for r in runs:
+        lf0 = np.log(np.asarray(r.sensor_floor0))
+        if r.floor_shape is not None:  # the lowest running median against the shape (an upper bound of the level)
+            lf0 = np.log(np.min(mc.running_median(np.asarray(r.psd)) / np.maximum(np.asarray(r.floor_shape), 1e-300),
+                                axis=0) / stats.welch_median_bias(8.0))
+        f0.append(lf0)
+    return mc.fit_nuisances(
+        S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], beta,
+        float(model.excitation.noise_bandwidth_hz), noise0=mc.NOISE_START, log_floor0=f0, gain=gains,
+        floor_shape=shapes,
+    )
+
+
+def chain_gain(run) -> np.ndarray:
+    """The run's signal gain of its measurement chain (n_b, n_ch) (ones: no differencing, no filter)."""
+    return np.ones(np.shape(run.psd)) if run.signal_gain is None else np.asarray(run.signal_gain)
+
+
+def chain_shape(run) -> np.ndarray:
+    """The run's floor shapes (n_b, n_ch), 1 at the band's top bin (ones: white)."""
+    return np.ones(np.shape(run.psd)) if run.floor_shape is None else np.asarray(run.floor_shape)
+
+
+def choose_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions(), forward=None,
+                             undeclared: str = "test"):
+    """The runs with their measurement chain's forms chosen (`RunSpectra.chain`, `signal_gain`, `floor_shape`):
+    per channel name of the campaign, the floor's form of `measurement_chain.FLOOR_FORMS` by held-out likelihood
+    (`measurement_chain.choose_floor_forms`) with the unit's model PSD held at `model`, the excitation's shape and
+    the levels refitted for each trial form; a form the sidecar declares (`RunSpectra.declared`) restricts the
+    choice to that sensor's forms, and a declared low-pass is applied; `undeclared="white"` keeps the other channels
+    white (`measurement_chain.choose_floor_forms`). With `forward` (a user's forward model) the floors stay white."""
+    runs = list(runs)
+    if forward is not None or not runs:
+        return runs
+    import dataclasses
+
+    flat = jnp.asarray(FLAT_NOISE)
+
+    def parts(mdl, runs):
+        out = []
+        for run in runs:
+            bbf = expected_psd(mdl, run, include_tones=False, noise=flat)
+            full = expected_psd(mdl, run, include_tones=options.include_tones, noise=flat)
+            out.append((bbf, full - bbf))
+        return out
+
+    white = [dataclasses.replace(r, signal_gain=None, floor_shape=None, chain=None) for r in runs]
+    # the key of `fit_measurement_chain`'s program without a forward model (the same computation): compiled once
+    comps = runs_program("chain-parts", model, white, parts, (id(None), options.include_tones), (None,))
+    return choose_forms_at(model, runs, [np.asarray(a) for a, _ in comps],
+                           [np.maximum(np.asarray(b), 0.0) for _, b in comps], undeclared)
+
+
+def choose_forms_at(model, runs, S_bb, S_lines, undeclared: str = "test"):
+    """`runs` with the chain's forms chosen (`measurement_chain.choose_floor_forms`) for the unit's model PSD given
+    as its broadband part `S_bb` at the design's flat noise level and the rest `S_lines` ((n_b, n_ch) per run; a
+    model whose excitation shape is already fitted: zeros and its whole PSD)."""
+    import dataclasses
+
+    declared = {}
+    for r in runs:
+        for ch, d in zip(r.channels, r.declared or (None,) * len(r.channels), strict=True):
+            if d is not None and ch not in declared:
+                declared[ch] = d
+    chosen = mc.choose_floor_forms(
+        S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], [float(r.k_eff) for r in runs],
+        [float(r.c_bins) for r in runs], [float(r.sample_rate_hz) for r in runs], [r.channels for r in runs],
+        [r.quantities for r in runs], float(model.excitation.noise_bandwidth_hz), declared, undeclared,
+    )
+    out = []
+    for r in runs:
+        cc = tuple(chosen[ch] for ch in r.channels)
+        arr = [cc[c].arrays(r.freqs_hz, float(r.sample_rate_hz), r.quantities[c]) for c in range(len(cc))]
+        out.append(dataclasses.replace(r, chain=cc, signal_gain=np.stack([a[0] for a in arr], axis=1),
+                                       floor_shape=np.stack([a[1] for a in arr], axis=1)))
+    return out
