@@ -256,6 +256,13 @@ def summary_text(d: Diagnosis) -> str:
         lines.append(f"- not explained: {_unexplained_words(u)}")
     if len(big) > 6:
         lines.append(f"- not explained: {len(big) - 6} more (diagnosis.json, report.md)")
+    forms = {}
+    for info in d.infos:
+        for ch, cc in zip(info.channels, info.spectra.chain or (), strict=False):
+            forms.setdefault(ch, cc)
+    if forms:
+        lines.append("measurement chain: " + "; ".join(
+            f"{ch} {cc.form}" + (" (declared)" if cc.declared else "") for ch, cc in forms.items()))
     for a, b in d.skipped:
         lines.append(f"(skipped {a}: {b})")
     return "\n".join(lines)

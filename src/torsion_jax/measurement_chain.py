@@ -473,7 +473,8 @@ def choose_floor_forms(S_bb, S_lines, f, P, k_eff, c_bins, fs, channels, quantit
         why_not = None
         if len(forms) > 1 and decl[0] is None:
             if undeclared == "white":
-                why_not = "not tested before the unit is explained (the diagnosis tests it at its final model)"
+                why_not = ("not tested at the start model, which does not yet explain the unit (the diagnosis tests "
+                           "it at its final model; declare the sensor with the sidecar's sensor_model)")
             elif not testable(fits["white"][1], ch):
                 why_not = "no floor resolved at the design (the response lies above it in the band)"
             elif phi > FORM_MAX_MODEL_ERROR:

@@ -17,7 +17,7 @@ from ..problem import (
 )
 from . import likelihood as lk
 from . import parameters as dp
-from .campaign import prepare_run, with_chain
+from .campaign import RunInfo, prepare_run, with_chain
 from .search import SearchResult, run_search
 
 FLOOR_REL = 1e-6  # numerical floor of the log-PSD, relative to the channel's median level (60 dB below it)
@@ -153,14 +153,24 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
     # the chain's forms again at the final model; where one changed, the search once more with them
     infos2, changed = forms_at_final(model, infos, res.problem, res.z_final)
     if changed:
-        if log is not None:
-            log("measurement chain: " + ", ".join(
-                f"{ch} {a.form} -> {b.form}" for ch, a, b in zip(infos[0].channels, infos[0].spectra.chain,
-                                                                    infos2[0].spectra.chain, strict=False)
-                if a.form != b.form) + " at the final model; the search again with these forms")
+        moved = {ch: (a.form, b.form) for i, j in zip(infos, infos2, strict=True)
+                 for ch, a, b in zip(i.channels, i.spectra.chain, j.spectra.chain, strict=True) if a.form != b.form}
+        msg = ("measurement chain at the final model: " + ", ".join(f"{ch} {a} → {b}" for ch, (a, b) in moved.items())
+               + "; the search again with these forms")
+        for fn in (progress, log):
+            if fn is not None:
+                fn(msg)
+        first_log = list(res.log)
         prob, infos = problem_of(model, infos2, forms_chosen=True)
         res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos,
                          start_jitter=start_jitter)
+        res.log[:0] = first_log + [msg]
+    else:  # the same forms: report the test at the final model (its evidence, φ), the arrays unchanged
+        import dataclasses
+
+        infos = [RunInfo(spectra=dataclasses.replace(i.spectra, chain=j.spectra.chain), run=i.run)
+                 if all(a.corner_hz == b.corner_hz for a, b in zip(i.spectra.chain, j.spectra.chain, strict=True))
+                 else i for i, j in zip(infos, infos2, strict=True)]
 
     base = lk.misfit_db(res.z_design, prob)
     final = lk.misfit_db(res.z_final, res.problem)

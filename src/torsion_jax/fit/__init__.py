@@ -134,8 +134,8 @@ def fit(
     if runs is None:
         runs, skipped = prepare_runs(model, measurements, options)
     runs = list(runs)
-    if options.measurement_chain:  # the floor's form per channel (white, encoder, both), chosen at the design
-        runs = choose_measurement_chain(model, runs, options, forward)
+    if options.measurement_chain:  # the declared floor forms (white, encoder, both; a low-pass); undeclared: white
+        runs = choose_measurement_chain(model, runs, options, forward, undeclared="white")
     theta0 = log_parameters(model, names)
     obj = Objective(model, names, runs, theta0, options, forward)
     n_evals = 0

@@ -140,14 +140,27 @@ def write_report(d, obj: dict, out: Path) -> None:
             L.append(f"Motor noise ×{ex['noise_level_factor']:.3f} of the design's level, upper edge at "
                      f"{ex['noise_corner_hz']:.0f} Hz, order {ex['noise_order']:.2f}.")
             L.append("")
-        L += ["| measurement | channel | sensor floor [unit²/Hz] | dB |", "| --- | --- | --- | --- |"]
+        L += ["Sensor floor: its PSD at the band's top bin (everywhere for a white floor); the form chosen by held-out "
+              "likelihood or declared, with the next form's score behind it [nats].", "",
+              "| measurement | channel | form | sensor floor [unit²/Hz] | dB | angle noise [rad RMS] | evidence |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
         for run, chans in chain.items():
             for ch, v in chans.items():
-                if v.get("upper_bound"):
-                    L.append(f"| {run} | {ch} | under the response: ≤ {v['noise_floor']:.2g} (not resolved) | "
-                             f"≤ {v['noise_floor_db']:.1f} |")
+                form = v.get("form", "white") + (" (declared)" if v.get("chosen_by") == "declared" else "")
+                ang = f"{v['angle_noise_rms_rad']:.3g}" if "angle_noise_rms_rad" in v else "—"
+                ev = {k: x for k, x in (v.get("evidence_nats") or {}).items() if x > 0}
+                if "white" in ev:  # another form chosen: how far white (the vibrometer's floor) is behind
+                    evid = f"white +{ev['white']:.0f}"
+                elif ev:
+                    evid = f"next: {min(ev, key=ev.get)} +{min(ev.values()):.0f}"
                 else:
-                    L.append(f"| {run} | {ch} | {v['noise_floor']:.3g} | {v['noise_floor_db']:.1f} |")
+                    evid = v.get("forms_not_tested", "—")
+                if v.get("upper_bound"):
+                    L.append(f"| {run} | {ch} | {form} | under the response: ≤ {v['noise_floor']:.2g} (not resolved) | "
+                             f"≤ {v['noise_floor_db']:.1f} | {ang} | {evid} |")
+                else:
+                    L.append(f"| {run} | {ch} | {form} | {v['noise_floor']:.3g} | {v['noise_floor_db']:.1f} | {ang} | "
+                             f"{evid} |")
     for title, z, prob in (("design model", d.search.z_design, d.problem),
                            ("final model", d.search.z_final, _final_problem(d))):
         rows = _table7_rows(d, z, prob)
