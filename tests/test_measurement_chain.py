@@ -26,6 +26,10 @@ def test_the_differencing_transfers_are_scipy_s():
     b, a = scipy.signal.butter(8, 2 * np.pi * 4000.0, analog=True)  # the declared low-pass: an analog Butterworth
     _, hb = scipy.signal.freqs(b, a, worN=2 * np.pi * f)
     np.testing.assert_allclose(mc.lowpass_gain(f, 8, 4000.0), np.abs(hb) ** 2, rtol=1e-9, atol=1e-300)
+    sos = scipy.signal.butter(8, 4000.0, fs=FS, output="sos")  # the digital one, at the record's rate
+    _, hd = scipy.signal.sosfreqz(sos, worN=f, fs=FS)
+    np.testing.assert_allclose(mc.lowpass_gain(f, 8, 4000.0, "digital", FS), np.abs(hd) ** 2, rtol=1e-7,
+                               atol=1e-14)
 
 
 def test_the_encoder_floor_is_the_welch_psd_of_differenced_white_angle_noise():
@@ -116,10 +120,11 @@ def _sidecar(tmp_path, extra_channel=None, extra=None):
 
 
 def test_the_sidecar_declares_the_sensor_and_the_filter(tmp_path):
-    p = _sidecar(tmp_path, {"type": "encoder", "counts_per_rev": 4096}, {"order": 8, "corner_hz": 2000})
+    p = _sidecar(tmp_path, {"type": "encoder", "counts_per_rev": 4096}, {"order": 8, "corner_hz": 2000,
+                                                                       "kind": "digital"})
     m = tj.read_measurement(p)
     assert m.channels[0].sensor_model == {"type": "encoder", "counts_per_rev": 4096.0}
-    assert m.anti_alias_filter == {"order": 8.0, "corner_hz": 2000.0}
+    assert m.anti_alias_filter == {"order": 8.0, "corner_hz": 2000.0, "kind": "digital"}
     q = tj.write_measurement(m, tmp_path / "again.json")  # written back as read
     m2 = tj.read_measurement(q)
     assert m2.channels[0].sensor_model == m.channels[0].sensor_model and m2.anti_alias_filter == m.anti_alias_filter
@@ -133,6 +138,7 @@ def test_the_sidecar_declares_the_sensor_and_the_filter(tmp_path):
     ({"type": "encoder", "lines": 3}, None, "unknown key 'channels[0].sensor_model.lines'"),
     (None, {"order": 8, "corner_hz": 3000}, "below Nyquist (2560 Hz)"),
     (None, {"order": -1, "corner_hz": 1000}, "anti_alias_filter.order"),
+    (None, {"order": 4, "corner_hz": 1000, "kind": "elliptic"}, "anti_alias_filter.kind"),
 ])
 def test_a_bad_declaration_is_one_sentence(tmp_path, channel, extra, words):
     p = _sidecar(tmp_path, channel, extra)

@@ -322,7 +322,8 @@ def record_through(bench: Bench, truth_model, torque: float, *, seed: int, name:
     )
     extra = {}
     if bench.declare and bench.anti_alias is not None:
-        extra["anti_alias_filter"] = {"order": float(bench.anti_alias[0]), "corner_hz": float(bench.anti_alias[1])}
+        extra["anti_alias_filter"] = {"order": float(bench.anti_alias[0]), "corner_hz": float(bench.anti_alias[1]),
+                                      "kind": "digital"}  # `scipy.signal.butter(..., fs=)`: the bilinear Butterworth
     return dataclasses.replace(meas, channels=channels, data=np.ascontiguousarray(data), run="steady", **extra)
 
 

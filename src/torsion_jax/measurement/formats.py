@@ -418,12 +418,17 @@ def _anti_alias(path: Path, obj: dict, fs: float) -> dict:
     aa = obj["anti_alias_filter"]
     if not isinstance(aa, dict):
         raise _fail(path, "anti_alias_filter", aa, 'a JSON object {"order": n, "corner_hz": f}')
-    _check_keys(path, aa, "anti_alias_filter", ("order", "corner_hz"), ())
+    _check_keys(path, aa, "anti_alias_filter", ("order", "corner_hz"), ("kind",))
     order = _number(path, aa, "anti_alias_filter", "order", positive=True)
     corner = _number(path, aa, "anti_alias_filter", "corner_hz", positive=True)
     if not corner < fs / 2:
         raise _fail(path, "anti_alias_filter.corner_hz", corner, f"a corner below Nyquist ({fs / 2:g} Hz)")
-    return {"order": order, "corner_hz": corner}
+    out = {"order": order, "corner_hz": corner}
+    if "kind" in aa:
+        if aa["kind"] not in ("analog", "digital"):
+            raise _fail(path, "anti_alias_filter.kind", aa["kind"], '"analog" or "digital"')
+        out["kind"] = aa["kind"]
+    return out
 
 
 # --- CSV --------------------------------------------------------------------------------------------------------------

@@ -313,7 +313,7 @@ def declared_chain(meas, chans) -> tuple:
     """Per channel of `chans`, what the sidecar declares of its measurement chain: `(sensor type or None, low-pass
     (order, corner [Hz]) or None)`, or None where it declares nothing."""
     aa = meas.anti_alias_filter
-    lp = None if aa is None else (float(aa["order"]), float(aa["corner_hz"]))
+    lp = None if aa is None else (float(aa["order"]), float(aa["corner_hz"]), aa.get("kind", "analog"))
     out = []
     for c in chans:
         sm = c.sensor_model
