@@ -327,6 +327,27 @@ def record_through(bench: Bench, truth_model, torque: float, *, seed: int, name:
     return dataclasses.replace(meas, channels=channels, data=np.ascontiguousarray(data), run="steady", **extra)
 
 
+def hidden_unit(out: Path, effects, *, seed: int, base, perturb: float):
+    """The unit of a synthetic campaign: the design `base` perturbed by `seed` (written as `out/design.toml`, what
+    the diagnosis is given) and the truth model with the hidden `effects` added, their sizes drawn with the seed.
+
+    **Returns:** `(name, truth_model, truths)`, the truths as `truth.txt` lists them."""
+    design = load_design(base)
+    design = perturbed_design(design, seed, perturb) if perturb > 0 else design
+    # one name for every synthetic unit: the name is static in the model pytree, so campaigns of the same shape
+    # share their compiled programs; the seed is recorded in truth.txt and in the sidecars' unit_under_test
+    name = f"{design.name}-synthetic"
+    write_text_atomic(out / "design.toml", design_toml(design, name=name))
+    rng = np.random.default_rng(10_000 + seed)
+    truth_model, truths = design, []
+    for effect in effects:
+        cause, location = effect[0], effect[1]
+        form = effect[2] if len(effect) > 2 else None
+        truth_model, params = add_effect(truth_model, cause, location, rng, form=form)
+        truths.append(dict(cause=cause, location=location, parameters=params))
+    return name, truth_model, truths
+
+
 def make_bench_campaign(out_dir, bench: Bench | str, effects=(), *, seed: int = 0, base="rdu1", perturb: float = 0.15,
                         data_format: str = "csv", duration_s: float | None = None) -> dict:
     """A synthetic campaign with hidden `effects` recorded on `bench` (a `Bench` or a `BENCHES` name), written as
@@ -343,17 +364,7 @@ def make_bench_campaign(out_dir, bench: Bench | str, effects=(), *, seed: int = 
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    design = load_design(base)
-    design = perturbed_design(design, seed, perturb) if perturb > 0 else design
-    name = f"{design.name}-synthetic"
-    write_text_atomic(out / "design.toml", design_toml(design, name=name))
-    rng = np.random.default_rng(10_000 + seed)
-    truth_model, truths = design, []
-    for effect in effects:
-        cause, location = effect[0], effect[1]
-        form = effect[2] if len(effect) > 2 else None
-        truth_model, params = add_effect(truth_model, cause, location, rng, form=form)
-        truths.append(dict(cause=cause, location=location, parameters=params))
+    name, truth_model, truths = hidden_unit(out, effects, seed=seed, base=base, perturb=perturb)
     sidecars = []
     for k, (run, torque) in enumerate(bench.runs):
         meas = record_through(bench, truth_model, float(torque), seed=seed * 100 + k, name=run,
@@ -403,21 +414,7 @@ def make_campaign(
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    design = load_design(base)
-    design = perturbed_design(design, seed, perturb) if perturb > 0 else design
-    # one name for every synthetic unit: the name is static in the model pytree, so campaigns of the same shape
-    # share their compiled programs; the seed is recorded in truth.txt and in the sidecars' unit_under_test
-    name = f"{design.name}-synthetic"
-    design_text = design_toml(design, name=name)
-    write_text_atomic(out / "design.toml", design_text)
-    rng = np.random.default_rng(10_000 + seed)
-    truth_model = design
-    truths = []
-    for effect in effects:
-        cause, location = effect[0], effect[1]
-        form = effect[2] if len(effect) > 2 else None
-        truth_model, params = add_effect(truth_model, cause, location, rng, form=form)
-        truths.append(dict(cause=cause, location=location, parameters=params))
+    name, truth_model, truths = hidden_unit(out, effects, seed=seed, base=base, perturb=perturb)
     sidecars = []
     for k, (run, torque) in enumerate(runs):
         meas = simulate(truth_model, float(torque), float(rotor_speed_rpm), float(duration_s),
