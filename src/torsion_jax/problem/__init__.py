@@ -70,6 +70,7 @@ from .runs import (
 from .spectrum import (
     FLAT_NOISE,
     chain_gain,
+    chain_parts,
     chain_shape,
     choose_forms_at,
     choose_measurement_chain,
@@ -107,6 +108,7 @@ __all__ = [
     "bind_run",
     "chain_arrays",
     "chain_gain",
+    "chain_parts",
     "chain_shape",
     "choose_forms_at",
     "choose_measurement_chain",

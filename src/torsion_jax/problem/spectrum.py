@@ -122,14 +122,10 @@ def misfit_db(model, runs_or_measurements, *, options: FitOptions = FitOptions()
 FLAT_NOISE = np.array([0.0, math.log(50.0), 0.0])  # an edge far above any band: S_T flat at RMS²/B
 
 
-def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions(), forward=None):
-    """The measurement chain fitted with the unit fixed at `model` (the nuisance-only fit; `measurement_chain`).
-
-    The broadband response at a flat motor-noise level and the order lines are computed once (one compiled call);
-    the excitation shape and the floors are then fitted by SciPy least squares on those arrays.
-
-    **Returns:** `(noise (3,), [ln floor (n_ch,) per run])` as JAX arrays.
-    """
+def chain_parts(model, runs, options: FitOptions, forward=None):
+    """Per run the model PSD's broadband part at the design's flat noise level and the rest (the order lines,
+    clipped at 0), (n_b, n_ch) each, from one compiled program (with `forward`: zeros and its PSD) — what the
+    nuisance-only fit and the choice of the chain's forms hold fixed."""
     flat = jnp.asarray(FLAT_NOISE)
 
     def parts(mdl, runs):
@@ -144,8 +140,18 @@ def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions
         return out
 
     comps = runs_program("chain-parts", model, runs, parts, (id(forward), options.include_tones), (forward,))
-    S_bb = [np.asarray(a) for a, _ in comps]
-    S_lines = [np.maximum(np.asarray(b), 0.0) for _, b in comps]
+    return [np.asarray(a) for a, _ in comps], [np.maximum(np.asarray(b), 0.0) for _, b in comps]
+
+
+def fit_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOptions = FitOptions(), forward=None):
+    """The measurement chain fitted with the unit fixed at `model` (the nuisance-only fit; `measurement_chain`).
+
+    The broadband response at a flat motor-noise level and the order lines are computed once (one compiled call);
+    the excitation shape and the floors are then fitted by SciPy least squares on those arrays.
+
+    **Returns:** `(noise (3,), [ln floor (n_ch,) per run])` as JAX arrays.
+    """
+    S_bb, S_lines = chain_parts(model, runs, options, forward)
     noise, lf = _nuisance_fit(model, runs, S_bb, S_lines)
     if forward is not None:
         noise = mc.NOISE_START
@@ -191,23 +197,8 @@ def choose_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOpti
     runs = list(runs)
     if forward is not None or not runs:
         return runs
-    import dataclasses
-
-    flat = jnp.asarray(FLAT_NOISE)
-
-    def parts(mdl, runs):
-        out = []
-        for run in runs:
-            bbf = expected_psd(mdl, run, include_tones=False, noise=flat)
-            full = expected_psd(mdl, run, include_tones=options.include_tones, noise=flat)
-            out.append((bbf, full - bbf))
-        return out
-
-    white = [dataclasses.replace(r, signal_gain=None, floor_shape=None, chain=None) for r in runs]
-    # the key of `fit_measurement_chain`'s program without a forward model (the same computation): compiled once
-    comps = runs_program("chain-parts", model, white, parts, (id(None), options.include_tones), (None,))
-    return choose_forms_at(model, runs, [np.asarray(a) for a, _ in comps],
-                           [np.maximum(np.asarray(b), 0.0) for _, b in comps], undeclared)
+    S_bb, S_lines = chain_parts(model, runs, options)
+    return choose_forms_at(model, runs, S_bb, S_lines, undeclared)
 
 
 def choose_forms_at(model, runs, S_bb, S_lines, undeclared: str = "test"):
