@@ -417,3 +417,47 @@ def test_resampled_keeps_the_band_and_the_mean():
     assert abs(20 * np.log10(amp / 0.3)) < 0.05
     with pytest.raises(InputError):
         m.resampled(0.0)
+
+
+# --- what the lab knows of its chain -----------------------------------------------------------------------------------
+
+
+def test_sensor_model_and_anti_alias_filter_are_written_and_read_back(tmp_path):
+    """`--sensor-model` (per DOF) and `--anti-alias-filter` land in the sidecar as docs/formats.md §1 describes and
+    read back through the sidecar reader's own checks."""
+    src = _bench_csv(tmp_path / "bench.csv")
+    rc, err = _import(src, tmp_path / "r.json", "--sensor-model", "rotor=encoder:counts_per_rev=2048",
+                      "--sensor-model", "driveshaft=vibrometer", "--anti-alias-filter", "4:800:digital")
+    assert rc == 0, err
+    side = json.loads((tmp_path / "r.json").read_text())
+    assert [c.get("sensor_model") for c in side["channels"]] == [{"type": "encoder", "counts_per_rev": 2048},
+                                                                 {"type": "vibrometer"}]
+    assert side["anti_alias_filter"] == {"order": 4, "corner_hz": 800.0, "kind": "digital"}
+    m = read_measurement(tmp_path / "r.json")
+    assert m.channels[0].sensor_model == {"type": "encoder", "counts_per_rev": 2048}
+    assert m.anti_alias_filter == {"order": 4, "corner_hz": 800.0, "kind": "digital"}
+    # without the options the sidecar declares nothing
+    rc, err = _import(src, tmp_path / "plain.json")
+    side = json.loads((tmp_path / "plain.json").read_text())
+    assert rc == 0 and "anti_alias_filter" not in side and all("sensor_model" not in c for c in side["channels"])
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--sensor-model", "rotor=laser"], r"--sensor-model: value 'rotor=laser' has sensor type 'laser'; expected one "
+                                        r"of: vibrometer, encoder"),
+    (["--sensor-model", "chain=encoder"], r"names DOF 'chain', which no --channel maps; expected one of: rotor, "
+                                          r"driveshaft"),
+    (["--sensor-model", "rotor=encoder:lines=3"], r"has key 'lines'; expected one of: counts_per_rev"),
+    (["--sensor-model", "rotor=encoder:timer_resolution_s=-1e-9"], r"has timer_resolution_s '-1e-9'; expected a "
+                                                                    r"positive number"),
+    (["--sensor-model", "rotor=encoder", "--sensor-model", "rotor=vibrometer"], r"DOF 'rotor' declared twice"),
+    (["--anti-alias-filter", "8"], r"--anti-alias-filter: value '8'; expected ORDER:CORNER_HZ"),
+    (["--anti-alias-filter", "8:1500"], r"corner 1500 Hz; expected a corner below the record's Nyquist rate "
+                                        r"\(1024 Hz\)"),
+    (["--anti-alias-filter", "8:800:fir"], r"has kind 'fir'; expected analog or digital"),
+])
+def test_bad_chain_declarations_are_one_sentence(tmp_path, extra, message):
+    src = _bench_csv(tmp_path / "bench.csv")
+    rc, err = _import(src, tmp_path / "r.json", *extra)
+    assert rc == 2 and re.search(message, err), err
+    assert "Traceback" not in err and err.count("\n") == 1 and not list(tmp_path.glob("r.*"))

@@ -162,6 +162,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-column", default=None, help="the time column's name (default: the first 'Time...' column)")
     p.add_argument("--format", choices=("csv", "uff58"), default="csv", help="data file format written")
     p.add_argument("--unit-under-test", default="", help="free text for the sidecar's unit_under_test")
+    p.add_argument(
+        "--sensor-model", action="append", default=None, metavar="DOF=TYPE[:KEY=VALUE]",
+        help="the sensor of a DOF's channels: vibrometer or encoder, optionally :counts_per_rev=N "
+        ":timer_resolution_s=S; repeatable (default: not declared, the diagnosis chooses the floor's form)",
+    )
+    p.add_argument(
+        "--anti-alias-filter", default=None, metavar="ORDER:CORNER_HZ[:KIND]",
+        help="the recorder's Butterworth low-pass, KIND analog (default) or digital (default: none declared)",
+    )
     p.add_argument("--out", required=True, help="sidecar path RUN.json (data file written beside it)")
 
     for name, sp in sub.choices.items():

@@ -14,6 +14,7 @@ speeds, `measurement.check_plausibility`) have passed.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import re
 from collections.abc import Sequence
@@ -23,6 +24,7 @@ import numpy as np
 
 from .errors import InputError, require_file
 from .measurement import (  # noqa: F401  (ChannelSpec, parse_channel_spec, from_arrays: re-exported)
+    SENSOR_TYPES,
     UNITS,
     ChannelSpec,
     build_measurement,
@@ -41,6 +43,73 @@ TIME_TOLERANCE_PERIODS = 0.45
 SAMPLE_RATE_AGREEMENT = 1e-3
 _TIME_NAME = re.compile(r"^\s*(time|t|zeit|temps|tiempo)(\b|_)", re.IGNORECASE)  # 'Time [s]', 'time_s', 't'…
 _TIME_UNITS = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "min": 60.0}
+
+
+# --- what the lab knows of its chain: --sensor-model and --anti-alias-filter ---------------------------------------
+
+_SENSOR_KEYS = ("counts_per_rev", "timer_resolution_s")
+_FILTER_KINDS = ("analog", "digital")
+
+
+def parse_sensor_model(text: str, specs: Sequence[ChannelSpec], where: str = "--sensor-model") -> tuple[str, dict]:
+    """`DOF=TYPE[:counts_per_rev=N][:timer_resolution_s=S]` → (the DOF, the sidecar's `sensor_model` object), for
+    every channel mapped to that DOF (an angle and a speed of one shaft come from one sensor)."""
+    example = "e.g. 'rotor=encoder:counts_per_rev=2048' or 'driveshaft=vibrometer'"
+    if "=" not in text:
+        raise InputError(f"{where}: value {text!r}; expected DOF=TYPE[:KEY=VALUE…], {example}.")
+    dof, rhs = (x.strip() for x in text.split("=", 1))
+    parts = [x.strip() for x in rhs.split(":")]
+    if dof not in {s.dof for s in specs}:
+        raise InputError(f"{where}: value {text!r} names DOF {dof!r}, which no --channel maps; expected one of: "
+                         f"{', '.join(dict.fromkeys(s.dof for s in specs))}.")
+    if parts[0] not in SENSOR_TYPES:
+        raise InputError(f"{where}: value {text!r} has sensor type {parts[0]!r}; expected one of: "
+                         f"{', '.join(SENSOR_TYPES)}.")
+    out: dict = {"type": parts[0]}
+    for kv in parts[1:]:
+        key, _, val = (x.strip() for x in kv.partition("="))
+        if key not in _SENSOR_KEYS:
+            raise InputError(f"{where}: value {text!r} has key {key!r}; expected one of: {', '.join(_SENSOR_KEYS)}.")
+        try:
+            num = float(val)
+        except ValueError:
+            num = float("nan")
+        if not (math.isfinite(num) and num > 0):
+            raise InputError(f"{where}: value {text!r} has {key} {val!r}; expected a positive number.")
+        out[key] = int(num) if key == "counts_per_rev" and num.is_integer() else num
+    return dof, out
+
+
+def parse_anti_alias_filter(text: str, where: str = "--anti-alias-filter") -> dict:
+    """`ORDER:CORNER_HZ[:analog|digital]` → the sidecar's `anti_alias_filter` object (a Butterworth magnitude; the
+    corner is checked against the record's Nyquist rate once the rate is known)."""
+    parts = [x.strip() for x in str(text).split(":")]
+    if len(parts) not in (2, 3):
+        raise InputError(f"{where}: value {text!r}; expected ORDER:CORNER_HZ[:analog|digital], e.g. '8:4000:digital'.")
+    try:
+        order, corner = float(parts[0]), float(parts[1])
+    except ValueError:
+        order = corner = float("nan")
+    if not (math.isfinite(order) and order > 0 and math.isfinite(corner) and corner > 0):
+        raise InputError(f"{where}: value {text!r}; expected a positive order and a positive corner frequency [Hz], "
+                         "e.g. '8:4000:digital'.")
+    out: dict = {"order": int(order) if order.is_integer() else order, "corner_hz": corner}
+    if len(parts) == 3:
+        if parts[2] not in _FILTER_KINDS:
+            raise InputError(f"{where}: value {text!r} has kind {parts[2]!r}; expected analog or digital.")
+        out["kind"] = parts[2]
+    return out
+
+
+def with_chain(meas, sensor_models: dict, anti_alias: dict | None, where: str = "--anti-alias-filter"):
+    """The measurement with the declared sensor models (by DOF) and recorder filter of the lab."""
+    if anti_alias is not None and not anti_alias["corner_hz"] < meas.sample_rate_hz / 2:
+        raise InputError(f"{where}: corner {anti_alias['corner_hz']:g} Hz; expected a corner below the record's "
+                         f"Nyquist rate ({meas.sample_rate_hz / 2:g} Hz).")
+    chans = tuple(dataclasses.replace(c, sensor_model=dict(sensor_models[c.dof])) if c.dof in sensor_models else c
+                  for c in meas.channels)
+    return dataclasses.replace(meas, channels=chans,
+                               anti_alias_filter=dict(anti_alias) if anti_alias is not None else meas.anti_alias_filter)
 
 
 # --- CSV exports ------------------------------------------------------------------------------------------------------
@@ -329,8 +398,14 @@ def import_export(
     data_format: str = "csv",
     unit_under_test: str = "",
     notes: str = "",
+    sensor_models: Sequence[str] = (),
+    anti_alias_filter: str | None = None,
 ) -> Path:
     """Read a bench export (CSV or UFF58), convert it, validate it and write the sidecar `out` plus its data file.
+
+    `sensor_models` (`DOF=TYPE[:KEY=VALUE…]`, `parse_sensor_model`) and `anti_alias_filter`
+    (`ORDER:CORNER_HZ[:KIND]`, `parse_anti_alias_filter`) write what the lab knows of its measurement chain into the
+    sidecar (docs/formats.md §1).
 
     **Returns:** the sidecar path. Nothing is written unless every check passes; the export is never modified.
     """
@@ -344,6 +419,13 @@ def import_export(
         raise InputError(f"--sample-rate: value {sample_rate_hz!r}; expected a positive rate [Hz].")
     specs = [parse_channel_spec(s) for s in channel_specs]
     check_channel_specs(specs, str(src))
+    declared: dict = {}
+    for text in sensor_models:
+        dof, sm = parse_sensor_model(text, specs)
+        if dof in declared:
+            raise InputError(f"--sensor-model: DOF {dof!r} declared twice; expected one sensor model per DOF.")
+        declared[dof] = sm
+    aa = parse_anti_alias_filter(anti_alias_filter) if anti_alias_filter is not None else None
     is_uff = _looks_like_uff(src)
     if is_uff:
         data, fs = _signals_from_uff(src, specs, sample_rate_hz)
@@ -363,6 +445,7 @@ def import_export(
         provenance={"imported_from": src.name, "channels": list(channel_specs)},
         rate_option="--sample-rate" if sample_rate_hz is not None else None,
     )
+    meas = with_chain(meas, declared, aa)
     data_out = out.with_suffix(".csv" if data_format == "csv" else ".uff")
     if src.resolve() in (out.resolve(), data_out.resolve()):
         raise InputError(f"--out: {str(out)!r} would overwrite the export {src}; expected another name.")

@@ -18,6 +18,8 @@ def run_import(args) -> str:
         time_column=args.time_column,
         data_format=args.format,
         unit_under_test=args.unit_under_test,
+        sensor_models=args.sensor_model or (),
+        anti_alias_filter=args.anti_alias_filter,
     )
     from ..measurement import read_measurement
 

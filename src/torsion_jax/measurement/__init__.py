@@ -24,6 +24,7 @@ from .channels import FORMAT as FORMAT
 from .channels import MIN_SAMPLES as MIN_SAMPLES
 from .channels import QUANTITY_UNITS as QUANTITY_UNITS
 from .channels import RUNS as RUNS
+from .channels import SENSOR_TYPES as SENSOR_TYPES
 from .channels import SIDECAR_OPTIONAL as _TOP_OPTIONAL  # noqa: F401  (the names tests/test_formats.py checks)
 from .channels import SIDECAR_REQUIRED as _TOP_REQUIRED  # noqa: F401
 from .channels import Channel as Channel
