@@ -367,7 +367,7 @@ def whittle_nll(S, P, K, c_bins):
 
 
 def choose_floor_forms(S_bb, S_lines, f, P, k_eff, c_bins, fs, channels, quantities, bandwidth_hz,
-                       declared=None, undeclared: str = "test") -> dict:
+                       declared=None, undeclared: str = "test", at: str = "the design") -> dict:
     """The floor's form of every channel of a campaign, by held-out likelihood (see `FLOOR_FORMS`), with the unit
     fixed and the excitation's shape and every level refitted for each trial form (`fit_nuisances`).
 
@@ -375,7 +375,8 @@ def choose_floor_forms(S_bb, S_lines, f, P, k_eff, c_bins, fs, channels, quantit
     `S_lines` (n, c), `f` (n,), `P` (n, c) measured, `k_eff`, `c_bins`, `fs`, `channels` and `quantities` (names
     per run); `bandwidth_hz` B; `declared` `{channel: (sensor type or None, low-pass (order, corner) or None)}`;
     `undeclared`: `"test"` (an undeclared channel's form is chosen by the data) or `"white"` (it stays white:
-    the diagnosis at the design, whose unit is not yet explained; `diagnosis.core.forms_at_final`).
+    the diagnosis at the design, whose unit is not yet explained; `diagnosis.core.forms_at_final`); `at` names the
+    unit's model in the reasons of `forms_not_tested` ("the design", "the final model").
 
     Channels are taken one at a time in their campaign order (each trial with the others at their forms so far),
     once: the forms of two channels interact only through the shared excitation shape.
@@ -483,9 +484,9 @@ def choose_floor_forms(S_bb, S_lines, f, P, k_eff, c_bins, fs, channels, quantit
                 why_not = ("not tested at the start model, which does not yet explain the unit (the diagnosis tests "
                            "it at its final model; declare the sensor with the sidecar's sensor_model)")
             elif not testable(fits["white"][1], ch):
-                why_not = "no floor resolved at the design (the response lies above it in the band)"
+                why_not = f"no floor resolved at {at} (the response lies above it in the band)"
             elif phi > FORM_MAX_MODEL_ERROR:
-                why_not = f"the design misfits the channel (model error φ = {phi:.3g})"
+                why_not = f"{at} misfits the channel (model error φ = {phi:.3g})"
         if why_not is not None:
             trial_forms = ("white",)
         scores, corners, unseen = {}, {}, []

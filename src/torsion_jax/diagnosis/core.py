@@ -133,7 +133,8 @@ def forms_at_final(model, infos, prob, theta):
         nc = S.shape[1]
         fl = np.exp(lf[r, :nc])[None, :] * np.asarray(run.floor_shape)
         S_unit.append(np.maximum(S - fl, 1e-300) / np.asarray(run.gain))
-    spectra = choose_forms_at(model, [i.spectra for i in infos], [np.zeros_like(u) for u in S_unit], S_unit)
+    spectra = choose_forms_at(model, [i.spectra for i in infos], [np.zeros_like(u) for u in S_unit], S_unit,
+                              at="the final model")
     changed = any(a.form != b.form for i, sp in zip(infos, spectra, strict=True)
                   for a, b in zip(i.spectra.chain, sp.chain, strict=True))
     return [with_chain(i, sp) for i, sp in zip(infos, spectra, strict=True)], changed

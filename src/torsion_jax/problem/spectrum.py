@@ -201,10 +201,11 @@ def choose_measurement_chain(model, runs: Sequence[RunSpectra], options: FitOpti
     return choose_forms_at(model, runs, S_bb, S_lines, undeclared)
 
 
-def choose_forms_at(model, runs, S_bb, S_lines, undeclared: str = "test"):
+def choose_forms_at(model, runs, S_bb, S_lines, undeclared: str = "test", at: str = "the design"):
     """`runs` with the chain's forms chosen (`measurement_chain.choose_floor_forms`) for the unit's model PSD given
     as its broadband part `S_bb` at the design's flat noise level and the rest `S_lines` ((n_b, n_ch) per run; a
-    model whose excitation shape is already fitted: zeros and its whole PSD)."""
+    model whose excitation shape is already fitted: zeros and its whole PSD); `at` names that model in the reasons
+    a form was not tested."""
     import dataclasses
 
     declared = {}
@@ -215,7 +216,7 @@ def choose_forms_at(model, runs, S_bb, S_lines, undeclared: str = "test"):
     chosen = mc.choose_floor_forms(
         S_bb, S_lines, [r.freqs_hz for r in runs], [np.asarray(r.psd) for r in runs], [float(r.k_eff) for r in runs],
         [float(r.c_bins) for r in runs], [float(r.sample_rate_hz) for r in runs], [r.channels for r in runs],
-        [r.quantities for r in runs], float(model.excitation.noise_bandwidth_hz), declared, undeclared,
+        [r.quantities for r in runs], float(model.excitation.noise_bandwidth_hz), declared, undeclared, at,
     )
     out = []
     for r in runs:
