@@ -131,8 +131,8 @@ def margin_rows(unit: str, findings, expected, accepted) -> list[dict]:
         m = j["margins"]
         rows.append(dict(unit=unit, cause=f.cause, location=f.location, true=(f.cause, f.location) in expected,
                          accepted=(f.cause, f.location) in accepted, step=f.step,
-                         lr=m["likelihood_ratio"], dm=m["dm_z"], gain=m["gain_db"], dm_z=j["dm_z"],
-                         dm_threshold=j["dm_threshold"]))
+                         lr=m["likelihood_ratio"], dm=m["dm_z"], size=m["size_db2"], gain_db=j["gain_db"],
+                         size_db2=j["size_db2_per_series"], dm_z=j["dm_z"], dm_threshold=j["dm_threshold"]))
     return rows
 
 
@@ -145,8 +145,8 @@ def margin_report(rows: list[dict], campaigns: list[dict]) -> str:
     for r in passing:
         out.append(f"  {'true ' if r['true'] else 'false'}{'*' if r['accepted'] else ' '} {r['unit']:<36} "
                    f"{r['cause']} {r['location']:<10} step {r['step']}  dm_z {r['dm_z']:.2f} (level "
-                   f"{r['dm_threshold']:.2f}, margin {r['dm']:+.2f})  LR margin {r['lr']:+.1f}  gain margin "
-                   f"{r['gain']:+.3f} dB")
+                   f"{r['dm_threshold']:.2f}, margin {r['dm']:+.2f})  LR margin {r['lr']:+.1f}  size "
+                   f"{r['size_db2']:.0f} dB² per series (margin {r['size']:+.0f}; gain {r['gain_db']:.3f} dB)")
     t = [r["dm"] for r in passing if r["true"]]
     f = [r["dm"] for r in passing if not r["true"]]
     out.append(f"closest true candidate to the guard: margin {min(t):+.2f}" if t else "no true candidate passes")

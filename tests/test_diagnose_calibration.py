@@ -235,6 +235,16 @@ class TestMotorTorqueRipple(_Unit):
         assert sorted(amp, key=amp.get)[-2:] in ([24.0, 48.0], [48.0, 24.0]), amp
         assert 0.006 <= amp[24.0] <= 0.024 and 0.0025 <= amp[48.0] <= 0.01, amp
 
+    def test_the_smallest_true_cause_is_clear_of_the_size_threshold(self, result):
+        """The ripple is the smallest true cause of the calibration units by the size test (`search.MIN_SIZE_DB2`:
+        the held-out squared misfit removed per series; 248 dB² measured against 100): its acceptance must not sit
+        at that threshold (the former 0.05 dB RMS rule had it 22 % above)."""
+        from torsion_jax.diagnosis.search import MIN_SIZE_DB2
+
+        _, _, obj, _ = result
+        (a,) = obj["accepted"]
+        assert a["size_db2_per_series"] >= 2 * MIN_SIZE_DB2, a["size_db2_per_series"]
+
 
 # --- the same units as another lab's recorder gives them (issue: any bench) ------------------------------------------
 RERECORD_HZ = 10240.0

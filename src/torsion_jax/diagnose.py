@@ -127,7 +127,7 @@ def diagnosis_json(d: Diagnosis) -> dict:
         "discrepancies": d.discrepancies,
         "findings": [f.as_json() for f in d.search.findings],
         "accepted": [{"cause": f.cause, "location": f.location, "gain_db": round(f.gain_db, 3),
-                      "parameters": f.parameters, "estimates": list(f.estimates or [])}
+                      "size_db2_per_series": round(f.size_db2, 1), "parameters": f.parameters, "estimates": list(f.estimates or [])}
                      for f in d.search.accepted],
         "runs": [{"measurement": i.name, "motor_torque_Nm": i.motor_torque_Nm, "rotor_speed_rpm": i.rotor_speed_rpm,
                   "channels": list(i.channels), "band_hz": list(i.band), "welch_segments": i.K,

@@ -20,9 +20,9 @@ and its median is S · m_K with m_K = Γ⁻¹(K, ½)/K (`welch_median_bias`). Fr
 
 **One misfit, two residuals, on purpose.** Both strategies report `misfit_db`, on different residuals. The fit's
 are bias-corrected, d = ln(P̂ + P_f) − ln(S + P_f) − β_K in nepers (`problem.misfit_db`). The diagnosis reports,
-and takes its smallest accepted gain (`diagnosis.search.MIN_GAIN_DB`) in, the residuals 10 log10((P̂ + P_f)/(S +
+and measures the size of a cause (`diagnosis.search.MIN_SIZE_DB2`) in, the residuals 10 log10((P̂ + P_f)/(S +
 P_f)) without β_K, in dB (`diagnosis.likelihood.misfit_db`): its gains are differences of two misfits on the same
-bins, where β_K cancels to first order, and the calibration of that threshold was made in it. Making the two
+bins, where β_K cancels to first order, and the threshold was checked in it. Making the two
 residuals one would change numbers the users have in their reports.
 
 Each function exists in the form its callers need: floats through SciPy for the statistics computed on NumPy

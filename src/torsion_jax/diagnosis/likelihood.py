@@ -351,12 +351,30 @@ def all_weights(prob: Problem) -> tuple:
     return tuple(jnp.ones(r.freqs.shape[0]) for r in prob.runs)
 
 
-def misfit_db(theta: dp.Theta, prob: Problem, weights: tuple | None = None) -> float:
-    """RMS over the (weighted) bins of all runs and channels of 10 log10((P̂ + floor)/(S + floor)) [dB]
-    (`stats.misfit_db` of the dB residuals; no Welch bias β_K, see `stats`)."""
+def _db_residuals(theta: dp.Theta, prob: Problem) -> list:
+    """10 log10((P̂ + floor)/(S + floor)) [dB] per run, (n_f, n_ch) (no Welch bias β_K, see `stats`)."""
     S = psd_all(theta, prob)
     d = []
     for i, r in enumerate(prob.runs):
         fl = np.asarray(prob.floors[i])
         d.append(10 * np.log10((np.asarray(r.P) + fl) / (np.asarray(S[i]) + fl)))
-    return stats.misfit_db(d, weights, db_per_unit=1.0)
+    return d
+
+
+def misfit_db(theta: dp.Theta, prob: Problem, weights: tuple | None = None) -> float:
+    """RMS over the (weighted) bins of all runs and channels of 10 log10((P̂ + floor)/(S + floor)) [dB]
+    (`stats.misfit_db` of the dB residuals; no Welch bias β_K, see `stats`)."""
+    return stats.misfit_db(_db_residuals(theta, prob), weights, db_per_unit=1.0)
+
+
+def squared_misfit_db2(theta: dp.Theta, prob: Problem, weights: tuple) -> float:
+    """Σ over the weighted bins of every run and channel of the squared dB residual of `misfit_db` [dB²]: the sum
+    whose mean `misfit_db` is the root of; a difference of two such sums on the same bins is what a candidate
+    removes, independent of the bins where neither model changes (`search.MIN_SIZE_DB2`)."""
+    d = _db_residuals(theta, prob)
+    return float(sum(np.sum(np.asarray(w)[:, None] * x**2) for x, w in zip(d, weights, strict=True)))
+
+
+def n_series(prob: Problem) -> int:
+    """The number of measured series of the problem: Σ over its runs of their channels."""
+    return int(sum(np.asarray(r.P).shape[1] for r in prob.runs))

@@ -50,12 +50,18 @@ ALPHA = 1e-3  # family-wise false-acceptance probability per step of the loop (l
 # concentrated effect and caps z near √(runs × channels) (it missed the freewheel unit at z 2.31 < 2.33).
 ALPHA_DM = 1e-4
 DM_FORM = "wald"  # the variance form the accept decision uses (see `hac_statistic`)
-# the smallest held-out gain an accepted cause must bring [dB of RMS misfit over every bin, run and channel; 0.05 dB is
-# about 0.6 % in amplitude on average]: once the real causes are modelled, the surrogate's remaining model error lets
-# small corrections pass both tests with gains of ~0.02 dB (measured on the hidden-effect cases: a damping after a
-# bearing compliance, a bearing compliance after backlash), while every true effect there gained ≥ 0.19 dB. A change
-# this small alters no conclusion drawn from the spectra. Not fitted to any campaign's result.
-MIN_GAIN_DB = 0.05
+# the smallest size an accepted cause must have: the held-out squared log misfit it removes, per measured series
+# (a run's channel) [dB²] — Σ over the held-out bins of (r_current² − r_candidate²), r = 10 log10 of the
+# measured-to-model ratio, ÷ the number of series (`squared_misfit_db2`, `n_series`). Bins where neither model
+# changes add nothing, so the size is the same for a campaign with a wider band, a finer or coarser resolution of
+# the bins around a line, or another number of runs or channels that each show the effect (the RMS gain over all
+# bins, the former rule, shrank with each of them: the ripple unit gained 0.061 dB at 20,480 Hz and 0.118 dB
+# re-recorded at 10,240 Hz, about 245 dB² per series in both). First principles: 100 dB² is one Hann main lobe
+# (4 bins) per run and channel brought 5 dB closer to the measurement — an error a person reading the spectrum
+# would act on; smaller corrections are the model error of the surrogate. Checked on the calibration units (2 s):
+# the true causes remove 248 (ripple) … 11,137 dB² per series, the false candidates 17–1,586 (stopped by the
+# model-error guard); no decision differs from the former 0.05 dB rule (docs/diagnose.md, "The size of a cause").
+MIN_SIZE_DB2 = 100.0
 # a candidate acts on a bin where it changes the log model by more than this many standard deviations of one Welch
 # bin's log estimate (√ψ₁(K)): half the scatter of one bin (first principles, not fitted; see `local_evidence`)
 LOCAL_CHANGE = 0.5
@@ -84,6 +90,7 @@ class Finding:
     dm_threshold: float = float("nan")  # its threshold (the model-error guard, at ALPHA_DM over the step's tests)
     superseded_by: str | None = None  # significant at its step, but another cause was accepted there (`supersede`)
     estimates: list | None = None  # an accepted cause's sizes with standard errors (`diagnosis.estimates`)
+    size_db2: float = 0.0  # the held-out squared misfit it removes per series [dB²] (the size test, `MIN_SIZE_DB2`)
     candidate: Any = None  # the candidate it measured (a Theta candidate; None for a simulated one)
     refine: Any = None  # a significant simulated candidate: () ↦ (estimate, size, excess), run on acceptance
     optima: list | None = None  # an accepted Theta cause: its fit from each of its best grid starts (`_full_fit`)
@@ -92,6 +99,7 @@ class Finding:
     def as_json(self) -> dict:
         out = {
             "cause": self.cause, "location": self.location, "gain_db": round(self.gain_db, 3),
+            "size_db2_per_series": round(self.size_db2, 1),
             "parameters": self.parameters, "evidence": self.evidence,
             "statistic": round(self.statistic, 2), "threshold": round(self.threshold, 2),
             "n_params": self.n_params, "significant": self.significant, "step": self.step,
@@ -99,7 +107,7 @@ class Finding:
             # how far each test of the acceptance sits from its threshold (all three > 0: significant)
             "margins": {"likelihood_ratio": round(self.statistic - self.threshold, 2),
                         "dm_z": round(self.dm_z - self.dm_threshold, 2),
-                        "gain_db": round(self.gain_db - MIN_GAIN_DB, 3)},
+                        "size_db2": round(self.size_db2 - MIN_SIZE_DB2, 1)},
         }
         if self.local is not None:
             out["local"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in self.local.items()}
@@ -348,6 +356,7 @@ class _Step:
     W_all: Any
     cur_held: float
     mis_cur: float
+    sq_cur: float  # the current model's held-out squared misfit [dB²] summed over both folds (`squared_misfit_db2`)
     m_tests: int
 
 
@@ -438,8 +447,9 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
     loc = local_evidence(*res, 1)
     mis_c = 0.5 * (lk.misfit_db(z_c_A, pA, WB) + lk.misfit_db(z_c_B, pB, WA))
     gain = st.mis_cur - mis_c
+    size = (st.sq_cur - lk.squared_misfit_db2(z_c_A, pA, WB) - lk.squared_misfit_db2(z_c_B, pB, WA)) / lk.n_series(prob)
     b_best = ok_b[kAll]
-    significant = bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB)
+    significant = bool(lam > thr and zdm > thr_dm and size >= MIN_SIZE_DB2)
     z_f = z_cur
     refine = None
     if significant:  # the accepted model: its measurement chain fitted to the whole campaign with the clearance
@@ -461,19 +471,22 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
                                                phi=dispersion(z_f, probs[kAll], W_all))
             return est, b_est, _sim.current_excess(made.get(b_est, probs[kAll]))
     f = Finding(
-        cause="gear_backlash", location=mesh, gain_db=float(gain), statistic=float(lam), threshold=thr, n_params=1,
+        cause="gear_backlash", location=mesh, gain_db=float(gain), size_db2=float(size), statistic=float(lam),
+        threshold=thr, n_params=1,
         significant=significant, z=z_f, step=st.step,
         parameters={"half_clearance_m": b_best,
                     "contact_loss_fraction_linear": {infos[i].name: float(contact_loss[i]) for i in runs}},
         evidence=(
             f"clearance in {mesh}: contact loss and impacts at light load, simulated (diffrax transient, runs "
-            f"{', '.join(infos[i].name for i in runs)}); held-out misfit {st.mis_cur:.2f} → {mis_c:.2f} dB; held-out "
+            f"{', '.join(infos[i].name for i in runs)}); held-out misfit {st.mis_cur:.2f} → {mis_c:.2f} dB "
+            f"({size:.0f} dB² per series); held-out "
             f"likelihood ratio {lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_1 quantile {thr:.1f}; "
             f"Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} ({DM_FORM} form; demeaned form z = {z_dem:.1f}); "
             f"{_local_text(loc)}"),
         excess=_sim.current_excess(probs[kAll]), local=loc, dm_z=float(zdm), dm_threshold=thr_dm, refine=refine,
     )
-    line = (f"(simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), "
+    line = (f"(simulated, b = {b_best * 1e6:.1f} µm): gain {gain:.2f} dB ({size:.0f} dB²/series), Λ = {lam:.1f} "
+            f"(threshold {thr:.1f}), "
             f"φ = {phi:.2f}, DM z = {zdm:.2f} (demeaned {z_dem:.2f})")
     return f, line
 
@@ -557,14 +570,18 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
     thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / m_tests))
     mis_c = 0.5 * (lk.misfit_db(z_c[0], prob, WB) + lk.misfit_db(z_c[1], prob, WA))
     gain = mis_cur - mis_c
+    size = (st.sq_cur - lk.squared_misfit_db2(z_c[0], prob, WB) - lk.squared_misfit_db2(z_c[1], prob, WA)) \
+        / lk.n_series(prob)
     # the parameters of a candidate that is not accepted: the mean of its two fold fits
     z_full = dp.mean(z_c[0], z_c[1])
     f = Finding(
-        cause=c.cause, location=c.location, gain_db=float(gain), statistic=float(lam), threshold=thr,
-        n_params=c.n_params, significant=bool(lam > thr and zdm > thr_dm and gain >= MIN_GAIN_DB), z=z_full,
+        cause=c.cause, location=c.location, gain_db=float(gain), size_db2=float(size), statistic=float(lam),
+        threshold=thr, n_params=c.n_params, significant=bool(lam > thr and zdm > thr_dm and size >= MIN_SIZE_DB2),
+        z=z_full,
         step=st.step, parameters=parameters_of(c, z_full, design_model, ctx.emag),
         evidence=(
-            f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB; held-out likelihood ratio "
+            f"{c.describe}; held-out misfit {mis_cur:.2f} → {mis_c:.2f} dB ({size:.0f} dB² per series); held-out "
+            "likelihood ratio "
             f"{lam:.1f} (quasi-likelihood dispersion {phi:.2f}) vs χ²_{c.n_params} quantile {thr:.1f} "
             f"(α = {ALPHA:g}/{m_tests}); Diebold–Mariano z = {zdm:.1f} vs {thr_dm:.2f} (α = {ALPHA_DM:g}/{m_tests}, "
             f"{DM_FORM} form; demeaned form z = {z_dem:.1f}); "
@@ -572,7 +589,8 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
         ),
         local=loc, dm_z=float(zdm), dm_threshold=thr_dm,
     )
-    line = (f"gain {gain:.2f} dB, Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, DM z = {zdm:.2f} "
+    line = (f"gain {gain:.2f} dB ({size:.0f} dB²/series), Λ = {lam:.1f} (threshold {thr:.1f}), φ = {phi:.2f}, "
+            f"DM z = {zdm:.2f} "
             f"(demeaned {z_dem:.2f}); {_local_text(loc)}")
     return f, line
 
@@ -605,8 +623,9 @@ def _cross_validate(prob, cands, short, best_start, z_cur, *, step, noise_mask, 
     held = _eval_w(prob, Zs, Ws)
     cur_held = held[-2] + held[-1]
     mis_cur = 0.5 * (lk.misfit_db(z_cur_A, prob, WB) + lk.misfit_db(z_cur_B, prob, WA))
+    sq_cur = lk.squared_misfit_db2(z_cur_A, prob, WB) + lk.squared_misfit_db2(z_cur_B, prob, WA)
     st = _Step(step=step, z_cur=z_cur, z_cur_A=z_cur_A, z_cur_B=z_cur_B, WA=WA, WB=WB, W_all=W_all,
-               cur_held=cur_held, mis_cur=mis_cur, m_tests=len(short))
+               cur_held=cur_held, mis_cur=mis_cur, sq_cur=sq_cur, m_tests=len(short))
     out = []
     for k, ci in enumerate(short):
         f, line = _candidate_finding(prob, cands[ci], (zf[2 * k], zf[2 * k + 1]), held[2 * k] + held[2 * k + 1],

@@ -107,12 +107,13 @@ def write_report(d, obj: dict, out: Path) -> None:
                  f"{_fmt(x.get('simulated_hz'))} | {x.get('designation', '')} | {_fmt(x.get('deviation_pct'))} | "
                  f"{_fmt(x.get('size_db'))} |")
     L += ["", "## Findings (all candidates measured, ranked by held-out gain)", "",
-          "| cause | location | gain dB | Λ | threshold | params | significant | parameters |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+          "| cause | location | gain dB | size dB²/series | Λ | threshold | params | significant | parameters |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for f in obj["findings"]:
         par = ", ".join(f"{k}={_fmt(v, '.3g') if isinstance(v, float) else v}" for k, v in f["parameters"].items()
                         if not isinstance(v, list)).replace("|", "\\|")
-        L.append(f"| {f['cause']} | {f['location']} | {f['gain_db']:.2f} | {f['statistic']:.1f} | {f['threshold']:.1f} | "
+        L.append(f"| {f['cause']} | {f['location']} | {f['gain_db']:.2f} | {f.get('size_db2_per_series', 0.0):.0f} | "
+                 f"{f['statistic']:.1f} | {f['threshold']:.1f} | "
                  f"{f['n_params']} | {_significance(f)} | {par} |")
     L += ["", "## Accepted causes, in order", ""]
     unexplained = obj.get("unexplained", [])
@@ -121,7 +122,8 @@ def write_report(d, obj: dict, out: Path) -> None:
             "; the design model explains the campaign." if not unexplained else
             "; what the model misses is listed below as not explained."))
     for k, a in enumerate(obj["accepted"], 1):
-        L.append(f"{k}. `{a['cause']}` at `{a['location']}`: gain {a['gain_db']:.2f} dB — {a['parameters']}")
+        L.append(f"{k}. `{a['cause']}` at `{a['location']}`: gain {a['gain_db']:.2f} dB "
+                 f"({a.get('size_db2_per_series', 0.0):.0f} dB² per series) — {a['parameters']}")
         if a.get("estimates"):
             L.append(f"   Estimates (± standard error, 95 % interval): {estimates_text(a['estimates'])}.")
     L += ["", "## Not explained (final model vs measurement, same detector as the discrepancies)", ""]
