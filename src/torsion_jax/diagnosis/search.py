@@ -13,7 +13,9 @@ the dispersion of the candidate's held-out residuals: their mean square over the
 times their neighbouring-bin autocorrelation beyond the window's own (`_dispersion`; quasi-likelihood: a model that
 does not explain the data to within Welch statistics has its likelihood ratio deflated accordingly). Under the hypothesis that the candidate adds nothing, Λ is at most a
 χ²_p variable (p the candidate's added parameters; held out, fitting noise lowers Λ). The candidate is significant
-when Λ exceeds the χ²_p quantile at 1 − α/m (Bonferroni over the m candidates measured). The best significant
+when Λ exceeds the χ²_p quantile at 1 − α/m (Bonferroni over the m candidates measured), its Diebold–Mariano z the
+model-error guard's level (`ALPHA_DM`), and its size — the held-out squared log misfit it removes per measured
+series — `MIN_SIZE_DB2`. The best significant
 candidate — ranked by Λ minus its threshold, so that every added parameter costs — is accepted, and the loop repeats
 with the extended model until no candidate is significant. A significant candidate that another cause of its step
 beat, and that is not measured again afterwards, is marked `superseded_by` that cause (`supersede`). Nothing here
