@@ -58,7 +58,7 @@ DM_FORM = "wald"  # the variance form the accept decision uses (see `hac_statist
 # changes add nothing, so the size is the same for a campaign with a wider band, a finer or coarser resolution of
 # the bins around a line, or another number of runs or channels that each show the effect (the RMS gain over all
 # bins, the former rule, shrank with each of them: the ripple unit gained 0.061 dB at 20,480 Hz and 0.118 dB
-# re-recorded at 10,240 Hz, about 245 dB² per series in both). First principles: 100 dB² is one Hann main lobe
+# re-recorded at 10,240 Hz; 248 and 249 dB² per series). First principles: 100 dB² is one Hann main lobe
 # (4 bins) per run and channel brought 5 dB closer to the measurement — an error a person reading the spectrum
 # would act on; smaller corrections are the model error of the surrogate. Checked on the calibration units (2 s):
 # the true causes remove 248 (ripple) … 11,137 dB² per series, the false candidates 17–1,586 (stopped by the
