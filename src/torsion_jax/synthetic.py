@@ -256,9 +256,12 @@ class Bench:
 # (vibrometers, 20,480 Hz, 1,680 rpm, 4 / 1 / 0.03 N m, the defaults of `make_campaign`), an encoder bench (speeds
 # by edge timing at 25,600 Hz: a floor rising 40 dB per decade, 0.56 ns timer jitter — 1.2e-7 rad on the rotor at
 # 2,100 rpm — and 2^26 counts per revolution, three other loads at another speed, other channel names) and a
-# vibrometer bench at 10,240 Hz through an 8th-order anti-alias low-pass at 4 kHz, two loads, 3 s records, whose
-# sidecars declare the sensor and the filter (an undeclared low-pass is not in the chain's family:
-# `measurement_chain`). The encoder bench declares nothing: its floor's form is for the diagnosis to find.
+# vibrometer bench at 10,240 Hz through an 8th-order anti-alias low-pass at 4 kHz, 2.5 / 0.5 / 0.05 N m at 1,400 rpm,
+# 3 s records, whose sidecars declare the sensor and the filter (an undeclared low-pass is not in the chain's family:
+# `measurement_chain`). The encoder bench declares nothing: its floor's form is for the diagnosis to find. A
+# clearance shows only where the teeth lose contact: at the encoder bench's loads (≥ 0.3 N m) and at the low-pass
+# bench's first two a hidden backlash changes no spectrum by more than 0.02 dB (measured, seed 1), so the low-pass
+# bench has a light-load run (0.05 N m: up to 7–8 dB on the output channel, seeds 1 and 2).
 BENCHES = {
     "reference": Bench(),
     "encoder": Bench(name="encoder", sample_rate_hz=25600.0, rotor_speed_rpm=2100.0,
@@ -266,7 +269,7 @@ BENCHES = {
                      sensor_floor=0.0, timer_jitter_s=5.6e-10, counts_per_rev=2.0**26,
                      channels=("motor_encoder", "output_encoder")),
     "lowpass": Bench(name="lowpass", sample_rate_hz=10240.0, rotor_speed_rpm=1400.0,
-                     runs=(("load_a", 2.5), ("load_b", 0.5)), duration_s=3.0, sensor="vibrometer",
+                     runs=(("load_a", 2.5), ("load_b", 0.5), ("idle", 0.05)), duration_s=3.0, sensor="vibrometer",
                      sensor_floor=5e-11, anti_alias=(8, 4000.0), channels=("motor_speed", "output_speed"),
                      declare=True),
 }
