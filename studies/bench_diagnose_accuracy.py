@@ -313,7 +313,10 @@ def main() -> None:
                    misfit_db=[round(d.baseline_misfit_db, 2), round(d.final_misfit_db, 2)],
                    findings=[f.as_json() for f in d.search.findings], bench=bench,
                    chain_forms={ch: cc.form for i in d.infos
-                                for ch, cc in zip(i.channels, i.spectra.chain or (), strict=False)})
+                                for ch, cc in zip(i.channels, i.spectra.chain or (), strict=False)},
+                   forms_not_tested={ch: cc.not_tested for i in d.infos
+                                     for ch, cc in zip(i.channels, i.spectra.chain or (), strict=False)
+                                     if cc.not_tested})
         row["estimates"] = estimate_rows(d.search.accepted, sizes)
         est_rows += [dict(unit=unit) | r for r in row["estimates"]]
         mrows += margin_rows(unit, d.search.findings, expected, acc)
