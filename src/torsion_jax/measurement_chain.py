@@ -253,6 +253,11 @@ def differencing_noise(f, fs):
     return (2.0 * np.sin(np.pi * np.asarray(f, float) / float(fs))) ** 2
 
 
+def lowpass_kind(lowpass) -> str:
+    """The kind of a declared low-pass `(order, corner[, kind])`: its third entry, "analog" where it has none."""
+    return lowpass[2] if len(lowpass) > 2 else "analog"
+
+
 def lowpass_gain(f, order: float, corner_hz: float, kind: str = "analog", fs: float | None = None):
     """|H(f)|² = 1/(1 + (f/f_c)^(2n)) of a Butterworth low-pass of order n and corner f_c (`kind="analog"`), or of
     the digital Butterworth at the sample rate `fs` (the bilinear transform, `scipy.signal.butter(..., fs=fs)`:
@@ -285,7 +290,7 @@ def form_arrays(form: str, f, fs: float, quantity: str = "angular_velocity", cor
     else:
         raise ValueError(f"floor form {form!r}; expected one of {FLOOR_FORMS}")
     if lowpass is not None:
-        lp = lowpass_gain(f, lowpass[0], lowpass[1], lowpass[2] if len(lowpass) > 2 else "analog", fs)
+        lp = lowpass_gain(f, lowpass[0], lowpass[1], lowpass_kind(lowpass), fs)
         gain, shape = gain * lp, shape * lp
     return gain, shape / shape[-1]
 
@@ -316,7 +321,7 @@ class ChannelChain:
             out["white_encoder_corner_hz"] = float(self.corner_hz)
         if self.lowpass is not None:
             out["lowpass"] = {"order": float(self.lowpass[0]), "corner_hz": float(self.lowpass[1]),
-                              "kind": self.lowpass[2] if len(self.lowpass) > 2 else "analog", "declared": True}
+                              "kind": lowpass_kind(self.lowpass), "declared": True}
         if self.declared:
             out["declared_sensor"] = self.declared
             out["declared_contradicted"] = bool(self.contradicted)
@@ -339,7 +344,8 @@ def chain_entry(cc: ChannelChain, fs: float, f_top: float, level: float, quantit
         out["white_floor"] = level
         return out
     d_top = float(differencing_noise(f_top, fs))
-    lp_top = 1.0 if cc.lowpass is None else float(lowpass_gain(f_top, *cc.lowpass[:2], *cc.lowpass[2:3], fs=fs))
+    lp = cc.lowpass
+    lp_top = 1.0 if lp is None else float(lowpass_gain(f_top, lp[0], lp[1], lowpass_kind(lp), fs))
     if cc.form == "encoder":
         s_theta = level / lp_top / (fs**2 * d_top)
         out["white_floor"] = 0.0

@@ -367,12 +367,14 @@ def misfit_db(theta: dp.Theta, prob: Problem, weights: tuple | None = None) -> f
     return stats.misfit_db(_db_residuals(theta, prob), weights, db_per_unit=1.0)
 
 
-def squared_misfit_db2(theta: dp.Theta, prob: Problem, weights: tuple) -> float:
-    """Σ over the weighted bins of every run and channel of the squared dB residual of `misfit_db` [dB²]: the sum
-    whose mean `misfit_db` is the root of; a difference of two such sums on the same bins is what a candidate
-    removes, independent of the bins where neither model changes (`search.MIN_SIZE_DB2`)."""
+def held_out_misfit(theta: dp.Theta, prob: Problem, weights: tuple) -> tuple[float, float]:
+    """(`misfit_db` [dB], Σ over the weighted bins of every run and channel of the squared dB residual [dB²]) from
+    one evaluation of the model: the sum is the one whose mean `misfit_db` is the root of; a difference of two such
+    sums on the same bins is what a candidate removes, independent of the bins where neither model changes
+    (`search.MIN_SIZE_DB2`)."""
     d = _db_residuals(theta, prob)
-    return float(sum(np.sum(np.asarray(w)[:, None] * x**2) for x, w in zip(d, weights, strict=True)))
+    sq = float(sum(np.sum(np.asarray(w)[:, None] * x**2) for x, w in zip(d, weights, strict=True)))
+    return stats.misfit_db(d, weights, db_per_unit=1.0), sq
 
 
 def n_series(prob: Problem) -> int:

@@ -54,7 +54,7 @@ ALPHA_DM = 1e-4
 DM_FORM = "wald"  # the variance form the accept decision uses (see `hac_statistic`)
 # the smallest size an accepted cause must have: the held-out squared log misfit it removes, per measured series
 # (a run's channel) [dB²] — Σ over the held-out bins of (r_current² − r_candidate²), r = 10 log10 of the
-# measured-to-model ratio, ÷ the number of series (`squared_misfit_db2`, `n_series`). Bins where neither model
+# measured-to-model ratio, ÷ the number of series (`likelihood.held_out_misfit`, `n_series`). Bins where neither model
 # changes add nothing, so the size is the same for a campaign with a wider band, a finer or coarser resolution of
 # the bins around a line, or another number of runs or channels that each show the effect (the RMS gain over all
 # bins, the former rule, shrank with each of them: the ripple unit gained 0.061 dB at 20,480 Hz and 0.118 dB
@@ -358,7 +358,7 @@ class _Step:
     W_all: Any
     cur_held: float
     mis_cur: float
-    sq_cur: float  # the current model's held-out squared misfit [dB²] summed over both folds (`squared_misfit_db2`)
+    sq_cur: float  # the current model's held-out squared misfit [dB²], both folds (`likelihood.held_out_misfit`)
     m_tests: int
 
 
@@ -447,9 +447,10 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
                                     prob_c=(pA, pB), return_residuals=True)
     zdm = float(dm_statistic(*res, 1, DM_FORM)[0])
     loc = local_evidence(*res, 1)
-    mis_c = 0.5 * (lk.misfit_db(z_c_A, pA, WB) + lk.misfit_db(z_c_B, pB, WA))
+    (m_A, sq_A), (m_B, sq_B) = lk.held_out_misfit(z_c_A, pA, WB), lk.held_out_misfit(z_c_B, pB, WA)
+    mis_c = 0.5 * (m_A + m_B)
     gain = st.mis_cur - mis_c
-    size = (st.sq_cur - lk.squared_misfit_db2(z_c_A, pA, WB) - lk.squared_misfit_db2(z_c_B, pB, WA)) / lk.n_series(prob)
+    size = (st.sq_cur - sq_A - sq_B) / lk.n_series(prob)
     b_best = ok_b[kAll]
     significant = bool(lam > thr and zdm > thr_dm and size >= MIN_SIZE_DB2)
     z_f = z_cur
@@ -570,10 +571,10 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
     loc = local_evidence(*res, c.n_params)
     thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
     thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / m_tests))
-    mis_c = 0.5 * (lk.misfit_db(z_c[0], prob, WB) + lk.misfit_db(z_c[1], prob, WA))
+    (m_A, sq_A), (m_B, sq_B) = lk.held_out_misfit(z_c[0], prob, WB), lk.held_out_misfit(z_c[1], prob, WA)
+    mis_c = 0.5 * (m_A + m_B)
     gain = mis_cur - mis_c
-    size = (st.sq_cur - lk.squared_misfit_db2(z_c[0], prob, WB) - lk.squared_misfit_db2(z_c[1], prob, WA)) \
-        / lk.n_series(prob)
+    size = (st.sq_cur - sq_A - sq_B) / lk.n_series(prob)
     # the parameters of a candidate that is not accepted: the mean of its two fold fits
     z_full = dp.mean(z_c[0], z_c[1])
     f = Finding(
@@ -624,8 +625,8 @@ def _cross_validate(prob, cands, short, best_start, z_cur, *, step, noise_mask, 
     Ws += [WB, WA]
     held = _eval_w(prob, Zs, Ws)
     cur_held = held[-2] + held[-1]
-    mis_cur = 0.5 * (lk.misfit_db(z_cur_A, prob, WB) + lk.misfit_db(z_cur_B, prob, WA))
-    sq_cur = lk.squared_misfit_db2(z_cur_A, prob, WB) + lk.squared_misfit_db2(z_cur_B, prob, WA)
+    (m_A, sq_A), (m_B, sq_B) = lk.held_out_misfit(z_cur_A, prob, WB), lk.held_out_misfit(z_cur_B, prob, WA)
+    mis_cur, sq_cur = 0.5 * (m_A + m_B), sq_A + sq_B
     st = _Step(step=step, z_cur=z_cur, z_cur_A=z_cur_A, z_cur_B=z_cur_B, WA=WA, WB=WB, W_all=W_all,
                cur_held=cur_held, mis_cur=mis_cur, sq_cur=sq_cur, m_tests=len(short))
     out = []
