@@ -58,15 +58,16 @@ def rerecord(m, rate_hz: float, folder: Path, data_format: str = "csv"):
                                                     data_format=data_format))
 
 
-def _campaign(folder: Path, seconds: float | None, rerecord_hz: float | None = None, tmp: Path | None = None):
+def _campaign(folder: Path, seconds: float | None, rerecord_hz: float | None = None, tmp: Path | None = None,
+              runs=None):
     out = []
     for p in sorted(folder.glob("*.json")):
-        if p.name == "LABEL.json":
+        if p.name == "LABEL.json" or (runs is not None and p.stem not in runs):
             continue
         m = tj.read_measurement(p)
         if rerecord_hz and m.run == "steady":
             m = rerecord(m, rerecord_hz, tmp / folder.name)
-        if seconds:
+        if seconds and m.run == "steady":  # a ramp keeps its speed range
             n = int(round(seconds * m.sample_rate_hz))
             m = dataclasses.replace(m, data=m.data[:n].copy())
         out.append(m)
@@ -267,6 +268,10 @@ def main() -> None:
                          "lowpass, reference): each cause and none, per --bench-seeds")
     ap.add_argument("--bench-seeds", type=int, nargs="*", default=(1, 2, 3))
     ap.add_argument("--bench-causes", nargs="*", default=(), help="only these campaigns of BENCH_CAMPAIGNS")
+    ap.add_argument("--runs", nargs="*", default=None, metavar="STEM",
+                    help="only these measurements of each unit (sidecar stems, e.g. runup_high_load runup_low_load)")
+    ap.add_argument("--ramps", choices=("auto", "use", "skip"), default="auto",
+                    help="the diagnosis's ramps option (auto: run-ups used where a unit has no steady run)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     root = Path(args.calibration)
@@ -287,8 +292,10 @@ def main() -> None:
             label = json.loads((root / unit / "LABEL.json").read_text())
             expected = {tuple(e) for e in label["expected"]}
             sizes = {k: {n: tuple(v) for n, v in label_sizes.get(unit, {}).items()} for k in expected}
-            yield (unit, _campaign(root / unit, args.seconds, args.rerecord, rec_tmp), model, expected, sizes,
-                   "calibration" if args.rerecord is None else f"calibration {args.rerecord:g} Hz")
+            meas = _campaign(root / unit, args.seconds, args.rerecord, rec_tmp, args.runs)
+            yield (unit, meas, model, expected, sizes,
+                   ("calibration" if args.rerecord is None else f"calibration {args.rerecord:g} Hz")
+                   + ("" if args.runs is None else " (" + " + ".join(args.runs) + ")"))
         if args.synthetic_seeds:
             import tempfile
 
@@ -304,7 +311,7 @@ def main() -> None:
     rows, est_rows, mrows = [], [], []
     for unit, meas, design, expected, sizes, bench in campaigns():
         t0 = time.perf_counter()
-        d = diagnose(design, meas)
+        d = diagnose(design, meas, ramps=args.ramps)
         wall = time.perf_counter() - t0
         accepted = [(f.cause, f.location) for f in d.search.accepted]
         acc = set(accepted)

@@ -27,7 +27,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("diagnosis", "diagnosis.parameters", "diagnosis.likelihood", "diagnosis.candidates", "diagnosis.campaign",
      "diagnosis.simulated", "diagnosis.estimates", "diagnosis.search", "diagnosis.discrepancies", "diagnosis.core", "diagnose"),
     ("report", "report._layout", "report.spectra", "report.fit", "report.ladder", "report.sweep",
-     "report.diagnose"),
+     "report.runup", "report.diagnose"),
     ("commands", "commands.modes", "commands.simulate", "commands.spectrum", "commands.fit", "commands.diagnose",
      "commands.ladder", "commands.import_", "commands.sweep"),
     ("cli",),

@@ -3,6 +3,7 @@ test, bad input, and the hidden-effect campaigns (data made with an effect the t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -284,8 +285,13 @@ def test_the_diagnosis_prepares_a_campaign_once_and_starts_its_chain_on_those_ru
         return jnp.asarray([0.0, 0.0, 0.0]), [jnp.full((len(r.channels),), -30.0) for r in runs]
 
     monkeypatch.setattr(core, "fit_measurement_chain", chain)
-    prob, infos, skipped = core.build_problem(rdu1, meas)
-    assert len(infos) == len(steady) and [n for n, _ in skipped] == [m.name for m in meas if m.run != "steady"]
+    prob, infos, skipped = core.build_problem(rdu1, meas, ramps="use")
+    # the 10 s ramp is 12 segments of 0.8 s (16,384 samples), each a run of the campaign
+    ramp = [m for m in meas if m.run == "ramp"]
+    assert [m.n_samples for m in ramp] == [204800] and not skipped
+    assert len(infos) == len(steady) + 12
+    segs = [i.name for i in infos if i.spectra.segment is not None]
+    assert segs == [f"ramp_up@{(4096 + 16384 * k) / 20480:.2f}s" for k in range(12)]
     assert len(calls) == sum(len(i.channels) for i in infos)  # one Welch estimate per run and channel
     assert all(isinstance(r, RunSpectra) for r in seen) and [id(r) for r in seen] == [id(i.spectra) for i in infos]
     for i in infos:  # the likelihood's arrays are the prepared run's, by the diagnosis's rules
@@ -294,6 +300,10 @@ def test_the_diagnosis_prepares_a_campaign_once_and_starts_its_chain_on_those_ru
         assert float(i.run.rotor_speed) == i.spectra.rotor_speed_rad_s
         assert i.spectra.rotor_speed_rpm == pytest.approx(i.spectra.rotor_speed_rad_s * 30.0 / math.pi, rel=1e-15)
     np.testing.assert_array_equal(np.asarray(prob.log_floor0), -30.0)
+    # by default a ramp beside steady runs is left out, with its reason
+    calls.clear()
+    _, infos, skipped = core.build_problem(rdu1, meas)
+    assert len(infos) == len(steady) and [n for n, _ in skipped] == ["ramp_up"]
 
 
 def test_the_excitation_shape_stays_in_the_range_of_the_nuisance_only_fit():
@@ -323,9 +333,15 @@ def test_cli_bad_inputs_exit_2(tmp_path, capsys):
     from torsion_jax.cli import main
 
     src = tj.bundled_path("rdu1/campaign/ramp_up.json")
-    assert main(["diagnose", "--design", "rdu1", str(src), "--out", str(tmp_path / "o")]) == 2
+    # a ramp shorter than one segment (0.8 s at 20,480 Hz), alone
+    m = tj.read_measurement(src)
+    short = tmp_path / "short" / "ramp_up.json"
+    a, b = m.rotor_speed_rpm
+    tj.write_measurement(dataclasses.replace(m, data=m.data[:10000].copy(), path=None,
+                                             rotor_speed_rpm=(a, a + (b - a) * 10000 / m.n_samples)), short)
+    assert main(["diagnose", "--design", "rdu1", str(short), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "expected at least one steady run" in err[0]
+    assert len(err) == 1 and "expected at least one steady run or a ramp of at least one segment (0.8 s" in err[0]
     assert not (tmp_path / "o").exists()
     assert main(["diagnose", "--design", "rdu1", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o")]) == 2
     assert not (tmp_path / "o").exists()

@@ -120,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     _design_arg(p, optional=True)
     p.add_argument("measurements", nargs="+", help="measurement sidecars MEAS.json")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--ramps", choices=("auto", "use", "skip"), default="auto",
+                   help="ramp runs (run-ups): auto (default) diagnoses them where the campaign has no steady run and "
+                        "leaves them out beside steady runs; use: always, cut into segments; skip: never")
 
     p = sub.add_parser("ladder", help="the model ladder of the paper's Table 6 (variants A–G)")
     _design_arg(p)

@@ -24,13 +24,17 @@ SCHEMA = "torsion-jax/diagnosis/1"
 __all__ = ["diagnose", "diagnosis_json", "summary_text", "Diagnosis"]
 
 
-def diagnose(model, measurements, *, progress=None, log=None, start_jitter: float = 0.0) -> Diagnosis:
+def diagnose(model, measurements, *, progress=None, log=None, start_jitter: float = 0.0,
+             ramps: str = "auto") -> Diagnosis:
     """Diagnose a campaign against a design model.
 
     **Arguments:**
     - `model`: the design `DriveUnit` (`load_design`).
-    - `measurements`: a sequence of `Measurement` (`read_measurement`); steady runs are fitted, ramps are skipped
+    - `measurements`: a sequence of `Measurement` (`read_measurement`): steady runs, ramp runs (each cut into
+      quasi-stationary segments, `problem.ramp_segments`) or any mix; a ramp too short for one segment is skipped
       with a stated reason.
+    - `ramps`: `"auto"` (ramps used where the campaign has no steady run, left out beside steady runs), `"use"`
+      or `"skip"` (`diagnosis.core.RAMP_CHOICES`).
     - `progress`, `log`: optional callables taking a message.
     - `start_jitter`: perturb the measurement chain's start by this much (a reproducibility check: the decisions and
       estimates must not move with it; 0 by default).
@@ -39,7 +43,8 @@ def diagnose(model, measurements, *, progress=None, log=None, start_jitter: floa
     """
     from .diagnosis.discrepancies import find_discrepancies
 
-    d = diagnose_campaign(model, list(measurements), progress=progress, log=log, start_jitter=start_jitter)
+    d = diagnose_campaign(model, list(measurements), progress=progress, log=log, start_jitter=start_jitter,
+                          ramps=ramps)
     d.discrepancies = find_discrepancies(model, d.infos, d.problem, d.search.z_design)
     # what the final model (accepted causes and measurement chain) still misses: the same detector, and only what
     # lies beyond the Welch noise where it is (`_beyond_noise`)
@@ -127,17 +132,43 @@ def diagnosis_json(d: Diagnosis) -> dict:
         "discrepancies": d.discrepancies,
         "findings": [f.as_json() for f in d.search.findings],
         "accepted": [{"cause": f.cause, "location": f.location, "gain_db": round(f.gain_db, 3),
-                      "size_db2_per_series": round(f.size_db2, 1), "parameters": f.parameters, "estimates": list(f.estimates or [])}
+                      "size_db2_per_series": round(f.size_db2, 1), "parameters": f.parameters,
+                      "estimates": list(f.estimates or []), "gained_in": gained_in(d, f)}
                      for f in d.search.accepted],
-        "runs": [{"measurement": i.name, "motor_torque_Nm": i.motor_torque_Nm, "rotor_speed_rpm": i.rotor_speed_rpm,
-                  "channels": list(i.channels), "band_hz": list(i.band), "welch_segments": i.K,
-                  "nperseg": i.run.nperseg} for i in d.infos],
+        "runs": [run_json(i) for i in d.infos],
         "skipped": [{"what": a, "reason": b} for a, b in d.skipped],
         "timing_s": {k: round(v, 2) for k, v in d.timing.items()},
         "unexplained": list(getattr(d, "unexplained", [])),
         "measurement_chain": measurement_chain_json(d),
         "excitation_nuisance": excitation_nuisance_json(d),
     }
+
+
+def run_json(info) -> dict:
+    """A prepared run of `diagnosis.json`'s `runs`; a run-up's segment also names its ramp, its times [s] and the
+    measured rate of its rotor speed [rpm/s]."""
+    out = {"measurement": info.name, "motor_torque_Nm": info.motor_torque_Nm, "rotor_speed_rpm": info.rotor_speed_rpm,
+           "channels": list(info.channels), "band_hz": list(info.band), "welch_segments": info.K,
+           "nperseg": info.run.nperseg}
+    seg = info.spectra.segment
+    if seg is not None:
+        out["ramp_segment"] = {"ramp": seg["ramp"], "t0_s": round(seg["t0_s"], 4), "t1_s": round(seg["t1_s"], 4),
+                               "rotor_rate_rpm_per_s": round(seg["rotor_accel_rad_s2"] * 30.0 / math.pi, 2)}
+    return out
+
+
+GAINED_IN_MAX = 8  # `gained_in` lists at most this many runs
+
+
+def gained_in(d: Diagnosis, f) -> list[dict]:
+    """Where an accepted cause gained: the runs (a run-up's segments by name, `<ramp>@<t0>s`) in which it removes
+    held-out squared misfit, `[{measurement, size_db2_per_channel}]`, largest first, at most `GAINED_IN_MAX`."""
+    by_run = getattr(f, "size_by_run", None)
+    if by_run is None:
+        return []
+    rows = [(d.infos[i].name, float(v)) for i, v in enumerate(np.asarray(by_run)) if v > 0]
+    rows.sort(key=lambda x: -x[1])
+    return [{"measurement": n, "size_db2_per_channel": round(v, 1)} for n, v in rows[:GAINED_IN_MAX]]
 
 
 # a floor is seen when it raises the model PSD by more than half a bin's Welch scatter (`search.LOCAL_CHANGE` ·

@@ -41,9 +41,23 @@ def run_diagnose(args) -> str:
     # validate every input before computing anything
     meas = [read_measurement(p) for p in args.measurements]
     model = resolve_design_for(meas, getattr(args, "design", None))
-    if not any(m.run == "steady" for m in meas):
+    from ..problem import RAMP_AVERAGES, ramp_segment_length
+
+    ramps = getattr(args, "ramps", "auto")
+
+    def usable(m):
+        if m.run == "steady":
+            return True
+        segment = (RAMP_AVERAGES + 1) * ramp_segment_length(float(m.sample_rate_hz)) // 2
+        return ramps != "skip" and m.n_samples >= segment
+
+    if not any(usable(m) for m in meas):
+        m = meas[0]
+        need = (RAMP_AVERAGES + 1) * ramp_segment_length(float(m.sample_rate_hz)) / 2 / float(m.sample_rate_hz)
         raise InputError(
-            f"{meas[0].path}: key 'run' is '{meas[0].run}' in every measurement; expected at least one steady run."
+            f"{m.path}: key 'run' is '{m.run}' and the record is {m.duration_s:.3g} s long in every measurement; "
+            f"expected at least one steady run or a ramp of at least one segment ({need:.3g} s at "
+            f"{float(m.sample_rate_hz):g} Hz)" + (" without --ramps skip." if ramps == "skip" else ".")
         )
     from ..progress import Progress
 
@@ -52,7 +66,7 @@ def run_diagnose(args) -> str:
     def progress(msg):
         bar.update(1, now=msg[:60])
 
-    d = diagnose(model, meas, progress=progress)
+    d = diagnose(model, meas, progress=progress, ramps=ramps)
     bar.close()
     obj = diagnosis_json(d)
     with atomic_dir(out) as tmp:

@@ -50,8 +50,10 @@ class RunInfo:
     floor0 = property(lambda self: self.spectra.sensor_floor0)  # start of the sensor floors (n_ch,)
 
 
-def prepare_run(meas, model, *, nperseg: int | None = None, index: int = 0):
+def prepare_run(meas, model, *, nperseg: int | None = None, index: int = 0, series_share: float = 1.0):
     """The run `meas` prepared by the `problem.DIAGNOSIS` rules and its `RunData` for the likelihood.
+
+    `index`: the run's row of the sensor floors; `series_share`: the part of its record it is (`RunData`).
 
     **Returns:** `(info, left_out)`: the `RunInfo`, or None when no channel is an angle or angular velocity of a
     torsional DOF, and the channels left out ((name, reason), …)."""
@@ -76,6 +78,10 @@ def prepare_run(meas, model, *, nperseg: int | None = None, index: int = 0):
         wander_cos=fr.wander_cosines(model.excitation.noise_bandwidth_hz, L / sp.sample_rate_hz),
         gain=jnp.asarray(chain_gain(sp)),
         floor_shape=jnp.asarray(chain_shape(sp)),
+        rotor_accel=jnp.asarray(sp.rotor_accel),
+        span_s=jnp.asarray(sp.span_s),
+        n_avg=sp.n_avg,
+        series_share=float(series_share),
     )
     return RunInfo(spectra=sp, run=run), list(left_out)
 

@@ -60,27 +60,51 @@ def smooth_narrow_modes(model, infos) -> None:
         info.run = dataclasses.replace(r, fine_bins=n_fine, oversample=over if n_fine else 1)
 
 
-def build_problem(model, measurements, *, nperseg=None):
-    """The campaign's steady runs as a likelihood `Problem`; ramps and unusable runs are skipped with a reason."""
-    infos, skipped = prepare_infos(model, measurements, nperseg=nperseg)
+def build_problem(model, measurements, *, nperseg=None, ramps: str = "auto"):
+    """The campaign's steady runs and run-up segments (`problem.ramp_segments`) as a likelihood `Problem`; unusable
+    runs are skipped with a reason."""
+    infos, skipped = prepare_infos(model, measurements, nperseg=nperseg, ramps=ramps)
     prob, infos = problem_of(model, infos)
     return prob, infos, skipped
 
 
-def prepare_infos(model, measurements, *, nperseg=None):
-    """The campaign's steady runs prepared (`RunInfo`s, kernel quadrature set) and the runs skipped with a reason."""
+# `ramps` of the diagnosis: "use" — every ramp is cut into segments and diagnosed with the steady runs; "skip" — ramps
+# are left out (their Campbell data in `torsion-jax spectrum`); "auto" (the default) — ramps are used where the
+# campaign has no steady run, and left out beside steady runs: the diagnosis of mixed campaigns is not yet measured on
+# the calibration units (docs/diagnose.md, "Run-ups")
+RAMP_CHOICES = ("auto", "use", "skip")
+
+
+def prepare_infos(model, measurements, *, nperseg=None, ramps: str = "auto"):
+    """The campaign's steady runs and run-up segments prepared (`RunInfo`s, kernel quadrature set) and the runs
+    skipped with a reason; `ramps` one of `RAMP_CHOICES`."""
+    from ..problem import RAMP_AVERAGES, ramp_segment_length, ramp_segments
+
+    if ramps not in RAMP_CHOICES:
+        raise ValueError(f"ramps {ramps!r}; expected one of {', '.join(RAMP_CHOICES)}.")
+    use = ramps == "use" or (ramps == "auto" and not any(m.run == "steady" for m in measurements))
     infos, skipped = [], []
-    for m in measurements:
-        if m.run != "steady":
-            skipped.append((m.name, "ramp run: used for Campbell/order evidence only, not in the steady-state fit"))
+    for m0 in measurements:
+        if m0.run == "ramp" and m0.segment is None and not use:
+            skipped.append((m0.name, "ramp run beside steady runs: left out (`--ramps use` diagnoses it with them; "
+                                     "its Campbell data: `torsion-jax spectrum`)"))
             continue
-        info, sk = prepare_run(m, model, nperseg=nperseg, index=len(infos))
-        for ch, why in sk:
-            skipped.append((f"{m.name}/{ch}", why))
-        if info is None:
-            skipped.append((m.name, "no channel the torsional model can predict"))
-            continue
-        infos.append(info)
+        if m0.run == "ramp" and m0.segment is None:
+            segs = ramp_segments(model, m0)
+            if not segs:
+                need = (RAMP_AVERAGES + 1) * ramp_segment_length(float(m0.sample_rate_hz)) / 2 / m0.sample_rate_hz
+                skipped.append((m0.name, f"ramp of {m0.duration_s:.3g} s: shorter than one segment ({need:.3g} s)"))
+        else:
+            segs = [m0]
+        for m in segs:
+            info, sk = prepare_run(m, model, nperseg=None if m.segment else nperseg, index=len(infos),
+                                   series_share=1.0 / len(segs))
+            for ch, why in sk:
+                skipped.append((f"{m.name}/{ch}", why))
+            if info is None:
+                skipped.append((m.name, "no channel the torsional model can predict"))
+                continue
+            infos.append(info)
     smooth_narrow_modes(model, infos)
     return infos, skipped
 
@@ -141,14 +165,15 @@ def forms_at_final(model, infos, prob, theta):
 
 
 def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=None,
-                      start_jitter: float = 0.0) -> Diagnosis:
+                      start_jitter: float = 0.0, ramps: str = "auto") -> Diagnosis:
     """Diagnose `measurements` (a list of `Measurement`) against the design `model` (see `diagnose.diagnose`)."""
     t0 = time.time()
-    prob, infos, skipped = build_problem(model, measurements, nperseg=nperseg)
+    prob, infos, skipped = build_problem(model, measurements, nperseg=nperseg, ramps=ramps)
     if not infos:
         from ..errors import InputError
 
-        raise InputError("no steady run with a usable channel among the measurements; expected at least one steady run.")
+        raise InputError("no steady run or ramp segment with a usable channel among the measurements; expected at "
+                         "least one steady run or a ramp of at least one segment.")
     c_bins = float(np.mean([i.c_bins for i in infos]))
     res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos, start_jitter=start_jitter)
     # the chain's forms again at the final model; where one changed, the search once more with them

@@ -60,7 +60,8 @@ def make_problem(runs, model, ctx, floors, log_floor0=None, noise0=None) -> "Pro
 
     keys: dict = {}
     for i, r in enumerate(runs):
-        k = (r.freqs.shape[0], r.P.shape[1], r.nperseg, r.out_dofs, r.velocity, r.fine_bins, r.oversample)
+        k = (r.freqs.shape[0], r.P.shape[1], r.nperseg, r.out_dofs, r.velocity, r.fine_bins, r.oversample, r.n_avg,
+             r.series_share)
         keys.setdefault(k, []).append(i)
     groups, index = [], []
     for k, idx in keys.items():
@@ -367,16 +368,17 @@ def misfit_db(theta: dp.Theta, prob: Problem, weights: tuple | None = None) -> f
     return stats.misfit_db(_db_residuals(theta, prob), weights, db_per_unit=1.0)
 
 
-def held_out_misfit(theta: dp.Theta, prob: Problem, weights: tuple) -> tuple[float, float]:
-    """(`misfit_db` [dB], Σ over the weighted bins of every run and channel of the squared dB residual [dB²]) from
-    one evaluation of the model: the sum is the one whose mean `misfit_db` is the root of; a difference of two such
-    sums on the same bins is what a candidate removes, independent of the bins where neither model changes
-    (`search.MIN_SIZE_DB2`)."""
+def held_out_misfit(theta: dp.Theta, prob: Problem, weights: tuple) -> tuple[float, float, np.ndarray]:
+    """(`misfit_db` [dB], Σ over the weighted bins of every run and channel of the squared dB residual [dB²], the
+    same sum per run (n_runs,)) from one evaluation of the model: the sum is the one whose mean `misfit_db` is the
+    root of; a difference of two such sums on the same bins is what a candidate removes, independent of the bins
+    where neither model changes (`search.MIN_SIZE_DB2`), and its parts per run where it removes it."""
     d = _db_residuals(theta, prob)
-    sq = float(sum(np.sum(np.asarray(w)[:, None] * x**2) for x, w in zip(d, weights, strict=True)))
-    return stats.misfit_db(d, weights, db_per_unit=1.0), sq
+    runs = np.asarray([float(np.sum(np.asarray(w)[:, None] * x**2)) for x, w in zip(d, weights, strict=True)])
+    return stats.misfit_db(d, weights, db_per_unit=1.0), float(runs.sum()), runs
 
 
-def n_series(prob: Problem) -> int:
-    """The number of measured series of the problem: Σ over its runs of their channels."""
-    return int(sum(np.asarray(r.P).shape[1] for r in prob.runs))
+def n_series(prob: Problem) -> float:
+    """The number of measured series of the problem: Σ over its runs of their channels, a run-up's segments counted
+    as the one record they are parts of (`RunData.series_share`)."""
+    return float(sum(np.asarray(r.P).shape[1] * r.series_share for r in prob.runs))

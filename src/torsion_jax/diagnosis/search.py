@@ -93,6 +93,7 @@ class Finding:
     superseded_by: str | None = None  # significant at its step, but another cause was accepted there (`supersede`)
     estimates: list | None = None  # an accepted cause's sizes with standard errors (`diagnosis.estimates`)
     size_db2: float = 0.0  # the held-out squared misfit it removes per series [dB²] (the size test, `MIN_SIZE_DB2`)
+    size_by_run: Any = None  # the same per run (n_runs,), per channel of the run [dB²] (`size_by_run`)
     candidate: Any = None  # the candidate it measured (a Theta candidate; None for a simulated one)
     refine: Any = None  # a significant simulated candidate: () ↦ (estimate, size, excess), run on acceptance
     optima: list | None = None  # an accepted Theta cause: its fit from each of its best grid starts (`_full_fit`)
@@ -118,6 +119,13 @@ class Finding:
         if self.estimates is not None:
             out["estimates"] = self.estimates
         return out
+
+
+def size_by_run(prob, removed: np.ndarray) -> np.ndarray:
+    """(n_runs,) the held-out squared misfit [dB²] a candidate removes in each run (`removed`, both folds), per
+    channel of the run: where it gains — for a run-up, which of its segments (the report and `diagnosis.json`)."""
+    n_ch = np.asarray([np.asarray(r.P).shape[1] for r in prob.runs], dtype=float)
+    return np.asarray(removed, dtype=float) / n_ch
 
 
 def supersede(latest: dict, accepted_at: dict, screened: dict, shortlisted: dict, last_step: int) -> None:
@@ -360,6 +368,7 @@ class _Step:
     mis_cur: float
     sq_cur: float  # the current model's held-out squared misfit [dB²], both folds (`likelihood.held_out_misfit`)
     m_tests: int
+    sq_cur_runs: Any = None  # the same per run (n_runs,)
 
 
 def _simulated_findings(prob, design_model, infos, st: _Step, *, c_bins, accepted_keys, say,
@@ -447,10 +456,11 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
                                     prob_c=(pA, pB), return_residuals=True)
     zdm = float(dm_statistic(*res, 1, DM_FORM)[0])
     loc = local_evidence(*res, 1)
-    (m_A, sq_A), (m_B, sq_B) = lk.held_out_misfit(z_c_A, pA, WB), lk.held_out_misfit(z_c_B, pB, WA)
+    (m_A, sq_A, ra), (m_B, sq_B, rb) = lk.held_out_misfit(z_c_A, pA, WB), lk.held_out_misfit(z_c_B, pB, WA)
     mis_c = 0.5 * (m_A + m_B)
     gain = st.mis_cur - mis_c
     size = (st.sq_cur - sq_A - sq_B) / lk.n_series(prob)
+    by_run = size_by_run(prob, st.sq_cur_runs - ra - rb)
     b_best = ok_b[kAll]
     significant = bool(lam > thr and zdm > thr_dm and size >= MIN_SIZE_DB2)
     z_f = z_cur
@@ -474,7 +484,8 @@ def _backlash_finding(prob, probs, ok_b, st: _Step, *, mesh, runs, infos, contac
                                                phi=dispersion(z_f, probs[kAll], W_all))
             return est, b_est, _sim.current_excess(made.get(b_est, probs[kAll]))
     f = Finding(
-        cause="gear_backlash", location=mesh, gain_db=float(gain), size_db2=float(size), statistic=float(lam),
+        cause="gear_backlash", location=mesh, gain_db=float(gain), size_db2=float(size), size_by_run=by_run,
+        statistic=float(lam),
         threshold=thr, n_params=1,
         significant=significant, z=z_f, step=st.step,
         parameters={"half_clearance_m": b_best,
@@ -571,14 +582,16 @@ def _candidate_finding(prob, c: Candidate, z_c: tuple, cand_held: float, st: _St
     loc = local_evidence(*res, c.n_params)
     thr = float(scipy.stats.chi2.ppf(1.0 - ALPHA / m_tests, c.n_params))
     thr_dm = float(scipy.stats.norm.ppf(1.0 - ALPHA_DM / m_tests))
-    (m_A, sq_A), (m_B, sq_B) = lk.held_out_misfit(z_c[0], prob, WB), lk.held_out_misfit(z_c[1], prob, WA)
+    (m_A, sq_A, ra), (m_B, sq_B, rb) = lk.held_out_misfit(z_c[0], prob, WB), lk.held_out_misfit(z_c[1], prob, WA)
     mis_c = 0.5 * (m_A + m_B)
     gain = mis_cur - mis_c
     size = (st.sq_cur - sq_A - sq_B) / lk.n_series(prob)
+    by_run = size_by_run(prob, st.sq_cur_runs - ra - rb)
     # the parameters of a candidate that is not accepted: the mean of its two fold fits
     z_full = dp.mean(z_c[0], z_c[1])
     f = Finding(
-        cause=c.cause, location=c.location, gain_db=float(gain), size_db2=float(size), statistic=float(lam),
+        cause=c.cause, location=c.location, gain_db=float(gain), size_db2=float(size), size_by_run=by_run,
+        statistic=float(lam),
         threshold=thr, n_params=c.n_params, significant=bool(lam > thr and zdm > thr_dm and size >= MIN_SIZE_DB2),
         z=z_full,
         step=st.step, parameters=parameters_of(c, z_full, design_model, ctx.emag),
@@ -625,10 +638,10 @@ def _cross_validate(prob, cands, short, best_start, z_cur, *, step, noise_mask, 
     Ws += [WB, WA]
     held = _eval_w(prob, Zs, Ws)
     cur_held = held[-2] + held[-1]
-    (m_A, sq_A), (m_B, sq_B) = lk.held_out_misfit(z_cur_A, prob, WB), lk.held_out_misfit(z_cur_B, prob, WA)
+    (m_A, sq_A, ra), (m_B, sq_B, rb) = lk.held_out_misfit(z_cur_A, prob, WB), lk.held_out_misfit(z_cur_B, prob, WA)
     mis_cur, sq_cur = 0.5 * (m_A + m_B), sq_A + sq_B
     st = _Step(step=step, z_cur=z_cur, z_cur_A=z_cur_A, z_cur_B=z_cur_B, WA=WA, WB=WB, W_all=W_all,
-               cur_held=cur_held, mis_cur=mis_cur, sq_cur=sq_cur, m_tests=len(short))
+               cur_held=cur_held, mis_cur=mis_cur, sq_cur=sq_cur, m_tests=len(short), sq_cur_runs=ra + rb)
     out = []
     for k, ci in enumerate(short):
         f, line = _candidate_finding(prob, cands[ci], (zf[2 * k], zf[2 * k + 1]), held[2 * k] + held[2 * k + 1],

@@ -4,8 +4,8 @@ Gear backlash is one: at light load the dynamic mesh force exceeds the static on
 each other again (rattle). A Gaussian (statistical) linearisation of the dead zone does not reproduce that: the teeth
 drift across the clearance, far outside the Gaussian deflection of the linear model, and every re-contact is an
 impact. So the candidate runs the project's diffrax simulator (`simulate.simulate`) of the current model with and
-without the clearance, at each run's operating point, sample rate and channels, *with the same motor-noise seed*
-(common random numbers), and adds the difference of the two Welch spectra — the power the rattle adds (or, where
+without the clearance, at each run's operating point, sample rate and channels (a run-up's segments: the whole ramp
+once, cut where each segment lies), *with the same motor-noise seed* (common random numbers), and adds the difference of the two Welch spectra — the power the rattle adds (or, where
 a mode softens, moves), smoothed over a few bins — to the frequency-domain model's PSD (`RunData.excess`: added to
 the unit's model, before the sensor floors; the sum bounded below by `parameters.EXCESS_MIN_FACTOR` of the model).
 Added, not a per-bin factor 1 + ΔP/S at the current model: where the unit's model lies far under the sensor floor
@@ -100,32 +100,60 @@ class BacklashSimulator:
         self.infos = infos
         self._ref: dict[int, np.ndarray] = {}
         self._cache: dict[tuple, np.ndarray | None] = {}
+        self._ramps: dict[tuple, np.ndarray | None] = {}  # (model, ramp) → the simulated ramp's record
+        self._models: dict[tuple, object] = {}  # (mesh, half clearance) → the model with it
         self.seconds = 0.0
         self.failures: list[str] = []
 
-    def _spectrum(self, model, i: int) -> np.ndarray | None:
+    def _record(self, model, info, rpm, dur: float, name: str):
+        """A simulated record (n, n_ch) of `model` at the run's torque, `rpm` (a speed or a ramp's (start, end)),
+        `dur` [s], the run's rate and channels; None where the simulation failed."""
         import time
 
         from ..simulate import SimulationError, simulate
 
-        info = self.infos[i]
-        run = info.run
-        fs = float(run.fs)
-        dur = float(min(max(float(run.record_s), MIN_SIM_SECONDS), MAX_SIM_SECONDS))
         chans = [(f"c{k}", dof, q) for k, (dof, q) in enumerate(zip(info.channel_dofs, info.quantities, strict=True))]
         t0 = time.time()
         try:
-            m = simulate(model, info.motor_torque_Nm, info.rotor_speed_rpm, dur, sample_rate_hz=fs, seed=SEED,
-                         channels=chans, name=f"{info.name}-sim")
+            m = simulate(model, info.motor_torque_Nm, rpm, dur, sample_rate_hz=float(info.run.fs), seed=SEED,
+                         channels=chans, name=f"{name}-sim")
         except (SimulationError, ValueError) as exc:
-            self.failures.append(f"{info.name}: {exc}")
+            self.failures.append(f"{name}: {exc}")
             return None
         finally:
             self.seconds += time.time() - t0
+        return np.asarray(m.data, dtype=np.float64)
+
+    def _spectrum(self, model, i: int) -> np.ndarray | None:
+        info = self.infos[i]
+        run = info.run
+        fs = float(run.fs)
+        seg = info.spectra.segment
         lo, hi = info.band
+        if seg is not None:
+            # a run-up's segment: the whole ramp simulated once per model (its history is the segment's start),
+            # cut where the measured segment lies and prepared as it was (`problem.prepare_run`)
+            key = (id(model), seg["ramp"])
+            if key not in self._ramps:
+                self._ramps[key] = self._record(model, info, tuple(seg["ramp_rpm"]), float(seg["ramp_s"]), seg["ramp"])
+            rec = self._ramps[key]
+            if rec is None or rec.shape[0] < seg["i0"] + seg["n"]:
+                return None
+            data = rec[seg["i0"]: seg["i0"] + seg["n"]]
+            t = np.arange(data.shape[0]) / fs
+            Ps = []
+            for k, q in enumerate(info.quantities):
+                x = data[:, k] - np.polyval(np.polyfit(t, data[:, k], 2 if q == "angle" else 1), t)
+                f, P = welch_numpy(x, fs, int(run.nperseg), detrend="linear")
+                Ps.append(P[(f >= lo) & (f <= hi)])
+            return np.stack(Ps, axis=1)
+        dur = float(min(max(float(run.record_s), MIN_SIM_SECONDS), MAX_SIM_SECONDS))
+        data = self._record(model, info, info.rotor_speed_rpm, dur, info.name)
+        if data is None:
+            return None
         Ps = []
-        for k in range(len(chans)):
-            x = np.asarray(m.data[:, k], dtype=np.float64)
+        for k in range(data.shape[1]):
+            x = data[:, k]
             f, P = welch_numpy(x - x.mean(), fs, int(run.nperseg))
             Ps.append(P[(f >= lo) & (f <= hi)])
         return np.stack(Ps, axis=1)
@@ -143,9 +171,12 @@ class BacklashSimulator:
         if ref is not None:
             from ..model import elements as el
 
-            m = eqx.tree_at(lambda x: x.backlash, self.model, el.Backlash(**{mesh: float(half_clearance)}),
-                            is_leaf=lambda x: x is None)
-            P = self._spectrum(m, i)
+            key_m = (mesh, float(half_clearance))
+            if key_m not in self._models:  # one model object per clearance: a simulated ramp is cached by it
+                self._models[key_m] = eqx.tree_at(lambda x: x.backlash, self.model,
+                                                  el.Backlash(**{mesh: float(half_clearance)}),
+                                                  is_leaf=lambda x: x is None)
+            P = self._spectrum(self._models[key_m], i)
             if P is not None and P.shape == ref.shape:
                 out = _smooth(P - ref, SMOOTH_BINS)
         self._cache[key] = out

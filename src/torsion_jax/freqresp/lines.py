@@ -76,15 +76,44 @@ def hann_autocorrelation(m: int) -> np.ndarray:
     return _HANN_AC_BY_M[m]
 
 
-def lag_line_weights(order, Dth, T):
+def chirp_autocorrelation(chirp_hz_s, tau, T):
+    """(L, n) normalised windowed autocorrelation of a linear chirp under a Hann segment T long [s], at the lags
+    `tau` (n,) [s], for the chirp rates `chirp_hz_s` (L,) [Hz/s] (a line whose frequency moves by β·T within one
+    segment: an order line of a run-up). For x(t) = exp(iφ(t)), φ'' = 2πβ, the segment's windowed product at lag τ
+    is exp(i2πf_cτ)·∫ w(u + τ/2) w(u − τ/2) cos(2πβτu) du (u about the segment's middle; the window is even, so the
+    integral is real), in closed form for the Hann window w(v) = ½(1 + cos av), a = 2π/T, |v| ≤ T/2:
+
+        ∫ = ¼[(1 + ½ cos aτ) I(0) + 2 cos(aτ/2) I(a) + ½ I(2a)],   I(p) = h[S((p − k)h) + S((p + k)h)],
+
+    h = (T − τ)/2, k = 2πβτ, S(x) = sin x / x; divided by its value 3T/8 at τ = 0. At β = 0 it is the Hann
+    window's autocorrelation (`hann_autocorrelation`, within 1e-4: the continuous against the sampled window)."""
+    a = TWO_PI / T
+    tau = jnp.asarray(tau)[None, :]
+    h = jnp.maximum(0.5 * (T - tau), 0.0)
+    k = TWO_PI * jnp.asarray(chirp_hz_s)[:, None] * tau
+
+    def S(x):
+        return jnp.sinc(x / math.pi)
+
+    def I(p):
+        return h * (S((p - k) * h) + S((p + k) * h))
+
+    num = 0.25 * ((1.0 + 0.5 * jnp.cos(a * tau)) * I(0.0) + 2.0 * jnp.cos(0.5 * a * tau) * I(a) + 0.5 * I(2.0 * a))
+    return num / (3.0 * T / 8.0)
+
+
+def lag_line_weights(order, Dth, T, chirp_hz_s=None):
     """Lags τ_j = j T/m (j = 0 … m, T the Welch segment length [s]) and the (L, m+1) weights of the Welch-expected
     wandering line, w_j c(τ_j/T) exp(−o² D_θ(τ_j)/2) (trapezoid: τ = 0 once, ±τ_j twice), so that the line shape at
     an offset ν is Σ_j weight_j cos(2πντ_j). `Dth` (m+1,) is D_θ at those lags (m = len(Dth) − 1, by default
-    `LINE_LAGS`), `order` (L,) the line orders."""
+    `LINE_LAGS`), `order` (L,) the line orders. A line of a run-up: `chirp_hz_s` (L,) its frequency's rate [Hz/s]
+    within a segment (c becomes `chirp_autocorrelation`)."""
     m = Dth.shape[0] - 1
     tau = line_lags(T, m)  # the lags of D_θ (`psd.line_structure`)
     wts = jnp.full(m + 1, 2.0).at[0].set(1.0) * (T / m)
-    g = jnp.asarray(hann_autocorrelation(m))[None, :] * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
+    c = (jnp.asarray(hann_autocorrelation(m))[None, :] if chirp_hz_s is None
+         else chirp_autocorrelation(chirp_hz_s, tau, T))
+    g = c * jnp.exp(-0.5 * (order[:, None] ** 2) * Dth[None, :])  # (L, m+1)
     return tau, g * wts[None, :]
 
 
@@ -99,14 +128,15 @@ def angle_structure(rotor_receptance, S_T_of, noise_bandwidth_hz, tau, record_s=
     return structure_from_angle_psd(fg, jnp.abs(h) ** 2 * S_T_of(fg), tau, record_s, cosines)
 
 
-def windowed_line_psd(f, f0, order, Dth, T, power):
+def windowed_line_psd(f, f0, order, Dth, T, power, chirp_hz_s=None):
     """(n_b, n_ch) sum over the L lines at `f0` (L,) [Hz], of orders `order` (L,) and mean-square `power` (L, n_ch),
     of their Welch-expected wandering shapes (`lag_line_weights` with the structure function `Dth` (m+1,) at the
     lags j T/m, T the segment length [s]) on the sorted bin frequencies `f` (n_b,). Each line (and its
     negative-frequency image) is evaluated only on the bins within ±m/2 bins of it (the lag sampling makes the
-    shape periodic beyond), found by `searchsorted`, and scattered into the bins: O(L m²) whatever n_b."""
+    shape periodic beyond), found by `searchsorted`, and scattered into the bins: O(L m²) whatever n_b.
+    `chirp_hz_s`: a run-up's lines (`lag_line_weights`)."""
     m = Dth.shape[0] - 1
-    tau, gw = lag_line_weights(order, Dth, T)  # (L, m+1)
+    tau, gw = lag_line_weights(order, Dth, T, chirp_hz_s)  # (L, m+1)
     half = 0.5 * m / T
     n_b = f.shape[0]
     win = jnp.arange(m + 1)[None, :]
@@ -125,14 +155,19 @@ def windowed_line_psd(f, f0, order, Dth, T, power):
     return out
 
 
-def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power):
+def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power, chirp_hz_s=None, repeat: int = 1):
     """`windowed_line_psd` on the uniform grid f_k = f_first + k/T, k = 0 … n_b − 1 (Welch bins of a segment T
     long): the lag sum becomes two matrix products. With the line at bin position p = (f₀ − f_first)T, the m+1 bins
     k = k₀ + i around it (k₀ = ⌈p − m/2⌉) sit at ν_i = (i − δ)/T, δ = p − k₀, and 2πν_iτ_j = 2π(i − δ)j/m, so
     Σ_j w_j cos(2πν_iτ_j) = Σ_j (w_j cos 2πδj/m) cos 2πij/m + (w_j sin 2πδj/m) sin 2πij/m: O(L m) transcendental
-    functions instead of O(L m²). `Dth` (m+1,) fixes m (any even m; the support is ±m/2 bins)."""
+    functions instead of O(L m²). `Dth` (m+1,) fixes m (any even m; the support is ±m/2 bins). `chirp_hz_s`: a
+    run-up's lines (`lag_line_weights`). `repeat` (static): the lines are `repeat` copies of the L lines of `order`
+    and `chirp_hz_s` (L,) at other centres, `f0` and `power` of repeat·L rows, copy-major (a run-up's lines at each
+    Welch segment's speed: their lag weights are computed once per order)."""
     m = Dth.shape[0] - 1
-    tau, gw = lag_line_weights(order, Dth, T)  # (L, m+1)
+    tau, gw = lag_line_weights(order, Dth, T, chirp_hz_s)  # (L, m+1)
+    if repeat > 1:
+        gw = jnp.tile(gw, (repeat, 1))
     j = jnp.arange(m + 1, dtype=jnp.float64)
     ii = jnp.arange(m + 1)
     Cm = jnp.cos(TWO_PI * jnp.outer(j, j) / m)  # (i, j)
@@ -143,7 +178,14 @@ def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power):
         k0 = jax.lax.stop_gradient(jnp.ceil(p - 0.5 * m))
         delta = p - k0  # (L,)
         ph = TWO_PI * delta[:, None] * j[None, :] / m
-        val = (gw * jnp.cos(ph)) @ Cm.T + (gw * jnp.sin(ph)) @ Sm.T  # (L, m+1) over i
+        if chirp_hz_s is None:
+            val = (gw * jnp.cos(ph)) @ Cm.T + (gw * jnp.sin(ph)) @ Sm.T  # (L, m+1) over i
+        else:
+            # the same sum by an FFT (a run-up's lines are many: O(m log m) each instead of O(m²)):
+            # Σ_j a_j cos(2πij/m) + b_j sin(2πij/m) = Re Σ_{j<m} (a_j − i b_j) e^{2πiij/m} + a_m, i = 0 … m
+            a, b = gw * jnp.cos(ph), gw * jnp.sin(ph)
+            v = m * jnp.real(jnp.fft.ifft(a[:, :m] - 1j * b[:, :m], axis=-1)) + a[:, m:]
+            val = jnp.concatenate([v, v[:, :1]], axis=1)  # i = m is i = 0 (period m)
         ib = k0.astype(jnp.int32)[:, None] + ii[None, :]
         ok = (ib >= 0) & (ib < n_b) & (jnp.abs(ii[None, :] - delta[:, None]) < 0.5 * m)
         ibc = jnp.clip(ib, 0, n_b - 1)

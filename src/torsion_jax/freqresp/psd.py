@@ -67,13 +67,47 @@ def _response(model, T, w1, nodes, dofs, quantities, *, noise, extension, includ
     S = jnp.abs(X) ** 2 * _noise_psd(lin.excitation, nodes, noise)[:, None]
     if not include_tones:
         return _Response(lin, op, S, None, None, None)
+    f0, order, power = _tones(lin, op, w1, idx, quantities, extension)
+    return _Response(lin, op, S, f0, order, power)
+
+
+def _tones(lin, op, w1, idx, quantities, extension):
+    """The order lines of a run at rotor speed `w1` [rad/s]: frequencies f₀ (L,) [Hz], orders (L,) and mean squares
+    (L, n_ch) of the channels `idx` (DOF indices) through the operator `op` of the linearisation `lin`."""
     tab = linearisation_tone_table(lin, extension)
     A = tab.A if extension is None else msv_coupled_forces(extension, tab, op, w1)
     order = jnp.asarray(tab.orders)
     wk = order * w1
     Y = jax.vmap(lambda w, a, bb, e: op.solve(w, a + 1j * w * bb + op.te_force_update(w, e)))(
         wk, A, tab.B, tab.te)[:, idx] * _quantity_factor(quantities, wk)
-    return _Response(lin, op, S, wk / TWO_PI, order, 0.5 * jnp.abs(Y) ** 2)
+    return wk / TWO_PI, order, 0.5 * jnp.abs(Y) ** 2
+
+
+def sweep_offsets(span_s, n_avg: int):
+    """The times (n_avg,) [s], about the middle of a run-up segment, of the centres of its `n_avg` Welch segments
+    (50 % overlap), which cover the span `span_s` = K·hop [s]: each centre the middle of its hop."""
+    return (-0.5 + (jnp.arange(n_avg) + 0.5) / n_avg) * span_s
+
+
+def _swept_lines(model, T, w1, dofs, quantities, extension, matrices, rotor_accel, span_s, n_avg: int):
+    """The order lines of a run-up segment: the rotor speed ω₁ + α t moves across the segment (α = `rotor_accel`
+    [rad/s²]), so each line is placed at the centre of each of its `n_avg` Welch segments (`sweep_offsets`: the
+    order's frequency o·ω there) with 1/`n_avg` of the power, its frequency moving at o·α/2π [Hz/s] within the Hann
+    segment (`lines.chirp_autocorrelation`), the response solved at each centre's speed through the operator of the
+    segment's mean speed (the tangent is the static load's, the bench load damping b = T G²/ω₁ the mean speed's). A
+    resonance crossed within the segment is so sized: against the Welch estimate of a chirped tone crossing a
+    resonance (tests/test_runup_lines.py) within 1 dB bin by bin (solved at 5 speeds, the power held over each fifth:
+    1.4 dB off at order 48; interpolated linear in log power between them: 5.5 % of the line's power lost).
+
+    **Returns:** (f₀ (n_avg·L,), orders (L,), power (n_avg·L, n_ch), chirp [Hz/s] (L,)): the L lines at each of
+    the n_avg speeds, speed-major (`lines.windowed_line_psd_uniform`'s `repeat`)."""
+    lin = model.linearisation(T, w1)
+    op = linearisation_operator(lin, extension, matrices=matrices)
+    idx = jnp.asarray([d if isinstance(d, int) else lin.dof_index(d) for d in dofs])
+    ws = w1 + rotor_accel * sweep_offsets(span_s, n_avg)
+    f0, order, power = jax.vmap(lambda w: _tones(lin, op, w, idx, quantities, extension))(ws)  # (n, L), …
+    order = order[0]  # the same orders at every speed
+    return f0.reshape(-1), order, power.reshape(-1, power.shape[-1]) / n_avg, order * rotor_accel / TWO_PI
 
 
 def _line_structure(lin, op, segment_s, record_s, noise, m: int = LINE_LAGS, cosines=None):
@@ -106,7 +140,7 @@ def _fine_smooth(S_nodes, nodes, fine_bins: int, oversample: int, half_width_bin
 def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, quantities, segment_s, record_s,
                     noise=None, floor=None, extension: Extension | None = None, include_tones: bool = True,
                     matrices=None, wander_cos=None, fine_bins: int = 0, oversample: int = 1,
-                    half_width_bins: int = 8):
+                    half_width_bins: int = 8, rotor_accel=None, span_s=None, n_avg: int = 0):
     """Expected Welch PSD (n_b, n_ch) of a run on the uniform bin grid `freqs` (f_k = f₀ + k/T, may be traced):
     broadband response at the bin frequencies plus the wandering order lines of a Hann segment T = `segment_s` [s]
     over a record `record_s` [s] long, plus the sensor floors `floor` (n_ch,) [unit²/Hz]. The same model as
@@ -116,7 +150,10 @@ def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, q
     `fine_bins`, `oversample`, `half_width_bins` (static): the lowest `fine_bins` bins integrate the broadband
     response against the Hann kernel over ±`half_width_bins` bins on nodes df/`oversample` apart, as `make_plan`'s
     `fine_below_hz` bins do (resonances narrower than a few bins: at a bin's centre S misses what the kernel's main
-    lobe gathers from a mode one or two bins away); 0: S at the bin frequencies."""
+    lobe gathers from a mode one or two bins away); 0: S at the bin frequencies.
+    `rotor_accel` [rad/s²], `span_s` [s], `n_avg` (static; 0: a steady run): a run-up segment's lines, evaluated at
+    the speed of each of its `n_avg` Welch segments across the span they cover (`_swept_lines`); the broadband
+    response is the steady model's at the segment's mean speed `rotor_speed_rad_s`."""
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
     n_b = freqs.shape[0]
@@ -134,8 +171,12 @@ def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, q
         S = jnp.concatenate([sm, S[fine_bins:]], axis=0)
     if include_tones:
         Dth = _line_structure(res.lin, res.op, segment_s, record_s, noise, cosines=wander_cos)
-        S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], res.f0, res.orders, Dth=Dth, T=segment_s,
-                                           power=res.power)
+        f0, orders, power, chirp = res.f0, res.orders, res.power, None
+        if n_avg:
+            f0, orders, power, chirp = _swept_lines(model, T, w1, dofs, tuple(quantities), extension, matrices,
+                                                    rotor_accel, span_s, n_avg)
+        S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], f0, orders, Dth=Dth, T=segment_s,
+                                           power=power, chirp_hz_s=chirp, repeat=max(n_avg, 1))
     if floor is not None:
         S = S + jnp.asarray(floor)[None, :]
     return S
@@ -177,6 +218,7 @@ class PsdPlan:
     - `phase_noise`, `record_s`: with a record length [s] (and `line_shape="hann"`), the order lines are spread as the
       rotor-speed fluctuation of the linearised model spreads them (`windowed_line_psd_uniform`); None: fixed-frequency
       lines.
+    - `rotor_accel` [rad/s²], `span_s` [s], `n_avg`: a run-up segment's swept lines (`welch_psd_model`); 0: steady.
     """
 
     freqs_hz: np.ndarray
@@ -187,6 +229,9 @@ class PsdPlan:
     line_shape: str = "hann"
     phase_noise: bool = True
     record_s: float | None = None
+    rotor_accel: float = 0.0
+    span_s: float = 0.0
+    n_avg: int = 0
 
 
 def make_plan(
@@ -198,6 +243,9 @@ def make_plan(
     half_width_bins: int = 8,
     line_shape: str = "hann",
     record_s: float | None = None,
+    rotor_accel: float = 0.0,
+    span_s: float = 0.0,
+    n_avg: int = 0,
 ) -> PsdPlan:
     """Build a `PsdPlan`: bins below `fine_below_hz` integrate S against the Hann kernel K on a grid of spacing
     df/`oversample` over ±`half_width_bins` bins (for resonances narrower than a few bins); other bins take S at the
@@ -210,6 +258,7 @@ def make_plan(
     - `freqs_hz`: bin frequencies (Welch grid, k·df) [Hz], concrete; `df_hz`: Welch bin width [Hz] or None.
     - `fine_below_hz` [Hz], `oversample` [-], `half_width_bins` [-]: the smoothing quadrature.
     - `line_shape`: `"hann"` or `"bin"`.
+    - `record_s`, `rotor_accel`, `span_s`, `n_avg`: see `PsdPlan`.
     """
     f = np.asarray(freqs_hz, dtype=float)
     if f.ndim != 1 or f.size == 0:
@@ -218,7 +267,7 @@ def make_plan(
         raise ValueError(f"line_shape {line_shape!r}; expected 'hann' or 'bin'")
     if df_hz is None or fine_below_hz <= 0.0:
         return PsdPlan(f, df_hz, f.copy(), np.arange(f.size)[:, None], np.ones((f.size, 1)), line_shape,
-                       record_s=record_s)
+                       record_s=record_s, rotor_accel=rotor_accel, span_s=span_s, n_avg=n_avg)
     fine = f < fine_below_hz
     n_fine = int(fine.sum())
     u = np.arange(-half_width_bins * oversample, half_width_bins * oversample + 1) / oversample
@@ -244,7 +293,8 @@ def make_plan(
             w = hann_kernel_np(u) * (grid[ks - k0] > 0.0)
             index[b] = base + ks - k0
             weight[b] = w / w.sum()
-    return PsdPlan(f, df_hz, np.concatenate(nodes), index, weight, line_shape, record_s=record_s)
+    return PsdPlan(f, df_hz, np.concatenate(nodes), index, weight, line_shape, record_s=record_s,
+                   rotor_accel=rotor_accel, span_s=span_s, n_avg=n_avg)
 
 
 def psd_from_plan(
@@ -279,7 +329,13 @@ def psd_from_plan(
                     extension=extension, include_tones=include_tones, matrices=matrices)
     S = jnp.einsum("bj,bjc->bc", jnp.asarray(plan.weight), res.broadband[jnp.asarray(plan.index)])
     if include_tones:
-        S = S + _plan_lines(plan, res, noise)
+        if plan.n_avg:
+            f0, orders, power, chirp = _swept_lines(model, T, w1, tuple(dofs), quantities, extension, matrices,
+                                                    plan.rotor_accel, plan.span_s, plan.n_avg)
+            S = S + _plan_lines(plan, _Response(res.lin, res.op, res.broadband, f0, orders, power), noise, chirp,
+                                plan.n_avg)
+        else:
+            S = S + _plan_lines(plan, res, noise)
     if floor is not None:
         S = S + jnp.asarray(floor)[None, :]
     return S
@@ -293,7 +349,7 @@ def _uniform_positions(f: np.ndarray, df: float) -> np.ndarray | None:
     return None
 
 
-def _plan_lines(plan: PsdPlan, res: _Response, noise=None):
+def _plan_lines(plan: PsdPlan, res: _Response, noise=None, chirp=None, repeat: int = 1):
     """(n_b, n_ch) PSD of the lines of `res` on the plan's bins: wandering Welch lines (`plan.record_s` given), fixed
     Hann-leakage lines, or power/df in the nearest bin (`line_shape="bin"` or no `df_hz`)."""
     f = jnp.asarray(plan.freqs_hz)
@@ -305,8 +361,12 @@ def _plan_lines(plan: PsdPlan, res: _Response, noise=None):
             Dth = _line_structure(res.lin, res.op, 1.0 / df, plan.record_s, noise)
             pos = _uniform_positions(plan.freqs_hz, df)
             if pos is None:
-                return windowed_line_psd(f, f0, res.orders, Dth, 1.0 / df, power)
-            full = windowed_line_psd_uniform(f[0], int(pos[-1]) + 1, f0, res.orders, Dth=Dth, T=1.0 / df, power=power)
+                order, ch = res.orders, chirp
+                if repeat > 1:
+                    order, ch = jnp.tile(order, repeat), jnp.tile(chirp, repeat)
+                return windowed_line_psd(f, f0, order, Dth, 1.0 / df, power, ch)
+            full = windowed_line_psd_uniform(f[0], int(pos[-1]) + 1, f0, res.orders, Dth=Dth, T=1.0 / df, power=power,
+                                             chirp_hz_s=chirp, repeat=repeat)
             return full[jnp.asarray(pos)]
         u = (f[:, None] - f0[None, :]) / df
         ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image

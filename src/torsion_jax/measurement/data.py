@@ -41,6 +41,8 @@ class Measurement:
     - `provenance`: free-form metadata of how the run was made (a simulated run records its seed and solver here).
     - `anti_alias_filter`: the recorder's declared low-pass `{"order": n, "corner_hz": f_c}` (Butterworth
       magnitude), or None.
+    - `segment`: for a quasi-stationary part of a ramp (`problem.ramp_segments`), where it lies and how fast the
+      speed moves (`problem.ramp_segments` lists its keys); None for a whole record.
     """
 
     name: str
@@ -57,6 +59,7 @@ class Measurement:
     path: Path | None = None
     provenance: dict = field(default_factory=dict)
     anti_alias_filter: dict | None = None
+    segment: dict | None = None
 
     @property
     def n_samples(self) -> int:

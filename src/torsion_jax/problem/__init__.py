@@ -6,8 +6,9 @@ unit fixed.
 steady run a `RunSpectra` — the measured Welch PSD (`spectra.welch_numpy`, Hann, 50 % overlap) on the band's bins
 (`band_mask`), its statistics K, K_eff and c_bins (`spectra.window_statistics`), the operating point (motor torque
 [N m], rotor speed [rpm]), the numerical floor of the log loss, the start of the sensor floors (`start_floors`) and
-the frequency model's evaluation plan (`freqresp.make_plan`, fine below `narrow_mode_region`); each run left out
-(ramps) gets a sentence saying why. The rules that differ between the fit and the diagnosis — segment length,
+the frequency model's evaluation plan (`freqresp.make_plan`, fine below `narrow_mode_region`); a ramp run is cut
+into quasi-stationary segments first (`ramp_segments`), each a run whose order lines the model sweeps across it; each
+run left out gets a sentence saying why. The rules that differ between the fit and the diagnosis — segment length,
 band's lower edge, channels kept, rotor speed from the sidecar or the record, mean removal — are a `Preparation`
 (`FIT`, `DIAGNOSIS`); the diagnosis prepares each campaign once, by `DIAGNOSIS`, and starts its measurement chain
 on those runs.
@@ -48,6 +49,8 @@ from .programs import (
 )
 from .runs import (
     BAND_TOP_FS,
+    RAMP_AVERAGES,
+    RAMP_BIN_HZ,
     DIAGNOSIS,
     FIT,
     TORSIONAL_QUANTITIES,
@@ -61,8 +64,11 @@ from .runs import (
     measured_rotor_speed_rad_s,
     measured_rotor_speed_rpm,
     narrow_mode_region,
+    expand_ramps,
     prepare_run,
     prepare_runs,
+    ramp_segment_length,
+    ramp_segments,
     start_floors,
     steady_runs,
     usable_channels,
@@ -86,6 +92,8 @@ from .spectrum import (
 __all__ = [
     "ADAM_CLIP_NORM",
     "BAND_TOP_FS",
+    "RAMP_AVERAGES",
+    "RAMP_BIN_HZ",
     "DIAGNOSIS",
     "FIT",
     "Preparation",
@@ -120,8 +128,11 @@ __all__ = [
     "misfit_from_residuals",
     "model_psd",
     "narrow_mode_region",
+    "expand_ramps",
     "prepare_run",
     "prepare_runs",
+    "ramp_segment_length",
+    "ramp_segments",
     "program",
     "release_programs",
     "run_arrays",

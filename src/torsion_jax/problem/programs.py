@@ -29,7 +29,8 @@ class RunArrays(eqx.Module):
     """The numbers of one prepared run that the compiled programs take as arguments: the measured PSD, the floors,
     the Welch log bias β_K, the operating point and the plan's nodes and weights. What stays out of it (the channels,
     DOFs and quantities, the band's bins, the plan's line shape and record length) shapes the program and is part of
-    its key (`structure`)."""
+    its key (`structure`). A run-up segment's rate of the rotor speed (`PsdPlan.rotor_accel`) is a number; its span
+    and Welch count are static."""
 
     psd: jax.Array
     floor: jax.Array
@@ -41,6 +42,7 @@ class RunArrays(eqx.Module):
     weight: jax.Array
     signal_gain: jax.Array
     floor_shape: jax.Array
+    rotor_accel: jax.Array
 
 
 def run_arrays(run: RunSpectra) -> RunArrays:
@@ -53,13 +55,15 @@ def run_arrays(run: RunSpectra) -> RunArrays:
         nodes_hz=jnp.asarray(p.nodes_hz), index=jnp.asarray(p.index), weight=jnp.asarray(p.weight),
         signal_gain=jnp.ones(np.shape(run.psd)) if run.signal_gain is None else jnp.asarray(run.signal_gain),
         floor_shape=jnp.ones(np.shape(run.psd)) if run.floor_shape is None else jnp.asarray(run.floor_shape),
+        rotor_accel=jnp.asarray(p.rotor_accel, dtype=jnp.float64),
     )
 
 
 def bind_run(run: RunSpectra, d: RunArrays) -> RunSpectra:
     """`run` with the numbers of `d` (tracers, inside a program). The fields no program reads are dropped (None), so
     that a program built on one campaign cannot keep that campaign's numbers as constants."""
-    plan = dataclasses.replace(run.plan, nodes_hz=d.nodes_hz, index=d.index, weight=d.weight)
+    plan = dataclasses.replace(run.plan, nodes_hz=d.nodes_hz, index=d.index, weight=d.weight,
+                               rotor_accel=d.rotor_accel)
     return dataclasses.replace(
         run, psd=d.psd, floor=d.floor, motor_torque_Nm=d.motor_torque_Nm, rotor_speed_rpm=d.rotor_speed_rpm,
         plan=plan, n_segments=None, k_eff=None, full_f=None, full_psd=None, sensor_floor0=None,
@@ -84,7 +88,7 @@ def structure(model, runs) -> tuple[Any, Any, tuple, tuple]:
     rdata = tuple(run_arrays(r) for r in runs)
     runs_key = tuple(
         (r.channels, r.dofs, r.quantities, r.plan.freqs_hz.tobytes(), r.plan.df_hz, r.plan.line_shape,
-         r.plan.phase_noise, r.plan.record_s, array_shapes(d))
+         r.plan.phase_noise, r.plan.record_s, r.plan.span_s, r.plan.n_avg, array_shapes(d))
         for r, d in zip(runs, rdata, strict=True)
     )
     return dyn, static, rdata, (static, array_shapes(dyn), runs_key)

@@ -63,6 +63,15 @@ class Preparation:
     mean: str = "segment"
 
 
+# A run-up (a ramp run) is prepared as quasi-stationary segments (`ramp_segments`), each a run of the campaign at
+# its measured speed. The segment's Welch bin: the power of two nearest f_s / RAMP_BIN_HZ samples (10 Hz: the
+# diagnosis's steady bins are 1–5 Hz, but a segment long enough for those would sweep a mesh line over hundreds of
+# Hz; 10 Hz keeps the modes of a few % damping above 500 Hz resolved). Each segment holds RAMP_AVERAGES Hann segments
+# at 50 % overlap (K = 15, the diagnosis's steady rule `spectra.segments.MIN_AVERAGES`: (K + 1)/2 Hann lengths),
+# and its order lines are evaluated at the speed of each Hann segment (`freqresp.welch_psd_model`'s `n_avg`).
+RAMP_BIN_HZ = 10.0
+RAMP_AVERAGES = 15
+
 FIT = Preparation()
 DIAGNOSIS = Preparation(segments="averaging", band_low_bins=4.0, band_low_hz=8.0, channels="torsional",
                         speed="measured", mean="record")
@@ -84,7 +93,11 @@ class RunSpectra:
     sidecar's path. The rotor speed is the `Preparation.speed` rule's. The measurement chain's forms: `chain` (a
     `measurement_chain.ChannelChain` per channel, None until chosen: `problem.choose_measurement_chain`) and their
     arrays `signal_gain` / `floor_shape` (n_b, n_ch) (None: white floors, no filter); `declared` the sidecar's
-    `(sensor, lowpass)` per channel (None where it says nothing).
+    `(sensor, lowpass)` per channel (None where it says nothing). A run-up's segment (`ramp_segments`): `segment`
+    (the ramp it is part of, its times [s]), `rotor_accel` the measured rate of the rotor speed [rad/s²], `span_s`
+    the span its Welch segments' centres cover (K·hop/f_s) [s] and `n_avg` its Welch segments K, at whose speeds
+    its lines are evaluated (`freqresp.welch_psd_model`), `slice_psd` (K, n_b, n_ch) each Welch segment's own
+    periodogram on the band (its spectrogram, for the report); a steady run: None and zeros.
     """
 
     name: str
@@ -115,6 +128,11 @@ class RunSpectra:
     signal_gain: np.ndarray | None = field(repr=False, default=None)
     floor_shape: np.ndarray | None = field(repr=False, default=None)
     declared: tuple = ()
+    segment: dict | None = None
+    rotor_accel: float = 0.0
+    span_s: float = 0.0
+    n_avg: int = 0
+    slice_psd: np.ndarray | None = field(repr=False, default=None)
 
 
 class RunData(eqx.Module):
@@ -144,6 +162,10 @@ class RunData(eqx.Module):
       Hann kernel on nodes df/`oversample` apart (`freqresp.welch_psd_model`; below `narrow_mode_region`, where a
       resonance is narrower than a few bins); 0: the response at the bin frequencies. The diagnosis sets them once
       for a campaign (`diagnosis.core.build_problem`), so that its runs of one shape stay one compiled group.
+    - `rotor_accel` [rad/s²], `span_s` [s], `n_avg` (static): a run-up segment's swept lines (`RunSpectra`'s); 0
+      for a steady run. `series_share` (static): the part of a measured record the run is (1 for a steady run,
+      1/number of segments for a run-up's segment): a ramp's channel is one measured series
+      (`diagnosis.likelihood.n_series`).
     """
 
     freqs: Any
@@ -163,6 +185,10 @@ class RunData(eqx.Module):
     floor_shape: Any = None
     fine_bins: int = eqx.field(static=True, default=0)
     oversample: int = eqx.field(static=True, default=1)
+    rotor_accel: Any = 0.0
+    span_s: Any = 0.0
+    n_avg: int = eqx.field(static=True, default=0)
+    series_share: float = eqx.field(static=True, default=1.0)
 
 
 class Campaign(NamedTuple):
@@ -248,11 +274,8 @@ def steady_runs(model, measurements, rules: Preparation = FIT) -> tuple[list, li
     left out."""
     skipped, steady = [], []
     names = tuple(dof_names(model))
-    for meas in measurements:
+    for meas in expand_ramps(model, measurements, skipped):
         where = meas.path or meas.name
-        if meas.run != "steady":
-            skipped.append(f"{where}: run '{meas.run}' skipped: the fit uses steady runs (constant operating point).")
-            continue
         if rules.channels == "all":
             for ch in meas.channels:
                 if ch.dof not in names:
@@ -267,8 +290,74 @@ def steady_runs(model, measurements, rules: Preparation = FIT) -> tuple[list, li
         steady.append(meas)
     if not steady:
         first = measurements[0].path if measurements else "<no measurement>"
-        raise InputError(f"{first}: no steady run among the measurements; expected at least one run = 'steady'.")
+        raise InputError(f"{first}: no steady run and no ramp long enough for one segment among the measurements; "
+                         "expected at least one run = 'steady' or a ramp of at least one segment.")
     return steady, skipped
+
+
+def ramp_segment_length(fs: float) -> int:
+    """A run-up segment's Welch segment length: the power of two nearest f_s / `RAMP_BIN_HZ` (at least 64)."""
+    return max(64, 1 << int(round(math.log2(fs / RAMP_BIN_HZ))))
+
+
+def ramp_segments(model, meas) -> list:
+    """The quasi-stationary segments of the ramp run `meas`: consecutive parts of (`RAMP_AVERAGES` + 1)/2 Welch
+    segments of `ramp_segment_length` each (the record's remainder split between its two ends), each a `Measurement`
+    of its samples with `segment` = {ramp, t0_s, t1_s, rotor_accel_rad_s2, nperseg, ramp_rpm, ramp_s, i0, n} (the
+    ramp's name, the segment's times [s], its rotor speed's rate, its Welch length, the ramp's nominal speeds [rpm]
+    and length [s], the segment's first sample and length in the ramp), named `<ramp>@<t0>s` and with
+    the nominal speeds of its ends. The rotor speed's rate is the slope of a line fitted to an angular-velocity
+    channel of a torsional DOF (through the DOF's speed ratio: the speed track taken from the record), else the
+    sidecar's linear ramp. A ramp shorter than one segment gives none."""
+    import dataclasses
+
+    from ..model.orders import dof_speed_ratios
+
+    fs = float(meas.sample_rate_hz)
+    L = ramp_segment_length(fs)
+    S = (RAMP_AVERAGES + 1) * L // 2
+    n = meas.n_samples
+    n_seg = n // S
+    if n_seg == 0:
+        return []
+    off = (n - n_seg * S) // 2
+    ratio = dof_speed_ratios(model)
+    speed_col = next((i for i, c in enumerate(meas.channels)
+                      if c.quantity == "angular_velocity" and c.dof in ratio and ratio[c.dof] > 0), None)
+    a_rpm, b_rpm = (float(v) for v in meas.rotor_speed_rpm)
+    nominal_accel = (b_rpm - a_rpm) * math.pi / 30.0 / meas.duration_s
+    out = []
+    for k in range(n_seg):
+        i0 = off + k * S
+        data = np.ascontiguousarray(meas.data[i0: i0 + S])
+        accel = nominal_accel
+        if speed_col is not None:
+            t = np.arange(S) / fs
+            accel = float(np.polyfit(t, data[:, speed_col], 1)[0]) / ratio[meas.channels[speed_col].dof]
+        t0, t1 = i0 / fs, (i0 + S) / fs
+        seg = {"ramp": meas.name, "t0_s": t0, "t1_s": t1, "rotor_accel_rad_s2": accel, "nperseg": L,
+               "ramp_rpm": (a_rpm, b_rpm), "ramp_s": meas.duration_s, "i0": i0, "n": S}
+        rpm = tuple(float(v) for v in meas.rotor_speed_at(np.array([t0, t1])))
+        out.append(dataclasses.replace(meas, name=f"{meas.name}@{t0:.2f}s", data=data, rotor_speed_rpm=rpm,
+                                       segment=seg))
+    return out
+
+
+def expand_ramps(model, measurements, skipped: list[str]) -> list:
+    """`measurements` with each ramp run replaced by its segments (`ramp_segments`); a ramp too short for one
+    segment is left out with a sentence in `skipped`."""
+    out = []
+    for meas in measurements:
+        if meas.run == "ramp" and meas.segment is None:
+            segs = ramp_segments(model, meas)
+            if not segs:
+                L = ramp_segment_length(float(meas.sample_rate_hz))
+                skipped.append(f"{meas.path or meas.name}: ramp '{meas.name}' skipped: {meas.duration_s:.3g} s is "
+                               f"shorter than one segment ({(RAMP_AVERAGES + 1) * L / 2 / meas.sample_rate_hz:.3g} s).")
+            out.extend(segs)
+        else:
+            out.append(meas)
+    return out
 
 
 def usable_channels(model, meas, rules: Preparation = FIT) -> tuple[list[int], list[tuple[str, str]]]:
@@ -336,7 +425,10 @@ def prepare_run(model, meas, options: FitOptions | None = None, rules: Preparati
         raise InputError(
             f"{where}: run '{meas.name}' (channels {chs}) has {n} samples; expected at least 64 for a Welch estimate."
         )
-    if options.nperseg:
+    seg = meas.segment
+    if seg is not None:
+        nperseg = int(seg["nperseg"])
+    elif options.nperseg:
         nperseg = int(options.nperseg)
     elif rules.segments == "averaging":
         nperseg = averaging_segment_length(fs, n)
@@ -348,7 +440,26 @@ def prepare_run(model, meas, options: FitOptions | None = None, rules: Preparati
             f"length nperseg = {nperseg} ({nperseg / fs:.2f} s of data)."
         )
     df = fs / nperseg
-    if rules.mean == "record":
+    slices = None
+    if seg is not None:
+        # a run-up's segment: its speed track (a line; an angle's, a parabola) removed from each channel, then each
+        # Welch segment's own line, so the ramp's trend leaks no power into the band
+        t = np.arange(n) / fs
+        Ps, xs = [], []
+        for i in keep:
+            x = np.asarray(meas.data[:, i], dtype=np.float64)
+            deg = 2 if meas.channels[i].quantity == "angle" else 1
+            x = x - np.polyval(np.polyfit(t, x, deg), t)
+            f, Pi = welch_numpy(x, fs, nperseg, detrend="linear")
+            Ps.append(Pi)
+            xs.append(x)
+        P = np.stack(Ps, axis=1)
+        # each Welch segment's own periodogram: the run-up's spectrogram (the report's Campbell diagram)
+        from ..spectra import spectrogram
+
+        _, _, sl = spectrogram(np.stack(xs), fs, nperseg, noverlap=nperseg // 2, detrend="linear")
+        slices = np.transpose(np.asarray(sl), (2, 1, 0))  # (K, n_f, n_ch)
+    elif rules.mean == "record":
         Ps = []
         for i in keep:
             x = np.asarray(meas.data[:, i], dtype=np.float64)
@@ -384,7 +495,11 @@ def prepare_run(model, meas, options: FitOptions | None = None, rules: Preparati
         rpm = float(meas.mean_rotor_speed_rpm)
         rad_s = rpm * math.pi / 30.0
     f_fine, over = narrow_mode_region(model, [(float(meas.motor_torque_Nm), rpm)], df)
-    plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs)
+    accel, span, n_avg = 0.0, 0.0, 0
+    if seg is not None:
+        accel, span, n_avg = float(seg["rotor_accel_rad_s2"]), K * (nperseg - nperseg // 2) / fs, K
+    plan = fr.make_plan(f[mask], df, fine_below_hz=f_fine, oversample=over, record_s=n / fs, rotor_accel=accel,
+                        span_s=span, n_avg=n_avg)
     return RunSpectra(
         name=meas.name,
         motor_torque_Nm=float(meas.motor_torque_Nm),
@@ -411,6 +526,11 @@ def prepare_run(model, meas, options: FitOptions | None = None, rules: Preparati
         left_out=tuple(left_out),
         source=str(where),
         declared=declared_chain(meas, chans),
+        segment=seg,
+        rotor_accel=accel,
+        span_s=span,
+        n_avg=n_avg,
+        slice_psd=None if slices is None else slices[:, mask],
     )
 
 

@@ -40,7 +40,7 @@ def expected_psd(model, run, extension=None, *, include_tones: bool = True, nois
             quantities=tuple("angular_velocity" if v else "angle" for v in run.velocity),
             segment_s=run.nperseg / run.fs, record_s=run.record_s, noise=noise, extension=extension,
             include_tones=include_tones, wander_cos=run.wander_cos, fine_bins=run.fine_bins,
-            oversample=run.oversample,
+            oversample=run.oversample, rotor_accel=run.rotor_accel, span_s=run.span_s, n_avg=run.n_avg,
         )
     return fr.psd_from_plan(
         model, run.motor_torque_Nm, run.rotor_speed_rpm, run.plan, dofs=run.dofs, quantity=run.quantities,

@@ -1,5 +1,6 @@
 """The diagnosis report: `report.md` with the discrepancy table, the findings table with gains, Table 7 before and
-after, and PNG overlays of measured vs design model vs final model per run and channel (matplotlib, Agg)."""
+after, PNG overlays of measured vs design model vs final model per steady run and channel, and for each run-up its
+Campbell diagrams and order cuts (`report.runup`) (matplotlib, Agg)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,8 @@ def _table7_rows(d, z, prob=None):
     S_all = lk.psd_all(z, d.problem if prob is None else prob)
     rows = []
     for i, info in enumerate(d.infos):
+        if info.spectra.segment is not None:  # Table 7 compares steady spectra (a run-up's are in its Campbell)
+            continue
         f = np.asarray(info.run.freqs)
         df = float(info.run.fs) / info.run.nperseg
         for c, ch in enumerate(info.channels):
@@ -68,6 +71,8 @@ def write_report(d, obj: dict, out: Path) -> None:
     S1 = lk.psd_all(d.search.z_final, _final_problem(d))
     pngs = []
     for i, info in enumerate(d.infos):
+        if info.spectra.segment is not None:  # a run-up's segments: its Campbell diagrams and order cuts below
+            continue
         f = np.asarray(info.run.freqs)
         fig, axes = plt.subplots(len(info.channels), 1, figsize=(9, 3.2 * len(info.channels)), squeeze=False)
         for c, ch in enumerate(info.channels):
@@ -93,8 +98,14 @@ def write_report(d, obj: dict, out: Path) -> None:
         plt.close(fig)
         pngs.append(name)
 
+    from .runup import ramp_groups, write_runup_figures
+
+    ramps = ramp_groups(d.infos)
+    n_seg = sum(len(v) for v in ramps.values())
+    runup_png, runup_text = write_runup_figures(d, out, obj["accepted"], d.search.z_final, _final_problem(d))
+    what = f"{len(d.infos) - n_seg} steady run(s)" + (f", {len(ramps)} run-up(s) in {n_seg} segments" if ramps else "")
     L = ["# Diagnosis report", "",
-         f"Design **{obj.get('design', '')}**; {len(d.infos)} steady run(s). Campaign misfit (RMS of the log-PSD "
+         f"Design **{obj.get('design', '')}**; {what}. Campaign misfit (RMS of the log-PSD "
          f"difference): **{obj['baseline_misfit_db']:.2f} dB** with the design model, **{obj['final_misfit_db']:.2f} dB** "
          "with the final model.", ""]
     if d.skipped:
@@ -126,6 +137,9 @@ def write_report(d, obj: dict, out: Path) -> None:
                  f"({a.get('size_db2_per_series', 0.0):.0f} dB² per series) — {a['parameters']}")
         if a.get("estimates"):
             L.append(f"   Estimates (± standard error, 95 % interval): {estimates_text(a['estimates'])}.")
+        if a.get("gained_in"):
+            L.append("   Gained most in: " + ", ".join(f"{g['measurement']} ({g['size_db2_per_channel']:.0f} dB²)"
+                                                   for g in a["gained_in"]) + ".")
     L += ["", "## Not explained (final model vs measurement, same detector as the discrepancies)", ""]
     if not unexplained:
         L.append("Nothing: the final model leaves no discrepancy beyond the detector's thresholds.")
@@ -174,4 +188,11 @@ def write_report(d, obj: dict, out: Path) -> None:
                      f"{_fmt(r.get('simulated_hz'))} | {_fmt(r.get('deviation_pct'))} |")
     L += ["", "## Spectra: measured, design model, final model", ""]
     L += [f"![{p}]({p})" for p in pngs]
+    if runup_png:
+        L += ["", "## Run-ups: Campbell diagrams (measured | design model | final model) and order cuts", "",
+              "Each diagram is the spectrogram of the ramp's Welch segments (10 Hz bins, 50 % overlap) against the "
+              "rotor speed measured on the record; the models are evaluated at each Welch segment's speed with the "
+              "same colour scale. Order cuts: each segment's power within the band its order line sweeps "
+              "(± 3 bins), measured against both models, for the orders the accepted causes act on.", ""]
+        L += runup_text + [""] + [f"![{p}]({p})" for p in runup_png]
     (out / "report.md").write_text("\n".join(L) + "\n")

@@ -117,10 +117,11 @@ def welch(x, fs: float, nperseg: int, noverlap: int | None = None, window="hann"
     return np.fft.rfftfreq(nperseg, 1.0 / float(fs)), P
 
 
-def welch_numpy(x, fs: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
-    """`welch` (Hann, 50 % overlap, mean removed per segment) on the last axis of a NumPy array, NumPy out: the
-    measured spectrum of the fit, the diagnosis and the diagnosis's simulated candidates."""
-    f, P = welch(np.asarray(x, dtype=np.float64), fs, nperseg)
+def welch_numpy(x, fs: float, nperseg: int, detrend: str = "constant") -> tuple[np.ndarray, np.ndarray]:
+    """`welch` (Hann, 50 % overlap, mean removed per segment, or its line: `detrend="linear"`, a run-up's segments)
+    on the last axis of a NumPy array, NumPy out: the measured spectrum of the fit, the diagnosis and the
+    diagnosis's simulated candidates."""
+    f, P = welch(np.asarray(x, dtype=np.float64), fs, nperseg, detrend=detrend)
     return np.asarray(f), np.asarray(P)
 
 

@@ -1,0 +1,74 @@
+"""The swept order lines of a run-up segment against signals made in closed form (not by the package's simulator):
+a linear chirp's windowed autocorrelation, and the Welch estimate of a chirped tone whose amplitude changes across
+the segment (a resonance crossing), against `freqresp.windowed_line_psd_uniform` at each Welch segment's speed, with
+its chirp."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from torsion_jax.freqresp.lines import chirp_autocorrelation, hann_autocorrelation, line_lags, windowed_line_psd_uniform
+from torsion_jax.freqresp.psd import sweep_offsets
+from torsion_jax.spectra import welch_numpy
+
+
+def test_chirp_autocorrelation_closed_form():
+    T, m = 0.05, 128
+    tau = np.asarray(line_lags(T, m))
+    c = np.asarray(chirp_autocorrelation(np.array([0.0, 400.0, -900.0]), tau, T))
+    # no chirp: the Hann window's own autocorrelation (sampled window, 256 m points)
+    assert np.max(np.abs(c[0] - hann_autocorrelation(m))) < 1e-6
+    # a chirp: the windowed product of exp(iπβ(t − T/2)²) summed directly (4096 samples of the segment)
+    n = 4096
+    t = (np.arange(n) + 0.5) / n * T
+    w = np.sin(np.pi * t / T) ** 2
+    for row, beta in ((1, 400.0), (2, -900.0)):
+        x = np.exp(1j * math.pi * beta * (t - T / 2) ** 2)
+        for j in (5, 17, 40, 64, 101):
+            s = j * n // m
+            r = np.sum(w[s:] * w[: n - s] * x[s:] * np.conj(x[: n - s])) / np.sum(w * w)
+            assert abs(r.imag) < 1e-9
+            assert c[row, j] == pytest.approx(r.real, abs=2e-4)
+
+
+@pytest.mark.parametrize("order, accel_hz_s", [(13.0, 7.5), (48.0, 7.5), (26.0, -4.0)])
+def test_swept_line_matches_welch_of_a_chirp(order, accel_hz_s):
+    """A tone at o × the rotor frequency f_r(t) = f_c + a t, its amplitude rising across the segment as a resonance
+    crossing would (a Gaussian bump), recorded for (K + 1)/2 Hann lengths and Welch-averaged (linear detrend): the
+    model's lines at the speed of each Welch segment, each with its chirp, give the same spectrum — level and shape."""
+    fs, L, K = 20480.0, 2048, 15
+    n = (K + 1) * L // 2
+    t = np.arange(n) / fs
+    tc = t - t.mean()
+    f_c = 1000.0 / 60.0 * 1.0  # rotor 1000 rpm
+    f_line = order * (f_c + accel_hz_s * tc)
+    phase = 2 * np.pi * np.cumsum(f_line) / fs
+    amp = 1.0 + 2.0 * np.exp(-0.5 * (tc / 0.15) ** 2)  # a crossing in the middle of the segment
+    x = amp * np.cos(phase)
+    f, P = welch_numpy(x, fs, L, detrend="linear")
+    n_sweep = K
+    span = K * (L // 2) / fs
+    tp = np.asarray(sweep_offsets(span, K))
+    f0 = order * (f_c + accel_hz_s * tp)
+    a_p = 1.0 + 2.0 * np.exp(-0.5 * (tp / 0.15) ** 2)
+    power = (0.5 * a_p**2 / n_sweep)[:, None]
+    Dth = jnp.zeros(129)
+    # one order, its lines at each Welch segment's speed (`repeat`: their lag weights computed once)
+    S = np.asarray(windowed_line_psd_uniform(f[0], f.size, jnp.asarray(f0), jnp.asarray([order]), Dth, L / fs,
+                                             jnp.asarray(power), chirp_hz_s=jnp.asarray([order * accel_hz_s]),
+                                             repeat=n_sweep))[:, 0]
+    df = fs / L
+    lo, hi = f0.min() - 30 * df, f0.max() + 30 * df
+    sel = (f > lo) & (f < hi)
+    # the line's power within ±30 bins of the sweep: within 2 %
+    assert S[sel].sum() * df == pytest.approx(P[sel].sum() * df, rel=0.02)
+    # bin by bin where the line carries power (above 1 % of its peak): within 1 dB
+    strong = sel & (P > 0.01 * P.max())
+    assert strong.sum() >= 5
+    assert np.max(np.abs(10 * np.log10(S[strong] / P[strong]))) < 1.0
+    # a steady line's model (no chirp) at the segment's mean speed does not
+    S0 = np.asarray(windowed_line_psd_uniform(f[0], f.size, jnp.asarray([order * f_c]), jnp.asarray([order]), Dth,
+                                              L / fs, jnp.asarray([[0.5 * np.mean(amp**2)]])))[:, 0]
+    assert np.max(np.abs(10 * np.log10(np.maximum(S0[strong], 1e-30) / P[strong]))) > 3.0
