@@ -2,10 +2,11 @@
 
     python studies/make_calibration_subset.py SOURCE_DIR [--seconds 2] [--units none parameter_error-rotorshaft …]
 
-SOURCE_DIR holds one folder per calibration unit (three steady runs each, `drive-unit-measurement/1` sidecars with
-UFF58 data, and a `LABEL.json`). Each run keeps its first `--seconds` of samples (binary UFF58, doubles: the samples
-are copied exactly); the sidecar's `design` reference is dropped (tests name the design) and its notes say what was
-cut; `LABEL.json` is copied as it is.
+SOURCE_DIR holds one folder per calibration unit (three steady runs and two run-ups each, `drive-unit-measurement/1`
+sidecars with UFF58 data, and a `LABEL.json`). Each steady run keeps its first `--seconds` of samples, each ramp all
+of them (its speed range is what it measures) (binary UFF58, doubles: the samples are copied exactly); the sidecar's
+`design` reference is dropped (tests name the design) and its notes say what was cut; `LABEL.json` is copied as it
+is.
 """
 
 from __future__ import annotations
@@ -38,11 +39,15 @@ def main() -> None:
             if side.name == "LABEL.json":
                 continue
             m = tj.read_measurement(side)
-            n = int(round(args.seconds * m.sample_rate_hz))
-            short = dataclasses.replace(
-                m, data=m.data[:n].copy(), design=None,
-                notes=f"{m.notes}; first {args.seconds:g} s of the {m.duration_s:g} s record of the reference bench",
-            )
+            if m.run == "ramp":
+                n = m.n_samples
+                short = dataclasses.replace(m, design=None, notes=f"{m.notes}; the whole record of the reference bench")
+            else:
+                n = int(round(args.seconds * m.sample_rate_hz))
+                short = dataclasses.replace(
+                    m, data=m.data[:n].copy(), design=None,
+                    notes=f"{m.notes}; first {args.seconds:g} s of the {m.duration_s:g} s record of the reference bench",
+                )
             write_measurement(short, dst / side.name, "uff58", binary=True)
             print(f"{dst / side.name}: {n} samples")
     print(json.dumps({"units": units, "seconds": args.seconds}))

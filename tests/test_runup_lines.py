@@ -72,3 +72,48 @@ def test_swept_line_matches_welch_of_a_chirp(order, accel_hz_s):
     S0 = np.asarray(windowed_line_psd_uniform(f[0], f.size, jnp.asarray([order * f_c]), jnp.asarray([order]), Dth,
                                               L / fs, jnp.asarray([[0.5 * np.mean(amp**2)]])))[:, 0]
     assert np.max(np.abs(10 * np.log10(np.maximum(S0[strong], 1e-30) / P[strong]))) > 3.0
+
+
+def test_runup_segments_and_their_report_figures(tmp_path):
+    """A ramp of the independent bench cut into segments (measured speed and rate), the model at each Welch segment
+    (its spectrogram), and the report's Campbell diagrams and order cuts drawn from them."""
+    import dataclasses
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    import torsion_jax as tj
+    from torsion_jax.diagnosis import core
+    from torsion_jax.diagnosis import likelihood as lk
+    from torsion_jax.report.runup import cause_orders, model_slices, write_runup_figures
+
+    src = Path(__file__).parent / "data" / "calibration" / "none" / "runup_high_load.json"
+    if not src.exists():
+        pytest.skip("calibration run-up not bundled with the tests")
+    m = tj.read_measurement(src)
+    n = 2 * 16384 + 100  # two segments of 0.8 s
+    a, b = m.rotor_speed_rpm
+    m = dataclasses.replace(m, data=m.data[:n].copy(), rotor_speed_rpm=(a, a + (b - a) * n / m.n_samples))
+    model = tj.load_design("rdu1")
+    prob, infos, skipped = core.build_problem(model, [m])
+    assert [i.name for i in infos] == ["runup_high_load@0.00s", "runup_high_load@0.80s"] and not skipped
+    seg = infos[1].spectra
+    # the speed track taken from the record: 450 rpm/s nominal, the segment's mean between its ends' nominal speeds
+    assert seg.rotor_accel * 30 / math.pi == pytest.approx(450.0, rel=0.02)
+    assert 300 + 450 * 0.8 < seg.rotor_speed_rpm < 300 + 450 * 1.6
+    assert seg.slice_psd.shape == (15, seg.psd.shape[0], 2) and seg.n_avg == 15
+    from torsion_jax.diagnosis import parameters as dp
+
+    th = dp.replace(lk.template(len(prob.ctx.emag), prob.ctx.floor_shape), log_floor=prob.log_floor0)
+    sl = model_slices(th, prob, 1)
+    assert sl.shape == seg.slice_psd.shape and np.all(np.isfinite(sl)) and np.all(sl > 0)
+    # the Welch average of the slices is the segment's model, up to the wander of its lines (each slice: one Hann
+    # segment's record length)
+    S = np.asarray(lk.psd_all(th, prob)[1])
+    assert np.median(np.abs(10 * np.log10(sl.mean(axis=0) / S))) < 0.5
+    d = SimpleNamespace(infos=infos, design_model=model, problem=prob, search=SimpleNamespace(z_design=th))
+    names, text = write_runup_figures(d, tmp_path, [], th, prob)
+    assert names == ["campbell_runup_high_load_rotor_speed.png", "campbell_runup_high_load_driveshaft_speed.png",
+                     "order_cuts_runup_high_load.png"]
+    assert all((tmp_path / x).stat().st_size > 10_000 for x in names) and "2 segments" in text[0]
+    assert [o for _, o in cause_orders([{"cause": "motor_torque_ripple", "location": "motor"}], model)] == [
+        4.0, 8.0, 24.0, 48.0]

@@ -10,6 +10,7 @@ evaluated at each Welch segment's speed with one Hann segment's line shape (`mod
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -52,8 +53,7 @@ def model_slices(theta, prob, i: int) -> np.ndarray:
     K = int(r.n_avg)
     w = np.asarray(r.rotor_speed) + np.asarray(r.rotor_accel) * np.asarray(sweep_offsets(float(r.span_s), K))
     hop_s = float(r.span_s) / K
-    one = eqx.tree_at(lambda x: x.n_avg, r, 1)
-    runs = [eqx.tree_at(lambda x: (x.rotor_speed, x.span_s), one, (jnp.asarray(wk), jnp.asarray(hop_s))) for wk in w]
+    runs = [dataclasses.replace(r, n_avg=1, rotor_speed=jnp.asarray(wk), span_s=jnp.asarray(hop_s)) for wk in w]
     stacked = jtu.tree_map(lambda *xs: jnp.stack(xs), *runs)
     return np.asarray(_slices_psd(theta, prob.model, prob.ctx, stacked))
 
