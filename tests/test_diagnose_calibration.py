@@ -38,6 +38,7 @@ class _Unit:
     def result(self):
         folder = ROOT / self.unit
         meas = [tj.read_measurement(p) for p in sorted(folder.glob("*.json")) if p.name != "LABEL.json"]
+        meas = [m for m in meas if m.run == "steady"]  # the units' steady runs (their run-ups: issue 31)
         d = diagnose(tj.load_design("rdu1"), meas)
         label = json.loads((folder / "LABEL.json").read_text())
         return meas, d, diagnosis_json(d), {tuple(e) for e in label["expected"]}
@@ -262,7 +263,7 @@ class _Rerecorded(_Unit):
         out = tmp_path_factory.mktemp(f"rerecorded-{self.unit}")
         meas = []
         for p in sorted(folder.glob("*.json")):
-            if p.name == "LABEL.json":
+            if p.name == "LABEL.json" or p.stem.startswith("runup"):
                 continue
             m = tj.read_measurement(p).resampled(RERECORD_HZ)
             meas.append(tj.read_measurement(tj.write_measurement(m, out / p.name, data_format="csv")))

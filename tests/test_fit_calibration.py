@@ -33,7 +33,8 @@ STIFFNESSES = [
 
 
 def _campaign(unit):
-    return [tj.read_measurement(p) for p in sorted((DATA / unit).glob("*.json")) if p.name != "LABEL.json"]
+    meas = [tj.read_measurement(p) for p in sorted((DATA / unit).glob("*.json")) if p.name != "LABEL.json"]
+    return [m for m in meas if m.run == "steady"]  # the units' steady runs
 
 
 @pytest.fixture(scope="module")

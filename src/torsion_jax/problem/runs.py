@@ -244,11 +244,11 @@ def narrow_mode_region(model, runs_op, df_hz: float) -> tuple[float, int]:
 
 
 def prepare_runs(model, measurements, options: FitOptions = FitOptions(), rules: Preparation = FIT) -> Campaign:
-    """Measured spectra of the steady runs and their model evaluation plans, by the preparation `rules`.
+    """Measured spectra of the steady runs and their model evaluation plans, by the preparation `rules`; in a
+    campaign of ramps alone, of their segments (`steady_runs`).
 
-    **Returns:** a `Campaign` `(runs, skipped)`: the prepared steady runs and, for each run left out, a sentence
-    saying why (ramp runs: their speed, hence the order lines and the load damping, change over the record; under
-    `"torsional"` channels, a run with none).
+    **Returns:** a `Campaign` `(runs, skipped)`: the prepared runs and, for each run left out, a sentence saying why
+    (ramps beside steady runs; a ramp shorter than one segment; under `"torsional"` channels, a run with none).
 
     **Raises:** `InputError` when no steady run is left, a channel names a DOF the model lacks (under `"all"`
     channels), or a record is too short for the band.
@@ -270,10 +270,16 @@ def prepare_runs(model, measurements, options: FitOptions = FitOptions(), rules:
 
 
 def steady_runs(model, measurements, rules: Preparation = FIT) -> tuple[list, list[str]]:
-    """The steady runs, their channels checked against the model (under `"all"` channels); a sentence for each run
-    left out."""
+    """The steady runs — or, in a campaign of ramps alone, their segments (`ramp_segments`) — their channels checked
+    against the model (under `"all"` channels); a sentence for each run left out."""
     skipped, steady = [], []
     names = tuple(dof_names(model))
+    if any(m.run == "steady" for m in measurements):  # ramps beside steady runs are left out (the diagnosis's "auto")
+        for m in measurements:
+            if m.run != "steady":
+                skipped.append(f"{m.path or m.name}: run '{m.run}' skipped: beside steady runs the fit uses those "
+                               "(a campaign of ramps alone is fitted from their segments).")
+        measurements = [m for m in measurements if m.run == "steady"]
     for meas in expand_ramps(model, measurements, skipped):
         where = meas.path or meas.name
         if rules.channels == "all":
