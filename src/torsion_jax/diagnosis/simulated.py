@@ -5,7 +5,8 @@ each other again (rattle). A Gaussian (statistical) linearisation of the dead zo
 drift across the clearance, far outside the Gaussian deflection of the linear model, and every re-contact is an
 impact. So the candidate runs the project's diffrax simulator (`simulate.simulate`) of the current model with and
 without the clearance, at each run's operating point, sample rate and channels (a run-up's segments: the whole ramp
-once, cut where each segment lies), *with the same motor-noise seed* (common random numbers), and adds the difference of the two Welch spectra — the power the rattle adds (or, where
+once, cut where each segment lies), *with the same motor-noise seed* (common random numbers), and adds
+the difference of the two Welch spectra — the power the rattle adds (or, where
 a mode softens, moves), smoothed over a few bins — to the frequency-domain model's PSD (`RunData.excess`: added to
 the unit's model, before the sensor floors; the sum bounded below by `parameters.EXCESS_MIN_FACTOR` of the model).
 Added, not a per-bin factor 1 + ΔP/S at the current model: where the unit's model lies far under the sensor floor
