@@ -300,10 +300,17 @@ def test_the_diagnosis_prepares_a_campaign_once_and_starts_its_chain_on_those_ru
         assert float(i.run.rotor_speed) == i.spectra.rotor_speed_rad_s
         assert i.spectra.rotor_speed_rpm == pytest.approx(i.spectra.rotor_speed_rad_s * 30.0 / math.pi, rel=1e-15)
     np.testing.assert_array_equal(np.asarray(prob.log_floor0), -30.0)
-    # by default a ramp beside steady runs is left out, with its reason
-    calls.clear()
-    _, infos, skipped = core.build_problem(rdu1, meas)
-    assert len(infos) == len(steady) and [n for n, _ in skipped] == ["ramp_up"]
+    # the ramp's channels are one series each of the size rule, whatever its segment count
+    shares = sorted(i.run.series_share for i in infos)
+    assert shares == [1.0 / 12] * 12 + [1.0] * len(steady)
+    # by default a ramp beside steady runs is left out, with its reason (the CLI offers the same choices)
+    _, skipped = core.prepare_infos(rdu1, steady[:1] + ramp)
+    assert [n for n, _ in skipped] == ["ramp_up"]
+    from torsion_jax.cli import build_parser
+    from torsion_jax.problem import RAMP_CHOICES
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["diagnose"]
+    assert tuple(next(a for a in sub._actions if a.dest == "ramps").choices) == RAMP_CHOICES
 
 
 def test_the_excitation_shape_stays_in_the_range_of_the_nuisance_only_fit():

@@ -120,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     _design_arg(p, optional=True)
     p.add_argument("measurements", nargs="+", help="measurement sidecars MEAS.json")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--ramps", choices=("auto", "use", "skip"), default="auto",
+    p.add_argument("--ramps", choices=("auto", "use", "skip"), default="auto",  # problem.RAMP_CHOICES
                    help="ramp runs (run-ups): auto (default) diagnoses them where the campaign has no steady run and "
                         "leaves them out beside steady runs; use: always, cut into segments; skip: never")
 

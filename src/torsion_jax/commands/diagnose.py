@@ -41,19 +41,16 @@ def run_diagnose(args) -> str:
     # validate every input before computing anything
     meas = [read_measurement(p) for p in args.measurements]
     model = resolve_design_for(meas, getattr(args, "design", None))
-    from ..problem import RAMP_AVERAGES, ramp_segment_length
+    from ..problem import ramp_segment_samples
 
     ramps = getattr(args, "ramps", "auto")
 
     def usable(m):
-        if m.run == "steady":
-            return True
-        segment = (RAMP_AVERAGES + 1) * ramp_segment_length(float(m.sample_rate_hz)) // 2
-        return ramps != "skip" and m.n_samples >= segment
+        return m.run == "steady" or (ramps != "skip" and m.n_samples >= ramp_segment_samples(float(m.sample_rate_hz)))
 
     if not any(usable(m) for m in meas):
         m = meas[0]
-        need = (RAMP_AVERAGES + 1) * ramp_segment_length(float(m.sample_rate_hz)) / 2 / float(m.sample_rate_hz)
+        need = ramp_segment_samples(float(m.sample_rate_hz)) / float(m.sample_rate_hz)
         raise InputError(
             f"{m.path}: key 'run' is '{m.run}' and the record is {m.duration_s:.3g} s long in every measurement; "
             f"expected at least one steady run or a ramp of at least one segment ({need:.3g} s at "

@@ -68,43 +68,27 @@ def build_problem(model, measurements, *, nperseg=None, ramps: str = "auto"):
     return prob, infos, skipped
 
 
-# `ramps` of the diagnosis: "use" — every ramp is cut into segments and diagnosed with the steady runs; "skip" — ramps
-# are left out (their Campbell data in `torsion-jax spectrum`); "auto" (the default) — ramps are used where the
-# campaign has no steady run, and left out beside steady runs: the diagnosis of mixed campaigns is not yet measured on
-# the calibration units (docs/diagnose.md, "Run-ups")
-RAMP_CHOICES = ("auto", "use", "skip")
-
-
 def prepare_infos(model, measurements, *, nperseg=None, ramps: str = "auto"):
     """The campaign's steady runs and run-up segments prepared (`RunInfo`s, kernel quadrature set) and the runs
-    skipped with a reason; `ramps` one of `RAMP_CHOICES`."""
-    from ..problem import RAMP_AVERAGES, ramp_segment_length, ramp_segments
+    skipped with a reason; `ramps` one of `problem.RAMP_CHOICES` (`problem.ramps_used`)."""
+    from ..problem import expand_ramps, ramps_used
 
-    if ramps not in RAMP_CHOICES:
-        raise ValueError(f"ramps {ramps!r}; expected one of {', '.join(RAMP_CHOICES)}.")
-    use = ramps == "use" or (ramps == "auto" and not any(m.run == "steady" for m in measurements))
-    infos, skipped = [], []
-    for m0 in measurements:
-        if m0.run == "ramp" and m0.segment is None and not use:
-            skipped.append((m0.name, "ramp run beside steady runs: left out (`--ramps use` diagnoses it with them; "
-                                     "its Campbell data: `torsion-jax spectrum`)"))
+    use = ramps_used(measurements, ramps)
+    skipped = [(m.name, "ramp run beside steady runs: left out (`--ramps use` diagnoses it with them; its Campbell "
+                        "data: `torsion-jax spectrum`)")
+               for m in measurements if m.run == "ramp" and m.segment is None and not use]
+    runs, short = expand_ramps(model, [m for m in measurements if use or m.run != "ramp" or m.segment is not None])
+    skipped += [(m.name, f"ramp of {m.duration_s:.3g} s: shorter than one segment ({need:.3g} s)") for m, need in short]
+    infos = []
+    for m in runs:
+        info, sk = prepare_run(m, model, nperseg=None if m.segment else nperseg, index=len(infos),
+                               series_share=1.0 / m.segment["n_segments"] if m.segment else 1.0)
+        for ch, why in sk:
+            skipped.append((f"{m.name}/{ch}", why))
+        if info is None:
+            skipped.append((m.name, "no channel the torsional model can predict"))
             continue
-        if m0.run == "ramp" and m0.segment is None:
-            segs = ramp_segments(model, m0)
-            if not segs:
-                need = (RAMP_AVERAGES + 1) * ramp_segment_length(float(m0.sample_rate_hz)) / 2 / m0.sample_rate_hz
-                skipped.append((m0.name, f"ramp of {m0.duration_s:.3g} s: shorter than one segment ({need:.3g} s)"))
-        else:
-            segs = [m0]
-        for m in segs:
-            info, sk = prepare_run(m, model, nperseg=None if m.segment else nperseg, index=len(infos),
-                                   series_share=1.0 / len(segs))
-            for ch, why in sk:
-                skipped.append((f"{m.name}/{ch}", why))
-            if info is None:
-                skipped.append((m.name, "no channel the torsional model can predict"))
-                continue
-            infos.append(info)
+        infos.append(info)
     smooth_narrow_modes(model, infos)
     return infos, skipped
 

@@ -274,13 +274,16 @@ def steady_runs(model, measurements, rules: Preparation = FIT) -> tuple[list, li
     against the model (under `"all"` channels); a sentence for each run left out."""
     skipped, steady = [], []
     names = tuple(dof_names(model))
-    if any(m.run == "steady" for m in measurements):  # ramps beside steady runs are left out (the diagnosis's "auto")
+    if not ramps_used(measurements):  # ramps beside steady runs are left out (the diagnosis's "auto")
         for m in measurements:
             if m.run != "steady":
                 skipped.append(f"{m.path or m.name}: run '{m.run}' skipped: beside steady runs the fit uses those "
                                "(a campaign of ramps alone is fitted from their segments).")
         measurements = [m for m in measurements if m.run == "steady"]
-    for meas in expand_ramps(model, measurements, skipped):
+    expanded, short = expand_ramps(model, measurements)
+    skipped += [f"{m.path or m.name}: ramp '{m.name}' skipped: {m.duration_s:.3g} s is shorter than one segment "
+                f"({need:.3g} s)." for m, need in short]
+    for meas in expanded:
         where = meas.path or meas.name
         if rules.channels == "all":
             for ch in meas.channels:
@@ -306,13 +309,32 @@ def ramp_segment_length(fs: float) -> int:
     return max(64, 1 << int(round(math.log2(fs / RAMP_BIN_HZ))))
 
 
+def ramp_segment_samples(fs: float) -> int:
+    """The samples of one run-up segment at the sample rate `fs` [Hz]: (`RAMP_AVERAGES` + 1)/2 Welch segments of
+    `ramp_segment_length` (50 % overlap)."""
+    return (RAMP_AVERAGES + 1) * ramp_segment_length(fs) // 2
+
+
+# `ramps` of the diagnosis and the fit: "use" — every ramp is cut into segments and used with the steady runs;
+# "skip" — ramps are left out; "auto" (the default) — ramps are used where the campaign has no steady run, and left
+# out beside steady runs (the mixed campaign's measurements in docs/diagnose.md, "Run-ups")
+RAMP_CHOICES = ("auto", "use", "skip")
+
+
+def ramps_used(measurements, ramps: str = "auto") -> bool:
+    """Whether the ramps of `measurements` are cut into segments and used, by `ramps` (one of `RAMP_CHOICES`)."""
+    if ramps not in RAMP_CHOICES:
+        raise ValueError(f"ramps {ramps!r}; expected one of {', '.join(RAMP_CHOICES)}.")
+    return ramps == "use" or (ramps == "auto" and not any(m.run == "steady" for m in measurements))
+
+
 def ramp_segments(model, meas) -> list:
     """The quasi-stationary segments of the ramp run `meas`: consecutive parts of (`RAMP_AVERAGES` + 1)/2 Welch
     segments of `ramp_segment_length` each (the record's remainder split between its two ends), each a `Measurement`
-    of its samples with `segment` = {ramp, t0_s, t1_s, rotor_accel_rad_s2, nperseg, ramp_rpm, ramp_s, i0, n} (the
-    ramp's name, the segment's times [s], its rotor speed's rate, its Welch length, the ramp's nominal speeds [rpm]
-    and length [s], the segment's first sample and length in the ramp), named `<ramp>@<t0>s` and with
-    the nominal speeds of its ends. The rotor speed's rate is the slope of a line fitted to an angular-velocity
+    of its samples with `segment` = {ramp, t0_s, t1_s, rotor_accel_rad_s2, nperseg, ramp_rpm, ramp_s, i0, n,
+    n_segments} (the ramp's name, the segment's times [s], its rotor speed's rate, its Welch length, the ramp's
+    nominal speeds [rpm] and length [s], the segment's first sample and length in the ramp, the ramp's segment
+    count), named `<ramp>@<t0>s` and with the nominal speeds of its ends. The rotor speed's rate is the slope of a line fitted to an angular-velocity
     channel of a torsional DOF (through the DOF's speed ratio: the speed track taken from the record), else the
     sidecar's linear ramp. A ramp shorter than one segment gives none."""
     import dataclasses
@@ -321,7 +343,7 @@ def ramp_segments(model, meas) -> list:
 
     fs = float(meas.sample_rate_hz)
     L = ramp_segment_length(fs)
-    S = (RAMP_AVERAGES + 1) * L // 2
+    S = ramp_segment_samples(fs)
     n = meas.n_samples
     n_seg = n // S
     if n_seg == 0:
@@ -342,28 +364,27 @@ def ramp_segments(model, meas) -> list:
             accel = float(np.polyfit(t, data[:, speed_col], 1)[0]) / ratio[meas.channels[speed_col].dof]
         t0, t1 = i0 / fs, (i0 + S) / fs
         seg = {"ramp": meas.name, "t0_s": t0, "t1_s": t1, "rotor_accel_rad_s2": accel, "nperseg": L,
-               "ramp_rpm": (a_rpm, b_rpm), "ramp_s": meas.duration_s, "i0": i0, "n": S}
+               "ramp_rpm": (a_rpm, b_rpm), "ramp_s": meas.duration_s, "i0": i0, "n": S,
+               "n_segments": n_seg}
         rpm = tuple(float(v) for v in meas.rotor_speed_at(np.array([t0, t1])))
         out.append(dataclasses.replace(meas, name=f"{meas.name}@{t0:.2f}s", data=data, rotor_speed_rpm=rpm,
                                        segment=seg))
     return out
 
 
-def expand_ramps(model, measurements, skipped: list[str]) -> list:
-    """`measurements` with each ramp run replaced by its segments (`ramp_segments`); a ramp too short for one
-    segment is left out with a sentence in `skipped`."""
-    out = []
+def expand_ramps(model, measurements) -> tuple[list, list]:
+    """`measurements` with each ramp run replaced by its segments (`ramp_segments`), and [(ramp, the segment's
+    length [s])] of the ramps too short for one segment (left out)."""
+    out, short = [], []
     for meas in measurements:
         if meas.run == "ramp" and meas.segment is None:
             segs = ramp_segments(model, meas)
             if not segs:
-                L = ramp_segment_length(float(meas.sample_rate_hz))
-                skipped.append(f"{meas.path or meas.name}: ramp '{meas.name}' skipped: {meas.duration_s:.3g} s is "
-                               f"shorter than one segment ({(RAMP_AVERAGES + 1) * L / 2 / meas.sample_rate_hz:.3g} s).")
+                short.append((meas, ramp_segment_samples(float(meas.sample_rate_hz)) / meas.sample_rate_hz))
             out.extend(segs)
         else:
             out.append(meas)
-    return out
+    return out, short
 
 
 def usable_channels(model, meas, rules: Preparation = FIT) -> tuple[list[int], list[tuple[str, str]]]:
