@@ -1,7 +1,7 @@
 """The diagnosis on independent data: the seven calibration units of the reference bench (not made by this project).
 
 Each unit (`tests/data/calibration/<unit>`: three steady runs, the first 2 s of each, cut from the 4 s bench records
-by `studies/make_calibration_subset.py`) has a `LABEL.json` naming the causes a correct diagnosis accepts: nothing for
+by `studies/make_calibration_subset.py`, and its two 6 s run-ups whole) has a `LABEL.json` naming the causes a correct diagnosis accepts: nothing for
 the golden sample `none`, one cause at its location for the others. The expected answers come from the labels, never
 from the code under test. Every unit must get no false cause (a false cause sends an engineer to change a good part);
 every unit must be diagnosed exactly, but for the known misses (`KNOWN_MISSES`, none at present). The known misses are strict: a unit that starts to be
@@ -33,12 +33,19 @@ SIZES = json.loads((ROOT / "SIZES.json").read_text())["units"]
 
 class _Unit:
     unit = ""
+    # with the unit's two run-ups: beside the steady runs they are left out of the diagnosis and evaluated as its
+    # held-out evidence (`--ramps auto`); without: the steady runs alone
+    with_ramps = False
+    runs: tuple[str, ...] = ()  # these records alone (their stems), if given
 
     @pytest.fixture(scope="class")
     def result(self):
         folder = ROOT / self.unit
         meas = [tj.read_measurement(p) for p in sorted(folder.glob("*.json")) if p.name != "LABEL.json"]
-        meas = [m for m in meas if m.run == "steady"]  # the units' steady runs (their run-ups: issue 31)
+        if self.runs:
+            meas = [m for m in meas if m.path.stem in self.runs]
+        elif not self.with_ramps:
+            meas = [m for m in meas if m.run == "steady"]
         d = diagnose(tj.load_design("rdu1"), meas)
         label = json.loads((folder / "LABEL.json").read_text())
         return meas, d, diagnosis_json(d), {tuple(e) for e in label["expected"]}
@@ -115,8 +122,23 @@ class TestGoldenSample(_Unit):
         assert 0.9 < ex["noise_level_factor"] < 1.1 and 4500 < ex["noise_corner_hz"] < 5500
 
 
+class TestGoldenSampleFromItsRunUp(_Unit):
+    """The golden sample from its high-load run-up alone (300 → 3000 rpm in 6 s at 4 N m, cut into 7 segments of
+    0.8 s): nothing accepted, nothing false — a run-up's swept lines, resonance crossings and sensor floors are
+    modelled, not mistaken for causes."""
+
+    unit = "none"
+    runs = ("runup_high_load",)
+
+    def test_the_segments(self, result):
+        _, d, obj, _ = result
+        assert len(obj["runs"]) == 7 and all(r["ramp_segment"]["ramp"] == "runup_high_load" for r in obj["runs"])
+        assert obj["accepted"] == [] and obj["held_out"] is None
+
+
 class TestRotorShaft(_Unit):
     unit = "parameter_error-rotorshaft"
+    with_ramps = True
 
     def test_the_stiffness_found(self, result):
         """The label: the rotor shaft at 0.80× the design stiffness; the accepted factor within 5 % of it."""
@@ -152,6 +174,20 @@ class TestRotorShaft(_Unit):
         # the estimate, with its standard error and interval, in the summary and the report
         assert "ratio 0.7" in summary_text(d) and "±" in summary_text(d) and "95 % interval" in summary_text(d)
         assert "Estimates (± standard error, 95 % interval): ratio 0.7" in text
+        # the run-ups held out: their Campbell diagrams (measured | design | final) and order cuts in the report
+        assert "## Held-out run-ups" in text
+        for ramp in ("runup_high_load", "runup_low_load"):
+            for name in (f"held_out_campbell_{ramp}_rotor_speed.png", f"held_out_order_cuts_{ramp}.png"):
+                assert (tmp_path / name).stat().st_size > 10_000 and f"]({name})" in text
+
+    def test_the_run_ups_held_out_are_explained_better(self, result):
+        """The stiffness found on the steady runs also explains the two run-ups the diagnosis left out (14
+        segments it never fitted): the final model's misfit on them is lower than the design's."""
+        _, _, obj, _ = result
+        ho = obj["held_out"]
+        assert len(ho["runs"]) == 14 and {r["ramp_segment"]["ramp"] for r in ho["runs"]} == {
+            "runup_high_load", "runup_low_load"}
+        assert ho["final_misfit_db"] < ho["design_misfit_db"], ho
 
 
 class TestBearingMesh1(_Unit):
@@ -224,6 +260,29 @@ class TestMeshStiffnessMesh2(_Unit):
 
 class TestMotorTorqueRipple(_Unit):
     unit = "motor_torque_ripple"
+    with_ramps = True
+
+    def test_the_run_ups_held_out_are_explained_better(self, result):
+        """The ripple found on the steady runs also explains the two run-ups left out (its orders sweep through
+        them): the final model's misfit on their 14 segments is lower than the design's."""
+        _, d, obj, _ = result
+        ho = obj["held_out"]
+        assert len(ho["runs"]) == 14 and ho["final_misfit_db"] < ho["design_misfit_db"], ho
+        # order 24 on the rotor speed over the high-load run-up (4 N m; the ripple is proportional to the torque):
+        # the design model lacks it, the final model has it segment by segment
+        from torsion_jax.diagnosis import likelihood as lk
+        from torsion_jax.report.runup import order_cut, ramp_groups
+
+        h = d.held_out
+        P_des, P_fin = lk.psd_all(h.z_design, h.problem), lk.psd_all(h.z_final, h.problem)
+        cuts = []
+        for i in ramp_groups(h.infos)["runup_high_load"]:
+            sp = h.infos[i].spectra
+            args = (24.0, sp.rotor_speed_rpm, sp.rotor_accel, sp.span_s, sp.df_hz)
+            f = np.asarray(sp.freqs_hz)
+            cuts.append([10 * np.log10(order_cut(f, np.asarray(P), *args)[0]) for P in (sp.psd, P_des[i], P_fin[i])])
+        meas, des, fin = np.asarray(cuts).T
+        assert np.mean(meas - des) > 3.0 and np.max(np.abs(fin - meas)) < 1.5, np.asarray(cuts).round(2)
 
     def test_the_ripple_found(self, result):
         """The label: ripple at EMAG orders 24 and 48 of about 1.2 % and 0.5 % of the mean torque. The accepted law is

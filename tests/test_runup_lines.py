@@ -79,7 +79,6 @@ def test_runup_segments_and_their_report_figures(tmp_path):
     (its spectrogram), and the report's Campbell diagrams and order cuts drawn from them."""
     import dataclasses
     from pathlib import Path
-    from types import SimpleNamespace
 
     import torsion_jax as tj
     from torsion_jax.diagnosis import core
@@ -110,8 +109,7 @@ def test_runup_segments_and_their_report_figures(tmp_path):
     # segment's record length)
     S = np.asarray(lk.psd_all(th, prob)[1])
     assert np.median(np.abs(10 * np.log10(sl.mean(axis=0) / S))) < 0.5
-    d = SimpleNamespace(infos=infos, design_model=model, problem=prob, search=SimpleNamespace(z_design=th))
-    names, text = write_runup_figures(d, tmp_path, [], th, prob)
+    names, text = write_runup_figures(infos, model, tmp_path, [], (prob, th), (prob, th))
     assert names == ["campbell_runup_high_load_rotor_speed.png", "campbell_runup_high_load_driveshaft_speed.png",
                      "order_cuts_runup_high_load.png"]
     assert all((tmp_path / x).stat().st_size > 10_000 for x in names) and "2 segments" in text[0]

@@ -136,6 +136,7 @@ def diagnosis_json(d: Diagnosis) -> dict:
                       "estimates": list(f.estimates or []), "gained_in": gained_in(d, f)}
                      for f in d.search.accepted],
         "runs": [run_json(i) for i in d.infos],
+        "held_out": held_out_json(d),
         "skipped": [{"what": a, "reason": b} for a, b in d.skipped],
         "timing_s": {k: round(v, 2) for k, v in d.timing.items()},
         "unexplained": list(getattr(d, "unexplained", [])),
@@ -155,6 +156,17 @@ def run_json(info) -> dict:
         out["ramp_segment"] = {"ramp": seg["ramp"], "t0_s": round(seg["t0_s"], 4), "t1_s": round(seg["t1_s"], 4),
                                "rotor_rate_rpm_per_s": round(seg["rotor_accel_rad_s2"] * 30.0 / math.pi, 2)}
     return out
+
+
+def held_out_json(d: Diagnosis) -> dict | None:
+    """`diagnosis.json`'s `held_out`: the ramps left out beside the steady runs, evaluated as evidence
+    (`diagnosis.core.HeldOut`: their segments, the design's and the final model's misfit on them [dB]); None
+    without such ramps."""
+    ho = getattr(d, "held_out", None)
+    if ho is None:
+        return None
+    return {"runs": [run_json(i) for i in ho.infos], "design_misfit_db": round(ho.design_misfit_db, 3),
+            "final_misfit_db": round(ho.final_misfit_db, 3), "simulated_left_out": list(ho.simulated_left_out)}
 
 
 GAINED_IN_MAX = 8  # `gained_in` lists at most this many runs

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..problem import (
     FitOptions,
+    ramps_used,
     choose_forms_at,
     choose_measurement_chain,
     fit_measurement_chain,
@@ -37,6 +38,46 @@ class Diagnosis:
     discrepancies: list = field(default_factory=list)
     unexplained: list = field(default_factory=list)  # discrepancies the final model still shows
     timing: dict = field(default_factory=dict)
+    held_out: HeldOut | None = None  # ramps left out beside the steady runs, as evidence (`held_out_ramps`)
+
+
+@dataclass
+class HeldOut:
+    """The ramps a diagnosis left out beside its steady runs, as its evidence on data it did not fit: their
+    segments prepared (`infos`, `problem.ramp_segments`), their likelihood problem (`problem`: the measurement
+    chain's forms, floors and excitation start fitted at the design, as for any campaign) and the design's and the
+    final model's parameters on it (`z_design`, `z_final`: the diagnosis's unit and excitation, each segment's
+    sensor floors its own start), with the misfits [dB] of both (`lk.misfit_db`). The power of an accepted simulated
+    extension (a clearance) is not in the final model here (`simulated_left_out`: its causes)."""
+
+    infos: list
+    problem: lk.Problem
+    z_design: dp.Theta
+    z_final: dp.Theta
+    design_misfit_db: float
+    final_misfit_db: float
+    simulated_left_out: tuple = ()
+
+
+def held_out_ramps(model, measurements, d: Diagnosis) -> HeldOut | None:
+    """The ramps of `measurements` the diagnosis `d` left out beside its steady runs, under its design and final
+    models (`HeldOut`); None when there is none long enough for one segment."""
+    ramps = [m for m in measurements if m.run == "ramp" and m.segment is None]
+    if not ramps:
+        return None
+    infos, _ = prepare_infos(model, ramps, ramps="use")
+    if not infos:
+        return None
+    prob, infos = problem_of(model, infos)
+
+    def on_segments(theta):
+        return dp.replace(theta, log_floor=prob.log_floor0)
+
+    z_design, z_final = on_segments(d.search.z_design), on_segments(d.search.z_final)
+    simulated = tuple(f"{a.cause} at {a.location}" for a in d.search.accepted if a.excess is not None)
+    return HeldOut(infos=infos, problem=prob, z_design=z_design, z_final=z_final,
+                   design_misfit_db=lk.misfit_db(z_design, prob), final_misfit_db=lk.misfit_db(z_final, prob),
+                   simulated_left_out=simulated)
 
 
 def smooth_narrow_modes(model, infos) -> None:
@@ -186,5 +227,9 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
     final = lk.misfit_db(res.z_final, res.problem)
     d = Diagnosis(design_model=model, infos=infos, skipped=skipped, problem=prob, search=res,
                   baseline_misfit_db=base, final_misfit_db=final)
+    if not ramps_used(measurements, ramps) and ramps != "skip":  # the ramps left out are the diagnosis's evidence
+        t1 = time.time()
+        d.held_out = held_out_ramps(model, measurements, d)
+        res.timing["held-out ramps"] = time.time() - t1
     d.timing = dict(res.timing) | {"total": time.time() - t0}
     return d

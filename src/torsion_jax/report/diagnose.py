@@ -102,7 +102,12 @@ def write_report(d, obj: dict, out: Path) -> None:
 
     ramps = ramp_groups(d.infos)
     n_seg = sum(len(v) for v in ramps.values())
-    runup_png, runup_text = write_runup_figures(d, out, obj["accepted"], d.search.z_final, _final_problem(d))
+    runup_png, runup_text = write_runup_figures(d.infos, d.design_model, out, obj["accepted"],
+                                                (d.problem, d.search.z_design), (_final_problem(d), d.search.z_final))
+    ho = getattr(d, "held_out", None)
+    held_png, held_text = ([], []) if ho is None else write_runup_figures(
+        ho.infos, d.design_model, out, obj["accepted"], (ho.problem, ho.z_design), (ho.problem, ho.z_final),
+        prefix="held_out_")
     what = f"{len(d.infos) - n_seg} steady run(s)" + (f", {len(ramps)} run-up(s) in {n_seg} segments" if ramps else "")
     L = ["# Diagnosis report", "",
          f"Design **{obj.get('design', '')}**; {what}. Campaign misfit (RMS of the log-PSD "
@@ -195,4 +200,15 @@ def write_report(d, obj: dict, out: Path) -> None:
               "same colour scale. Order cuts: each segment's power within the band its order line sweeps "
               "(± 3 bins), measured against both models, for the orders the accepted causes act on.", ""]
         L += runup_text + [""] + [f"![{p}]({p})" for p in runup_png]
+    if held_png:
+        L += ["", "## Held-out run-ups: Campbell diagrams (measured | design model | final model) and order cuts", "",
+              "The ramps beside the steady runs were left out of the diagnosis (`--ramps auto`; `--ramps use` fits "
+              "them too): here they are the evidence on data it did not fit — each cut into segments as a run-up "
+              "campaign is, its sensor floors and measurement chain fitted at the design, and the design's and the "
+              "final model's unit and excitation evaluated on them. Misfit of the held-out segments (RMS of the "
+              f"log-PSD difference): **{ho.design_misfit_db:.2f} dB** with the design model, "
+              f"**{ho.final_misfit_db:.2f} dB** with the final model."
+              + (" The power of the simulated " + ", ".join(ho.simulated_left_out) + " is not in the final model "
+                 "here." if ho.simulated_left_out else ""), ""]
+        L += held_text + [""] + [f"![{p}]({p})" for p in held_png]
     (out / "report.md").write_text("\n".join(L) + "\n")

@@ -99,26 +99,31 @@ def order_cut(f: np.ndarray, P: np.ndarray, order: float, rpm: float, accel: flo
     return np.sum(P[sel], axis=0) * df
 
 
-def write_runup_figures(d, out: Path, accepted, z_final, prob_final) -> tuple[list[str], list[str]]:
-    """The Campbell diagrams (measured | design model | final model) and the order cuts of each ramp of the
-    diagnosis `d`, as PNGs in `out`. **Returns:** (file names, the report's lines about them)."""
+def write_runup_figures(infos, model, out: Path, accepted, design, final, *,
+                        prefix: str = "") -> tuple[list[str], list[str]]:
+    """The Campbell diagrams (measured | design model | final model) and the order cuts of each ramp among the
+    prepared runs `infos` (`RunInfo`s of a likelihood problem), as PNGs in `out`: `design` and `final` the
+    (problem, theta) of the two models on those runs (the diagnosis's own, or a held-out ramp's,
+    `diagnosis.core.HeldOut`), `model` the design, `accepted` the accepted causes (their orders are cut), `prefix`
+    put before each file name. **Returns:** (file names, the report's lines about them)."""
     import matplotlib.pyplot as plt
 
     from .. import freqresp as fr
     from ..freqresp.psd import sweep_offsets
     from ..model.orders import emag_orders
 
-    groups = ramp_groups(d.infos)
+    groups = ramp_groups(infos)
     if not groups:
         return [], []
-    model = d.design_model
+    (prob_design, z_design), (prob_final, z_final) = design, final
+    all_infos = infos
     orders = cause_orders(accepted, model)
     t = model.teeth
     lines = [("mesh1", float(t.pinion1)), ("2×mesh1", 2.0 * float(t.pinion1))]
     lines += [(f"EMAG {float(o.order):g}", float(o.order)) for o in emag_orders(model)]
     names, text = [], []
     for ramp, idx in groups.items():
-        infos = [d.infos[i] for i in idx]
+        infos = [all_infos[i] for i in idx]
         modes = [float(x) for x in np.asarray(fr.tangent_modes(model, float(infos[0].motor_torque_Nm))[0])]
         f = np.asarray(infos[0].run.freqs)
         df = float(infos[0].run.fs) / infos[0].run.nperseg
@@ -129,7 +134,7 @@ def write_runup_figures(d, out: Path, accepted, z_final, prob_final) -> tuple[li
             rpm += list((float(sp.rotor_speed_rad_s) + sp.rotor_accel * np.asarray(sweep_offsets(sp.span_s, K)))
                         * 30.0 / math.pi)
             meas.append(np.asarray(sp.slice_psd))
-            des.append(model_slices(d.search.z_design, d.problem, i))
+            des.append(model_slices(z_design, prob_design, i))
             fin.append(model_slices(z_final, prob_final, i))
         rpm = np.asarray(rpm)
         meas, des, fin = (np.concatenate(x, axis=0) for x in (meas, des, fin))
@@ -154,15 +159,14 @@ def write_runup_figures(d, out: Path, accepted, z_final, prob_final) -> tuple[li
             fig.colorbar(mesh, ax=axes[0].tolist(), label="PSD [dB]")
             fig.suptitle(f"{ramp}: {infos[0].motor_torque_Nm:g} N m — {ch} (orders dashed: "
                          + ", ".join(n for n, _ in lines) + "; design modes dotted)", fontsize=10)
-            name = f"campbell_{ramp}_{ch}.png"
+            name = f"{prefix}campbell_{ramp}_{ch}.png"
             fig.savefig(out / name, dpi=100)
             plt.close(fig)
             names.append(name)
         # order cuts: one point per segment (its Welch average), measured vs both models
-        S0 = d.search.z_design
         from ..diagnosis import likelihood as lk
 
-        P_des = lk.psd_all(S0, d.problem)
+        P_des = lk.psd_all(z_design, prob_design)
         P_fin = lk.psd_all(z_final, prob_final)
         seg_rpm = np.asarray([info.spectra.rotor_speed_rpm for info in infos])
         n_ch = len(infos[0].channels)
@@ -186,7 +190,7 @@ def write_runup_figures(d, out: Path, accepted, z_final, prob_final) -> tuple[li
                 ax.grid(True, alpha=0.3)
         axes[0, 0].legend(fontsize=8)
         fig.tight_layout()
-        name = f"order_cuts_{ramp}.png"
+        name = f"{prefix}order_cuts_{ramp}.png"
         fig.savefig(out / name, dpi=100)
         plt.close(fig)
         names.append(name)
