@@ -1,11 +1,12 @@
 """The diagnosis on independent data: the seven calibration units of the reference bench (not made by this project).
 
 Each unit (`tests/data/calibration/<unit>`: three steady runs, the first 2 s of each, cut from the 4 s bench records
-by `studies/make_calibration_subset.py`, and its two 6 s run-ups whole) has a `LABEL.json` naming the causes a correct diagnosis accepts: nothing for
-the golden sample `none`, one cause at its location for the others. The expected answers come from the labels, never
-from the code under test. Every unit must get no false cause (a false cause sends an engineer to change a good part);
-every unit must be diagnosed exactly, but for the known misses (`KNOWN_MISSES`, none at present). The known misses are strict: a unit that starts to be
-found fails its xfail, so the list stays true.
+by `studies/make_calibration_subset.py`, and its two 6 s run-ups whole) has a `LABEL.json` naming the causes a
+correct diagnosis accepts: nothing for the golden sample `none`, one cause at its location for the others. The
+expected answers come from the labels, never from the code under test. Every unit must get no false cause (a false
+cause sends an engineer to change a good part); every unit must be diagnosed exactly, but for the known misses
+(`KNOWN_MISSES`, none at present). The known misses are strict: a unit that starts to be found fails its xfail, so
+the list stays true.
 
 One class per unit (its diagnosis a class-scoped fixture), so that the test workers (`--dist loadscope`) share them
 out.
@@ -176,6 +177,7 @@ class TestRotorShaft(_Unit):
         assert "Estimates (± standard error, 95 % interval): ratio 0.7" in text
         # the run-ups held out: their Campbell diagrams (measured | design | final) and order cuts in the report
         assert "## Held-out run-ups" in text
+        assert "held out: runup_high_load, runup_low_load (14 segments, not fitted): misfit" in summary_text(d)
         for ramp in ("runup_high_load", "runup_low_load"):
             for name in (f"held_out_campbell_{ramp}_rotor_speed.png", f"held_out_order_cuts_{ramp}.png"):
                 assert (tmp_path / name).stat().st_size > 10_000 and f"]({name})" in text

@@ -308,6 +308,12 @@ def summary_text(d: Diagnosis) -> str:
             f"{ch} {cc.form}" + (" (declared)" if cc.declared else "") for ch, cc in forms.items()))
     for a, b in d.skipped:
         lines.append(f"(skipped {a}: {b})")
+    ho = getattr(d, "held_out", None)
+    if ho is not None:
+        ramps = sorted({i.spectra.segment["ramp"] for i in ho.infos})
+        lines.append(f"held out: {', '.join(ramps)} ({len(ho.infos)} segments, not fitted): misfit "
+                     f"{ho.design_misfit_db:.2f} dB (design) → {ho.final_misfit_db:.2f} dB (final model); "
+                     "Campbell diagrams in report.md")
     return "\n".join(lines)
 
 

@@ -334,9 +334,9 @@ def ramp_segments(model, meas) -> list:
     of its samples with `segment` = {ramp, t0_s, t1_s, rotor_accel_rad_s2, nperseg, ramp_rpm, ramp_s, i0, n,
     n_segments} (the ramp's name, the segment's times [s], its rotor speed's rate, its Welch length, the ramp's
     nominal speeds [rpm] and length [s], the segment's first sample and length in the ramp, the ramp's segment
-    count), named `<ramp>@<t0>s` and with the nominal speeds of its ends. The rotor speed's rate is the slope of a line fitted to an angular-velocity
-    channel of a torsional DOF (through the DOF's speed ratio: the speed track taken from the record), else the
-    sidecar's linear ramp. A ramp shorter than one segment gives none."""
+    count), named `<ramp>@<t0>s` and with the nominal speeds of its ends. The rotor speed's rate is the slope of a
+    line fitted to an angular-velocity channel of a torsional DOF (through the DOF's speed ratio: the speed track
+    taken from the record), else the sidecar's linear ramp. A ramp shorter than one segment gives none."""
     import dataclasses
 
     from ..model.orders import dof_speed_ratios
