@@ -122,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--ramps", choices=("auto", "use", "skip"), default="auto",  # problem.RAMP_CHOICES
                    help="ramp runs (run-ups): auto (default) diagnoses them where the campaign has no steady run and "
-                        "leaves them out beside steady runs; use: always, cut into segments; skip: never")
+                        "holds them out beside steady runs (not fitted: evaluated as evidence in the report); use: "
+                        "always fitted, cut into segments; skip: never")
 
     p = sub.add_parser("ladder", help="the model ladder of the paper's Table 6 (variants A–G)")
     _design_arg(p)

@@ -33,8 +33,8 @@ def diagnose(model, measurements, *, progress=None, log=None, start_jitter: floa
     - `measurements`: a sequence of `Measurement` (`read_measurement`): steady runs, ramp runs (each cut into
       quasi-stationary segments, `problem.ramp_segments`) or any mix; a ramp too short for one segment is skipped
       with a stated reason.
-    - `ramps`: `"auto"` (ramps used where the campaign has no steady run, left out beside steady runs), `"use"`
-      or `"skip"` (`problem.RAMP_CHOICES`).
+    - `ramps`: `"auto"` (ramps used where the campaign has no steady run; beside steady runs not fitted but held
+      out as evidence, `Diagnosis.held_out`), `"use"` or `"skip"` (`problem.RAMP_CHOICES`).
     - `progress`, `log`: optional callables taking a message.
     - `start_jitter`: perturb the measurement chain's start by this much (a reproducibility check: the decisions and
       estimates must not move with it; 0 by default).
