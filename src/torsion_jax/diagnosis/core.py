@@ -115,10 +115,10 @@ def prepare_infos(model, measurements, *, nperseg=None, ramps: str = "auto"):
     from ..problem import expand_ramps, ramps_used
 
     use = ramps_used(measurements, ramps)
-    why = ("ramp run: left out (`--ramps skip`)" if ramps == "skip" else
-           "ramp run beside steady runs: not fitted, held out as the diagnosis's evidence (`--ramps use` fits it "
-           "with them)")
-    skipped = [(m.name, why) for m in measurements if m.run == "ramp" and m.segment is None and not use]
+    left_out = ("ramp run: left out (`--ramps skip`)" if ramps == "skip" else
+                "ramp run beside steady runs: not fitted, held out as the diagnosis's evidence (`--ramps use` fits "
+                "it with them)")
+    skipped = [(m.name, left_out) for m in measurements if m.run == "ramp" and m.segment is None and not use]
     runs, short = expand_ramps(model, [m for m in measurements if use or m.run != "ramp" or m.segment is not None])
     skipped += [(m.name, f"ramp of {m.duration_s:.3g} s: shorter than one segment ({need:.3g} s)") for m, need in short]
     infos = []
