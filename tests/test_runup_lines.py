@@ -9,7 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from torsion_jax.freqresp.lines import chirp_autocorrelation, hann_autocorrelation, line_lags, windowed_line_psd_uniform
+from torsion_jax.freqresp.lines import (
+    chirp_autocorrelation,
+    hann_autocorrelation,
+    line_lags,
+    windowed_line_psd,
+    windowed_line_psd_uniform,
+)
 from torsion_jax.freqresp.psd import sweep_offsets
 from torsion_jax.spectra import welch_numpy
 
@@ -72,6 +78,27 @@ def test_swept_line_matches_welch_of_a_chirp(order, accel_hz_s):
     S0 = np.asarray(windowed_line_psd_uniform(f[0], f.size, jnp.asarray([order * f_c]), jnp.asarray([order]), Dth,
                                               L / fs, jnp.asarray([[0.5 * np.mean(amp**2)]])))[:, 0]
     assert np.max(np.abs(10 * np.log10(np.maximum(S0[strong], 1e-30) / P[strong]))) > 3.0
+
+
+@pytest.mark.parametrize("chirp", [None, 2500.0])
+def test_negative_frequency_images_folded_on_a_welch_grid(chirp):
+    """On a Welch grid (the band's first bin a multiple of 1/T) the lines' negative-frequency images, folded from
+    their own windows, equal the images evaluated about −f₀ as lines of their own — for lines low enough that the
+    image reaches the band (f₀ below m/2 bins), a line at the band's first bin and one at DC, steady and chirped."""
+    T, m = 0.1, 128
+    f = np.arange(3, 400) / T  # from 30 Hz: images of lines under 610 Hz reach it
+    f0 = jnp.asarray([0.0, 30.0, 41.7, 133.3, 355.0, 611.0, 1200.0])
+    order = jnp.asarray([1.0, 2.0, 3.0, 6.0, 12.0, 24.0, 48.0])
+    Dth = 1e-4 * jnp.linspace(0.0, 1.0, m + 1) ** 2
+    power = jnp.stack([jnp.arange(1.0, 8.0), jnp.arange(7.0, 0.0, -1.0)], axis=1)
+    ch = None if chirp is None else chirp * order / 48.0
+    args = (f[0], f.size, f0, order, Dth, T, power, ch)
+    folded = np.asarray(windowed_line_psd_uniform(*args))
+    apart = np.asarray(windowed_line_psd_uniform(*args, welch_grid=False))
+    np.testing.assert_allclose(folded, apart, rtol=1e-10, atol=1e-14 * np.abs(apart).max())
+    # and the general path (`windowed_line_psd`: each line's bins found by search, both images about ±f₀)
+    lines = np.asarray(windowed_line_psd(jnp.asarray(f), *args[2:]))
+    np.testing.assert_allclose(folded, lines, rtol=1e-9, atol=1e-14 * np.abs(lines).max())
 
 
 def test_runup_segments_and_their_report_figures(tmp_path):

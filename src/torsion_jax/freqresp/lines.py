@@ -155,7 +155,8 @@ def windowed_line_psd(f, f0, order, Dth, T, power, chirp_hz_s=None):
     return out
 
 
-def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power, chirp_hz_s=None, repeat: int = 1):
+def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power, chirp_hz_s=None, repeat: int = 1,
+                              welch_grid: bool = True):
     """`windowed_line_psd` on the uniform grid f_k = f_first + k/T, k = 0 … n_b − 1 (Welch bins of a segment T
     long): the lag sum becomes two matrix products. With the line at bin position p = (f₀ − f_first)T, the m+1 bins
     k = k₀ + i around it (k₀ = ⌈p − m/2⌉) sit at ν_i = (i − δ)/T, δ = p − k₀, and 2πν_iτ_j = 2π(i − δ)j/m, so
@@ -163,7 +164,11 @@ def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power, chirp_hz_s
     functions instead of O(L m²). `Dth` (m+1,) fixes m (any even m; the support is ±m/2 bins). `chirp_hz_s`: a
     run-up's lines (`lag_line_weights`). `repeat` (static): the lines are `repeat` copies of the L lines of `order`
     and `chirp_hz_s` (L,) at other centres, `f0` and `power` of repeat·L rows, copy-major (a run-up's lines at each
-    Welch segment's speed: their lag weights are computed once per order)."""
+    Welch segment's speed: their lag weights are computed once per order).
+    `welch_grid` (static): f_first is a multiple of 1/T (a Welch grid's bins k/T, any band's first bin), so that the
+    negative-frequency image of a line, whose shape is even, is its own window's part below −f_first folded back
+    (the bin at −k_first − k mirrors bin k_first + k): one evaluation per line instead of two (the same values, to
+    round-off; tests/test_runup_lines.py). False: the image evaluated about −f₀ as a line of its own."""
     m = Dth.shape[0] - 1
     tau, gw = lag_line_weights(order, Dth, T, chirp_hz_s)  # (L, m+1)
     if repeat > 1:
@@ -173,7 +178,7 @@ def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power, chirp_hz_s
     Cm = jnp.cos(TWO_PI * jnp.outer(j, j) / m)  # (i, j)
     Sm = jnp.sin(TWO_PI * jnp.outer(j, j) / m)
     out = jnp.zeros((n_b, power.shape[1]), dtype=power.dtype)
-    for centre in (f0, -f0):  # the line and its negative-frequency image
+    for centre in ((f0,) if welch_grid else (f0, -f0)):  # the line (and, off a Welch grid, its image apart)
         p = (centre - f_first) * T
         k0 = jax.lax.stop_gradient(jnp.ceil(p - 0.5 * m))
         delta = p - k0  # (L,)
@@ -187,9 +192,13 @@ def windowed_line_psd_uniform(f_first, n_b, f0, order, Dth, T, power, chirp_hz_s
             v = m * jnp.real(jnp.fft.ifft(a[:, :m] - 1j * b[:, :m], axis=-1)) + a[:, m:]
             val = jnp.concatenate([v, v[:, :1]], axis=1)  # i = m is i = 0 (period m)
         ib = k0.astype(jnp.int32)[:, None] + ii[None, :]
-        ok = (ib >= 0) & (ib < n_b) & (jnp.abs(ii[None, :] - delta[:, None]) < 0.5 * m)
-        ibc = jnp.clip(ib, 0, n_b - 1)
-        val = jnp.where(ok, val, 0.0)
-        contrib = val[:, :, None] * power[:, None, :]
-        out = out.at[ibc.reshape(-1)].add(contrib.reshape(-1, power.shape[1]))
+        val = jnp.where(jnp.abs(ii[None, :] - delta[:, None]) < 0.5 * m, val, 0.0)
+        targets = [ib]
+        if welch_grid:  # bin ib < 0 lies at (k_first + ib)/T; the image's bin k at (k_first + k)/T = −that
+            k_first = jax.lax.stop_gradient(jnp.round(f_first * T)).astype(jnp.int32)
+            targets.append(-2 * k_first - ib)
+        for tb in targets:
+            ok = (tb >= 0) & (tb < n_b)
+            contrib = jnp.where(ok, val, 0.0)[:, :, None] * power[:, None, :]
+            out = out.at[jnp.clip(tb, 0, n_b - 1).reshape(-1)].add(contrib.reshape(-1, power.shape[1]))
     return out

@@ -140,7 +140,8 @@ def _fine_smooth(S_nodes, nodes, fine_bins: int, oversample: int, half_width_bin
 def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, quantities, segment_s, record_s,
                     noise=None, floor=None, extension: Extension | None = None, include_tones: bool = True,
                     matrices=None, wander_cos=None, fine_bins: int = 0, oversample: int = 1,
-                    half_width_bins: int = 8, rotor_accel=None, span_s=None, n_avg: int = 0):
+                    half_width_bins: int = 8, rotor_accel=None, span_s=None, n_avg: int = 0,
+                    welch_grid: bool = True):
     """Expected Welch PSD (n_b, n_ch) of a run on the uniform bin grid `freqs` (f_k = f₀ + k/T, may be traced):
     broadband response at the bin frequencies plus the wandering order lines of a Hann segment T = `segment_s` [s]
     over a record `record_s` [s] long, plus the sensor floors `floor` (n_ch,) [unit²/Hz]. The same model as
@@ -153,7 +154,9 @@ def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, q
     lobe gathers from a mode one or two bins away); 0: S at the bin frequencies.
     `rotor_accel` [rad/s²], `span_s` [s], `n_avg` (static; 0: a steady run): a run-up segment's lines, evaluated at
     the speed of each of its `n_avg` Welch segments across the span they cover (`_swept_lines`); the broadband
-    response is the steady model's at the segment's mean speed `rotor_speed_rad_s`."""
+    response is the steady model's at the segment's mean speed `rotor_speed_rad_s`. `welch_grid` (static): f₀ is a
+    multiple of 1/T, as every Welch grid's bins (the lines' negative-frequency images folded from their own windows,
+    `windowed_line_psd_uniform`); False for any other uniform grid."""
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
     n_b = freqs.shape[0]
@@ -176,7 +179,7 @@ def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, q
             f0, orders, power, chirp = _swept_lines(model, T, w1, dofs, tuple(quantities), extension, matrices,
                                                     rotor_accel, span_s, n_avg)
         S = S + windowed_line_psd_uniform(freqs[0], freqs.shape[0], f0, orders, Dth=Dth, T=segment_s,
-                                           power=power, chirp_hz_s=chirp, repeat=max(n_avg, 1))
+                                           power=power, chirp_hz_s=chirp, repeat=max(n_avg, 1), welch_grid=welch_grid)
     if floor is not None:
         S = S + jnp.asarray(floor)[None, :]
     return S
@@ -365,8 +368,10 @@ def _plan_lines(plan: PsdPlan, res: _Response, noise=None, chirp=None, repeat: i
                 if repeat > 1:
                     order, ch = jnp.tile(order, repeat), jnp.tile(chirp, repeat)
                 return windowed_line_psd(f, f0, order, Dth, 1.0 / df, power, ch)
+            k_first = plan.freqs_hz[0] / df
             full = windowed_line_psd_uniform(f[0], int(pos[-1]) + 1, f0, res.orders, Dth=Dth, T=1.0 / df, power=power,
-                                             chirp_hz_s=chirp, repeat=repeat)
+                                             chirp_hz_s=chirp, repeat=repeat,
+                                             welch_grid=bool(abs(k_first - round(k_first)) <= 1e-9 * max(1.0, k_first)))
             return full[jnp.asarray(pos)]
         u = (f[:, None] - f0[None, :]) / df
         ui = (f[:, None] + f0[None, :]) / df  # the negative-frequency image
