@@ -86,6 +86,19 @@ def test_the_stiffness_variation_depth_carries_its_shape_uncertainty():
     assert e["interval_95"][0] == pytest.approx(0.1 * math.exp(-1.959964 * s), rel=1e-6)
 
 
+def test_the_bearing_stiffness_carries_its_law_uncertainty():
+    """k_b = exp(θ), Var(ln k_b) = Var(θ) + BEARING_MODEL_SD² (closed form), the interval in log space."""
+    z = dp.host(dp.neutral_theta(2))
+    z = dp.set_entries(z, {("log_bearing", (0,)): math.log(5e7)})
+    index, cov = _entries_cov(z, [("log_bearing", (0,))], [0.003**2])
+    cand = Candidate("bearing_compliance", "mesh1", free=[("log_bearing", (0,))])
+    (e,) = E.cause_estimates(cand, z, index, cov, None, (24.0,))
+    s = math.sqrt(0.003**2 + E.BEARING_MODEL_SD**2)
+    assert e["name"] == "bearing_stiffness_N_per_m" and e["value"] == pytest.approx(5e7)
+    assert e["std_error"] == pytest.approx(5e7 * s)
+    assert e["interval_95"][1] == pytest.approx(5e7 * math.exp(1.959964 * s), rel=1e-6)
+
+
 def test_a_refinement_whose_simulations_fail_keeps_the_grid_point():
     """Every clearance off the grid fails (inf): the estimate is the grid's best point, evaluated at the grid's own
     value (so the search finds the simulation it made for it)."""

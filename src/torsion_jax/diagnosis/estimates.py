@@ -19,7 +19,7 @@ step `FD_STEP` (`likelihood.jacobian`, the fits' Gauss–Newton polish uses the 
 ratio exp(θ); a ripple order's amplitude |(re, im)| (listed only where it is resolved from zero: |a|²/σ_a² above the
 χ²₂ quantile at `RESOLVED_ALPHA`); the stiffness variation's ± relative variation about the mean (half the
 single/double-contact step, the rectangle's `depth`, with the shape's uncertainty `MSV_SHAPE_SD` added); the bearing
-stiffness and the freewheel law's k0 and T_ref
+stiffness (with the lumped law's uncertainty `BEARING_MODEL_SD` added) and the freewheel law's k0 and T_ref
 (exp of their log entries). The 95 % interval is taken where the entry is fitted — in log space for positive sizes
 (so it stays positive), directly for ripple amplitudes.
 
@@ -70,6 +70,14 @@ CLEARANCE_MODEL_SD = 0.4
 # independent shapes): the RMS of ln(estimate / truth) was 0.33 (0.65–1.43 × the truth) where the statistical
 # standard errors were 2–7 %. Checked, not set, on the calibration unit C4 (11.3 % for "about ±10 %", ln 0.12).
 MSV_SHAPE_SD = 0.33
+# the bearing law's own uncertainty in ln k_b, added in quadrature to the statistical one: the candidate condenses the
+# stage's bearings into one lumped direction along the line of action (gear mass 2J/r², no housing compliance in
+# series, no second radial direction), so the mesh lines fix k_b *under that law*; a bench's seats share the load
+# otherwise. Set on the one labelled bearing unit, calibration unit C6 ("about 5e7 N/m"): its estimate is 9 % off
+# (ln 1.094 = 0.090) with a statistical standard error of 0.3 %; its label states the size to ±15 % only, so the unit
+# bounds this uncertainty no tighter than ln 1.15 = 0.14, and 0.15 is taken (the unit's 95 % interval covers the
+# label from 0.046 up: not at its threshold). Its coverage is by construction; another labelled bearing would test it.
+BEARING_MODEL_SD = 0.15
 
 
 def covariance(z: dp.Theta, mask: dp.Theta, prob: lk.Problem, weights: tuple, *, c_bins: float, phi: float):
@@ -153,7 +161,7 @@ def cause_estimates(cand, z: dp.Theta, index, cov, design_model, emag_orders) ->
     if cand.cause == "bearing_compliance":
         s = 0 if cand.location == "mesh1" else 1
         e = ("log_bearing", (s,))
-        return [_log_estimate("bearing_stiffness_N_per_m", "N/m", 1.0, dp.get(z, e), var(e))]
+        return [_log_estimate("bearing_stiffness_N_per_m", "N/m", 1.0, dp.get(z, e), var(e) + BEARING_MODEL_SD**2)]
     if cand.cause == "freewheel_nonlinear_stiffness":
         ek = ("log_stiffness", (ELEMENTS.index("freewheel"),))
         et = ("log_fw_ts", ())
