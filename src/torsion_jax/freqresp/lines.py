@@ -95,10 +95,10 @@ def chirp_autocorrelation(chirp_hz_s, tau, T):
     def S(x):
         return jnp.sinc(x / math.pi)
 
-    def I(p):
+    def I_(p):  # I(p) of the docstring
         return h * (S((p - k) * h) + S((p + k) * h))
 
-    num = 0.25 * ((1.0 + 0.5 * jnp.cos(a * tau)) * I(0.0) + 2.0 * jnp.cos(0.5 * a * tau) * I(a) + 0.5 * I(2.0 * a))
+    num = 0.25 * ((1.0 + 0.5 * jnp.cos(a * tau)) * I_(0.0) + 2.0 * jnp.cos(0.5 * a * tau) * I_(a) + 0.5 * I_(2.0 * a))
     return num / (3.0 * T / 8.0)
 
 
