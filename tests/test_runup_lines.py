@@ -101,6 +101,17 @@ def test_negative_frequency_images_folded_on_a_welch_grid(chirp):
     np.testing.assert_allclose(folded, lines, rtol=1e-9, atol=1e-14 * np.abs(lines).max())
 
 
+def test_a_grid_off_the_welch_bins_is_refused_for_the_folded_images():
+    """`welch_psd_model` folds the images only on a Welch grid: bins offset from k/T are refused in one sentence."""
+    import torsion_jax as tj
+    from torsion_jax.freqresp import welch_psd_model
+
+    f = jnp.asarray(np.arange(20, 40) * 2.5 + 0.7)
+    with pytest.raises(ValueError, match="not a multiple of 1/segment_s"):
+        welch_psd_model(tj.load_design("rdu1"), 1.0, 150.0, f, dofs=("rotor",), quantities=("angular_velocity",),
+                        segment_s=0.4, record_s=2.0)
+
+
 def test_runup_segments_and_their_report_figures(tmp_path):
     """A ramp of the independent bench cut into segments (measured speed and rate), the model at each Welch segment
     (its spectrogram), and the report's Campbell diagrams and order cuts drawn from them."""
