@@ -160,7 +160,7 @@ def welch_psd_model(model, motor_torque_Nm, rotor_speed_rad_s, freqs, *, dofs, q
     T = jnp.asarray(motor_torque_Nm, dtype=jnp.float64)
     w1 = jnp.asarray(rotor_speed_rad_s, dtype=jnp.float64)
     n_b = freqs.shape[0]
-    if welch_grid and include_tones and not isinstance(freqs, jax.core.Tracer):
+    if welch_grid and include_tones and not any(isinstance(x, jax.core.Tracer) for x in (freqs, segment_s)):
         k_first = float(freqs[0]) * segment_s
         if abs(k_first - round(k_first)) > 1e-6 * max(1.0, abs(k_first)):
             raise ValueError(f"freqs[0] = {float(freqs[0])} Hz is not a multiple of 1/segment_s = "
