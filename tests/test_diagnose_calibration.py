@@ -165,6 +165,14 @@ class TestRotorShaft(_Unit):
         gains = [f["gain_db"] for f in obj["findings"]]
         assert gains == sorted(gains, reverse=True)
         assert all({"cause", "location", "gain_db", "parameters", "evidence", "local"} <= set(f) for f in obj["findings"])
+        # the stages' wall times in the order they ran, which account for the whole diagnosis (to the few
+        # milliseconds between stages)
+        t = obj["timing_s"]
+        keys = list(t)
+        assert keys[0] == "set-up" and keys[1] in ("baseline", "first search: baseline"), keys
+        assert keys[-2:] == ["discrepancies", "total"], keys
+        assert keys.index("forms at the final model") < keys.index("held-out ramps") < keys.index("discrepancies")
+        assert abs(sum(v for k, v in t.items() if k != "total") - t["total"]) < 0.02 * t["total"] + 0.5, t
         _json.dumps(obj)  # serialisable
         write_report(d, obj, tmp_path)
         text = (tmp_path / "report.md").read_text()

@@ -41,10 +41,13 @@ def diagnose(model, measurements, *, progress=None, log=None, start_jitter: floa
 
     **Returns:** a `Diagnosis` (`diagnosis_json` turns it into the object of docs/formats.md).
     """
+    import time
+
     from .diagnosis.discrepancies import find_discrepancies
 
     d = diagnose_campaign(model, list(measurements), progress=progress, log=log, start_jitter=start_jitter,
                           ramps=ramps)
+    t0 = time.time()
     d.discrepancies = find_discrepancies(model, d.infos, d.problem, d.search.z_design)
     # what the final model (accepted causes and measurement chain) still misses: the same detector, and only what
     # lies beyond the Welch noise where it is (`_beyond_noise`)
@@ -53,6 +56,8 @@ def diagnose(model, measurements, *, progress=None, log=None, start_jitter: floa
     S_final = lk.psd_all(d.search.z_final, d.search.problem)
     found = find_discrepancies(model, d.infos, d.search.problem, d.search.z_final)
     d.unexplained = [_unexplained_entry(x) for x in found if _beyond_noise(x, d.infos, S_final)]
+    total = d.timing.pop("total") + (dt := time.time() - t0)
+    d.timing |= {"discrepancies": dt, "total": total}
     return d
 
 

@@ -201,8 +201,10 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
         raise InputError("no steady run or ramp segment with a usable channel among the measurements; expected at "
                          "least one steady run or a ramp of at least one segment.")
     c_bins = float(np.mean([i.c_bins for i in infos]))
+    timing = {"set-up": time.time() - t0}  # segments, spectra, the measurement chain's start
     res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos, start_jitter=start_jitter)
     # the chain's forms again at the final model; where one changed, the search once more with them
+    t1 = time.time()
     infos2, changed = forms_at_final(model, infos, res.problem, res.z_final)
     if changed:
         moved = {ch: (a.form, b.form) for i, j in zip(infos, infos2, strict=True)
@@ -213,13 +215,16 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
             if fn is not None:
                 fn(msg)
         first_log = list(res.log)
+        timing |= {f"first search: {k}": v for k, v in res.timing.items()}
         prob, infos = problem_of(model, infos2, forms_chosen=True)
+        timing["forms at the final model"] = time.time() - t1
         res = run_search(prob, model, c_bins=c_bins, progress=progress, log=log, infos=infos,
                          start_jitter=start_jitter)
         res.log[:0] = first_log + [msg]
     else:  # the same forms: report the test at the final model (its evidence, φ), the arrays unchanged
         import dataclasses
 
+        forms_s = time.time() - t1
         infos = [RunInfo(spectra=dataclasses.replace(i.spectra, chain=j.spectra.chain), run=i.run)
                  if all(a.corner_hz == b.corner_hz for a, b in zip(i.spectra.chain, j.spectra.chain, strict=True))
                  else i for i, j in zip(infos, infos2, strict=True)]
@@ -231,6 +236,10 @@ def diagnose_campaign(model, measurements, *, progress=None, log=None, nperseg=N
     if not ramps_used(measurements, ramps) and ramps != "skip":  # the ramps left out are the diagnosis's evidence
         t1 = time.time()
         d.held_out = held_out_ramps(model, measurements, d)
-        res.timing["held-out ramps"] = time.time() - t1
-    d.timing = dict(res.timing) | {"total": time.time() - t0}
+        held = {"held-out ramps": time.time() - t1}
+    else:
+        held = {}
+    # the stages in the order they ran (`studies/bench_diagnose.py` splits its compilations on them)
+    d.timing = (timing | dict(res.timing) | ({} if changed else {"forms at the final model": forms_s}) | held
+                | {"total": time.time() - t0})
     return d
