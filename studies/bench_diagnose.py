@@ -64,12 +64,7 @@ def _child(args):
     monitoring.register_event_duration_secs_listener(on_duration)
     monitoring.register_event_listener(on_event)
 
-    folder = Path(args.campaign) if args.campaign else tj.bundled_path("rdu1/campaign")
-    files = sorted(folder.glob("*.json"))
-    if args.runs:
-        files = [p for p in files if p.stem in set(args.runs)]
-    if not files:
-        raise SystemExit(f"{folder}: no measurement files (runs {args.runs}); expected *.json measurements")
+    files = _campaign_files(args)
     model = tj.load_design(args.design)
     out = []
     for _ in range(args.repeat):
@@ -108,12 +103,32 @@ def _child(args):
     Path(args.child_json).write_text(json.dumps(out, indent=1))
 
 
+def _campaign_files(args) -> list[Path]:
+    """The campaign's measurement sidecars, or one sentence and exit status 2."""
+    if args.campaign:
+        folder = Path(args.campaign)
+    else:
+        import torsion_jax as tj
+
+        folder = tj.bundled_path("rdu1/campaign")
+    files = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    if args.runs:
+        files = [p for p in files if p.stem in set(args.runs)]
+    if not files:
+        print(f"{folder}: no measurement sidecar" + (f" named {' or '.join(args.runs)}" if args.runs else "")
+              + "; expected a campaign folder of *.json measurements", file=sys.stderr)
+        raise SystemExit(2)
+    return files
+
+
 def _run_child(argv, cache, repeat, json_path):
     cmd = [sys.executable, __file__, "--child", "--cache", cache, "--repeat", str(repeat),
            "--child-json", json_path] + argv
     env = dict(os.environ)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    subprocess.run(cmd, check=True, env=env)
+    rc = subprocess.run(cmd, env=env).returncode
+    if rc != 0:  # the child said why on its standard error
+        raise SystemExit(rc)
     return json.loads(Path(json_path).read_text())
 
 
@@ -139,6 +154,7 @@ def main():
     if args.child:
         _child(args)
         return
+    _campaign_files(args)
     argv = []
     if args.campaign:
         argv += ["--campaign", args.campaign]

@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -254,6 +255,12 @@ def bench_table(rows) -> str:
     return "\n".join(lines)
 
 
+
+def _bad_input(msg: str):
+    """One sentence on standard error and exit status 2 (bad input), nothing run."""
+    print(msg, file=sys.stderr)
+    raise SystemExit(2)
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("calibration")
@@ -278,8 +285,15 @@ def main() -> None:
     import tempfile
 
     rec_tmp = Path(tempfile.mkdtemp(prefix="rerecord-"))
+    if not root.is_dir():
+        _bad_input(f"{root}: no such folder; expected the calibration folder (one sub-folder per unit with its "
+                   "LABEL.json)")
     units = args.units if args.units is not None else sorted(
         p.name for p in root.iterdir() if (p / "LABEL.json").exists())
+    missing = [u for u in units if not (root / u / "LABEL.json").exists()]
+    if missing:
+        known = sorted(p.name for p in root.iterdir() if (p / "LABEL.json").exists())
+        _bad_input(f"--units {' '.join(missing)}: no such unit in {root}; expected one of {', '.join(known)}")
     model = tj.load_design(args.design)
 
     sizes_file = root / "SIZES.json"
