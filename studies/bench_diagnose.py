@@ -40,14 +40,15 @@ AIM_COLD_S = 90.0
 
 def _child(args):
     """One process: enable the cache at `args.cache`, diagnose `args.repeat` times, write the figures as JSON."""
-    import jax
     from jax._src import monitoring
 
-    jax.config.update("jax_compilation_cache_dir", args.cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
+    os.environ["TORSION_JAX_CACHE_DIR"] = args.cache
+    os.environ.pop("TORSION_JAX_NO_CACHE", None)
     import torsion_jax as tj
+    from torsion_jax.jaxcache import enable_persistent_cache
+
+    if enable_persistent_cache() is None:  # the parent removed JAX_COMPILATION_CACHE_DIR, so this cannot happen
+        raise SystemExit(f"{args.cache}: the persistent compilation cache could not be enabled there")
     from torsion_jax.diagnose import diagnose
     from torsion_jax.measurement import read_measurement
 
